@@ -1,0 +1,1 @@
+"""One module per `rfid-pose` subcommand (see `app.cli.COMMANDS`)."""

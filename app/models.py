@@ -1,0 +1,72 @@
+"""The JSON contracts other programs rely on (SPEC §11). Field names are fixed: add, never rename."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+PoseStatus = Literal["ok", "no_pattern", "ambiguous", "pml_error", "camera_error", "reader_error", "pending"]
+
+
+class DimsModel(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    length: float = Field(gt=0)
+    width: float = Field(gt=0)
+    height: float = Field(gt=0)
+
+
+class PoseQuality(BaseModel):
+    """How much the pose can be trusted; at least the pattern's size and the cell-read margins."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    pattern_px: float = Field(description="pattern's long side in image pixels")
+    pattern_area_px: float = Field(description="area of the filled pattern blob in pixels")
+    cell_margins: list[float] = Field(
+        description="per cell (bit 0..4), how far its samples sit from the threshold, 0..1 of the contrast"
+    )
+    size_error: float | None = Field(
+        default=None, description="relative difference between the measured and the expected pattern size"
+    )
+    threshold: float | None = Field(default=None, description="grey level that split white from black")
+
+
+class Pose(BaseModel):
+    """One box's pose: P and R in the environment frame (SPEC §5), with how it was found."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    epc: str | None = Field(description="24 hex digits, upper case; null when the detection has no EPC")
+    status: PoseStatus = "ok"
+    detail: str | None = Field(default=None, description="why the pose is not ok, when it is not")
+    P: list[float] | None = Field(description="position of the box centre [x, y, z] in `units`")
+    R: list[list[float]] | None = Field(description="3x3 rotation, rows of the matrix; columns = object axes")
+    units: str
+    side: int | None = Field(ge=1, le=6, description="number of the side facing up (1-6)")
+    theta_deg: float | None = Field(description="pattern axis angle about Z, CCW from +X, in [-90, 90)")
+    delta_deg: float | None = Field(description="0 or 180: offset from the axis to the read direction")
+    phi_deg: float | None = Field(default=None, description="read direction theta + delta, in [0, 360)")
+    euler_xyz_deg: list[float] | None = Field(description="[gamma, beta, alpha]: R = Rz(alpha) Ry(beta) Rx(gamma)")
+    euler_zyz_deg: list[float] | None = Field(description="[alpha, beta, gamma]: R = Rz(alpha) Ry(beta) Rz(gamma)")
+    quaternion: list[float] | None = Field(description="[w, x, y, z], w >= 0")
+    image_px: list[float] | None = Field(description="pattern centre in the image [x, y], pixel (0,0) = centre of top-left")
+    dims: DimsModel | None
+    captured_at: datetime | None = Field(description="RFC 3339 UTC time of the frame")
+    frame: int | None = Field(description="frame counter of the camera")
+    present: bool = True
+    method: str | None = Field(description="pose method: pinhole (exact) or thesis")
+    quality: PoseQuality | None = None
+    antenna: int | None = None
+    urn: str | None = Field(default=None, description="GS1 pure-identity URN of the EPC, where it decodes")
+
+
+class Problem(BaseModel):
+    """RFC 9457 problem details."""
+
+    type: str = "about:blank"
+    title: str
+    status: int
+    detail: str | None = None

@@ -1,0 +1,1 @@
+"""Hardware behind small interfaces: RFID readers and cameras, each with a simulator."""

@@ -1,0 +1,1 @@
+"""Cameras: OpenCV devices, a synthetic renderer of the simulated shelf, still images."""

@@ -1,0 +1,1 @@
+"""RFID reader drivers: sans-I/O protocol parsers, serial/TCP transports, simulators."""
