@@ -135,7 +135,9 @@ def test_any_hex_normalises_to_upper_and_decoding_never_raises(text: str) -> Non
 
 
 @settings(max_examples=300)
-@given(st.sampled_from(["30", "31", "35", "36"]), st.text(alphabet="0123456789ABCDEF", min_size=22, max_size=22))
+@given(
+    st.sampled_from(["30", "31", "35", "36"]), st.text(alphabet="0123456789ABCDEF", min_size=22, max_size=22)
+)
 def test_decodable_headers_round_trip(header: str, rest: str) -> None:
     epc = header + rest
     tag = epc_to_tag_urn(epc)
@@ -151,9 +153,13 @@ def test_decodable_headers_round_trip(header: str, rest: str) -> None:
     serial=st.integers(0, 2**38 - 1),
     filter_value=st.integers(0, 7),
 )
-def test_sgtin_urns_round_trip(company_digits: int, data: st.DataObject, serial: int, filter_value: int) -> None:
+def test_sgtin_urns_round_trip(
+    company_digits: int, data: st.DataObject, serial: int, filter_value: int
+) -> None:
     company = data.draw(st.text(alphabet="0123456789", min_size=company_digits, max_size=company_digits))
-    item = data.draw(st.text(alphabet="0123456789", min_size=13 - company_digits, max_size=13 - company_digits))
+    item = data.draw(
+        st.text(alphabet="0123456789", min_size=13 - company_digits, max_size=13 - company_digits)
+    )
     pure = f"urn:epc:id:sgtin:{company}.{item}.{serial}"
     epc = normalize_epc(pure)
     assert epc_to_urn(epc) == pure
@@ -165,7 +171,9 @@ def test_sgtin_urns_round_trip(company_digits: int, data: st.DataObject, serial:
 @given(company_digits=st.integers(6, 12), data=st.data())
 def test_sscc_urns_round_trip(company_digits: int, data: st.DataObject) -> None:
     company = data.draw(st.text(alphabet="0123456789", min_size=company_digits, max_size=company_digits))
-    ref = data.draw(st.text(alphabet="0123456789", min_size=17 - company_digits, max_size=17 - company_digits))
+    ref = data.draw(
+        st.text(alphabet="0123456789", min_size=17 - company_digits, max_size=17 - company_digits)
+    )
     pure = f"urn:epc:id:sscc:{company}.{ref}"
     assert epc_to_urn(normalize_epc(pure)) == pure
 
