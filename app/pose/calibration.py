@@ -1,0 +1,331 @@
+"""Calibration models (SPEC §6): how image pixels map to the surface planes Z = h.
+
+Both models reduce to the same two operations, which is all the pose methods need:
+- `undistort_px` / `distort_px`: raw pixels <-> ideal (distortion-free) pixels;
+- `plane_homography(z)`: environment (X, Y) on the plane Z = z -> ideal pixels, a 3x3 homography.
+For `pinhole` that homography is exact projective geometry; for `fov` (the thesis' tape-measure model)
+it is the affine map of eq. 10.3-10.8, exact for a camera looking straight down.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from abc import ABC, abstractmethod
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from app.pose.distortion import (
+    opencv_distort,
+    opencv_undistort,
+    thesis_distort,
+    thesis_undistort,
+)
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class CalibrationError(ValueError):
+    """A calibration file or model that cannot be used; the message names the field."""
+
+
+class _FileBase(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    units: Literal["mm", "in"]
+    image_size: tuple[Annotated[int, Field(gt=0)], Annotated[int, Field(gt=0)]]
+
+
+class PinholeFile(_FileBase):
+    model: Literal["pinhole"]
+    camera_matrix: tuple[tuple[Finite, Finite, Finite], tuple[Finite, Finite, Finite], tuple[Finite, Finite, Finite]]
+    dist_coeffs: list[Finite] = Field(default_factory=lambda: [0.0] * 5)
+    rvec: tuple[Finite, Finite, Finite]
+    tvec: tuple[Finite, Finite, Finite]
+    rms: Finite | None = Field(default=None, description="re-projection RMS of the calibration, pixels")
+
+    @field_validator("dist_coeffs")
+    @classmethod
+    def _dist_len(cls, v: list[float]) -> list[float]:
+        if len(v) not in (4, 5, 8, 12, 14):
+            raise ValueError(f"must have 4, 5, 8, 12 or 14 numbers (OpenCV's models), got {len(v)}")
+        return v
+
+    @field_validator("camera_matrix")
+    @classmethod
+    def _camera_matrix(cls, m: tuple[tuple[float, ...], ...]) -> tuple[tuple[float, ...], ...]:
+        if m[0][0] <= 0 or m[1][1] <= 0:
+            raise ValueError("focal lengths fx = [0][0] and fy = [1][1] must be positive")
+        if m[1][0] != 0 or m[2][0] != 0 or m[2][1] != 0 or m[2][2] != 1:
+            raise ValueError("must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+        return m
+
+
+class FovFile(_FileBase):
+    model: Literal["fov"]
+    k: Finite = 0.0
+    x_fov: Finite
+    y_fov: Finite
+    l_fov: Annotated[float, Field(gt=0, allow_inf_nan=False)]
+    w_fov: Annotated[float, Field(gt=0, allow_inf_nan=False)]
+    alpha1_deg: Annotated[float, Field(gt=0, le=90, allow_inf_nan=False)]
+    alpha2_deg: Annotated[float, Field(gt=0, le=90, allow_inf_nan=False)]
+    beta1_deg: Annotated[float, Field(gt=0, le=90, allow_inf_nan=False)]
+    beta2_deg: Annotated[float, Field(gt=0, le=90, allow_inf_nan=False)]
+
+
+class Calibration(ABC):
+    model: str
+    units: str
+    image_size: tuple[int, int]
+
+    @abstractmethod
+    def undistort_px(self, points: np.ndarray) -> np.ndarray:
+        """Raw image pixels (N x 2) -> ideal pixels."""
+
+    @abstractmethod
+    def distort_px(self, points: np.ndarray) -> np.ndarray:
+        """Ideal pixels (N x 2) -> raw image pixels."""
+
+    @abstractmethod
+    def plane_homography(self, z: float) -> np.ndarray:
+        """3x3 H with ideal_px ~ H·[X, Y, 1] for points on the plane Z = z; raises CalibrationError when
+        that plane is not in front of the camera."""
+
+    @abstractmethod
+    def to_file(self) -> dict[str, Any]:
+        """The SPEC §6 JSON document for this calibration."""
+
+    def plane_to_ideal(self, xy: np.ndarray, z: float) -> np.ndarray:
+        pts = np.asarray(xy, float).reshape(-1, 1, 2)
+        return cv2.perspectiveTransform(pts, self.plane_homography(z)).reshape(-1, 2)
+
+    def ideal_to_plane(self, ideal: np.ndarray, z: float) -> np.ndarray:
+        pts = np.asarray(ideal, float).reshape(-1, 1, 2)
+        return cv2.perspectiveTransform(pts, np.linalg.inv(self.plane_homography(z))).reshape(-1, 2)
+
+    def check_image(self, image: np.ndarray) -> None:
+        h, w = image.shape[:2]
+        if (w, h) != tuple(self.image_size):
+            raise CalibrationError(
+                f"image_size: the calibration is for {self.image_size[0]}x{self.image_size[1]} images, "
+                f"this image is {w}x{h}"
+            )
+
+
+class PinholeCalibration(Calibration):
+    """OpenCV's camera: X_cam = Rodrigues(rvec)·X_env + tvec, then K and the distortion coefficients."""
+
+    model = "pinhole"
+
+    def __init__(
+        self,
+        camera_matrix: np.ndarray,
+        dist_coeffs: np.ndarray,
+        rvec: np.ndarray,
+        tvec: np.ndarray,
+        image_size: tuple[int, int],
+        units: str = "mm",
+        rms: float | None = None,
+    ) -> None:
+        self.camera_matrix = np.asarray(camera_matrix, float).reshape(3, 3)
+        self.dist_coeffs = np.asarray(dist_coeffs, float).ravel()
+        self.rvec = np.asarray(rvec, float).ravel()
+        self.tvec = np.asarray(tvec, float).ravel()
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.units = units
+        self.rms = rms
+        self.rotation = cv2.Rodrigues(self.rvec)[0]
+        self._k_inv = np.linalg.inv(self.camera_matrix)
+        self._has_distortion = bool(np.any(self.dist_coeffs))
+        self._plane_cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        self.camera_centre = -self.rotation.T @ self.tvec
+        self._validate_view()
+
+    def _validate_view(self) -> None:
+        if self.camera_centre[2] <= 0:
+            raise CalibrationError(
+                f"rvec/tvec: the camera centre is at Z = {self.camera_centre[2]:.4g} {self.units}, "
+                "not above the surface (Z up)"
+            )
+        # Every corner of the image must see the surface in front of the camera, or part of the image
+        # would be sky and back-projection onto the shelf would be meaningless there.
+        w, h = self.image_size
+        corners = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1], [(w - 1) / 2, (h - 1) / 2]], float)
+        rays = self._rays(self.undistort_px(corners))
+        if np.any(rays[:, 2] >= 0):
+            raise CalibrationError("rvec/tvec: the camera does not look down at the surface over the whole image")
+
+    def _rays(self, ideal: np.ndarray) -> np.ndarray:
+        homog = np.c_[ideal, np.ones(len(ideal))]
+        return (self.rotation.T @ np.linalg.inv(self.camera_matrix) @ homog.T).T
+
+    def undistort_px(self, points: np.ndarray) -> np.ndarray:
+        pts = np.asarray(points, float).reshape(-1, 2)
+        if len(pts) == 0 or not self._has_distortion:
+            return pts.copy()
+        return opencv_undistort(pts, self.camera_matrix, self.dist_coeffs)
+
+    def distort_px(self, points: np.ndarray) -> np.ndarray:
+        pts = np.asarray(points, float).reshape(-1, 2)
+        if len(pts) == 0 or not self._has_distortion:
+            return pts.copy()
+        if len(self.dist_coeffs) > 5:
+            return opencv_distort(pts, self.camera_matrix, self.dist_coeffs)
+        # OpenCV's radial-tangential model, written out: the same numbers as projectPoints without its
+        # per-call overhead, which dominates for the handful of points a pattern needs.
+        k1, k2, p1, p2, *rest = self.dist_coeffs
+        k3 = rest[0] if rest else 0.0
+        ki = self._k_inv
+        x = ki[0, 0] * pts[:, 0] + ki[0, 1] * pts[:, 1] + ki[0, 2]
+        y = ki[1, 1] * pts[:, 1] + ki[1, 2]
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        k = self.camera_matrix
+        return np.stack([k[0, 0] * xd + k[0, 1] * yd + k[0, 2], k[1, 1] * yd + k[1, 2]], axis=1)
+
+    def plane_homography(self, z: float) -> np.ndarray:
+        if z >= self.camera_centre[2]:
+            raise CalibrationError(
+                f"the plane Z = {z:.4g} {self.units} is not below the camera (Z = {self.camera_centre[2]:.4g})"
+            )
+        return self._plane(z)[0]
+
+    def _plane(self, z: float) -> tuple[np.ndarray, np.ndarray]:
+        """(H, H⁻¹) of the plane Z = z, cached: a box's few heights are asked for every frame."""
+        hit = self._plane_cache.get(z)
+        if hit is None:
+            r = self.rotation
+            hom = self.camera_matrix @ np.column_stack([r[:, 0], r[:, 1], z * r[:, 2] + self.tvec])
+            hit = (hom, np.linalg.inv(hom))
+            if len(self._plane_cache) > 64:
+                self._plane_cache.clear()
+            self._plane_cache[z] = hit
+        return hit
+
+    def ideal_to_plane(self, ideal: np.ndarray, z: float) -> np.ndarray:
+        self.plane_homography(z)  # validates the plane
+        pts = np.asarray(ideal, float).reshape(-1, 1, 2)
+        return cv2.perspectiveTransform(pts, self._plane(z)[1]).reshape(-1, 2)
+
+    def project(self, points_env: np.ndarray) -> np.ndarray:
+        """Environment points (N x 3) -> raw pixels, with distortion."""
+        pts = np.asarray(points_env, float).reshape(-1, 3)
+        out, _ = cv2.projectPoints(pts, self.rvec, self.tvec, self.camera_matrix, self.dist_coeffs)
+        return out.reshape(-1, 2)
+
+    def to_file(self) -> dict[str, Any]:
+        doc: dict[str, Any] = {
+            "model": "pinhole",
+            "units": self.units,
+            "image_size": list(self.image_size),
+            "camera_matrix": self.camera_matrix.tolist(),
+            "dist_coeffs": self.dist_coeffs.tolist(),
+            "rvec": self.rvec.tolist(),
+            "tvec": self.tvec.tolist(),
+        }
+        if self.rms is not None:
+            doc["rms"] = self.rms
+        return doc
+
+
+class FovCalibration(Calibration):
+    """The thesis' field-of-view model (10.8, eq. 10.3-10.8), made right-handed as SPEC §5 states."""
+
+    model = "fov"
+
+    def __init__(self, spec: FovFile) -> None:
+        self.spec = spec
+        self.units = spec.units
+        self.image_size = (int(spec.image_size[0]), int(spec.image_size[1]))
+        self.k = spec.k
+        self._cot = {
+            name: 1.0 / math.tan(math.radians(getattr(spec, name)))
+            for name in ("alpha1_deg", "alpha2_deg", "beta1_deg", "beta2_deg")
+        }
+
+    def camera_height(self) -> float:
+        """The height at which the view shrinks to nothing: no box face can be at or above it."""
+        c = self._cot
+        return min(self.spec.l_fov / (c["beta1_deg"] + c["beta2_deg"]), self.spec.w_fov / (c["alpha1_deg"] + c["alpha2_deg"]))
+
+    def undistort_px(self, points: np.ndarray) -> np.ndarray:
+        pts = np.asarray(points, float).reshape(-1, 2)
+        return thesis_undistort(pts, self.k, self.image_size) if self.k else pts.copy()
+
+    def distort_px(self, points: np.ndarray) -> np.ndarray:
+        pts = np.asarray(points, float).reshape(-1, 2)
+        return thesis_distort(pts, self.k, self.image_size) if self.k else pts.copy()
+
+    def plane_homography(self, z: float) -> np.ndarray:
+        s, c = self.spec, self._cot
+        l_h = s.l_fov - z * c["beta1_deg"] - z * c["beta2_deg"]
+        w_h = s.w_fov - z * c["alpha1_deg"] - z * c["alpha2_deg"]
+        if l_h <= 0 or w_h <= 0:
+            raise CalibrationError(f"the plane Z = {z:.4g} {self.units} is above the camera's view (l_h or w_h <= 0)")
+        cols, rows = self.image_size
+        # ideal pixel (u, v) -> (X, Y): x' = u + 0.5 columns from the left edge, y' = rows - 0.5 - v up
+        # from the bottom edge (SPEC §5).
+        a = np.array(
+            [
+                [l_h / cols, 0.0, s.x_fov + z * c["beta1_deg"] + 0.5 * l_h / cols],
+                [0.0, -w_h / rows, s.y_fov + z * c["alpha1_deg"] + w_h * (rows - 0.5) / rows],
+                [0.0, 0.0, 1.0],
+            ]
+        )
+        return np.linalg.inv(a)
+
+    def to_file(self) -> dict[str, Any]:
+        doc = self.spec.model_dump()
+        doc["image_size"] = list(doc["image_size"])
+        return doc
+
+
+def _format_validation(exc: ValidationError) -> str:
+    parts = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"] if not str(p).startswith(("PinholeFile", "FovFile")))
+        parts.append(f"{loc or 'file'}: {err['msg']}")
+    return "; ".join(parts)
+
+
+def calibration_from_dict(doc: Any) -> Calibration:
+    """A validated Calibration from a parsed JSON document; CalibrationError names the bad field."""
+    if not isinstance(doc, dict):
+        raise CalibrationError("file: a calibration must be a JSON object")
+    model = doc.get("model")
+    try:
+        if model == "pinhole":
+            f = PinholeFile.model_validate(doc)
+            return PinholeCalibration(
+                np.array(f.camera_matrix), np.array(f.dist_coeffs), np.array(f.rvec), np.array(f.tvec),
+                f.image_size, f.units, f.rms,
+            )
+        if model == "fov":
+            return FovCalibration(FovFile.model_validate(doc))
+    except ValidationError as exc:
+        raise CalibrationError(_format_validation(exc)) from None
+    raise CalibrationError(f"model: must be 'pinhole' or 'fov', got {model!r}")
+
+
+def load_calibration(path: str | Path) -> Calibration:
+    """Read and validate a SPEC §6 calibration file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise CalibrationError(f"cannot read calibration {p}: {exc.strerror or exc}") from None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise CalibrationError(f"{p}: not JSON ({exc.msg} at line {exc.lineno})") from None
+    try:
+        return calibration_from_dict(doc)
+    except CalibrationError as exc:
+        raise CalibrationError(f"{p}: {exc}") from None

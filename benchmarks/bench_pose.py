@@ -1,0 +1,163 @@
+"""Accuracy and speed of the pose methods on synthetic frames, beside ArUco on the same scenes.
+
+For each resolution, N random scenes of the thesis bench (one box under 152 mm, random side, angle,
+position, camera tilt up to 15°, lens distortion, blur, noise, gain and tint) are rendered twice: with
+the pattern standard on the up face, and with an ArUco DICT_4X4_50 marker in its place. Our methods
+pose the first; `ArucoDetector.detectMarkers` + `solvePnP(SOLVEPNP_IPPE_SQUARE)` the second. Times are
+single-threaded (`cv2.setNumThreads(1)`), measured in the same run, frame by frame, interleaved.
+
+    python benchmarks/bench_pose.py [--frames 300] [--res 320x240,640x480,1920x1080] [--memory-frames 1000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import gc
+import platform
+import resource
+import time
+
+import cv2
+import numpy as np
+
+from app.pose.estimate import analyse_frame
+from app.pose.rotation import rotation_angle_deg
+from drivers.cameras.scenes import random_scene
+from drivers.cameras.synthetic import render
+
+
+def rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+
+
+def pct(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else float("nan")
+
+
+def aruco_pose(detector, image, calib, truth):
+    t0 = time.perf_counter()
+    corners, ids, _ = detector.detectMarkers(image)
+    dt = time.perf_counter() - t0
+    if ids is None or len(ids) == 0:
+        return dt, None
+    s = truth.marker_side
+    obj = np.array([[-s / 2, s / 2, 0], [s / 2, s / 2, 0], [s / 2, -s / 2, 0], [-s / 2, -s / 2, 0]], np.float64)
+    ok, rvec, tvec = cv2.solvePnP(obj, corners[0].reshape(4, 2).astype(np.float64), calib.camera_matrix,
+                                  calib.dist_coeffs, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    if not ok:
+        return dt, None
+    r_cm = cv2.Rodrigues(rvec)[0]
+    r_env = calib.rotation.T @ r_cm  # marker axes in the environment
+    t_env = calib.rotation.T @ (tvec.ravel() - calib.tvec)
+    return dt, (t_env, r_env)
+
+
+def run_resolution(width: int, height: int, frames: int, seed0: int) -> dict[str, dict[str, float]]:
+    detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50),
+                                       cv2.aruco.DetectorParameters())
+    stats: dict[str, dict[str, list[float]]] = {
+        m: {"pos": [], "rot": [], "time": [], "posed": [], "wrong": []} for m in ("pinhole", "thesis", "aruco")
+    }
+    stats["aruco"]["pos_xy"] = []
+    for i in range(frames):
+        scene = random_scene(seed0 + i, width, height)
+        calib = scene.camera.to_calibration()
+        pattern = render(scene.boxes, scene.camera, photometry=scene.photometry, specks=scene.specks, seed=i)
+        marked = [dataclasses.replace(b, marker_id=(seed0 + i) % 50) for b in scene.boxes]
+        marker = render(marked, scene.camera, photometry=scene.photometry, specks=scene.specks, seed=i)
+        truth = pattern.truths[0]
+        dims = [b.dims for b in scene.boxes]
+        for method in ("pinhole", "thesis"):
+            t0 = time.perf_counter()
+            analysis = analyse_frame(pattern.image, calib, dims, method=method)
+            stats[method]["time"].append(time.perf_counter() - t0)
+            dets = analysis.detections
+            stats[method]["posed"].append(1.0 if dets else 0.0)
+            if dets:
+                d = dets[0]
+                if d.side != truth.side:
+                    stats[method]["wrong"].append(1.0)
+                    continue
+                stats[method]["pos"].append(float(np.linalg.norm(d.P - truth.P)))
+                stats[method]["rot"].append(rotation_angle_deg(d.R, truth.R))
+        dt, est = aruco_pose(detector, marker.image, calib, marker.truths[0])
+        a = stats["aruco"]
+        a["time"].append(dt)
+        a["posed"].append(1.0 if est else 0.0)
+        if est:
+            mt = marker.truths[0]
+            a["pos"].append(float(np.linalg.norm(est[0] - mt.marker_t)))
+            a["pos_xy"].append(float(np.linalg.norm(est[0][:2] - mt.marker_t[:2])))
+            a["rot"].append(rotation_angle_deg(est[1], mt.marker_R))
+    out = {}
+    aruco_ms = 1000 * float(np.mean(stats["aruco"]["time"]))
+    for m, s in stats.items():
+        ms = 1000 * float(np.mean(s["time"]))
+        out[m] = {
+            "posed": 100 * float(np.mean(s["posed"])),
+            "wrong": float(len(s["wrong"])),
+            "pos_med": pct(s["pos"], 50),
+            "pos_p95": pct(s["pos"], 95),
+            "rot_med": pct(s["rot"], 50),
+            "rot_p95": pct(s["rot"], 95),
+            "ms": ms,
+            "ratio": ms / aruco_ms,
+        }
+        if m == "aruco":
+            out[m]["xy_med"] = pct(s["pos_xy"], 50)
+    return out
+
+
+def memory_run(frames: int) -> tuple[float, float, float]:
+    """RSS after a warm-up, after `frames` frames of the default method, and its growth."""
+    scenes = [random_scene(10_000 + i, 320, 240) for i in range(50)]
+    images = [(render(s.boxes, s.camera, photometry=s.photometry, seed=j).image, s.camera.to_calibration(),
+               [b.dims for b in s.boxes]) for j, s in enumerate(scenes)]
+    for img, cal, dims in images:
+        analyse_frame(img, cal, dims)
+    gc.collect()
+    before = rss_mb()
+    for k in range(frames):
+        img, cal, dims = images[k % len(images)]
+        analyse_frame(img, cal, dims)
+    gc.collect()
+    after = rss_mb()
+    return before, after, after - before
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--res", default="320x240,640x480,1920x1080")
+    ap.add_argument("--memory-frames", type=int, default=1000)
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args()
+    cv2.setNumThreads(1)
+    print(f"# bench_pose: {args.frames} frames per resolution, seed {args.seed}, OpenCV {cv2.__version__}, "
+          f"numpy {np.__version__}, {platform.processor() or platform.machine()}, cv2 threads 1")
+    print()
+    print("| res | method | posed % | wrong sides | pos err med / p95 (mm) | rot err med / p95 (°) "
+          "| ms / frame | ÷ ArUco detect |")
+    print("|---|---|---|---|---|---|---|---|")
+    for res in args.res.split(","):
+        w, h = (int(v) for v in res.lower().split("x"))
+        t0 = time.perf_counter()
+        out = run_resolution(w, h, args.frames, args.seed * 100_000)
+        for m, r in out.items():
+            extra = f" (XY {r['xy_med']:.2f})" if "xy_med" in r else ""
+            label = {"pinhole": "pinhole (default)", "thesis": "thesis", "aruco": "ArUco 4x4 + IPPE_SQUARE"}[m]
+            print(f"| {w}x{h} | {label} | {r['posed']:.1f} | {int(r['wrong'])} | {r['pos_med']:.3f} / "
+                  f"{r['pos_p95']:.3f}{extra} | {r['rot_med']:.3f} / {r['rot_p95']:.3f} | {r['ms']:.2f} | "
+                  f"{r['ratio']:.2f} |", flush=True)
+        print(f"<!-- {res}: {time.perf_counter() - t0:.0f} s including rendering -->", flush=True)
+    if args.memory_frames:
+        before, after, growth = memory_run(args.memory_frames)
+        print()
+        print(f"memory: RSS {before:.1f} MB after warm-up, {after:.1f} MB after {args.memory_frames} frames "
+              f"(growth {growth:+.2f} MB)")
+
+
+if __name__ == "__main__":
+    main()
