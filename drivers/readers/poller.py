@@ -23,7 +23,7 @@ from collections import Counter
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any
 
-from drivers.readers.base import Reader, ReaderError, ReaderStatus, TagRead
+from drivers.readers.base import Reader, ReaderDisconnected, ReaderError, ReaderStatus, TagRead
 
 log = logging.getLogger(__name__)
 
@@ -82,6 +82,8 @@ class ReaderPoller:
         self._noise_seen: dict[str, int] = {}
         self._noisy_until: float | None = None
         self._callback_failing = False
+        self._had_link = False  # the last round succeeded, so a dead link now is a fresh loss
+        self._last_ok_at: float | None = None
 
     # Lifecycle ------------------------------------------------------------------------------------
 
@@ -155,13 +157,20 @@ class ReaderPoller:
     async def _attempt(self) -> float | None:
         """Connect if needed and run one round; None on success, else the backoff delay."""
         reader = self.reader
+        if self._had_link and not reader.connected:
+            # Lost between rounds (the driver counted it as it happened): an outage all the same.
+            self._had_link = False
+            why = (reader.status().last_error or "link lost").removeprefix(f"{ReaderDisconnected.kind}: ")
+            return self._failed(ReaderDisconnected(why))
         try:
             if not reader.connected:
                 await reader.connect()
             reads = await reader.inventory()
         except ReaderError as exc:
+            self._had_link = False
             self._note_noise()
             return self._failed(exc)
+        self._had_link = True
         self._recovered()
         self._note_noise()
         await self._deliver(reads)
@@ -174,7 +183,8 @@ class ReaderPoller:
         delay = min(self.backoff_max_s, self.backoff_initial_s * 2 ** min(self._failures - 1, 60))
         delay *= 1 - self.jitter * self._rng.random()
         if self._outage_since is None:
-            self._outage_since = now
+            # The outage began after the last good round (a timeout is noticed only at its end).
+            self._outage_since = self._last_ok_at if self._last_ok_at is not None else now
             log.warning(
                 "reader %s at %s: %s: %s; retrying with backoff (up to %g s)",
                 self.reader.protocol,
@@ -208,6 +218,7 @@ class ReaderPoller:
         self._failures = 0
         self._outage_since = None
         self._outage_kinds.clear()
+        self._last_ok_at = time.monotonic()
 
     def _note_noise(self) -> None:
         errors = self.reader.status().errors

@@ -192,6 +192,7 @@ class _TcpPort:
         self.port = port
         self.server: asyncio.Server | None = None
         self.sessions: dict[asyncio.StreamWriter, _Session] = {}
+        self.handlers: set[asyncio.Task[Any]] = set()
 
     async def open(self) -> None:
         self.server = await asyncio.start_server(self._client, self.host, self.port)
@@ -204,6 +205,9 @@ class _TcpPort:
 
         session = _Session(self.sim, send, f"tcp {writer.get_extra_info('peername')}")
         self.sessions[writer] = session
+        task = asyncio.current_task()
+        assert task is not None
+        self.handlers.add(task)
         try:
             while data := await reader.read(4096):
                 session.data_received(data)
@@ -211,6 +215,7 @@ class _TcpPort:
             pass  # the driver went away: the end of this session, nothing to report
         finally:
             self.sessions.pop(writer, None)
+            self.handlers.discard(task)
             await session.close()
             writer.close()
 
@@ -222,6 +227,16 @@ class _TcpPort:
             await session.close()
             writer.transport.abort()
         self.sessions.clear()
+        await _finish(self.handlers)
+
+
+async def _finish(tasks: set[asyncio.Task[Any]]) -> None:
+    """Let connection handlers whose sockets were just closed run to their end, so that none is
+    left pending (and cancelled noisily) when the loop shuts down."""
+    if tasks:
+        _, pending = await asyncio.wait(set(tasks), timeout=2.0)
+        for task in pending:
+            task.cancel()
 
 
 class ReaderSimulator:
@@ -256,6 +271,7 @@ class ReaderSimulator:
         self._tmpdir: str | None = None
         self._tcp: _TcpPort | None = None
         self._control: asyncio.Server | None = None
+        self._control_clients: dict[asyncio.Task[Any], asyncio.StreamWriter] = {}
         self._replug: asyncio.Task[None] | None = None
         self.unplugged = False
 
@@ -295,6 +311,9 @@ class ReaderSimulator:
         """Serve the control channel on TCP (one command per line, one answer line each)."""
 
         async def client(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+            task = asyncio.current_task()
+            assert task is not None
+            self._control_clients[task] = writer
             try:
                 while line := await reader.readline():
                     writer.write(self.handle_control(line.decode("utf-8", "replace")).encode() + b"\n")
@@ -302,6 +321,7 @@ class ReaderSimulator:
             except ConnectionError:
                 pass  # the controlling client left
             finally:
+                self._control_clients.pop(task, None)
                 writer.close()
 
         self._control = await asyncio.start_server(client, host, port)
@@ -325,6 +345,10 @@ class ReaderSimulator:
         if self._control is not None:
             self._control.close()
             self._control = None
+            tasks = set(self._control_clients)
+            for writer in self._control_clients.values():
+                writer.transport.abort()
+            await _finish(tasks)
 
     async def __aenter__(self) -> ReaderSimulator:
         return self

@@ -47,8 +47,12 @@ class Parser(Protocol[T_co]):
 
 
 class _LinkProtocol(asyncio.Protocol, Generic[T]):
-    def __init__(self, parser: Parser[T], limit: int) -> None:
+    def __init__(
+        self, parser: Parser[T], limit: int, on_lost: Callable[[BaseException | None], None] | None
+    ) -> None:
         self.parser = parser
+        self.on_lost = on_lost
+        self.closing = False  # set by SerialLink.close: a loss we asked for is not reported
         self.items: collections.deque[tuple[float, T]] = collections.deque()
         self.limit = limit
         self.overflow = 0
@@ -82,6 +86,8 @@ class _LinkProtocol(asyncio.Protocol, Generic[T]):
         self.lost = exc
         self.wakeup.set()
         self.closed_event.set()
+        if not self.closing and self.on_lost is not None:
+            self.on_lost(exc)
 
 
 class SerialLink(Generic[T]):
@@ -158,6 +164,7 @@ class SerialLink(Generic[T]):
         if self._closing:
             return
         self._closing = True
+        self._protocol.closing = True
         if not self._protocol.closed:
             # abort(), not close(): buffered output to a reader we are leaving is worthless, and
             # close() would wait to drain it, which a dead or stalled link may never do.
@@ -180,9 +187,16 @@ def _close_if_opened(fut: asyncio.Future[serial.SerialBase]) -> None:
 
 
 async def open_link(
-    url: str, parser: Parser[T], *, baudrate: int = 115200, limit: int = QUEUE_LIMIT, **serial_options: Any
+    url: str,
+    parser: Parser[T],
+    *,
+    baudrate: int = 115200,
+    limit: int = QUEUE_LIMIT,
+    on_lost: Callable[[BaseException | None], None] | None = None,
+    **serial_options: Any,
 ) -> SerialLink[T]:
-    """Open `url` and attach `parser`; raises ReaderOpenFailed with pyserial's reason."""
+    """Open `url` and attach `parser`; raises ReaderOpenFailed with pyserial's reason.
+    `on_lost` is called (from the event loop) when the port goes away other than by close()."""
     loop = asyncio.get_running_loop()
     fut = loop.run_in_executor(None, _open_blocking, url, baudrate, serial_options)
     try:
@@ -193,7 +207,7 @@ async def open_link(
         raise
     except (serial.SerialException, OSError, ValueError) as exc:
         raise ReaderOpenFailed(f"{url}: {exc}") from exc
-    protocol: _LinkProtocol[T] = _LinkProtocol(parser, limit)
+    protocol: _LinkProtocol[T] = _LinkProtocol(parser, limit, on_lost)
     transport, _ = await serial_asyncio.connection_for_serial(loop, lambda: protocol, ser)
     return SerialLink(url, transport, protocol)
 
@@ -228,7 +242,9 @@ class SerialReader(Reader, Generic[T]):
     async def connect(self) -> None:
         await self.close()
         try:
-            link = await open_link(self.settings.url, self._new_parser(), baudrate=self.settings.baudrate)
+            link = await open_link(
+                self.settings.url, self._new_parser(), baudrate=self.settings.baudrate, on_lost=self._lost
+            )
         except ReaderOpenFailed as exc:
             raise self._fail(exc) from exc.__cause__
         self._link = link
@@ -250,10 +266,17 @@ class SerialReader(Reader, Generic[T]):
             self._sync_counters(link)
             if exc.reconnect:
                 await self.close()
+            if isinstance(exc, ReaderDisconnected):
+                raise  # already counted by _lost(), when it happened
             raise self._fail(exc) from exc
         self._sync_counters(link)
         self._round_done(reads)
         return reads
+
+    def _lost(self, exc: BaseException | None) -> None:
+        """The port went away under us (unplug, EIO, closed socket), in a round or between two."""
+        why = f"{type(exc).__name__}: {exc}" if exc else "port closed"
+        self._fail(ReaderDisconnected(why))
 
     async def close(self) -> None:
         link, self._link = self._link, None

@@ -1,0 +1,1 @@
+"""Intermec Basic Reader Interface (BRI): protocol (sans I/O), driver, simulator responder."""

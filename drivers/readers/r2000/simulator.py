@@ -61,10 +61,12 @@ class R2000Responder:
 
     def garbage(self) -> bytes:
         """Line noise; it may hold head bytes (0xA0) with any length after them, as noise does."""
-        n = self._rng.randrange(1, 24)
+        n = self._rng.randrange(2, 24)
         noise = bytearray(self._rng.randrange(256) for _ in range(n))
         if self._rng.random() < 0.5:
-            noise[self._rng.randrange(n)] = p.HEAD
+            noise[self._rng.randrange(1, n)] = p.HEAD
+        if noise[0] == p.HEAD:  # start with a plain garbage byte, so the run is seen as garbage
+            noise[0] = 0x55
         return bytes(noise)
 
     def _corrupt_frame(self) -> bytes:
