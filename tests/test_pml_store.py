@@ -8,7 +8,6 @@ import re
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -214,15 +213,8 @@ def test_cli_serves_on_a_free_port_and_stops_cleanly(sig: signal.Signals) -> Non
         assert proc.stdout is not None
         url = proc.stdout.readline().strip()
         assert url.startswith("http://127.0.0.1:") and not url.endswith("/")
-        deadline = time.monotonic() + 10
-        while True:
-            try:
-                r = httpx.get(f"{url}/3034257BF7194E4000003039.xml")
-                break
-            except httpx.ConnectError:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.05)
+        # The socket listens before the URL is printed: the first request must connect.
+        r = httpx.get(f"{url}/3034257BF7194E4000003039.xml", timeout=10)
         assert r.status_code == 200 and b"<PML>" in r.content
         proc.send_signal(sig)
         _, err = proc.communicate(timeout=10)

@@ -52,9 +52,11 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         sock.close()
         raise CliError(f"cannot listen on {args.host}:{args.port}: {exc.strerror or exc}") from exc
+    # Listening before the URL is printed: whoever reads the line can connect at once, and the
+    # kernel queues the connection until uvicorn starts accepting.
+    sock.listen(2048)
     port = sock.getsockname()[1]
     url = _url(args.host, port)
-    # Bound before printing, so whoever reads the line can connect at once.
     print(url, flush=True)
     count = sum(1 for _ in directory.glob("*.xml"))
     log.info("serving %d PML documents from %s at %s/{epc}.xml", count, directory.resolve(), url)
