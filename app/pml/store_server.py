@@ -28,7 +28,7 @@ from starlette.routing import Route
 
 from app.pml.parser import PmlObject, parse_pml
 
-__all__ = ["create_store_app", "load_directory"]
+__all__ = ["create_store_app", "http_date", "load_directory"]
 
 _NAME_RE = re.compile(r"([0-9A-Fa-f]{24})\.xml")
 _PROBLEM_TYPE = "application/problem+json"
