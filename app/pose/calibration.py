@@ -214,6 +214,10 @@ class PinholeCalibration(Calibration):
         pts = np.asarray(ideal, float).reshape(-1, 1, 2)
         return cv2.perspectiveTransform(pts, self._plane(z)[1]).reshape(-1, 2)
 
+    def plane_to_ideal(self, xy: np.ndarray, z: float) -> np.ndarray:
+        pts = np.asarray(xy, float).reshape(-1, 1, 2)
+        return cv2.perspectiveTransform(pts, self.plane_homography(z)).reshape(-1, 2)
+
     def project(self, points_env: np.ndarray) -> np.ndarray:
         """Environment points (N x 3) -> raw pixels, with distortion."""
         pts = np.asarray(points_env, float).reshape(-1, 3)

@@ -27,6 +27,7 @@ from app.pose.pattern import (
     PATTERN_LONG_CELLS,
     PATTERN_SHORT_CELLS,
     cell_size,
+    side_from_bits,
     up_height,
 )
 from app.pose.rotation import euler_xyz, euler_zyz, quaternion, rotation_for
@@ -34,12 +35,12 @@ from app.pose.vision import (
     Candidate,
     CellRead,
     VisionOptions,
-    classify_samples,
-    class_levels,
+    binarize,
     find_candidates,
     find_candidates_fast,
     frame_threshold,
-    grey_histogram,
+    fast_median,
+    local_levels,
     sample_bilinear,
     thesis_read,
     to_grey,
@@ -91,25 +92,29 @@ class _Roi:
     image: np.ndarray
     x0: int
     y0: int
+    grey: np.ndarray  # the same window, uint8
 
     @classmethod
     def around(cls, grey: np.ndarray, bbox: tuple[int, int, int, int], margin: int) -> _Roi:
         x, y, w, h = bbox
         x0, y0 = max(x - margin, 0), max(y - margin, 0)
         x1, y1 = min(x + w + margin, grey.shape[1]), min(y + h + margin, grey.shape[0])
-        return cls(grey[y0:y1, x0:x1].astype(np.float32), x0, y0)
+        window = grey[y0:y1, x0:x1]
+        return cls(window.astype(np.float32), x0, y0, window)
 
     def sample(self, points: np.ndarray) -> np.ndarray:
         """Bilinear grey values at image points (N x 2); outside the window reads as 0."""
         return sample_bilinear(self.image, np.asarray(points, float) - (self.x0, self.y0))
 
 
-def _wrap_axis(phi: float) -> tuple[float, float]:
-    """(θ in [-90, 90), δ in {0, 180}) with θ + δ ≡ φ (degrees)."""
+def split_direction(phi: float) -> tuple[float, float]:
+    """(θ in [-90, 90), δ in {0, 180}) with θ + δ ≡ φ (degrees): the pattern's axis and the offset
+    that the white end adds to it (9.8)."""
     phi = phi % 360.0
-    if -90.0 <= ((phi + 90.0) % 360.0) - 90.0 < 90.0 and (phi < 90.0 or phi >= 270.0):
-        theta = phi if phi < 90.0 else phi - 360.0
-        return theta, 0.0
+    if phi < 90.0:
+        return phi, 0.0
+    if phi >= 270.0:
+        return phi - 360.0, 0.0
     return phi - 180.0, 180.0
 
 
@@ -121,210 +126,233 @@ def _combine(side: int, phi_deg: float, centre_xy: np.ndarray, h: float) -> tupl
 # --- pinhole (exact) method -------------------------------------------------------------------------
 
 
-def _initial_quad(cand: Candidate) -> np.ndarray:
-    """Four corners (image pixels, in outline order) of the filled blob's outline."""
+def _initial_quad(cand: Candidate) -> tuple[np.ndarray, float]:
+    """Four corners (image pixels, in outline order) of the filled blob's outline, and how far (pixels)
+    the outline may stray from the quad's sides (lens distortion bows long sides)."""
     hull = cv2.convexHull(cand.outline.astype(np.float32))
     perimeter = cv2.arcLength(hull, True)
-    for frac in (0.02, 0.03, 0.045, 0.06, 0.08, 0.1):
-        approx = cv2.approxPolyDP(hull, frac * perimeter, True)
+    # The smallest tolerance that leaves four vertices: the sides then stay within about a pixel of the
+    # outline, well inside the edge search's reach, whatever the pattern's size.
+    for eps in (1.0, 1.5, 2.0, 3.0, 0.02 * perimeter, 0.04 * perimeter, 0.08 * perimeter):
+        approx = cv2.approxPolyDP(hull, eps, True)
         if len(approx) == 4:
-            return approx.reshape(4, 2).astype(np.float64)
-    return cv2.boxPoints(cv2.minAreaRect(cand.outline.astype(np.float32))).astype(np.float64)
+            return approx.reshape(4, 2).astype(np.float64), eps
+    box = cv2.boxPoints(cv2.minAreaRect(cand.outline.astype(np.float32))).astype(np.float64)
+    return box, 0.08 * perimeter
 
 
 _EDGE_STEP = 0.25  # pixels between samples of an edge profile
-_EDGE_REACH = 2.0  # search half-width around the pixel outline, pixels
-_EDGE_SS = np.arange(-_EDGE_REACH, _EDGE_REACH + 1e-9, _EDGE_STEP)
+_EDGE_REACH = 2.0  # search half-width around a side that fits the outline to a pixel
+_PROFILE_OFFSETS: dict[int, np.ndarray] = {}
+
+
+def _profile_offsets(reach: float) -> np.ndarray:
+    """Sample offsets along a profile, -reach .. +reach, cached per whole number of steps."""
+    n = int(math.ceil(reach / _EDGE_STEP))
+    if n not in _PROFILE_OFFSETS:
+        _PROFILE_OFFSETS[n] = np.arange(-n, n + 1) * _EDGE_STEP
+    return _PROFILE_OFFSETS[n]
 _EDGE_SPAN = (0.15, 0.85)  # the part of each side that is sampled: corners are rounded by blur
+_EDGE_MAX_SAMPLES = 60  # profiles per side; more adds time, not accuracy
+_FRACTIONS = {n: np.linspace(_EDGE_SPAN[0], _EDGE_SPAN[1], n)[:, None] for n in range(6, _EDGE_MAX_SAMPLES + 1)}
 
 
 def edge_points(
-    roi: _Roi, corners: np.ndarray, black: float, white: float
+    roi: _Roi, corners: np.ndarray, black: float, white: float, reach: float = _EDGE_REACH
 ) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel points (raw pixels) where the grey level crosses half-way between black and white on
-    the way in from outside, along the middle of each side of the quad; returns (points N x 2, side
-    index of each point).
+    the way in from outside, along the middle of each side of the quad; returns (points N x 2, number
+    of points of each side, in side order).
 
-    Where the white frame is thinner than the blur (small patterns at 320x240, next to a black cell) a
-    profile may never reach the level: it gives no point."""
-    p0 = corners
-    p1 = np.roll(corners, -1, axis=0)
-    d = p1 - p0
-    length = np.hypot(d[:, 0], d[:, 1])
-    if np.any(length < 2):
-        return np.empty((0, 2)), np.empty(0, int)
-    d = d / length[:, None]
-    n = np.stack([-d[:, 1], d[:, 0]], axis=1)
-    outward = np.einsum("ij,ij->i", n, (p0 + p1) / 2 - corners.mean(axis=0))
-    n = np.where(outward[:, None] < 0, -n, n)
-    counts = np.clip(length, 6, 60).astype(int)
-    side_of = np.repeat(np.arange(4), counts)
-    # Position along each side: evenly spread over the sampled span.
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    k = np.arange(side_of.size) - starts[side_of]
-    frac = _EDGE_SPAN[0] + (_EDGE_SPAN[1] - _EDGE_SPAN[0]) * k / np.maximum(counts[side_of] - 1, 1)
-    base = p0[side_of] + (frac * length[side_of])[:, None] * d[side_of]
-    normal = n[side_of]
-    ss = _EDGE_SS
-    pts = base[:, None, :] + ss[None, :, None] * normal[:, None, :]
-    vals = roi.sample(pts.reshape(-1, 2)).reshape(len(base), len(ss))
+    A profile that never reaches the level (a white frame thinner than the blur, next to a black cell,
+    in small patterns at 320x240) gives no point. The per-side geometry is done in Python floats:
+    for four sides that is several times cheaper than numpy's per-call overhead."""
+    pts = corners.tolist()
+    cx = (pts[0][0] + pts[1][0] + pts[2][0] + pts[3][0]) / 4
+    cy = (pts[0][1] + pts[1][1] + pts[2][1] + pts[3][1]) / 4
+    profiles, bases, normals, counts = [], [], [], []
+    offsets = _profile_offsets(reach)
+    ss = offsets[None, :, None]
+    for i in range(4):
+        (x0, y0), (x1, y1) = pts[i], pts[(i + 1) % 4]
+        dx, dy = x1 - x0, y1 - y0
+        length = math.hypot(dx, dy)
+        if length < 2:
+            return np.empty((0, 2)), np.zeros(4, int)
+        nx, ny = -dy / length, dx / length
+        if nx * ((x0 + x1) / 2 - cx) + ny * ((y0 + y1) / 2 - cy) < 0:
+            nx, ny = -nx, -ny  # outward
+        count = min(max(int(length), 6), _EDGE_MAX_SAMPLES)
+        base = _FRACTIONS[count] * (dx, dy) + (x0 - roi.x0, y0 - roi.y0)
+        normal = np.array((nx, ny))
+        profiles.append(base[:, None, :] + ss * normal)
+        bases.append(base)
+        normals.append(np.broadcast_to(normal, (count, 2)))
+        counts.append(count)
+    grid = np.concatenate(profiles).astype(np.float32)
+    vals = cv2.remap(roi.image, grid[..., 0], grid[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     level = (black + white) / 2
     above = vals >= level
-    m = len(ss)
+    m = len(offsets)
     # The outermost sample at or above the level in each profile; the crossing lies between it and the
     # next sample out.
     last = m - 1 - np.argmax(above[:, ::-1], axis=1)
-    rows = np.nonzero(above.any(axis=1) & (last < m - 1))[0]
+    good = above.any(axis=1) & (last < m - 1)
+    rows = np.flatnonzero(good)
     j = last[rows]
     g0, g1 = vals[rows, j], vals[rows, j + 1]
     step = np.divide(g0 - level, g0 - g1, out=np.zeros_like(g0), where=g0 != g1)
-    s_cross = ss[j] + step * _EDGE_STEP
-    return base[rows] + s_cross[:, None] * normal[rows], side_of[rows]
+    s_cross = offsets[j] + step * _EDGE_STEP
+    base_all = np.concatenate(bases)[rows]
+    normal_all = np.concatenate(normals)[rows]
+    points = base_all + s_cross[:, None] * normal_all + (roi.x0, roi.y0)
+    per_side = np.add.reduceat(good, np.cumsum([0, *counts[:-1]])).astype(int)
+    return points, per_side
 
 
-def fit_lines(points: np.ndarray, side_of: np.ndarray, sides: int = 4) -> np.ndarray | None:
-    """Total-least-squares line through each side's points: rows (x̄, ȳ, cos α, sin α)."""
-    counts = np.bincount(side_of, minlength=sides).astype(float)
-    if np.any(counts < 3):
+def fit_side_lines(points: np.ndarray, per_side: np.ndarray) -> list[tuple[float, float, float, float]] | None:
+    """A line (x0, y0, cos, sin) through each side's points, fitted with Huber's robust loss so that a
+    speck touching the side or a profile that crossed at the frame's inner edge does not tilt it."""
+    if per_side.min() < 3:
         return None
-    mx = np.bincount(side_of, points[:, 0], sides) / counts
-    my = np.bincount(side_of, points[:, 1], sides) / counts
-    dx, dy = points[:, 0] - mx[side_of], points[:, 1] - my[side_of]
-    sxx = np.bincount(side_of, dx * dx, sides)
-    syy = np.bincount(side_of, dy * dy, sides)
-    sxy = np.bincount(side_of, dx * dy, sides)
-    alpha = 0.5 * np.arctan2(2 * sxy, sxx - syy)
-    return np.stack([mx, my, np.cos(alpha), np.sin(alpha)], axis=1)
+    pts32 = points.astype(np.float32)
+    bounds = np.cumsum([0, *per_side.tolist()]).tolist()
+    lines = []
+    for i in range(4):
+        vx, vy, x0, y0 = cv2.fitLine(pts32[bounds[i] : bounds[i + 1]], cv2.DIST_HUBER, 0, 0.01, 0.01).ravel().tolist()
+        lines.append((x0, y0, vx, vy))
+    return lines
 
 
-def _robust_lines(points: np.ndarray, side_of: np.ndarray) -> np.ndarray | None:
-    """Lines fitted twice: the second time without the points more than 3 robust sigmas off the
-    first line (a speck touching the edge, a profile that crossed at the frame's inner edge)."""
-    lines = fit_lines(points, side_of)
-    if lines is None:
-        return None
-    l = lines[side_of]
-    resid = np.abs((points[:, 0] - l[:, 0]) * l[:, 3] - (points[:, 1] - l[:, 1]) * l[:, 2])
-    mad = np.median(resid) * 1.4826 + 1e-3
-    keep = resid < 3 * mad + 0.05
-    if keep.all():
-        return lines
-    refit = fit_lines(points[keep], side_of[keep])
-    return lines if refit is None else refit
-
-
-def intersect_consecutive(lines: np.ndarray) -> np.ndarray | None:
+def intersect_consecutive(lines: list[tuple[float, float, float, float]]) -> np.ndarray | None:
     """Corner i where side i-1 meets side i, for lines given as (x0, y0, cos, sin)."""
-    a, b = np.roll(lines, 1, axis=0), lines
-    det = a[:, 2] * b[:, 3] - a[:, 3] * b[:, 2]
-    if np.any(np.abs(det) < 1e-9):
-        return None
-    dx, dy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
-    t = (dx * b[:, 3] - dy * b[:, 2]) / det
-    return np.stack([a[:, 0] + t * a[:, 2], a[:, 1] + t * a[:, 3]], axis=1)
+    out = []
+    for i in range(4):
+        ax, ay, au, av = lines[i - 1]
+        bx, by, bu, bv = lines[i]
+        det = au * bv - av * bu
+        if abs(det) < 1e-9:
+            return None
+        t = ((bx - ax) * bv - (by - ay) * bu) / det
+        out.append((ax + t * au, ay + t * av))
+    return np.array(out)
 
 
 def refine_quad(
-    roi: _Roi, quad: np.ndarray, calibration: Calibration, black: float, white: float
+    roi: _Roi, quad: np.ndarray, calibration: Calibration, black: float, white: float,
+    slack: float = 1.0,
 ) -> np.ndarray | None:
     """Ideal-pixel corners of the pattern outline: a line fitted to each side's sub-pixel edge points
-    after removing lens distortion (a straight edge is straight only in the ideal image)."""
-    points, side_of = edge_points(roi, quad, black, white)
+    after removing lens distortion (a straight edge is straight only in the ideal image). `slack` is
+    how far the outline may stray from the quad's sides."""
+    points, per_side = edge_points(roi, quad, black, white, max(_EDGE_REACH, slack + 1.5))
     if len(points) < 16:
         return None
-    lines = _robust_lines(calibration.undistort_px(points), side_of)
+    lines = fit_side_lines(calibration.undistort_px(points), per_side)
     return None if lines is None else intersect_consecutive(lines)
+
+
+_MODEL_CORNERS = np.array(
+    [[-PATTERN_LONG_CELLS / 2, -PATTERN_SHORT_CELLS / 2], [PATTERN_LONG_CELLS / 2, -PATTERN_SHORT_CELLS / 2],
+     [PATTERN_LONG_CELLS / 2, PATTERN_SHORT_CELLS / 2], [-PATTERN_LONG_CELLS / 2, PATTERN_SHORT_CELLS / 2]],
+    np.float32,
+)
+
+
+def _side_lengths(q: np.ndarray) -> list[float]:
+    pts = q.tolist()
+    return [math.dist(pts[i], pts[(i + 1) % 4]) for i in range(4)]
 
 
 def _model_homography(ideal_quad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Corners reordered so that 0-1 and 3-2 are the long sides, and the homography from pattern
     coordinates (in cells, centre 0, long axis u from corner 0 toward corner 1) to ideal pixels."""
-    q = ideal_quad
-    e = [np.linalg.norm(q[(i + 1) % 4] - q[i]) for i in range(4)]
-    if e[1] + e[3] > e[0] + e[2]:
-        q = np.roll(q, -1, axis=0)
-    hu, hv = PATTERN_LONG_CELLS / 2, PATTERN_SHORT_CELLS / 2
-    model = np.array([[-hu, -hv], [hu, -hv], [hu, hv], [-hu, hv]], np.float32)
-    return q, cv2.getPerspectiveTransform(model, q.astype(np.float32))
+    e = _side_lengths(ideal_quad)
+    q = ideal_quad[[1, 2, 3, 0]] if e[1] + e[3] > e[0] + e[2] else ideal_quad
+    return q, cv2.getPerspectiveTransform(_MODEL_CORNERS, q.astype(np.float32))
 
 
 def pinhole_read(
     roi: _Roi, hom: np.ndarray, calibration: Calibration, level: float, contrast: float
 ) -> CellRead:
     """Read the cells through the outline's homography: each cell at its place in the standard,
-    sampled at its centre and 8 neighbours a third of a cell away."""
-    model_pts = (_CELL_SAMPLES[None, :, :] + np.stack([CELL_OFFSETS, np.zeros(5)], 1)[:, None, :]).reshape(-1, 1, 2)
-    ideal = cv2.perspectiveTransform(model_pts, hom).reshape(-1, 2)
+    sampled at its centre and 8 neighbours a quarter of a cell away."""
+    ideal = cv2.perspectiveTransform(_CELL_SAMPLE_POINTS, hom).reshape(-1, 2)
     vals = roi.sample(calibration.distort_px(ideal)).reshape(5, -1)
-    bits, margins = [], []
-    for k in range(5):
-        bit, margin = classify_samples(vals[k], level, contrast)
-        bits.append(bit)
-        margins.append(margin)
-    return CellRead(tuple(bits), tuple(margins))
+    return classify_cells(vals, level, contrast)
+
+
+def classify_cells(vals: np.ndarray, level: float, contrast: float) -> CellRead:
+    """Rows of samples, one row per cell: all above the level -> 1, all below -> 0, else mixed (9.8)."""
+    above = vals > level
+    white = above.all(axis=1)
+    black = ~above.any(axis=1)
+    margins = np.abs(vals - level).min(axis=1) / max(contrast, 1e-6)
+    bits = tuple(1 if w else 0 if b else None for w, b in zip(white.tolist(), black.tolist(), strict=True))
+    return CellRead(bits, tuple(float(m) if b is not None else 0.0 for m, b in zip(margins, bits, strict=True)))
 
 
 # A cell's centre and 8 neighbours a quarter of a cell away: far enough to see a misplaced read, close
-# enough to stay inside the cell under blur at 320x240.
+# enough to stay inside the cell under blur at 320x240. In pattern coordinates (cells), 5 x 9 points.
 _CELL_SAMPLES = np.array([(a, b) for a in (-0.25, 0, 0.25) for b in (-0.25, 0, 0.25)])
+_CELL_SAMPLE_POINTS = (
+    (_CELL_SAMPLES[None, :, :] + np.stack([CELL_OFFSETS, np.zeros(5)], 1)[:, None, :]).reshape(-1, 1, 2)
+)
 
 
-def _match_dims(
-    plane_quads: dict[int, np.ndarray], side: int, dims_list: Sequence[Dims]
-) -> tuple[int, float] | None:
-    best: tuple[int, float] | None = None
-    for i, dims in enumerate(dims_list):
-        q = plane_quads[i]
-        c = cell_size(dims, side)
-        long = (np.linalg.norm(q[1] - q[0]) + np.linalg.norm(q[2] - q[3])) / 2 / PATTERN_LONG_CELLS
-        short = (np.linalg.norm(q[3] - q[0]) + np.linalg.norm(q[2] - q[1])) / 2 / PATTERN_SHORT_CELLS
-        err = max(abs(long / c - 1), abs(short / c - 1))
-        if best is None or err < best[1]:
-            best = (i, float(err))
-    return best
+def _size_error(plane_quad: np.ndarray, c: float) -> float:
+    """How far a quad on the surface is from the standard's 5.5c x 1.5c, as a fraction of c."""
+    e = _side_lengths(plane_quad)
+    long = (e[0] + e[2]) / 2 / PATTERN_LONG_CELLS
+    short = (e[1] + e[3]) / 2 / PATTERN_SHORT_CELLS
+    return max(abs(long / c - 1), abs(short / c - 1))
 
 
 def _pose_pinhole(
     roi: _Roi, cand: Candidate, calibration: Calibration, dims_list: Sequence[Dims],
     threshold: float, black: float, white: float,
 ) -> Detection | str:
-    quad = _initial_quad(cand)
-    level = (black + white) / 2
-    ideal_quad = refine_quad(roi, quad, calibration, black, white)
+    quad, slack = _initial_quad(cand)
+    ideal_quad = refine_quad(roi, quad, calibration, black, white, slack)
     if ideal_quad is None:
         return "outline not found to sub-pixel"
     q, hom = _model_homography(ideal_quad)
-    read = pinhole_read(roi, hom, calibration, level, white - black)
+    read = pinhole_read(roi, hom, calibration, (black + white) / 2, white - black)
     oriented = read.oriented()
-    side = read.side()
+    side = side_from_bits(oriented[0]) if oriented else None
     if oriented is None or side is None:
         return f"cells unreadable {read.bits}"
-    bits, reversed_, margins = oriented
-    plane_quads = {}
+    _, reversed_, margins = oriented
+    # The box whose up face this is: the one whose pattern, back-projected onto the plane of its up
+    # face, has the standard's size. Another face's pattern seen at a slant fails this for every box.
+    best: tuple[float, int, np.ndarray] | None = None
     for i, dims in enumerate(dims_list):
         try:
-            plane_quads[i] = calibration.ideal_to_plane(q, up_height(dims, side))
+            pq = calibration.ideal_to_plane(q, up_height(dims, side))
         except CalibrationError as exc:
             return str(exc)
-    match = _match_dims(plane_quads, side, dims_list)
-    if match is None or match[1] > MAX_SIZE_ERROR:
-        return f"side {side}: size off by {match[1] if match else float('nan'):.0%} (not this box's up face)"
-    idx, size_err = match
+        err = _size_error(pq, cell_size(dims, side))
+        if best is None or err < best[0]:
+            best = (err, i, pq)
+    assert best is not None
+    size_err, idx, pq = best
+    if size_err > MAX_SIZE_ERROR:
+        return f"side {side}: size off by {size_err:.0%} (not this box's up face)"
     dims = dims_list[idx]
     h = up_height(dims, side)
-    pq = plane_quads[idx]
-    centre = pq.mean(axis=0)
-    axis = (pq[1] + pq[2] - pq[0] - pq[3]) / 2  # from the u = -2.75 end to the u = +2.75 end
+    (ax, ay), (bx, by), (cx, cy), (dx, dy) = pq.tolist()
+    centre = np.array([(ax + bx + cx + dx) / 4, (ay + by + cy + dy) / 4])
+    ux, uy = (bx + cx - ax - dx) / 2, (by + cy - ay - dy) / 2  # from the u = -2.75 end to the +2.75 end
     if reversed_:
-        axis = -axis
-    phi = math.degrees(math.atan2(axis[1], axis[0])) % 360.0
-    theta, delta = _wrap_axis(phi)
+        ux, uy = -ux, -uy
+    phi = math.degrees(math.atan2(uy, ux)) % 360.0
+    theta, delta = split_direction(phi)
     p, r = _combine(side, phi, centre, h)
-    centre_px = calibration.distort_px(calibration.plane_to_ideal(centre[None, :], h))[0]
-    long_px = float((np.linalg.norm(q[1] - q[0]) + np.linalg.norm(q[2] - q[3])) / 2)
+    centre_px = calibration.distort_px(calibration.plane_to_ideal(centre, h))[0].tolist()
+    e = _side_lengths(q)
     return Detection(
-        side, p, r, theta, delta, phi, (float(centre_px[0]), float(centre_px[1])), dims, idx, "pinhole",
-        {"pattern_px": long_px, "pattern_area_px": cand.area, "cell_margins": list(margins),
+        side, p, r, theta, delta, phi, (centre_px[0], centre_px[1]), dims, idx, "pinhole",
+        {"pattern_px": (e[0] + e[2]) / 2, "pattern_area_px": cand.area, "cell_margins": list(margins),
          "size_error": size_err, "threshold": threshold},
     )
 
@@ -369,7 +397,7 @@ def _pose_thesis(
     if reversed_:
         axis = -axis
     phi = math.degrees(math.atan2(axis[1], axis[0])) % 360.0
-    theta, delta = _wrap_axis(phi)
+    theta, delta = split_direction(phi)
     p, r = _combine(side, phi, pl[0], up_height(dims, side))
     return Detection(
         side, p, r, theta, delta, phi, (float(c0[0]), float(c0[1])), dims, idx, "thesis",
@@ -398,18 +426,23 @@ def analyse_frame(
         raise ValueError("at least one box's dimensions are needed")
     calibration.check_image(image)
     grey = to_grey(image)
-    hist = grey_histogram(grey)
-    threshold = frame_threshold(grey, options.threshold, hist)
-    black, white = class_levels(hist, threshold)
+    if options.threshold == "otsu":
+        # One pass gives both the threshold and the binary image.
+        thr, binary = cv2.threshold(grey, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+        threshold = float(thr)
+    else:
+        threshold = frame_threshold(grey, options.threshold)
+        binary = binarize(grey, threshold)
     if method == "pinhole":
-        candidates = find_candidates_fast(grey, threshold, options)
+        candidates = find_candidates_fast(binary, options)
         pose_fn = _pose_pinhole
     else:
-        candidates = find_candidates(grey, threshold, options)
+        candidates = find_candidates(binary, options)
         pose_fn = _pose_thesis
     detections, rejections = [], []
     for cand in candidates:
         roi = _Roi.around(grey, cand.bbox, margin=4)
+        black, white = local_levels(roi.grey, threshold)
         result = pose_fn(roi, cand, calibration, dims_list, threshold, black, white)
         if isinstance(result, Detection):
             detections.append(result)

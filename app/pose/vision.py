@@ -234,15 +234,12 @@ def frame_threshold(grey: np.ndarray, method: str = "otsu", hist: np.ndarray | N
     raise ValueError(f"unknown threshold method {method!r} (otsu or valley)")
 
 
-def find_candidates(
-    grey: np.ndarray, threshold: float, options: VisionOptions = VisionOptions()
-) -> list[Candidate]:
+def find_candidates(binary: np.ndarray, options: VisionOptions = VisionOptions()) -> list[Candidate]:
     """Isolate the pattern-like blobs (9.5): 8-connected white components, rejecting specks, blobs
     without black cells, non-rectangles (box edges, glints) and patterns of other faces seen so
     obliquely that their shape is no longer that of the standard."""
-    binary = binarize(grey, threshold)
     n, labels, stats = label_components(binary)
-    h_img, w_img = grey.shape[:2]
+    h_img, w_img = binary.shape[:2]
     out: list[Candidate] = []
     for lab in range(1, n):
         x, y, w, h, area = (int(v) for v in stats[lab])
@@ -285,19 +282,16 @@ def find_candidates(
     return out
 
 
-def find_candidates_fast(
-    grey: np.ndarray, threshold: float, options: VisionOptions = VisionOptions()
-) -> list[Candidate]:
+def find_candidates_fast(binary: np.ndarray, options: VisionOptions = VisionOptions()) -> list[Candidate]:
     """The same isolation as `find_candidates` from one pass of border following (Suzuki-Abe, linear
     in the pixel count) over the binary image: each 8-connected white component's outer border and its
     holes come out of the contour hierarchy, and the filled blob's moments are the outer border's
     polygon moments, so no per-component masks are built. This is the fast path of the pinhole method."""
-    _, binary = cv2.threshold(grey, threshold, 255, cv2.THRESH_BINARY)
     contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     if hierarchy is None:
         return []
     hier = hierarchy[0]
-    h_img, w_img = grey.shape[:2]
+    h_img, w_img = binary.shape[:2]
     b = options.border_px
     out: list[Candidate] = []
     for i, contour in enumerate(contours):
@@ -330,6 +324,24 @@ def find_candidates_fast(
         outline = contour.reshape(-1, 2).astype(np.float64)
         out.append(Candidate((x, y, w, h), outline, farea, holes, (cx, cy), theta, long_px, short_px))
     return out
+
+
+def local_levels(window: np.ndarray, threshold: float) -> tuple[float, float]:
+    """(black, white) around one blob: the median grey of the window's pixels on each side of the
+    threshold. Local, so that vignetting and uneven light across the shelf do not move the edges."""
+    above = window > threshold
+    whites = window[above]
+    blacks = window[~above]
+    white = fast_median(whites) if whites.size else threshold + 1
+    black = fast_median(blacks) if blacks.size else threshold - 1
+    return black, white
+
+
+def fast_median(values: np.ndarray) -> float:
+    """The (upper) median by partial sort: np.median costs ~25 µs of overhead on small arrays, which
+    matters at the few hundred microseconds a pattern takes."""
+    k = values.size // 2
+    return float(np.partition(values.ravel(), k)[k])
 
 
 def class_levels(hist: np.ndarray, threshold: float) -> tuple[float, float]:
