@@ -10,9 +10,12 @@ import asyncio
 import logging
 import os
 import socket
+import threading
 from collections.abc import Callable
 
 import pytest
+import serial
+import serial.rfc2217
 
 from drivers.readers.base import ReaderNotConnected, ReaderOpenFailed, ReaderSettings, ReaderTimeout, TagRead
 from drivers.readers.poller import ReaderPoller
@@ -330,3 +333,113 @@ def test_registry_and_settings_validation():
     r = create_reader("R2000", "/dev/null", antennas="1, 2", address=0xFF)
     assert r.settings == ReaderSettings("r2000", "/dev/null", address=0xFF, antennas=(1, 2))
     assert r.status().connected is False
+
+
+# RFC 2217 --------------------------------------------------------------------------------------
+
+
+class PtySerial(serial.Serial):
+    """A pty has no modem lines: the DTR/RTS/break changes an RFC 2217 client asks for would fail
+    with ENOTTY, so they are accepted and ignored, as a USB adapter without those pins would."""
+
+    def _update_dtr_state(self) -> None:
+        pass
+
+    def _update_rts_state(self) -> None:
+        pass
+
+    def _update_break_state(self) -> None:
+        pass
+
+    # and the modem status lines read as all off
+    cts = dsr = ri = cd = property(lambda self: False)  # type: ignore[assignment]
+
+
+class Rfc2217Server:
+    """A minimal RFC 2217 server on 127.0.0.1 in front of a serial device (here the simulator's
+    pty), after pyserial's examples/rfc2217_server.py, using pyserial's own PortManager."""
+
+    def __init__(self, device: str) -> None:
+        self.device = device
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.sock.settimeout(0.1)
+        self.port = self.sock.getsockname()[1]
+        self.stopping = threading.Event()
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def _serve(self) -> None:
+        while not self.stopping.is_set():
+            try:
+                conn, _ = self.sock.accept()
+            except TimeoutError:
+                continue
+            with conn:
+                self._session(conn)
+
+    def _session(self, conn: socket.socket) -> None:
+        ser = PtySerial(self.device, baudrate=115200, timeout=0.05)
+        lock = threading.Lock()
+
+        class Connection:
+            @staticmethod
+            def write(data: bytes) -> None:
+                with lock:
+                    conn.sendall(data)
+
+        manager = serial.rfc2217.PortManager(ser, Connection())
+        done = threading.Event()
+
+        def device_to_net() -> None:
+            while not done.is_set():
+                data = ser.read(ser.in_waiting or 1)
+                if data:
+                    Connection.write(b"".join(manager.escape(data)))
+
+        pump = threading.Thread(target=device_to_net, daemon=True)
+        pump.start()
+        conn.settimeout(0.1)
+        try:
+            while not self.stopping.is_set():
+                try:
+                    data = conn.recv(1024)
+                except TimeoutError:
+                    continue
+                if not data:
+                    break
+                ser.write(b"".join(manager.filter(data)))
+        except OSError as exc:
+            print("RFC 2217 server: session ended:", exc)  # the client went away (or a port error)
+        finally:
+            done.set()
+            pump.join(1)
+            ser.close()
+
+    def close(self) -> None:
+        self.stopping.set()
+        self.thread.join(5)
+        self.sock.close()
+
+
+@pytest.mark.parametrize("protocol", PROTOCOLS)
+async def test_rfc2217_url_through_a_real_rfc2217_server(protocol, sim_factory):
+    sim = sim_factory(protocol)
+    sim.field.put(EPC_A, 1, -52)
+    path = await sim.start_pty()
+    server = await asyncio.to_thread(Rfc2217Server, path)
+    try:
+        url = f"rfc2217://127.0.0.1:{server.port}"
+        reader = create_reader(protocol, url, poll_interval_s=0.01, reply_timeout_s=2.0)
+        rounds = Rounds()
+        async with ReaderPoller(reader, backoff_initial_s=0.05, on_round=rounds) as poller:
+            await wait_until(lambda: len(rounds.rounds) >= 3, what="rounds over RFC 2217")
+            assert rounds.epcs() == {(EPC_A, 1)}
+            sim.inject("garbage")
+            await wait_until(lambda: poller.status().errors.get("garbage", 0) >= 1, what="garbage counted")
+            seen = len(rounds.rounds)
+            await wait_until(
+                lambda: len(rounds.rounds) > seen + 2 and rounds.epcs() == {(EPC_A, 1)}, what="reads"
+            )
+        assert not reader.connected
+    finally:
+        await asyncio.to_thread(server.close)

@@ -4,7 +4,8 @@
 ``socket://host:port``, ``rfc2217://host:port``. The blocking part of opening (a TCP connect, the
 RFC 2217 negotiation) runs in a worker thread so the event loop is not held up; the open port is
 then handed to `serial_asyncio.connection_for_serial`, exactly what
-`serial_asyncio.open_serial_connection` does after its own (blocking) open.
+`serial_asyncio.open_serial_connection` does after its own (blocking) open. Ports without a file
+descriptor (RFC 2217) cannot use pyserial-asyncio's transport at all and get `_ThreadTransport`.
 
 Incoming bytes go straight from `data_received` into the parser; parsed items wait in a bounded
 queue, each stamped with the arrival time of the bytes that completed it.
@@ -14,7 +15,10 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
+import io
 import logging
+import threading
 import time
 from abc import abstractmethod
 from collections.abc import Callable, Sequence
@@ -175,6 +179,94 @@ class SerialLink(Generic[T]):
                 log.warning("%s: port did not report closed within 2 s", self.url)
 
 
+class _ThreadTransport(asyncio.Transport):
+    """For pyserial ports with no file descriptor to watch, i.e. ``rfc2217://``: pyserial-asyncio's
+    SerialTransport needs `fileno()` and `write_timeout = 0`, which RFC 2217 ports lack
+    (pyserial/pyserial-asyncio#46, still open). A reader thread blocks in `read()` and hands data
+    to the loop; writes go straight to the port (it only sends on a socket, under its own lock);
+    closing runs in a thread because pyserial's RFC 2217 close joins threads and sleeps."""
+
+    def __init__(
+        self, loop: asyncio.AbstractEventLoop, protocol: asyncio.Protocol, ser: serial.SerialBase
+    ) -> None:
+        super().__init__()
+        self._loop = loop
+        self._protocol = protocol
+        self._serial = ser
+        self._closing = False
+        self._lost_reported = False
+        self._abort_started = False
+        ser.timeout = 0.1  # how often the reader thread looks at _closing
+        self._reader = threading.Thread(
+            target=self._read_loop, daemon=True, name=f"serial reader {ser.portstr}"
+        )
+        loop.call_soon(protocol.connection_made, self)
+        loop.call_soon(self._reader.start)
+
+    def _read_loop(self) -> None:
+        ser = self._serial
+        try:
+            while not self._closing:
+                data = ser.read(1)  # blocks up to the timeout; then take what else is there
+                if data:
+                    waiting = ser.in_waiting
+                    if waiting:
+                        data += ser.read(waiting)
+                    self._loop.call_soon_threadsafe(self._protocol.data_received, data)
+        except Exception as exc:  # any end of the port is reported to the protocol, not lost
+            if not self._closing:
+                with contextlib.suppress(RuntimeError):  # loop already closed
+                    self._loop.call_soon_threadsafe(self._report_lost, exc)
+
+    def _report_lost(self, exc: Exception | None) -> None:
+        if not self._lost_reported:
+            self._lost_reported = True
+            self._closing = True
+            self._protocol.connection_lost(exc)
+
+    def write(self, data: bytes | bytearray | memoryview) -> None:
+        if self._closing:
+            return
+        try:
+            self._serial.write(bytes(data))
+        except serial.SerialException as exc:
+            self._report_lost(exc)
+            self.abort()
+
+    def is_closing(self) -> bool:
+        return self._closing
+
+    def get_extra_info(self, name: str, default: Any = None) -> Any:
+        return self._serial if name == "serial" else default
+
+    def close(self) -> None:
+        self.abort()
+
+    def abort(self) -> None:
+        if self._abort_started:
+            return
+        self._abort_started = True
+        self._closing = True
+        ser = self._serial
+
+        def close_port() -> None:
+            with contextlib.suppress(Exception):  # closing a dead link may fail; it is closed either way
+                ser.close()
+            self._reader.join(2.0)
+            with contextlib.suppress(RuntimeError):
+                self._loop.call_soon_threadsafe(self._report_lost, None)
+
+        threading.Thread(target=close_port, daemon=True, name=f"serial close {ser.portstr}").start()
+
+
+def _has_fd(ser: serial.SerialBase) -> bool:
+    try:
+        ser.fileno()
+    except (AttributeError, OSError, ValueError, io.UnsupportedOperation):
+        return False
+    return True
+
+
 def _open_blocking(url: str, baudrate: int, serial_options: dict[str, Any]) -> serial.SerialBase:
     ser = serial.serial_for_url(url, baudrate=baudrate, do_not_open=True, **serial_options)
     ser.open()
@@ -208,7 +300,11 @@ async def open_link(
     except (serial.SerialException, OSError, ValueError) as exc:
         raise ReaderOpenFailed(f"{url}: {exc}") from exc
     protocol: _LinkProtocol[T] = _LinkProtocol(parser, limit, on_lost)
-    transport, _ = await serial_asyncio.connection_for_serial(loop, lambda: protocol, ser)
+    transport: asyncio.Transport
+    if _has_fd(ser):
+        transport, _ = await serial_asyncio.connection_for_serial(loop, lambda: protocol, ser)
+    else:
+        transport = _ThreadTransport(loop, protocol, ser)
     return SerialLink(url, transport, protocol)
 
 
