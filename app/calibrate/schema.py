@@ -1,0 +1,147 @@
+"""The intrinsics file of `rfid-pose calibrate intrinsics`: the camera alone, no surface yet.
+
+```json
+{"model": "intrinsics", "image_size": [640, 480],
+ "camera_matrix": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]],
+ "dist_coeffs": [k1, k2, p1, p2, k3], "rms": 0.12, "views": 14,
+ "board": {"squares_x": 7, "squares_y": 5, "square_mm": 30, "marker_mm": 22, "dictionary": "DICT_4X4_50",
+           "legacy_pattern": false}}
+```
+
+It has no units: the camera matrix and the distortion are in pixels and unitless. `rms` is OpenCV's
+re-projection RMS over all views (pixels), `views` how many images went into it, `board` (optional)
+the board they showed, a default for `calibrate surface`. Unknown keys are an error, as in SPEC §6.
+`calibrate surface` also takes a SPEC §6 pinhole file as its intrinsics (its rvec/tvec are ignored).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from app.calibrate.board import BoardSpec
+from app.pose.calibration import CalibrationError, PinholeFile
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class IntrinsicsFile(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    model: Literal["intrinsics"]
+    image_size: tuple[Annotated[int, Field(gt=0)], Annotated[int, Field(gt=0)]]
+    camera_matrix: tuple[
+        tuple[Finite, Finite, Finite], tuple[Finite, Finite, Finite], tuple[Finite, Finite, Finite]
+    ]
+    dist_coeffs: list[Finite]
+    rms: Annotated[float, Field(ge=0, allow_inf_nan=False)]
+    views: Annotated[int, Field(ge=1)]
+    board: BoardSpec | None = None
+
+    @field_validator("dist_coeffs")
+    @classmethod
+    def _dist_len(cls, v: list[float]) -> list[float]:
+        # The pinhole file's rule, so that whatever passes here makes a valid pinhole file.
+        if len(v) not in (4, 5, 8, 12, 14):
+            raise ValueError(f"must have 4, 5, 8, 12 or 14 numbers (OpenCV's models), got {len(v)}")
+        return v
+
+    @field_validator("camera_matrix")
+    @classmethod
+    def _camera_matrix(cls, m: tuple[tuple[float, ...], ...]) -> tuple[tuple[float, ...], ...]:
+        if m[0][0] <= 0 or m[1][1] <= 0:
+            raise ValueError("focal lengths fx = [0][0] and fy = [1][1] must be positive")
+        if m[1][0] != 0 or m[2][0] != 0 or m[2][1] != 0 or m[2][2] != 1:
+            raise ValueError("must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+        return m
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """What `calibrate surface` needs from an intrinsics (or pinhole) file."""
+
+    camera_matrix: np.ndarray
+    dist_coeffs: np.ndarray
+    image_size: tuple[int, int]
+    rms: float | None
+    board: BoardSpec | None
+
+
+def _errors(exc: ValidationError) -> str:
+    return "; ".join(f"{'.'.join(str(p) for p in e['loc']) or 'file'}: {e['msg']}" for e in exc.errors())
+
+
+def intrinsics_document(
+    camera_matrix: np.ndarray,
+    dist_coeffs: np.ndarray,
+    image_size: tuple[int, int],
+    rms: float,
+    views: int,
+    board: BoardSpec | None,
+) -> dict[str, Any]:
+    """The JSON document, validated by the schema before it is returned."""
+    doc: dict[str, Any] = {
+        "model": "intrinsics",
+        "image_size": [int(image_size[0]), int(image_size[1])],
+        "camera_matrix": np.asarray(camera_matrix, float).reshape(3, 3).tolist(),
+        "dist_coeffs": np.asarray(dist_coeffs, float).ravel().tolist(),
+        "rms": float(rms),
+        "views": int(views),
+    }
+    if board is not None:
+        doc["board"] = board.model_dump()
+    try:
+        IntrinsicsFile.model_validate(doc)
+    except ValidationError as exc:
+        raise CalibrationError(_errors(exc)) from None
+    return doc
+
+
+def intrinsics_from_dict(doc: Any) -> CameraIntrinsics:
+    if not isinstance(doc, dict):
+        raise CalibrationError("file: must be a JSON object")
+    model = doc.get("model")
+    try:
+        if model == "intrinsics":
+            f = IntrinsicsFile.model_validate(doc)
+            return CameraIntrinsics(
+                np.array(f.camera_matrix, float),
+                np.array(f.dist_coeffs, float),
+                (int(f.image_size[0]), int(f.image_size[1])),
+                f.rms,
+                f.board,
+            )
+        if model == "pinhole":
+            p = PinholeFile.model_validate(doc)
+            return CameraIntrinsics(
+                np.array(p.camera_matrix, float),
+                np.array(p.dist_coeffs, float),
+                (int(p.image_size[0]), int(p.image_size[1])),
+                p.rms,
+                None,
+            )
+    except ValidationError as exc:
+        raise CalibrationError(_errors(exc)) from None
+    raise CalibrationError(f"model: must be 'intrinsics' (or a 'pinhole' file), got {model!r}")
+
+
+def load_intrinsics(path: str | Path) -> CameraIntrinsics:
+    """Read and validate an intrinsics file; CalibrationError names the file and the field."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise CalibrationError(f"cannot read intrinsics {p}: {exc.strerror or exc}") from None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise CalibrationError(f"{p}: not JSON ({exc.msg} at line {exc.lineno})") from None
+    try:
+        return intrinsics_from_dict(doc)
+    except CalibrationError as exc:
+        raise CalibrationError(f"{p}: {exc}") from None
