@@ -9,15 +9,24 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
+import random
 import socket
 import threading
+import time
 from collections.abc import Callable
 
 import pytest
 import serial
 import serial.rfc2217
 
-from drivers.readers.base import ReaderNotConnected, ReaderOpenFailed, ReaderSettings, ReaderTimeout, TagRead
+from drivers.readers.base import (
+    Reader,
+    ReaderNotConnected,
+    ReaderOpenFailed,
+    ReaderSettings,
+    ReaderTimeout,
+    TagRead,
+)
 from drivers.readers.poller import ReaderPoller
 from drivers.readers.registry import READERS, create_reader
 from drivers.readers.simserver import FAULTS, ReaderSimulator
@@ -443,3 +452,57 @@ async def test_rfc2217_url_through_a_real_rfc2217_server(protocol, sim_factory):
         assert not reader.connected
     finally:
         await asyncio.to_thread(server.close)
+
+
+# Poller logic without I/O ----------------------------------------------------------------------
+
+
+class FlakyReader(Reader):
+    """A driver double for the poller's own logic: fails in scripted ways, then reads one tag."""
+
+    protocol = "flaky"
+
+    def __init__(self, failures: list[BaseException]) -> None:
+        super().__init__(ReaderSettings("flaky", "flaky://", poll_interval_s=0.001))
+        self.failures = failures
+        self.is_connected = False
+
+    @property
+    def connected(self) -> bool:
+        return self.is_connected
+
+    async def connect(self) -> None:
+        self.is_connected = True
+
+    async def inventory(self) -> list[TagRead]:
+        if self.failures:
+            raise self.failures.pop(0)
+        reads = [TagRead(EPC_A, 1, None, time.monotonic())]
+        self._round_done(reads)
+        return reads
+
+    async def close(self) -> None:
+        self.is_connected = False
+
+
+async def test_poller_survives_a_driver_bug_and_counts_it(caplog):
+    reader = FlakyReader([RuntimeError("bug"), RuntimeError("bug"), ReaderTimeout("quiet")])
+    rounds = Rounds()
+    async with ReaderPoller(reader, backoff_initial_s=0.001, backoff_max_s=0.01, on_round=rounds) as poller:
+        await wait_until(lambda: len(rounds.rounds) >= 2, what="rounds after the bug")
+    assert poller.status().errors["internal"] == 2
+    tracebacks = [r for r in caplog.records if r.exc_info and r.name == "drivers.readers.poller"]
+    assert len(tracebacks) == 1  # once per outage
+
+
+def test_backoff_is_exponential_capped_and_jittered():
+    poller = ReaderPoller(
+        FlakyReader([]), backoff_initial_s=0.1, backoff_max_s=1.0, jitter=0.5, rng=random.Random(4)
+    )
+    delays = [poller._failed(ReaderOpenFailed("absent")) for _ in range(12)]
+    for k, d in enumerate(delays):
+        nominal = min(1.0, 0.1 * 2**k)
+        assert nominal * 0.5 <= d <= nominal
+    assert len(set(delays)) == len(delays)  # jitter: no two retries at the same delay
+    poller._recovered()
+    assert poller._failed(ReaderOpenFailed("absent")) <= 0.1  # a new outage starts from the bottom

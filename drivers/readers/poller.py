@@ -44,6 +44,10 @@ NOISE_KINDS = frozenset(
 )
 
 
+class _InternalError(ReaderError):
+    kind = "internal"
+
+
 class ReaderPoller:
     def __init__(
         self,
@@ -170,6 +174,15 @@ class ReaderPoller:
             self._had_link = False
             self._note_noise()
             return self._failed(exc)
+        except Exception as exc:
+            # A driver bug, not a reader fault: it must not stop the polling either. Logged with
+            # its traceback once per outage (_failed logs the first failure), then retried.
+            self._had_link = False
+            self._counts["internal"] += 1
+            if self._outage_since is None:
+                log.exception("reader %s: driver failed unexpectedly", self.reader.url)
+            await reader.close()
+            return self._failed(_InternalError(f"{type(exc).__name__}: {exc}"))
         self._had_link = True
         self._recovered()
         self._note_noise()

@@ -47,7 +47,7 @@ class R2000Reader(SerialReader[p.Frame]):
     async def _select_antenna(self, link: SerialLink[p.Frame], antenna: int) -> None:
         self._drop_stale(link)
         link.write(p.set_work_antenna_command(self.settings.address, antenna - 1))
-        while True:
+        for _ in range(MAX_FRAMES_PER_ROUND):
             _, frame = await self._next(link)
             reply = p.decode(frame)
             if isinstance(reply, p.ErrorCode) and reply.command == p.CMD_SET_WORK_ANTENNA:
@@ -55,6 +55,7 @@ class R2000Reader(SerialReader[p.Frame]):
                     raise ReaderErrorReply(f"set antenna {antenna}: {reply.name}")
                 return
             self._count("unexpected")
+        raise ReaderErrorReply(f"set antenna {antenna}: no answer among {MAX_FRAMES_PER_ROUND} frames")
 
     async def _next(self, link: SerialLink[p.Frame]) -> tuple[float, p.Frame]:
         """The next frame from our reader address, with its arrival time."""
