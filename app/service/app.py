@@ -1,0 +1,311 @@
+"""`create_app(settings)`: the FastAPI application and the lifespan that owns the drivers.
+
+No module-level app or settings: each call builds a fresh, independent instance (its own metrics
+registry, pose store, hub), which is what lets tests run several side by side. The lifespan builds
+the parts from the settings (reader + poller, presence tracker, PML client, camera, calibration),
+starts the orchestrator, and on shutdown stops them in reverse order. `Parts` lets a test or the
+demo hand in some of them ready-made (the demo's synthetic world, a test double); whatever is not
+given is built from the settings.
+
+`build_parts` is also what `rfid-pose serve` calls before binding the port, so that a bad
+calibration file or an unknown reader protocol stops the program with one clear line.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.openapi.utils import get_openapi
+
+from app import __version__
+from app.service.hub import Hub
+from app.service.metrics import ServiceMetrics, counter, gauge, labelled_counter
+from app.service.middleware import ServiceMiddleware
+from app.service.orchestrator import Orchestrator
+from app.service.pose_store import PoseStore, StoredPose
+from app.service.problems import install_problem_handlers
+from app.service.routes import detect, health, metrics, poses, tags, ws
+from app.service.service import Service
+from app.settings import Settings, SettingsError
+from drivers.cameras.base import Camera
+
+log = logging.getLogger(__name__)
+
+STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
+
+
+@dataclass
+class Parts:
+    """Ready-made parts; None means "build it from the settings"."""
+
+    poller: Any | None = None
+    presence: Any | None = None
+    pml: Any | None = None
+    camera: Camera | None = None
+    calibration: Any | None = None
+    world: Any | None = None  # the synthetic camera's scene (drivers.world.World), for the demo
+    camera_model: Any | None = None  # drivers.cameras.synthetic.CameraModel of the synthetic camera
+    analyse: Any | None = None  # (image, calibration, dims, method) -> FrameAnalysis
+    to_pose: Any | None = None  # detection_to_pose
+    no_reader: bool = False  # run without any reader (tests of the HTTP surface only)
+
+
+def _calibration(settings: Settings, parts: Parts) -> Any:
+    from app.pose.calibration import CalibrationError, load_calibration
+    from drivers.cameras.registry import parse_camera_source
+
+    if parts.calibration is not None:
+        return parts.calibration
+    if settings.camera.calibration is not None:
+        try:
+            return load_calibration(settings.camera.calibration)
+        except CalibrationError as exc:
+            raise SettingsError(f"RFID_POSE_CAMERA__CALIBRATION: {exc}") from None
+    if parse_camera_source(settings.camera.source).kind == "synthetic":
+        return _camera_model(settings, parts).to_calibration()
+    raise SettingsError(
+        f"RFID_POSE_CAMERA__CALIBRATION is not set: a {settings.camera.source.split(':')[0]} camera needs a "
+        "calibration file (SPEC §6; make one with `rfid-pose calibrate`)"
+    )
+
+
+def _camera_model(settings: Settings, parts: Parts) -> Any:
+    if parts.camera_model is None:
+        from drivers.cameras.synthetic import CameraModel
+
+        parts.camera_model = CameraModel.thesis_bench(
+            settings.camera.width or 640, settings.camera.height or 480
+        )
+    return parts.camera_model
+
+
+def build_parts(settings: Settings, parts: Parts | None = None) -> Parts:
+    """Every part not given, built (not started) from `settings`; SettingsError when one can't be."""
+    parts = Parts(**vars(parts)) if parts is not None else Parts()
+    parts.calibration = _calibration(settings, parts)
+    if parts.camera is None:
+        from drivers.cameras.registry import create_camera, parse_camera_source
+
+        kind = parse_camera_source(settings.camera.source).kind
+        extra: dict[str, Any] = {}
+        if kind == "synthetic":
+            extra["camera_model"] = _camera_model(settings, parts)
+            if parts.world is not None:
+                extra["world"] = parts.world
+        try:
+            parts.camera = create_camera(
+                settings.camera.source, width=settings.camera.width, height=settings.camera.height, **extra
+            )
+        except (ValueError, OSError) as exc:
+            raise SettingsError(f"RFID_POSE_CAMERA__SOURCE: {exc}") from None
+    if parts.poller is None and not parts.no_reader:
+        from drivers.readers.poller import ReaderPoller
+        from drivers.readers.registry import create_reader
+
+        if not settings.reader.url:
+            raise SettingsError(
+                "RFID_POSE_READER__URL is not set: give the reader's device path (/dev/ttyUSB0) or a "
+                "pyserial URL (socket://host:2189); `rfid-pose demo` runs with a simulated reader instead"
+            )
+        try:
+            reader = create_reader(
+                settings.reader.protocol, settings.reader.url, **settings.reader.reader_options()
+            )
+        except ValueError as exc:
+            raise SettingsError(f"RFID_POSE_READER__PROTOCOL / options: {exc}") from None
+        parts.poller = ReaderPoller(reader, poll_interval_s=settings.reader.poll_interval_s)
+    if parts.presence is None:
+        from app.presence import PresenceTracker
+
+        parts.presence = PresenceTracker(
+            reads_to_arrive=settings.reader.reads_to_arrive,
+            window_s=settings.reader.window_s,
+            lost_timeout_s=settings.reader.lost_timeout_s,
+        )
+    if parts.pml is None:
+        from app.pml.client import PmlClient
+
+        p = settings.pml
+        try:
+            parts.pml = PmlClient(
+                p.url_template,
+                connect_timeout_s=p.connect_timeout_s,
+                read_timeout_s=p.read_timeout_s,
+                retries=p.retries,
+                ttl_s=p.ttl_s,
+                max_bytes=p.max_bytes,
+                default_unit=p.default_unit,
+            )
+        except ValueError as exc:
+            raise SettingsError(f"RFID_POSE_PML__URL_TEMPLATE: {exc}") from None
+    if parts.analyse is None:
+        from app.pose.estimate import analyse_frame
+
+        def analyse(image: Any, calibration: Any, dims: Any, method: str) -> Any:
+            return analyse_frame(image, calibration, dims, method=method)
+
+        parts.analyse = analyse
+    if parts.to_pose is None:
+        from app.pose.estimate import detection_to_pose
+
+        parts.to_pose = detection_to_pose
+    return parts
+
+
+def _collect(svc: Service) -> Any:
+    """Scrape-time metrics read from the counters the parts keep anyway."""
+    hub = svc.hub.stats
+    yield gauge("ws_clients", "websocket clients connected", hub.clients)
+    yield counter("ws_messages_delivered", "pose messages written to websockets", hub.delivered)
+    yield counter("ws_messages_conflated", "undelivered poses replaced by a newer one", hub.conflated)
+    yield counter("ws_closed_slow", "websocket clients closed for lagging (1013)", hub.closed_slow)
+    yield counter("pose_changes_published", "pose changes handed to the hub", hub.published)
+    yield gauge("poses_stored", "EPCs in the pose store", len(svc.store))
+    orch = svc.orchestrator
+    if orch is None:
+        return
+    yield gauge("tags_present", "EPCs present in the field", len(orch.present))
+    yield gauge("pose_queue", "EPCs waiting for a pose", orch.stats()["queued"])
+    for name, h in orch.health.items():
+        yield gauge("component_up", "1 when the component answers", 1 if h.ok else 0, {"component": name})
+    if orch.poller is not None:
+        st = orch.poller.status()
+        yield counter("reader_rounds", "inventory rounds completed by the reader", st.rounds)
+        yield counter("reader_reconnects", "reader reconnects", st.reconnects)
+        yield labelled_counter("reader_errors", "reader errors by kind", "kind", dict(st.errors))
+    cam = orch.camera.status()
+    yield counter("camera_frames", "frames the camera produced", cam.frames)
+    yield counter("camera_dropped_frames", "frames replaced before anyone asked for them", cam.dropped)
+    yield counter("camera_reconnects", "camera re-opens", cam.reconnects)
+    yield labelled_counter("camera_errors", "camera errors by kind", "kind", dict(cam.errors))
+    stats = orch.pml.stats()
+    yield labelled_counter(
+        "pml_client", "PML client counters", "counter", {k: int(v) for k, v in stats.items()}
+    )
+
+
+def _openapi(app: FastAPI) -> dict[str, Any]:
+    if app.openapi_schema:
+        return app.openapi_schema
+    schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+    schema.setdefault("components", {}).setdefault("securitySchemes", {})["bearer"] = {
+        "type": "http",
+        "scheme": "bearer",
+        "description": "needed on every route but /healthz when RFID_POSE_API_TOKEN is set",
+    }
+    for path, ops in schema.get("paths", {}).items():
+        if path == "/healthz":
+            continue
+        for op in ops.values():
+            if isinstance(op, dict):
+                op["security"] = [{"bearer": []}, {}]
+    app.openapi_schema = schema
+    return schema
+
+
+def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
+    """A new service instance. Parts are built and started by the lifespan, not here."""
+    metrics_ = ServiceMetrics()
+    hub = Hub(max_lag_s=settings.ws.max_lag_s, max_pending=settings.ws.max_pending)
+
+    def on_change(stored: StoredPose) -> None:
+        if stored.pose.epc is not None:
+            hub.publish(stored.pose.epc, stored.json.decode())
+
+    store = PoseStore(on_change=on_change)
+    svc = Service(settings=settings, store=store, hub=hub, metrics=metrics_)
+    metrics_.add_collector(lambda: _collect(svc))
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        built = build_parts(settings, parts)
+        orch = Orchestrator(
+            poller=built.poller,
+            presence=built.presence,
+            pml=built.pml,
+            camera=built.camera,  # type: ignore[arg-type]
+            calibration=built.calibration,
+            store=store,
+            hub=hub,
+            metrics=metrics_,
+            analyse=built.analyse,
+            to_pose=built.to_pose,
+            epc_to_urn=_urn,
+            method=settings.pose.method,
+            repose_interval_s=settings.pose.repose_interval_s,
+            capture_timeout_s=settings.camera.capture_timeout_s,
+            lost_timeout_s=settings.reader.lost_timeout_s,
+            workers=settings.pose.workers,
+        )
+        hub.start()
+        lag = asyncio.create_task(metrics_.watch_loop_lag(), name="loop lag")
+        await orch.start()
+        svc.orchestrator = orch
+        log.info(
+            "service up: reader %s at %s, camera %s, PML %s, calibration %s %sx%s",
+            settings.reader.protocol,
+            settings.reader.url if built.poller is not None else "(none)",
+            settings.camera.source,
+            settings.pml.url_template,
+            built.calibration.units,
+            *built.calibration.image_size,
+        )
+        try:
+            yield
+        finally:
+            svc.orchestrator = None
+            await hub.close()
+            lag.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await lag
+            await orch.stop()
+            log.info("service stopped")
+
+    app = FastAPI(
+        title="rfid-pose",
+        version=__version__,
+        description=(
+            "Pose of RFID-tagged boxes from a reader, their PML and one camera frame (after Lewis, MIT "
+            "2002). Errors are RFC 9457 problem bodies (application/problem+json)."
+        ),
+        lifespan=lifespan,
+    )
+    app.state.service = svc
+    install_problem_handlers(app)
+    for module in (poses, tags, detect, health, metrics, ws):
+        app.include_router(module.router)
+    if STATIC_DIR.is_dir():
+        from fastapi.staticfiles import StaticFiles
+
+        app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+    token = settings.api_token.get_secret_value() if settings.api_token is not None else None
+    app.add_middleware(
+        ServiceMiddleware,
+        token=token,
+        max_body_bytes=settings.http.max_upload_bytes + 64_000,
+        metrics=metrics_,
+    )
+    if settings.http.cors_origins:
+        # Added last = outermost, so that preflight requests (which carry no token) are answered.
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.http.cors_origins,
+            allow_methods=["GET", "POST"],
+            allow_headers=["Authorization", "Content-Type"],
+        )
+    app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
+    return app
+
+
+def _urn(epc: str) -> str | None:
+    from app.epc import epc_to_urn
+
+    return epc_to_urn(epc)

@@ -1,0 +1,602 @@
+"""The service's pipeline: reader rounds → presence → (on arrival) PML → capture → pose core → store.
+
+Everything here runs on the event loop except the pose core and the synthetic renderer, which run in
+a bounded thread pool (`pose.workers` threads): OpenCV releases the GIL in its heavy calls, so the
+loop keeps answering while a frame is posed.
+
+Policy (thesis 10.4): a pose is computed only when exactly one EPC is present in the field. With
+several, each present EPC gets `status: "ambiguous"` until one is left, which is then posed again.
+A frame in which more than one pattern matches the box's dimensions is ambiguous too: nothing says
+which of them carries the tag.
+
+Pose requests are conflated per EPC (`_queue` holds each EPC at most once), so a flood of reasons to
+re-pose (arrival, the re-pose timer, `?fresh=true`) costs one capture per EPC per worker pass and the
+queue is bounded by the number of present EPCs. Every failure is stored as that EPC's status
+(`pml_error`, `camera_error`, `no_pattern`, `reader_error`), counted in the metrics, logged once per
+episode, and the loop goes on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections import OrderedDict
+from collections.abc import AsyncIterator, Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from app.models import DimsModel, Pose, PoseStatus
+from app.pose.dims import Dims
+from app.service.hub import Hub
+from app.service.metrics import ServiceMetrics
+from app.service.pose_store import PoseStore, StoredPose
+from drivers.cameras.base import Camera, CameraError, Frame
+
+log = logging.getLogger(__name__)
+
+
+# -- the parts it drives (structural types, so tests can hand in small doubles) --------------------
+
+
+class ReadLike(Protocol):
+    epc: str
+    antenna: int
+    rssi_dbm: float | None
+    seen_at: float
+
+
+class PresenceEventLike(Protocol):
+    kind: str  # "arrived" | "departed"
+    epc: str
+    antenna: int | None
+
+
+class PresenceLike(Protocol):
+    def update(self, reads: Sequence[Any]) -> Sequence[Any]: ...
+
+    def expire(self) -> Sequence[Any]: ...
+
+
+class PollerLike(Protocol):
+    def __aiter__(self) -> AsyncIterator[list[Any]]: ...
+
+    def start(self) -> None: ...
+
+    async def stop(self) -> None: ...
+
+    def status(self) -> Any: ...
+
+    @property
+    def outage_since(self) -> float | None: ...
+
+
+class PmlLike(Protocol):
+    async def get(self, epc: str) -> Any: ...
+
+    async def check(self) -> bool: ...
+
+    def stats(self) -> dict[str, int]: ...
+
+    async def aclose(self) -> None: ...
+
+
+class FrameAnalysisLike(Protocol):
+    detections: list[Any]
+    rejections: list[Any]
+    candidates: int
+
+
+Analyse = Callable[[np.ndarray, Any, Dims, str], FrameAnalysisLike]
+ToPose = Callable[..., Pose]
+
+
+class NotPresent(Exception):
+    """A fresh pose was asked for an EPC that is not in the field now."""
+
+
+@dataclass
+class TagState:
+    epc: str
+    antenna: int
+    rssi_dbm: float | None
+    last_seen: float  # monotonic
+    reads: int = 0
+    present: bool = False
+    arrived_at: float | None = None
+
+
+@dataclass
+class Health:
+    ok: bool = False
+    detail: str = "not checked yet"
+    since: float = field(default_factory=time.monotonic)
+
+    def set(self, ok: bool, detail: str) -> bool:
+        """Record a state; True when it changed (so the caller logs only transitions)."""
+        changed = ok != self.ok
+        if changed:
+            self.since = time.monotonic()
+        self.ok, self.detail = ok, detail
+        return changed
+
+
+def _status_pose(
+    epc: str,
+    status: PoseStatus,
+    detail: str | None,
+    *,
+    units: str,
+    present: bool,
+    antenna: int | None,
+    urn: str | None,
+    dims: Dims | None = None,
+    frame: Frame | None = None,
+) -> Pose:
+    return Pose(
+        epc=epc,
+        status=status,
+        detail=detail,
+        P=None,
+        R=None,
+        units=units,
+        side=None,
+        theta_deg=None,
+        delta_deg=None,
+        phi_deg=None,
+        euler_xyz_deg=None,
+        euler_zyz_deg=None,
+        quaternion=None,
+        image_px=None,
+        dims=DimsModel(**dims.as_dict()) if dims is not None else None,
+        captured_at=frame.captured_at if frame is not None else None,
+        frame=frame.index if frame is not None else None,
+        present=present,
+        method=None,
+        antenna=antenna,
+        urn=urn,
+    )
+
+
+class Orchestrator:
+    def __init__(
+        self,
+        *,
+        poller: PollerLike | None,
+        presence: PresenceLike,
+        pml: PmlLike,
+        camera: Camera,
+        calibration: Any,
+        store: PoseStore,
+        hub: Hub,
+        metrics: ServiceMetrics,
+        analyse: Analyse,
+        to_pose: ToPose,
+        epc_to_urn: Callable[[str], str | None] = lambda epc: None,
+        method: str = "pinhole",
+        repose_interval_s: float = 1.0,
+        capture_timeout_s: float = 2.0,
+        lost_timeout_s: float = 2.0,
+        workers: int = 1,
+        health_interval_s: float = 1.0,
+        reader_down_after_s: float = 1.0,
+    ) -> None:
+        self.poller = poller
+        self.presence = presence
+        self.pml = pml
+        self.camera = camera
+        self.calibration = calibration
+        self.store = store
+        self.hub = hub
+        self.metrics = metrics
+        self._analyse = analyse
+        self._to_pose = to_pose
+        self._epc_to_urn = epc_to_urn
+        self.method = method
+        self.repose_interval_s = repose_interval_s
+        self.capture_timeout_s = capture_timeout_s
+        self.lost_timeout_s = lost_timeout_s
+        self.workers = workers
+        self.health_interval_s = health_interval_s
+        self.reader_down_after_s = reader_down_after_s
+        self.units: str = calibration.units
+        self.tags: dict[str, TagState] = {}
+        self.present: dict[str, int | None] = {}  # present EPC -> antenna, in order of arrival
+        self._antennas: dict[str, set[int]] = {}  # EPC -> antennas it is present on
+        self.health = {"reader": Health(), "camera": Health(), "pml": Health()}
+        self.rounds = 0
+        self.executor = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="pose")
+        self._queue: OrderedDict[str, str] = OrderedDict()  # EPC -> reason, each EPC at most once
+        self._wake = asyncio.Event()
+        self._tasks: list[asyncio.Task[None]] = []
+        self._in_flight: set[str] = set()
+        self._reader_error_marked = False
+        self._failing: dict[tuple[str, str], bool] = {}  # (stage, epc) -> already logged
+
+    # -- lifecycle ------------------------------------------------------------------------------------
+
+    async def start(self) -> None:
+        await self.camera.start()
+        spawn = asyncio.create_task
+        if self.poller is not None:
+            self._tasks.append(spawn(self._consume_rounds(), name="reader rounds"))
+        for i in range(self.workers):
+            self._tasks.append(spawn(self._pose_worker(), name=f"pose worker {i}"))
+        self._tasks.append(spawn(self._health_loop(), name="health"))
+        if self.repose_interval_s > 0:
+            self._tasks.append(spawn(self._repose_loop(), name="re-pose"))
+
+    async def stop(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        self._tasks.clear()
+        if self.poller is not None:
+            await self.poller.stop()
+        await self.camera.close()
+        await self.pml.aclose()
+        # Running pose-core calls finish on their own; don't wait for them on shutdown.
+        self.executor.shutdown(wait=False, cancel_futures=True)
+
+    # -- reader side ----------------------------------------------------------------------------------
+
+    async def _consume_rounds(self) -> None:
+        assert self.poller is not None
+        async for reads in self.poller:
+            self.handle_round(reads)
+
+    def handle_round(self, reads: Sequence[ReadLike]) -> None:
+        """One inventory round (an empty one too): update tags and presence, start what follows."""
+        self.rounds += 1
+        self.metrics.reader_rounds.inc()
+        if self._reader_error_marked or not self.health["reader"].ok:
+            self._reader_back()
+        for r in reads:
+            tag = self.tags.get(r.epc)
+            if tag is None:
+                tag = self.tags[r.epc] = TagState(r.epc, r.antenna, r.rssi_dbm, r.seen_at)
+            tag.antenna, tag.rssi_dbm, tag.last_seen = r.antenna, r.rssi_dbm, r.seen_at
+            tag.reads += 1
+        self._apply_events(list(self.presence.update(list(reads))))  # update() includes due departures
+
+    def _apply_events(self, events: Sequence[Any]) -> None:
+        """Presence events are per (EPC, antenna); an EPC is present while it is on any antenna."""
+        if not events:
+            return
+        before = len(self.present)
+        arrived: list[str] = []
+        for ev in events:
+            antennas = self._antennas.setdefault(ev.epc, set())
+            if ev.kind == "arrived":
+                antennas.add(ev.antenna)
+                if ev.epc in self.present:
+                    continue  # already present on another antenna
+                self.present[ev.epc] = ev.antenna
+                tag = self.tags.get(ev.epc)
+                if tag is not None:
+                    tag.present, tag.arrived_at = True, time.monotonic()
+                arrived.append(ev.epc)
+                self.metrics.presence_events.labels("arrived").inc()
+                log.info("tag %s arrived (antenna %s)", ev.epc, ev.antenna)
+            elif ev.kind == "departed":
+                antennas.discard(ev.antenna)
+                if antennas:
+                    self.present[ev.epc] = min(antennas)  # still read on another antenna
+                    continue
+                del self._antennas[ev.epc]
+                if self.present.pop(ev.epc, None) is None:
+                    continue
+                self._queue.pop(ev.epc, None)
+                tag = self.tags.get(ev.epc)
+                if tag is not None:
+                    tag.present = False
+                self.metrics.presence_events.labels("departed").inc()
+                log.info("tag %s departed", ev.epc)
+                self.store.update(ev.epc, present=False)  # keeps the last pose and its time
+        for epc in arrived:
+            self._put_status(epc, "pending", "arrived; pose on its way")
+        if len(self.present) == 1:
+            # The only box arrived, or the others left: pose what is there now.
+            if arrived or before != 1:
+                (only,) = self.present
+                self.request_pose(only, "arrived" if only in arrived else "alone again")
+        elif len(self.present) > 1 and (arrived or before != len(self.present)):
+            self._mark_ambiguous()
+
+    def _mark_ambiguous(self) -> None:
+        n = len(self.present)
+        for epc, antenna in self.present.items():
+            self._queue.pop(epc, None)
+            self._put_status(
+                epc,
+                "ambiguous",
+                f"{n} EPCs in the field; a pose needs exactly one (thesis 10.4)",
+                antenna=antenna,
+            )
+
+    def _forget_old_tags(self, now: float) -> None:
+        horizon = max(self.lost_timeout_s * 5, 30.0)
+        for epc in [e for e, t in self.tags.items() if not t.present and now - t.last_seen > horizon]:
+            del self.tags[epc]
+
+    def _reader_down(self, detail: str) -> None:
+        if self.health["reader"].set(False, detail):
+            log.warning("reader down: %s", detail)
+        if not self._reader_error_marked:
+            self._reader_error_marked = True
+            for epc in self.present:
+                self.store.update(epc, status="reader_error", detail=f"reader down: {detail}")
+                self.metrics.failures.labels("reader").inc()
+
+    def _reader_back(self) -> None:
+        if self.health["reader"].set(True, "rounds succeed"):
+            log.info("reader answering")
+        if self._reader_error_marked:
+            self._reader_error_marked = False
+            for epc in self.present:
+                self.request_pose(epc, "reader back")
+
+    # -- health -----------------------------------------------------------------------------------------
+
+    async def _health_loop(self) -> None:
+        while True:
+            await self.check_health()
+            await asyncio.sleep(self.health_interval_s)
+
+    async def check_health(self) -> None:
+        now = time.monotonic()
+        if self.poller is not None:
+            outage = self.poller.outage_since
+            st = self.poller.status()
+            if outage is not None and now - outage >= self.reader_down_after_s:
+                self._reader_down(st.last_error or "inventory rounds fail")
+            elif not st.connected and self.rounds == 0:
+                self.health["reader"].set(False, st.last_error or "not connected yet")
+            # Presence must age even when no rounds arrive (reader down): departures still happen.
+            self._apply_events(list(self.presence.expire()))
+        cam = self.camera.status()
+        cam_ok = cam.connected
+        if self.health["camera"].set(
+            cam_ok, "frames arrive" if cam_ok else (cam.last_error or "not connected")
+        ):
+            (log.info if cam_ok else log.warning)("camera %s: %s", cam.source, self.health["camera"].detail)
+        try:
+            # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a cancel that races completion.
+            async with asyncio.timeout(5.0):
+                pml_ok = await self.pml.check()
+            detail = "answers" if pml_ok else "does not answer"
+        except Exception as exc:  # check() should not raise; a broken one must not kill the health loop
+            pml_ok, detail = False, f"check failed: {exc}"
+        if self.health["pml"].set(pml_ok, detail):
+            (log.info if pml_ok else log.warning)("PML store %s", detail)
+        self._forget_old_tags(now)
+        ready = all(h.ok for h in self.health.values())
+        self.metrics.ready.set(1 if ready else 0)
+
+    @property
+    def ready(self) -> bool:
+        return all(h.ok for h in self.health.values())
+
+    # -- posing -----------------------------------------------------------------------------------------
+
+    def request_pose(self, epc: str, reason: str) -> None:
+        """Ask for a pose of `epc` from a new frame; conflated with any request already queued."""
+        if epc not in self._queue:
+            self._queue[epc] = reason
+        self._wake.set()
+
+    async def fresh_pose(self, epc: str, timeout_s: float) -> StoredPose:
+        """A pose of `epc` from a frame exposed after this call; NotPresent, or TimeoutError."""
+        if epc not in self.present:
+            raise NotPresent(epc)
+        after = time.monotonic()
+        self.request_pose(epc, "fresh")
+        return await self.store.wait_fresh(epc, after, timeout_s)
+
+    async def _repose_loop(self) -> None:
+        while True:
+            await asyncio.sleep(self.repose_interval_s)
+            if len(self.present) == 1 and not self._reader_error_marked:
+                (only,) = self.present
+                if only not in self._in_flight:
+                    self.request_pose(only, "re-pose")
+
+    async def _pose_worker(self) -> None:
+        while True:
+            while not self._queue:
+                self._wake.clear()
+                await self._wake.wait()
+            epc, reason = self._queue.popitem(last=False)
+            if epc in self._in_flight:
+                self._queue[epc] = reason  # another worker has it; try again after it is done
+                await asyncio.sleep(0.005)
+                continue
+            self._in_flight.add(epc)
+            try:
+                await self._pose_one(epc, reason)
+            except Exception:
+                # A bug in a stage must cost one pose, not the worker.
+                log.exception("posing %s failed unexpectedly", epc)
+                self.metrics.failures.labels("internal").inc()
+                self._put_status(epc, "camera_error", "internal error while posing; see the service log")
+            finally:
+                self._in_flight.discard(epc)
+
+    def _once(self, stage: str, epc: str, message: str, *args: Any) -> None:
+        """Log a failure the first time it happens for this EPC and stage, until it succeeds again."""
+        if not self._failing.get((stage, epc)):
+            self._failing[(stage, epc)] = True
+            log.warning(message, *args)
+
+    def _succeeded(self, epc: str) -> None:
+        for key in [k for k in self._failing if k[1] == epc]:
+            del self._failing[key]
+
+    def _put_status(
+        self,
+        epc: str,
+        status: PoseStatus,
+        detail: str | None,
+        *,
+        dims: Dims | None = None,
+        frame: Frame | None = None,
+        antenna: int | None = None,
+        present: bool | None = None,
+    ) -> StoredPose:
+        pose = _status_pose(
+            epc,
+            status,
+            detail,
+            units=self.units,
+            present=(epc in self.present) if present is None else present,
+            antenna=antenna if antenna is not None else self.present.get(epc),
+            urn=self._epc_to_urn(epc),
+            dims=dims,
+            frame=frame,
+        )
+        self.metrics.poses.labels(status).inc()
+        return self.store.put(pose, frame_monotonic=frame.monotonic if frame is not None else None)
+
+    async def _dims_for(self, epc: str) -> Dims | None:
+        from app.pml.errors import PmlError
+
+        started = time.perf_counter()
+        try:
+            result = await self.pml.get(epc)
+        except PmlError as exc:
+            self.metrics.failures.labels("pml").inc()
+            self._once("pml", epc, "PML for %s: %s (%s)", epc, exc, exc.kind)
+            self._put_status(epc, "pml_error", f"{exc.kind}: {exc}")
+            return None
+        finally:
+            self.metrics.pml_seconds.observe(time.perf_counter() - started)
+        obj = result.object
+        dims: Dims = obj.dims
+        if obj.unit != self.units:
+            dims = dims.converted(obj.unit, self.units)
+        return dims
+
+    async def _pose_one(self, epc: str, reason: str) -> None:
+        if epc not in self.present:
+            return  # departed while queued
+        if len(self.present) > 1:
+            self._mark_ambiguous()
+            return
+        dims = await self._dims_for(epc)
+        if dims is None:
+            return
+        asked = time.perf_counter()
+        try:
+            frame = await self.camera.capture(timeout_s=self.capture_timeout_s)
+        except CameraError as exc:
+            self.metrics.failures.labels("camera").inc()
+            self._once("camera", epc, "camera failed while posing %s: %s", epc, exc)
+            self._put_status(epc, "camera_error", str(exc), dims=dims)
+            return
+        self.metrics.capture_seconds.observe(time.perf_counter() - asked)
+        loop = asyncio.get_running_loop()
+        started = time.perf_counter()
+        try:
+            analysis = await loop.run_in_executor(
+                self.executor, self._analyse, frame.image, self.calibration, dims, self.method
+            )
+        except ValueError as exc:  # CalibrationError is a ValueError: the frame does not fit the calibration
+            self.metrics.failures.labels("pose_core").inc()
+            self._once("core", epc, "cannot pose %s: %s", epc, exc)
+            self._put_status(
+                epc, "camera_error", f"frame does not fit the calibration: {exc}", dims=dims, frame=frame
+            )
+            return
+        finally:
+            self.metrics.pose_seconds.observe(time.perf_counter() - started)
+        present = epc in self.present
+        if len(self.present) > 1:
+            self._mark_ambiguous()  # someone arrived while we were posing
+            return
+        detections = analysis.detections
+        if not detections:
+            self.metrics.failures.labels("no_pattern").inc()
+            size = f"{dims.length:g} x {dims.width:g} x {dims.height:g} {self.units}"
+            why = f"no pattern matching {size} in frame {frame.index}"
+            if analysis.rejections:
+                reasons = sorted({str(r.reason) for r in analysis.rejections})
+                why += f" ({analysis.candidates} candidate blobs rejected: {'; '.join(reasons[:3])})"
+            self._once("no_pattern", epc, "%s: %s", epc, why)
+            self._put_status(epc, "no_pattern", why, dims=dims, frame=frame, present=present)
+            return
+        if len(detections) > 1:
+            self._put_status(
+                epc,
+                "ambiguous",
+                f"{len(detections)} patterns in frame {frame.index} match the dimensions of {epc}",
+                dims=dims,
+                frame=frame,
+                present=present,
+            )
+            return
+        pose = self._to_pose(
+            detections[0],
+            epc=epc,
+            units=self.units,
+            captured_at=frame.captured_at,
+            frame=frame.index,
+            present=present,
+            antenna=self.present.get(epc),
+            urn=self._epc_to_urn(epc),
+        )
+        self.store.put(pose, frame_monotonic=frame.monotonic)
+        self.metrics.poses.labels("ok").inc()
+        self._succeeded(epc)
+        tag = self.tags.get(epc)
+        if reason == "arrived" and tag is not None and tag.arrived_at is not None:
+            self.metrics.arrival_to_pose_seconds.observe(time.monotonic() - tag.arrived_at)
+
+    # -- POST /detect ------------------------------------------------------------------------------------
+
+    async def detect(
+        self,
+        image: np.ndarray,
+        dims: Dims,
+        *,
+        epc: str | None,
+        calibration: Any | None = None,
+        method: str | None = None,
+    ) -> list[Pose]:
+        """Pose an uploaded image (no reader, no store); raises ValueError when it does not fit."""
+        from datetime import UTC, datetime
+
+        calib = calibration or self.calibration
+        loop = asyncio.get_running_loop()
+        analysis = await loop.run_in_executor(
+            self.executor, self._analyse, image, calib, dims, method or self.method
+        )
+        now = datetime.now(UTC)
+        return [
+            self._to_pose(
+                d,
+                epc=epc,
+                units=calib.units,
+                captured_at=now,
+                frame=None,
+                present=False,
+                urn=self._epc_to_urn(epc) if epc else None,
+            )
+            for d in analysis.detections
+        ]
+
+    # -- views ------------------------------------------------------------------------------------------
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "rounds": self.rounds,
+            "present": len(self.present),
+            "queued": len(self._queue),
+            "in_flight": len(self._in_flight),
+            "tags": len(self.tags),
+        }

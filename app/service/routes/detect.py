@@ -1,0 +1,187 @@
+"""`POST /detect`: pose an uploaded image with given dimensions (integration and testing; no reader).
+
+Uploads are bounded three ways before OpenCV sees them: the request body (`http.max_upload_bytes`,
+enforced by the service middleware even without Content-Length), the format (PNG, JPEG or BMP by
+their magic bytes; TIFF and friends are refused), and the pixel count read from the PNG/JPEG
+header (`MAX_PIXELS`), so a small compressed file cannot expand into gigabytes (a decompression bomb).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import struct
+import time
+from typing import Annotated, Literal
+
+import cv2
+import numpy as np
+from fastapi import APIRouter, File, Form, Request, UploadFile
+
+from app.pose.calibration import CalibrationError, calibration_from_dict
+from app.pose.dims import Dims
+from app.service.problems import ProblemError, problem_responses
+from app.service.routes.common import parse_epc, service_of
+from app.service.schemas import EXAMPLE_POSE, DetectResult
+
+router = APIRouter(tags=["detect"])
+
+MAX_PIXELS = 40_000_000
+MAX_CALIBRATION_BYTES = 64_000
+
+
+def _png_size(data: bytes) -> tuple[int, int] | None:
+    if len(data) >= 24 and data[12:16] == b"IHDR":
+        w, h = struct.unpack(">II", data[16:24])
+        return int(w), int(h)
+    return None
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """Width and height from the first SOF marker; None when the stream ends before one."""
+    i = 2
+    n = len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        length = struct.unpack(">H", data[i + 2 : i + 4])[0]
+        if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
+            if i + 9 > n:
+                return None
+            h, w = struct.unpack(">HH", data[i + 5 : i + 9])
+            return int(w), int(h)
+        i += 2 + length
+    return None
+
+
+def _bmp_size(data: bytes) -> tuple[int, int] | None:
+    if len(data) >= 26:
+        w, h = struct.unpack("<ii", data[18:26])
+        return abs(int(w)), abs(int(h))
+    return None
+
+
+def check_image_bytes(data: bytes) -> None:
+    """Refuse formats we do not take and images too large to decode; ProblemError (415/413/422)."""
+    if not data:
+        raise ProblemError(422, "Empty image", "the image part is empty", kind="bad-image")
+    if data.startswith(b"\x89PNG\r\n\x1a\n"):
+        size = _png_size(data)
+    elif data.startswith(b"\xff\xd8"):
+        size = _jpeg_size(data)
+    elif data.startswith(b"BM"):
+        size = _bmp_size(data)
+    else:
+        raise ProblemError(
+            415, "Unsupported image", "send a PNG, JPEG or BMP image", kind="unsupported-image"
+        )
+    if size is None:
+        raise ProblemError(422, "Bad image", "the image header is truncated or corrupt", kind="bad-image")
+    if size[0] * size[1] > MAX_PIXELS or size[0] <= 0 or size[1] <= 0:
+        raise ProblemError(
+            413,
+            "Image too large",
+            f"{size[0]}x{size[1]} pixels; the limit is {MAX_PIXELS} pixels",
+            kind="too-large",
+        )
+
+
+def _decode(data: bytes) -> np.ndarray | None:
+    image: np.ndarray | None = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    return image
+
+
+@router.post(
+    "/detect",
+    response_model=DetectResult,
+    summary="Pose an uploaded image",
+    description=(
+        "Finds every pattern in the uploaded image that is the up face of a box of the given dimensions and "
+        "returns their poses, using the service's calibration unless a calibration file (SPEC §6) is "
+        "uploaded too. Nothing is stored. No pattern found is **200** with `poses: []` and `error` "
+        "saying why."
+    ),
+    responses={
+        200: {
+            "content": {
+                "application/json": {
+                    "example": {
+                        "poses": [EXAMPLE_POSE],
+                        "error": None,
+                        "elapsed_ms": 12.5,
+                        "image_size": [640, 480],
+                    }
+                }
+            }
+        },
+        **problem_responses(413, 415, 422),
+    },
+)
+async def detect(
+    request: Request,
+    image: Annotated[UploadFile, File(description="PNG, JPEG or BMP")],
+    length: Annotated[float, Form(gt=0, description="one edge of the box")],
+    width: Annotated[float, Form(gt=0, description="another edge (any order: they are sorted)")],
+    height: Annotated[float, Form(gt=0, description="the third edge")],
+    unit: Annotated[
+        Literal["mm", "cm", "m", "in"] | None,
+        Form(description="unit of the edges; default: the calibration's"),
+    ] = None,
+    epc: Annotated[str | None, Form(description="EPC to put in the poses")] = None,
+    method: Annotated[
+        Literal["pinhole", "thesis"] | None, Form(description="pose method; default: the service's")
+    ] = None,
+    calibration: Annotated[
+        UploadFile | None, File(description="calibration JSON (SPEC §6) to use instead")
+    ] = None,
+) -> DetectResult:
+    svc = service_of(request)
+    orch = svc.require_orchestrator()
+    key = parse_epc(epc) if epc else None
+    calib = orch.calibration
+    if calibration is not None:
+        raw = await calibration.read(MAX_CALIBRATION_BYTES + 1)
+        if len(raw) > MAX_CALIBRATION_BYTES:
+            raise ProblemError(
+                413, "Calibration too large", f"the limit is {MAX_CALIBRATION_BYTES} bytes", kind="too-large"
+            )
+        try:
+            calib = calibration_from_dict(json.loads(raw))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ProblemError(422, "Bad calibration", f"not JSON: {exc}", kind="bad-calibration") from None
+        except CalibrationError as exc:
+            raise ProblemError(422, "Bad calibration", str(exc), kind="bad-calibration") from None
+    try:
+        dims = Dims.sorted(length, width, height)
+        if unit is not None and unit != calib.units:
+            dims = dims.converted(unit, calib.units)
+    except ValueError as exc:
+        raise ProblemError(422, "Bad dimensions", str(exc), kind="bad-dimensions") from None
+    data = await image.read()
+    check_image_bytes(data)
+    decoded = await asyncio.to_thread(_decode, data)
+    if decoded is None:
+        raise ProblemError(422, "Bad image", "OpenCV could not decode the image", kind="bad-image")
+    started = time.perf_counter()
+    try:
+        poses = await orch.detect(decoded, dims, epc=key, calibration=calib, method=method)
+    except ValueError as exc:  # CalibrationError: the image does not fit the calibration
+        raise ProblemError(
+            422, "Image does not fit the calibration", str(exc), kind="calibration-mismatch"
+        ) from None
+    elapsed_ms = (time.perf_counter() - started) * 1000
+    error = (
+        None
+        if poses
+        else f"no pattern of a {dims.length:g} x {dims.width:g} x {dims.height:g} {calib.units} box found"
+    )
+    return DetectResult(
+        poses=poses,
+        error=error,
+        elapsed_ms=round(elapsed_ms, 3),
+        image_size=[int(decoded.shape[1]), int(decoded.shape[0])],
+    )

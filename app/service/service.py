@@ -1,0 +1,30 @@
+"""What the routes reach through `request.app.state.service`: the running parts of one app instance."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from app.service.hub import Hub
+from app.service.metrics import ServiceMetrics
+from app.service.pose_store import PoseStore
+from app.settings import Settings
+
+if TYPE_CHECKING:
+    from app.service.orchestrator import Orchestrator
+
+
+@dataclass
+class Service:
+    settings: Settings
+    store: PoseStore
+    hub: Hub
+    metrics: ServiceMetrics
+    orchestrator: Orchestrator | None = None  # set by the lifespan once the parts are up
+
+    def require_orchestrator(self) -> Orchestrator:
+        from app.service.problems import ProblemError
+
+        if self.orchestrator is None:
+            raise ProblemError(503, "Service starting", "the service is not running yet", kind="not-ready")
+        return self.orchestrator

@@ -1,0 +1,313 @@
+"""Service settings: environment variables `RFID_POSE_*` (nested with `__`) over an optional TOML file.
+
+Precedence, highest first: explicit overrides (command-line flags such as `--port`), environment
+variables, the TOML file given with `--config`, the defaults below. Every key is documented in
+`docs/service.md`; the env names of the reader, PML, camera and token keys are contracts.
+
+Validation happens once, at start, and a bad value stops the program with one line per problem that
+names the variable the user would set (`RFID_POSE_READER__POLL_INTERVAL_S: ...`), never a traceback.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, field_validator
+from pydantic_settings import (
+    BaseSettings,
+    NoDecode,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+    TomlConfigSettingsSource,
+)
+from pydantic_settings import SettingsError as _PydanticSettingsError
+
+ENV_PREFIX = "RFID_POSE_"
+ENV_NESTED = "__"
+
+
+class SettingsError(Exception):
+    """Settings that cannot run the service; the message is meant for the user, one line per problem."""
+
+
+def _split_list(value: Any) -> Any:
+    """Accept `a,b,c` as well as a JSON/TOML list, so that env vars stay easy to write."""
+    if isinstance(value, str):
+        text = value.strip()
+        if text.startswith("["):
+            import json
+
+            return json.loads(text)
+        return [part.strip() for part in text.split(",") if part.strip()]
+    return value
+
+
+class ReaderSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    protocol: str = Field(default="r2000", description="reader protocol: r2000, bri, ...")
+    url: str | None = Field(
+        default=None,
+        description="device path (/dev/ttyUSB0, /dev/pts/3) or pyserial URL (socket://host:2189)",
+    )
+    poll_interval_s: float = Field(
+        default=0.1, gt=0, le=60, description="time between inventory rounds, start to start"
+    )
+    antennas: Annotated[list[int], NoDecode] = Field(
+        default_factory=lambda: [1], description="antennas to read (1-based), comma-separated or a list"
+    )
+    baudrate: int = Field(default=115200, gt=0, description="serial speed")
+    reply_timeout_s: float = Field(
+        default=1.0, gt=0, le=60, description="longest silence while a reply is due"
+    )
+    reads_to_arrive: int = Field(
+        default=2, ge=1, le=100, description="reads within window_s that make a tag present"
+    )
+    window_s: float = Field(default=1.0, gt=0, le=600, description="window for reads_to_arrive")
+    lost_timeout_s: float = Field(default=2.0, gt=0, le=3600, description="unread this long -> departed")
+
+    @field_validator("protocol")
+    @classmethod
+    def _lower(cls, v: str) -> str:
+        v = v.strip().lower()
+        if not v:
+            raise ValueError("must not be empty")
+        return v
+
+    @field_validator("antennas", mode="before")
+    @classmethod
+    def _split(cls, v: Any) -> Any:
+        return [v] if isinstance(v, int) else _split_list(v)
+
+    @field_validator("antennas")
+    @classmethod
+    def _one_based(cls, v: list[int]) -> list[int]:
+        if not v or any(not 1 <= a <= 255 for a in v):
+            raise ValueError("must be one or more 1-based antenna numbers")
+        return v
+
+    def reader_options(self) -> dict[str, Any]:
+        """Keyword options for drivers.readers.registry.create_reader."""
+        return {
+            "antennas": tuple(self.antennas),
+            "baudrate": self.baudrate,
+            "poll_interval_s": self.poll_interval_s,
+            "reply_timeout_s": self.reply_timeout_s,
+        }
+
+
+class PmlSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    url_template: str = Field(
+        default="http://127.0.0.1:8081/{epc}.xml",
+        description="URL of an EPC's PML file; {epc} is replaced by the 24 upper-case hex digits",
+    )
+    connect_timeout_s: float = Field(
+        default=2.0, gt=0, le=120, description="TCP connect timeout of a PML fetch"
+    )
+    read_timeout_s: float = Field(default=5.0, gt=0, le=120, description="read timeout of a PML fetch")
+    retries: int = Field(default=2, ge=0, le=10, description="retries after connection failures and 5xx")
+    ttl_s: float = Field(
+        default=60.0, ge=0, description="a cached PML younger than this is used without asking"
+    )
+    max_bytes: int = Field(default=64_000, gt=0, description="largest PML document accepted")
+    default_unit: Literal["mm", "cm", "m", "in"] = Field(
+        default="mm", description="unit of PML files that carry no UNIT attribute"
+    )
+
+    @field_validator("url_template")
+    @classmethod
+    def _has_epc(cls, v: str) -> str:
+        if "{epc}" not in v:
+            raise ValueError("must contain {epc}, e.g. http://127.0.0.1:8081/{epc}.xml")
+        if not v.startswith(("http://", "https://", "file://")):
+            raise ValueError("must be an http://, https:// or file:// URL")
+        return v
+
+
+class CameraSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    source: str = Field(
+        default="synthetic",
+        description="opencv:<index|path|url>, file:<image path>, synthetic or synthetic:<scene.json>",
+    )
+    calibration: Path | None = Field(
+        default=None, description="calibration JSON (SPEC §6); the synthetic camera brings its own if unset"
+    )
+    capture_timeout_s: float = Field(default=2.0, gt=0, le=60, description="longest wait for a fresh frame")
+    width: int | None = Field(
+        default=None, gt=0, le=10000, description="requested frame width (opencv, synthetic)"
+    )
+    height: int | None = Field(
+        default=None, gt=0, le=10000, description="requested frame height (opencv, synthetic)"
+    )
+
+    @field_validator("source")
+    @classmethod
+    def _parse(cls, v: str) -> str:
+        from drivers.cameras.registry import parse_camera_source
+
+        parse_camera_source(v)  # raises ValueError with the accepted forms
+        return v.strip()
+
+    @field_validator("calibration")
+    @classmethod
+    def _exists(cls, v: Path | None) -> Path | None:
+        if v is not None and not v.is_file():
+            raise ValueError(f"calibration file {str(v)!r} does not exist")
+        return v
+
+
+class PoseSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    method: Literal["pinhole", "thesis"] = Field(
+        default="pinhole", description="pose method of the pose core"
+    )
+    repose_interval_s: float = Field(
+        default=1.0, ge=0, le=3600, description="re-pose a box that stays this often; 0 = only on arrival"
+    )
+    fresh_timeout_s: float = Field(
+        default=5.0, gt=0, le=120, description="bound of GET /pose/{epc}?fresh=true"
+    )
+    workers: int = Field(default=1, ge=1, le=16, description="worker threads that run the pose core")
+
+
+class HttpSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    host: str = Field(default="127.0.0.1", description="address `serve` listens on")
+    port: int = Field(default=8000, ge=0, le=65535, description="port `serve` listens on")
+    cors_origins: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="origins allowed by CORS, comma-separated or a JSON list; empty = no CORS",
+    )
+    max_upload_bytes: int = Field(
+        default=20_000_000, gt=0, description="largest image accepted by POST /detect"
+    )
+    access_log: bool = Field(default=False, description="uvicorn access log (off: it costs req/s)")
+
+    @field_validator("cors_origins", mode="before")
+    @classmethod
+    def _origins(cls, v: Any) -> Any:
+        return _split_list(v)
+
+
+class WsSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    max_lag_s: float = Field(
+        default=5.0,
+        gt=0,
+        le=3600,
+        description="a websocket client with an update undelivered this long is closed (1013)",
+    )
+    max_pending: int = Field(
+        default=10_000,
+        ge=1,
+        description="distinct EPCs waiting in one client's mailbox before it is closed (1013)",
+    )
+    send_timeout_s: float = Field(
+        default=2.0, gt=0, le=60, description="bound of the close handshake of a slow client"
+    )
+
+
+class Settings(BaseSettings):
+    """All settings of `rfid-pose serve`; build with `load_settings`, which also reads `--config`."""
+
+    model_config = SettingsConfigDict(
+        env_prefix=ENV_PREFIX,
+        env_nested_delimiter=ENV_NESTED,
+        extra="forbid",
+        case_sensitive=False,
+        validate_default=True,
+    )
+
+    reader: ReaderSettings = Field(default_factory=ReaderSettings)
+    pml: PmlSettings = Field(default_factory=PmlSettings)
+    camera: CameraSettings = Field(default_factory=CameraSettings)
+    pose: PoseSettings = Field(default_factory=PoseSettings)
+    http: HttpSettings = Field(default_factory=HttpSettings)
+    ws: WsSettings = Field(default_factory=WsSettings)
+    api_token: SecretStr | None = Field(
+        default=None, description="when set, every route but /healthz needs Authorization: Bearer <token>"
+    )
+    log_level: Literal["debug", "info", "warning", "error"] = Field(default="info", description="log level")
+
+    @field_validator("api_token")
+    @classmethod
+    def _token(cls, v: SecretStr | None) -> SecretStr | None:
+        if v is None or v.get_secret_value() == "":
+            return None  # an empty variable means "no token", not "the empty token"
+        if len(v.get_secret_value()) < 8:
+            raise ValueError("must be at least 8 characters (or unset for no authentication)")
+        return v
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        sources: list[PydanticBaseSettingsSource] = [init_settings, env_settings]
+        if settings_cls.model_config.get("toml_file"):
+            sources.append(TomlConfigSettingsSource(settings_cls))
+        return tuple(sources)
+
+
+def _where(loc: tuple[int | str, ...], from_file: bool) -> str:
+    env = ENV_PREFIX + ENV_NESTED.join(str(p).upper() for p in loc)
+    if from_file and len(loc) > 1:
+        return f"{env} (or [{loc[0]}] {'.'.join(str(p) for p in loc[1:])} in the config file)"
+    if from_file:
+        return f"{env} (or {loc[0]} in the config file)"
+    return env
+
+
+def format_validation_error(exc: ValidationError, *, from_file: bool = False) -> str:
+    lines = []
+    for err in exc.errors(include_url=False):
+        loc = tuple(err.get("loc", ()))
+        msg = err.get("msg", "invalid")
+        if err.get("type") == "extra_forbidden":
+            msg = "unknown setting"
+        # Never echo a token back into a log.
+        shown = (
+            ""
+            if "api_token" in loc or "input" not in err or isinstance(err["input"], dict)
+            else f" (got {err['input']!r})"
+        )
+        lines.append(f"{_where(loc, from_file) if loc else 'settings'}: {msg}{shown}")
+    return "invalid settings:\n  " + "\n  ".join(lines)
+
+
+def load_settings(config_file: str | Path | None = None, **overrides: Any) -> Settings:
+    """Settings from overrides > environment > `config_file` (TOML) > defaults; raises SettingsError."""
+    cls: type[Settings] = Settings
+    if config_file is not None:
+        path = Path(config_file)
+        if not path.is_file():
+            raise SettingsError(f"config file {str(path)!r} does not exist")
+        try:
+            with path.open("rb") as fh:
+                tomllib.load(fh)  # parse once here for a clear message; the source parses it again
+        except tomllib.TOMLDecodeError as exc:
+            raise SettingsError(f"config file {str(path)!r} is not valid TOML: {exc}") from None
+
+        class _FromFile(Settings):
+            model_config = SettingsConfigDict(toml_file=path)
+
+        cls = _FromFile
+    try:
+        return cls(**overrides)
+    except ValidationError as exc:
+        raise SettingsError(format_validation_error(exc, from_file=config_file is not None)) from None
+    except _PydanticSettingsError as exc:  # e.g. an env var holding malformed JSON for a dict field
+        raise SettingsError(f"invalid settings: {exc}") from None

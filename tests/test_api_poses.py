@@ -1,0 +1,239 @@
+"""GET /pose/{epc}, GET /poses, GET /tags through the real orchestrator: real presence tracker, real PML
+client over the real store app, synthetic camera rendering a World, real pose core. Only the reader
+poller is a double here (so the test decides each round); the real reader is in test_orchestrator_real
+and test_e2e_service."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from service_doubles import CARTON_EPC, THESIS_EPC, build_test_app, catalogue, running, service_settings, wait_for
+
+from drivers.cameras.synthetic import box_pose
+from drivers.world import World
+
+pytestmark = pytest.mark.timeout(90)
+
+
+def _truth(world: World, epc: str) -> tuple[np.ndarray, np.ndarray]:
+    (box,) = [b for b in world.boxes() if b.epc == epc]
+    return box_pose(box.placement())
+
+
+def _rotation_error_deg(r1: np.ndarray, r2: np.ndarray) -> float:
+    c = (np.trace(r1.T @ r2) - 1) / 2
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+async def _pose(client, epc, status="ok"):
+    async def ready():
+        r = await client.get(f"/pose/{epc}")
+        return r.json() if r.status_code == 200 and r.json()["status"] == status else None
+
+    return await wait_for(ready)
+
+
+async def test_unknown_epc_is_404_problem_and_bad_epc_is_422():
+    app, _, _ = build_test_app()
+    async with running(app) as client:
+        r = await client.get(f"/pose/{THESIS_EPC}")
+        assert r.status_code == 404
+        assert r.headers["content-type"] == "application/problem+json"
+        body = r.json()
+        assert body["status"] == 404 and body["title"] == "Unknown EPC" and THESIS_EPC in body["detail"]
+        for bad in ("xyz", "354A57182C246FFFFFFFFFF", "354A57182C246FFFFFFFFFFG", "urn:epc:id:sgtin:1.2", "%00", " "):
+            r = await client.get(f"/pose/{bad}")
+            assert r.status_code in (404, 422), bad  # " " and "%00" may not even match the route
+            assert r.headers["content-type"] == "application/problem+json"
+            if r.status_code == 422:
+                assert r.json()["type"] == "urn:rfid-pose:problem:invalid-epc"
+        r = await client.get("/pose/" + "A" * 5000)
+        assert r.status_code == 422 and len(r.json()["detail"]) < 200  # the input is not echoed whole
+
+
+async def test_a_box_that_arrives_is_posed_to_the_truth():
+    app, poller, world = build_test_app()
+    box = catalogue()[THESIS_EPC]
+    world.put(box.__class__(**{**box.__dict__, "phi_deg": 33.0, "x": 200.0, "y": 150.0}))
+    async with running(app) as client:
+        poller.push([THESIS_EPC])
+        pose = await _pose(client, THESIS_EPC)
+        p_true, r_true = _truth(world, THESIS_EPC)
+        assert np.linalg.norm(np.array(pose["P"]) - p_true) < 1.0
+        assert _rotation_error_deg(np.array(pose["R"]), r_true) < 0.5
+        assert pose["units"] == "mm" and pose["present"] is True and pose["side"] == 1
+        assert pose["dims"] == {"length": 254.0, "width": 127.0, "height": 50.8}
+        assert pose["epc"] == THESIS_EPC and pose["antenna"] == 1 and pose["method"] == "pinhole"
+        assert pose["captured_at"].endswith("Z") or pose["captured_at"].endswith("+00:00")
+
+        # The same pose by URN spelling and lower case; and in /poses and /tags.
+        r = await client.get(f"/pose/{THESIS_EPC.lower()}")
+        assert r.status_code == 200 and r.json()["epc"] == THESIS_EPC
+        r = await client.get("/poses")
+        assert [p["epc"] for p in r.json()] == [THESIS_EPC]
+        r = await client.get("/tags")
+        (tag,) = r.json()
+        assert tag["epc"] == THESIS_EPC and tag["present"] is True and tag["antenna"] == 1
+
+
+async def test_urn_spelling_finds_the_same_pose():
+    app, poller, world = build_test_app()
+    world.put(catalogue()[CARTON_EPC])
+    async with running(app) as client:
+        poller.push([CARTON_EPC])
+        await _pose(client, CARTON_EPC)
+        r = await client.get("/pose/urn:epc:id:sgtin:0614141.812345.12345")
+        assert r.status_code == 200 and r.json()["epc"] == CARTON_EPC
+        assert r.json()["urn"] == "urn:epc:id:sgtin:0614141.812345.12345"
+
+
+async def test_fresh_waits_for_a_new_frame_and_sees_a_move():
+    app, poller, world = build_test_app()
+    world.put(catalogue()[THESIS_EPC])
+    async with running(app) as client:
+        poller.push([THESIS_EPC])
+        first = await _pose(client, THESIS_EPC)
+        world.move(THESIS_EPC, x=190.0, phi_deg=120.0)
+        poller.push([THESIS_EPC])  # keep it present
+        r = await client.get(f"/pose/{THESIS_EPC}", params={"fresh": "true"})
+        assert r.status_code == 200
+        fresh = r.json()
+        assert fresh["frame"] > first["frame"]
+        p_true, r_true = _truth(world, THESIS_EPC)
+        assert np.linalg.norm(np.array(fresh["P"]) - p_true) < 1.0
+        assert _rotation_error_deg(np.array(fresh["R"]), r_true) < 0.5
+        # Without fresh, the stored (moved) pose comes back as it is.
+        r = await client.get(f"/pose/{THESIS_EPC}")
+        assert r.json()["frame"] == fresh["frame"]
+
+
+async def test_fresh_for_an_absent_epc_is_404_or_409():
+    app, poller, world = build_test_app()
+    world.put(catalogue()[THESIS_EPC])
+    async with running(app) as client:
+        r = await client.get(f"/pose/{THESIS_EPC}?fresh=true")
+        assert r.status_code == 404 and r.json()["type"].endswith("unknown-epc")
+        poller.push([THESIS_EPC])
+        await _pose(client, THESIS_EPC)
+
+        async def departed():
+            poller.push([])  # empty rounds: the lost timeout (0.5 s) runs out
+            r = await client.get(f"/pose/{THESIS_EPC}")
+            return r.json() if r.json()["present"] is False else None
+
+        gone = await wait_for(departed)
+        assert gone["status"] == "ok" and gone["P"] is not None  # the last pose is kept
+        r = await client.get(f"/pose/{THESIS_EPC}?fresh=true")
+        assert r.status_code == 409 and r.json()["type"].endswith("not-present")
+        r = await client.get("/poses", params={"present": "false"})
+        assert [p["epc"] for p in r.json()] == [THESIS_EPC]
+        r = await client.get("/poses", params={"present": "true"})
+        assert r.json() == []
+        r = await client.get(f"/pose/{THESIS_EPC}?fresh=maybe")
+        assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json"
+
+
+async def test_two_epcs_are_ambiguous_then_the_remaining_one_is_posed():
+    app, poller, world = build_test_app()
+    cat = catalogue()
+    world.put(cat[THESIS_EPC].__class__(**{**cat[THESIS_EPC].__dict__, "x": 150.0, "y": 150.0}))
+    world.put(cat[CARTON_EPC].__class__(**{**cat[CARTON_EPC].__dict__, "x": 330.0, "y": 230.0}))
+    async with running(app) as client:
+        poller.push([THESIS_EPC, CARTON_EPC])
+        a = await _pose(client, THESIS_EPC, "ambiguous")
+        b = await _pose(client, CARTON_EPC, "ambiguous")
+        assert a["P"] is None and "2 EPCs" in a["detail"] and b["present"] is True
+
+        async def carton_gone_thesis_posed():
+            poller.push([THESIS_EPC])
+            r = await client.get(f"/pose/{THESIS_EPC}")
+            return r.json() if r.json()["status"] == "ok" else None
+
+        pose = await wait_for(carton_gone_thesis_posed)
+        p_true, _ = _truth(world, THESIS_EPC)
+        assert np.linalg.norm(np.array(pose["P"]) - p_true) < 1.0
+        r = await client.get(f"/pose/{CARTON_EPC}")
+        assert r.json()["present"] is False and r.json()["status"] == "ambiguous"
+
+
+async def test_tag_without_a_visible_box_is_no_pattern():
+    app, poller, world = build_test_app()  # empty shelf
+    async with running(app) as client:
+        poller.push([THESIS_EPC])
+        pose = await _pose(client, THESIS_EPC, "no_pattern")
+        assert pose["P"] is None and pose["frame"] is not None and "no pattern" in pose["detail"]
+        assert pose["dims"]["length"] == 254.0
+
+
+async def test_epc_without_pml_is_pml_error_and_the_loop_goes_on():
+    app, poller, world = build_test_app()
+    world.put(catalogue()[THESIS_EPC])
+    unknown = "E2801160600002084E3F1A2B"
+    async with running(app) as client:
+        poller.push([unknown])
+        pose = await _pose(client, unknown, "pml_error")
+        assert pose["detail"].startswith("unknown_epc")
+
+        async def unknown_gone():
+            poller.push([])
+            return (await client.get(f"/pose/{unknown}")).json()["present"] is False
+
+        await wait_for(unknown_gone)
+        poller.push([THESIS_EPC])
+        await _pose(client, THESIS_EPC)  # the next box is posed as usual
+
+
+async def test_pml_units_are_converted_to_the_calibration_units(tmp_path):
+    # The same box, its PML in inches: the pose's dims and P come out in mm all the same.
+    (tmp_path / f"{THESIS_EPC}.xml").write_text(
+        f'<PML><EPC>{THESIS_EPC}</EPC><VAL LABEL="LENGTH" UNIT="in">10</VAL>'
+        '<VAL LABEL="WIDTH" UNIT="in">5</VAL><VAL LABEL="HEIGHT" UNIT="in">2</VAL></PML>'
+    )
+    from service_doubles import store_pml_client
+
+    app, poller, world = build_test_app(pml=store_pml_client(tmp_path))
+    world.put(catalogue()[THESIS_EPC])
+    async with running(app) as client:
+        poller.push([THESIS_EPC])
+        pose = await _pose(client, THESIS_EPC)
+        assert pose["dims"] == pytest.approx({"length": 254.0, "width": 127.0, "height": 50.8})
+        assert pose["P"][2] == pytest.approx(25.4, abs=1e-6)
+
+
+async def test_reader_down_shows_in_status_and_readyz():
+    settings = service_settings(reader={"lost_timeout_s": 60.0})
+    app, poller, world = build_test_app(settings)
+    world.put(catalogue()[THESIS_EPC])
+    async with running(app) as client:
+        poller.push([THESIS_EPC])
+        await _pose(client, THESIS_EPC)
+        r = await wait_for(lambda: client.get("/readyz"))
+        poller.fail()
+        orch = app.state.service.orchestrator
+        await orch.check_health()
+        pose = (await client.get(f"/pose/{THESIS_EPC}")).json()
+        assert pose["status"] == "reader_error" and "unplugged" in pose["detail"]
+        assert pose["P"] is not None  # the last measured pose stays visible beside the failure
+        r = await client.get("/readyz")
+        assert r.status_code == 503 and r.headers["content-type"] == "application/problem+json"
+        assert r.json()["components"]["reader"]["ok"] is False
+        poller.recover()
+        poller.push([THESIS_EPC])
+        await _pose(client, THESIS_EPC)  # re-posed once the reader answers again
+
+
+async def test_camera_down_is_camera_error(tmp_path):
+    settings = service_settings(camera={"source": f"file:{tmp_path / 'missing.png'}", "capture_timeout_s": 5.0})
+    world = World()
+    from drivers.cameras.synthetic import CameraModel
+
+    calibration = CameraModel.thesis_bench(640, 480).to_calibration()
+    app, poller, _ = build_test_app(settings, world=world, calibration=calibration)
+    async with running(app) as client:
+        poller.push([THESIS_EPC])
+        pose = await _pose(client, THESIS_EPC, "camera_error")
+        assert "missing.png" in pose["detail"]
+        r = await client.get("/readyz")
+        assert r.status_code == 503 and r.json()["components"]["camera"]["ok"] is False
