@@ -49,10 +49,16 @@ class Pose(BaseModel):
     theta_deg: float | None = Field(description="pattern axis angle about Z, CCW from +X, in [-90, 90)")
     delta_deg: float | None = Field(description="0 or 180: offset from the axis to the read direction")
     phi_deg: float | None = Field(default=None, description="read direction theta + delta, in [0, 360)")
-    euler_xyz_deg: list[float] | None = Field(description="[gamma, beta, alpha]: R = Rz(alpha) Ry(beta) Rx(gamma)")
-    euler_zyz_deg: list[float] | None = Field(description="[alpha, beta, gamma]: R = Rz(alpha) Ry(beta) Rz(gamma)")
+    euler_xyz_deg: list[float] | None = Field(
+        description="[gamma, beta, alpha]: R = Rz(alpha) Ry(beta) Rx(gamma)"
+    )
+    euler_zyz_deg: list[float] | None = Field(
+        description="[alpha, beta, gamma]: R = Rz(alpha) Ry(beta) Rz(gamma)"
+    )
     quaternion: list[float] | None = Field(description="[w, x, y, z], w >= 0")
-    image_px: list[float] | None = Field(description="pattern centre in the image [x, y], pixel (0,0) = centre of top-left")
+    image_px: list[float] | None = Field(
+        description="pattern centre in the image [x, y], pixel (0,0) = centre of top-left"
+    )
     dims: DimsModel | None
     captured_at: datetime | None = Field(description="RFC 3339 UTC time of the frame")
     frame: int | None = Field(description="frame counter of the camera")

@@ -15,4 +15,6 @@ def convert_length(value: float, from_unit: str, to_unit: str) -> float:
     try:
         return value * MM_PER_UNIT[from_unit] / MM_PER_UNIT[to_unit]
     except KeyError as exc:
-        raise ValueError(f"unknown length unit {exc.args[0]!r} (use one of {', '.join(MM_PER_UNIT)})") from None
+        raise ValueError(
+            f"unknown length unit {exc.args[0]!r} (use one of {', '.join(MM_PER_UNIT)})"
+        ) from None

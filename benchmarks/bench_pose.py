@@ -43,9 +43,16 @@ def aruco_pose(detector, image, calib, truth):
     if ids is None or len(ids) == 0:
         return dt, None
     s = truth.marker_side
-    obj = np.array([[-s / 2, s / 2, 0], [s / 2, s / 2, 0], [s / 2, -s / 2, 0], [-s / 2, -s / 2, 0]], np.float64)
-    ok, rvec, tvec = cv2.solvePnP(obj, corners[0].reshape(4, 2).astype(np.float64), calib.camera_matrix,
-                                  calib.dist_coeffs, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    obj = np.array(
+        [[-s / 2, s / 2, 0], [s / 2, s / 2, 0], [s / 2, -s / 2, 0], [-s / 2, -s / 2, 0]], np.float64
+    )
+    ok, rvec, tvec = cv2.solvePnP(
+        obj,
+        corners[0].reshape(4, 2).astype(np.float64),
+        calib.camera_matrix,
+        calib.dist_coeffs,
+        flags=cv2.SOLVEPNP_IPPE_SQUARE,
+    )
     if not ok:
         return dt, None
     r_cm = cv2.Rodrigues(rvec)[0]
@@ -55,10 +62,12 @@ def aruco_pose(detector, image, calib, truth):
 
 
 def run_resolution(width: int, height: int, frames: int, seed0: int) -> dict[str, dict[str, float]]:
-    detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50),
-                                       cv2.aruco.DetectorParameters())
+    detector = cv2.aruco.ArucoDetector(
+        cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50), cv2.aruco.DetectorParameters()
+    )
     stats: dict[str, dict[str, list[float]]] = {
-        m: {"pos": [], "rot": [], "time": [], "posed": [], "wrong": []} for m in ("pinhole", "thesis", "aruco")
+        m: {"pos": [], "rot": [], "time": [], "posed": [], "wrong": []}
+        for m in ("pinhole", "thesis", "aruco")
     }
     stats["aruco"]["pos_xy"] = []
     for i in range(frames):
@@ -113,8 +122,14 @@ def run_resolution(width: int, height: int, frames: int, seed0: int) -> dict[str
 def memory_run(frames: int) -> tuple[float, float, float]:
     """RSS after a warm-up, after `frames` frames of the default method, and its growth."""
     scenes = [random_scene(10_000 + i, 320, 240) for i in range(50)]
-    images = [(render(s.boxes, s.camera, photometry=s.photometry, seed=j).image, s.camera.to_calibration(),
-               [b.dims for b in s.boxes]) for j, s in enumerate(scenes)]
+    images = [
+        (
+            render(s.boxes, s.camera, photometry=s.photometry, seed=j).image,
+            s.camera.to_calibration(),
+            [b.dims for b in s.boxes],
+        )
+        for j, s in enumerate(scenes)
+    ]
     for img, cal, dims in images:
         analyse_frame(img, cal, dims)
     gc.collect()
@@ -135,11 +150,15 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
     cv2.setNumThreads(1)
-    print(f"# bench_pose: {args.frames} frames per resolution, seed {args.seed}, OpenCV {cv2.__version__}, "
-          f"numpy {np.__version__}, {platform.processor() or platform.machine()}, cv2 threads 1")
+    print(
+        f"# bench_pose: {args.frames} frames per resolution, seed {args.seed}, OpenCV {cv2.__version__}, "
+        f"numpy {np.__version__}, {platform.processor() or platform.machine()}, cv2 threads 1"
+    )
     print()
-    print("| res | method | posed % | wrong sides | pos err med / p95 (mm) | rot err med / p95 (°) "
-          "| ms / frame | ÷ ArUco detect |")
+    print(
+        "| res | method | posed % | wrong sides | pos err med / p95 (mm) | rot err med / p95 (°) "
+        "| ms / frame | ÷ ArUco detect |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for res in args.res.split(","):
         w, h = (int(v) for v in res.lower().split("x"))
@@ -147,16 +166,23 @@ def main() -> None:
         out = run_resolution(w, h, args.frames, args.seed * 100_000)
         for m, r in out.items():
             extra = f" (XY {r['xy_med']:.2f})" if "xy_med" in r else ""
-            label = {"pinhole": "pinhole (default)", "thesis": "thesis", "aruco": "ArUco 4x4 + IPPE_SQUARE"}[m]
-            print(f"| {w}x{h} | {label} | {r['posed']:.1f} | {int(r['wrong'])} | {r['pos_med']:.3f} / "
-                  f"{r['pos_p95']:.3f}{extra} | {r['rot_med']:.3f} / {r['rot_p95']:.3f} | {r['ms']:.2f} | "
-                  f"{r['ratio']:.2f} |", flush=True)
+            label = {"pinhole": "pinhole (default)", "thesis": "thesis", "aruco": "ArUco 4x4 + IPPE_SQUARE"}[
+                m
+            ]
+            print(
+                f"| {w}x{h} | {label} | {r['posed']:.1f} | {int(r['wrong'])} | {r['pos_med']:.3f} / "
+                f"{r['pos_p95']:.3f}{extra} | {r['rot_med']:.3f} / {r['rot_p95']:.3f} | {r['ms']:.2f} | "
+                f"{r['ratio']:.2f} |",
+                flush=True,
+            )
         print(f"<!-- {res}: {time.perf_counter() - t0:.0f} s including rendering -->", flush=True)
     if args.memory_frames:
         before, after, growth = memory_run(args.memory_frames)
         print()
-        print(f"memory: RSS {before:.1f} MB after warm-up, {after:.1f} MB after {args.memory_frames} frames "
-              f"(growth {growth:+.2f} MB)")
+        print(
+            f"memory: RSS {before:.1f} MB after warm-up, {after:.1f} MB after {args.memory_frames} frames "
+            f"(growth {growth:+.2f} MB)"
+        )
 
 
 if __name__ == "__main__":

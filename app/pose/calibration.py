@@ -42,7 +42,9 @@ class _FileBase(BaseModel):
 
 class PinholeFile(_FileBase):
     model: Literal["pinhole"]
-    camera_matrix: tuple[tuple[Finite, Finite, Finite], tuple[Finite, Finite, Finite], tuple[Finite, Finite, Finite]]
+    camera_matrix: tuple[
+        tuple[Finite, Finite, Finite], tuple[Finite, Finite, Finite], tuple[Finite, Finite, Finite]
+    ]
     dist_coeffs: list[Finite] = Field(default_factory=lambda: [0.0] * 5)
     rvec: tuple[Finite, Finite, Finite]
     tvec: tuple[Finite, Finite, Finite]
@@ -155,10 +157,14 @@ class PinholeCalibration(Calibration):
         # Every corner of the image must see the surface in front of the camera, or part of the image
         # would be sky and back-projection onto the shelf would be meaningless there.
         w, h = self.image_size
-        corners = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1], [(w - 1) / 2, (h - 1) / 2]], float)
+        corners = np.array(
+            [[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1], [(w - 1) / 2, (h - 1) / 2]], float
+        )
         rays = self._rays(self.undistort_px(corners))
         if np.any(rays[:, 2] >= 0):
-            raise CalibrationError("rvec/tvec: the camera does not look down at the surface over the whole image")
+            raise CalibrationError(
+                "rvec/tvec: the camera does not look down at the surface over the whole image"
+            )
 
     def _rays(self, ideal: np.ndarray) -> np.ndarray:
         homog = np.c_[ideal, np.ones(len(ideal))]
@@ -193,7 +199,8 @@ class PinholeCalibration(Calibration):
     def plane_homography(self, z: float) -> np.ndarray:
         if z >= self.camera_centre[2]:
             raise CalibrationError(
-                f"the plane Z = {z:.4g} {self.units} is not below the camera (Z = {self.camera_centre[2]:.4g})"
+                f"the plane Z = {z:.4g} {self.units} is not below the camera "
+                f"(Z = {self.camera_centre[2]:.4g})"
             )
         return self._plane(z)[0]
 
@@ -257,7 +264,10 @@ class FovCalibration(Calibration):
     def camera_height(self) -> float:
         """The height at which the view shrinks to nothing: no box face can be at or above it."""
         c = self._cot
-        return min(self.spec.l_fov / (c["beta1_deg"] + c["beta2_deg"]), self.spec.w_fov / (c["alpha1_deg"] + c["alpha2_deg"]))
+        return min(
+            self.spec.l_fov / (c["beta1_deg"] + c["beta2_deg"]),
+            self.spec.w_fov / (c["alpha1_deg"] + c["alpha2_deg"]),
+        )
 
     def undistort_px(self, points: np.ndarray) -> np.ndarray:
         pts = np.asarray(points, float).reshape(-1, 2)
@@ -272,7 +282,9 @@ class FovCalibration(Calibration):
         l_h = s.l_fov - z * c["beta1_deg"] - z * c["beta2_deg"]
         w_h = s.w_fov - z * c["alpha1_deg"] - z * c["alpha2_deg"]
         if l_h <= 0 or w_h <= 0:
-            raise CalibrationError(f"the plane Z = {z:.4g} {self.units} is above the camera's view (l_h or w_h <= 0)")
+            raise CalibrationError(
+                f"the plane Z = {z:.4g} {self.units} is above the camera's view (l_h or w_h <= 0)"
+            )
         cols, rows = self.image_size
         # ideal pixel (u, v) -> (X, Y): x' = u + 0.5 columns from the left edge, y' = rows - 0.5 - v up
         # from the bottom edge (SPEC §5).
@@ -308,8 +320,13 @@ def calibration_from_dict(doc: Any) -> Calibration:
         if model == "pinhole":
             f = PinholeFile.model_validate(doc)
             return PinholeCalibration(
-                np.array(f.camera_matrix), np.array(f.dist_coeffs), np.array(f.rvec), np.array(f.tvec),
-                f.image_size, f.units, f.rms,
+                np.array(f.camera_matrix),
+                np.array(f.dist_coeffs),
+                np.array(f.rvec),
+                np.array(f.tvec),
+                f.image_size,
+                f.units,
+                f.rms,
             )
         if model == "fov":
             return FovCalibration(FovFile.model_validate(doc))

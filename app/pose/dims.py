@@ -19,7 +19,9 @@ class Dims:
         if not all(isinstance(v, int | float) and math.isfinite(v) and v > 0 for v in values):
             raise ValueError(f"dimensions must be finite positive numbers, got {values}")
         if not self.length >= self.width >= self.height:
-            raise ValueError(f"dimensions must satisfy length >= width >= height, got {values}; use Dims.sorted")
+            raise ValueError(
+                f"dimensions must satisfy length >= width >= height, got {values}; use Dims.sorted"
+            )
 
     @classmethod
     def sorted(cls, a: float, b: float, c: float) -> Dims:

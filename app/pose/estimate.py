@@ -39,7 +39,6 @@ from app.pose.vision import (
     find_candidates,
     find_candidates_fast,
     frame_threshold,
-    fast_median,
     local_levels,
     sample_bilinear,
     thesis_read,
@@ -148,13 +147,17 @@ _PROFILE_OFFSETS: dict[int, np.ndarray] = {}
 
 def _profile_offsets(reach: float) -> np.ndarray:
     """Sample offsets along a profile, -reach .. +reach, cached per whole number of steps."""
-    n = int(math.ceil(reach / _EDGE_STEP))
+    n = math.ceil(reach / _EDGE_STEP)
     if n not in _PROFILE_OFFSETS:
         _PROFILE_OFFSETS[n] = np.arange(-n, n + 1) * _EDGE_STEP
     return _PROFILE_OFFSETS[n]
+
+
 _EDGE_SPAN = (0.15, 0.85)  # the part of each side that is sampled: corners are rounded by blur
 _EDGE_MAX_SAMPLES = 60  # profiles per side; more adds time, not accuracy
-_FRACTIONS = {n: np.linspace(_EDGE_SPAN[0], _EDGE_SPAN[1], n)[:, None] for n in range(6, _EDGE_MAX_SAMPLES + 1)}
+_FRACTIONS = {
+    n: np.linspace(_EDGE_SPAN[0], _EDGE_SPAN[1], n)[:, None] for n in range(6, _EDGE_MAX_SAMPLES + 1)
+}
 
 
 def edge_points(
@@ -210,7 +213,9 @@ def edge_points(
     return points, per_side
 
 
-def fit_side_lines(points: np.ndarray, per_side: np.ndarray) -> list[tuple[float, float, float, float]] | None:
+def fit_side_lines(
+    points: np.ndarray, per_side: np.ndarray
+) -> list[tuple[float, float, float, float]] | None:
     """A line (x0, y0, cos, sin) through each side's points, fitted with Huber's robust loss so that a
     speck touching the side or a profile that crossed at the frame's inner edge does not tilt it."""
     if per_side.min() < 3:
@@ -219,7 +224,9 @@ def fit_side_lines(points: np.ndarray, per_side: np.ndarray) -> list[tuple[float
     bounds = np.cumsum([0, *per_side.tolist()]).tolist()
     lines = []
     for i in range(4):
-        vx, vy, x0, y0 = cv2.fitLine(pts32[bounds[i] : bounds[i + 1]], cv2.DIST_HUBER, 0, 0.01, 0.01).ravel().tolist()
+        vx, vy, x0, y0 = (
+            cv2.fitLine(pts32[bounds[i] : bounds[i + 1]], cv2.DIST_HUBER, 0, 0.01, 0.01).ravel().tolist()
+        )
         lines.append((x0, y0, vx, vy))
     return lines
 
@@ -239,7 +246,11 @@ def intersect_consecutive(lines: list[tuple[float, float, float, float]]) -> np.
 
 
 def refine_quad(
-    roi: _Roi, quad: np.ndarray, calibration: Calibration, black: float, white: float,
+    roi: _Roi,
+    quad: np.ndarray,
+    calibration: Calibration,
+    black: float,
+    white: float,
     slack: float = 1.0,
 ) -> np.ndarray | None:
     """Ideal-pixel corners of the pattern outline: a line fitted to each side's sub-pixel edge points
@@ -253,8 +264,12 @@ def refine_quad(
 
 
 _MODEL_CORNERS = np.array(
-    [[-PATTERN_LONG_CELLS / 2, -PATTERN_SHORT_CELLS / 2], [PATTERN_LONG_CELLS / 2, -PATTERN_SHORT_CELLS / 2],
-     [PATTERN_LONG_CELLS / 2, PATTERN_SHORT_CELLS / 2], [-PATTERN_LONG_CELLS / 2, PATTERN_SHORT_CELLS / 2]],
+    [
+        [-PATTERN_LONG_CELLS / 2, -PATTERN_SHORT_CELLS / 2],
+        [PATTERN_LONG_CELLS / 2, -PATTERN_SHORT_CELLS / 2],
+        [PATTERN_LONG_CELLS / 2, PATTERN_SHORT_CELLS / 2],
+        [-PATTERN_LONG_CELLS / 2, PATTERN_SHORT_CELLS / 2],
+    ],
     np.float32,
 )
 
@@ -285,19 +300,21 @@ def pinhole_read(
 def classify_cells(vals: np.ndarray, level: float, contrast: float) -> CellRead:
     """Rows of samples, one row per cell: all above the level -> 1, all below -> 0, else mixed (9.8)."""
     above = vals > level
-    white = above.all(axis=1)
-    black = ~above.any(axis=1)
+    white = np.all(above, axis=1).tolist()
+    black = np.logical_not(np.any(above, axis=1)).tolist()
     margins = np.abs(vals - level).min(axis=1) / max(contrast, 1e-6)
-    bits = tuple(1 if w else 0 if b else None for w, b in zip(white.tolist(), black.tolist(), strict=True))
-    return CellRead(bits, tuple(float(m) if b is not None else 0.0 for m, b in zip(margins, bits, strict=True)))
+    bits = tuple(1 if w else 0 if b else None for w, b in zip(white, black, strict=True))
+    return CellRead(
+        bits, tuple(float(m) if b is not None else 0.0 for m, b in zip(margins, bits, strict=True))
+    )
 
 
 # A cell's centre and 8 neighbours a quarter of a cell away: far enough to see a misplaced read, close
 # enough to stay inside the cell under blur at 320x240. In pattern coordinates (cells), 5 x 9 points.
 _CELL_SAMPLES = np.array([(a, b) for a in (-0.25, 0, 0.25) for b in (-0.25, 0, 0.25)])
 _CELL_SAMPLE_POINTS = (
-    (_CELL_SAMPLES[None, :, :] + np.stack([CELL_OFFSETS, np.zeros(5)], 1)[:, None, :]).reshape(-1, 1, 2)
-)
+    _CELL_SAMPLES[None, :, :] + np.stack([CELL_OFFSETS, np.zeros(5)], 1)[:, None, :]
+).reshape(-1, 1, 2)
 
 
 def _size_error(plane_quad: np.ndarray, c: float) -> float:
@@ -309,8 +326,13 @@ def _size_error(plane_quad: np.ndarray, c: float) -> float:
 
 
 def _pose_pinhole(
-    roi: _Roi, cand: Candidate, calibration: Calibration, dims_list: Sequence[Dims],
-    threshold: float, black: float, white: float,
+    roi: _Roi,
+    cand: Candidate,
+    calibration: Calibration,
+    dims_list: Sequence[Dims],
+    threshold: float,
+    black: float,
+    white: float,
 ) -> Detection | str:
     quad, slack = _initial_quad(cand)
     ideal_quad = refine_quad(roi, quad, calibration, black, white, slack)
@@ -351,9 +373,23 @@ def _pose_pinhole(
     centre_px = calibration.distort_px(calibration.plane_to_ideal(centre, h))[0].tolist()
     e = _side_lengths(q)
     return Detection(
-        side, p, r, theta, delta, phi, (centre_px[0], centre_px[1]), dims, idx, "pinhole",
-        {"pattern_px": (e[0] + e[2]) / 2, "pattern_area_px": cand.area, "cell_margins": list(margins),
-         "size_error": size_err, "threshold": threshold},
+        side,
+        p,
+        r,
+        theta,
+        delta,
+        phi,
+        (centre_px[0], centre_px[1]),
+        dims,
+        idx,
+        "pinhole",
+        {
+            "pattern_px": (e[0] + e[2]) / 2,
+            "pattern_area_px": cand.area,
+            "cell_margins": list(margins),
+            "size_error": size_err,
+            "threshold": threshold,
+        },
     )
 
 
@@ -361,8 +397,13 @@ def _pose_pinhole(
 
 
 def _pose_thesis(
-    roi: _Roi, cand: Candidate, calibration: Calibration, dims_list: Sequence[Dims],
-    threshold: float, black: float, white: float,
+    roi: _Roi,
+    cand: Candidate,
+    calibration: Calibration,
+    dims_list: Sequence[Dims],
+    threshold: float,
+    black: float,
+    white: float,
 ) -> Detection | str:
     read = thesis_read(roi.image, cand.shifted(-roi.x0, -roi.y0), threshold, white - black)
     oriented = read.oriented()
@@ -373,8 +414,15 @@ def _pose_thesis(
     u = np.array([math.cos(cand.theta), math.sin(cand.theta)])
     v = np.array([-u[1], u[0]])
     c0 = np.array(cand.centre)
-    raw = np.array([c0, c0 - u * cand.long_px / 2, c0 + u * cand.long_px / 2,
-                    c0 - v * cand.short_px / 2, c0 + v * cand.short_px / 2])
+    raw = np.array(
+        [
+            c0,
+            c0 - u * cand.long_px / 2,
+            c0 + u * cand.long_px / 2,
+            c0 - v * cand.short_px / 2,
+            c0 + v * cand.short_px / 2,
+        ]
+    )
     ideal = calibration.undistort_px(raw)
     best: tuple[int, float, np.ndarray] | None = None
     for i, dims in enumerate(dims_list):
@@ -400,9 +448,23 @@ def _pose_thesis(
     theta, delta = split_direction(phi)
     p, r = _combine(side, phi, pl[0], up_height(dims, side))
     return Detection(
-        side, p, r, theta, delta, phi, (float(c0[0]), float(c0[1])), dims, idx, "thesis",
-        {"pattern_px": cand.long_px, "pattern_area_px": cand.area, "cell_margins": list(margins),
-         "size_error": size_err, "threshold": threshold},
+        side,
+        p,
+        r,
+        theta,
+        delta,
+        phi,
+        (float(c0[0]), float(c0[1])),
+        dims,
+        idx,
+        "thesis",
+        {
+            "pattern_px": cand.long_px,
+            "pattern_area_px": cand.area,
+            "cell_margins": list(margins),
+            "size_error": size_err,
+            "threshold": threshold,
+        },
     )
 
 

@@ -119,6 +119,9 @@ def from_quaternion(q: tuple[float, float, float, float] | list[float]) -> np.nd
 
 
 def rotation_angle_deg(r_a: np.ndarray, r_b: np.ndarray) -> float:
-    """The angle of the rotation that takes r_a to r_b (geodesic distance on SO(3))."""
-    cos = (np.trace(r_a.T @ r_b) - 1.0) / 2.0
-    return math.degrees(math.acos(max(-1.0, min(1.0, cos))))
+    """The angle of the rotation that takes r_a to r_b (geodesic distance on SO(3)).
+
+    From ‖Ra − Rb‖_F = 2√2·sin(θ/2) rather than from the trace: acos near 1 loses half the digits,
+    which matters when the errors measured are thousandths of a degree."""
+    chord = float(np.linalg.norm(np.asarray(r_a) - np.asarray(r_b))) / (2.0 * math.sqrt(2.0))
+    return math.degrees(2.0 * math.asin(min(1.0, chord)))

@@ -95,7 +95,7 @@ def fill_holes(mask: np.ndarray) -> np.ndarray:
     cells become part of the rectangle. Black regions are 4-connected, the dual of 8-connected white."""
     m = (mask > 0).astype(np.uint8)
     padded = np.pad(m, 1, constant_values=0)
-    n, lab = cv2.connectedComponents(1 - padded, connectivity=4)
+    _n, lab = cv2.connectedComponents(1 - padded, connectivity=4)
     outside = lab[0, 0]
     filled = (lab != outside).astype(np.uint8)
     return filled[1:-1, 1:-1]
@@ -209,8 +209,16 @@ class Candidate:
     def shifted(self, dx: float, dy: float) -> Candidate:
         """The same candidate in the coordinates of a window whose origin is at (-dx, -dy)."""
         x, y, w, h = self.bbox
-        return Candidate((int(x + dx), int(y + dy), w, h), self.outline + (dx, dy), self.area, self.holes,
-                         (self.centre[0] + dx, self.centre[1] + dy), self.theta, self.long_px, self.short_px)
+        return Candidate(
+            (int(x + dx), int(y + dy), w, h),
+            self.outline + np.array((dx, dy)),
+            self.area,
+            self.holes,
+            (self.centre[0] + dx, self.centre[1] + dy),
+            self.theta,
+            self.long_px,
+            self.short_px,
+        )
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,9 @@ def random_box(rng: np.random.Generator, *, epc: str | None = None, margin: floa
     return BoxPlacement(dims, int(rng.integers(1, 7)), float(rng.uniform(0, 360)), x, y, epc)
 
 
-def random_camera(rng: np.random.Generator, width: int, height: int, *, max_tilt_deg: float = 15.0) -> CameraModel:
+def random_camera(
+    rng: np.random.Generator, width: int, height: int, *, max_tilt_deg: float = 15.0
+) -> CameraModel:
     k1 = float(rng.uniform(-0.25, 0.05))
     k2 = float(rng.uniform(-0.05, 0.1))
     p1, p2 = (float(v) for v in rng.uniform(-0.002, 0.002, 2))
@@ -48,10 +50,17 @@ def random_photometry(rng: np.random.Generator) -> Photometry:
     black = float(rng.uniform(5, 50))
     white = float(rng.uniform(max(black + 90, 150), 250))
     tint = tuple(float(v) for v in rng.uniform(0.85, 1.15, 3))
-    return Photometry(black, white, (tint[0], tint[1], tint[2]), float(rng.uniform(0.3, 0.9)), float(rng.uniform(0.5, 4.0)))
+    return Photometry(
+        black, white, (tint[0], tint[1], tint[2]), float(rng.uniform(0.3, 0.9)), float(rng.uniform(0.5, 4.0))
+    )
 
 
 def random_scene(seed: int, width: int = 320, height: int = 240) -> Scene:
     rng = np.random.default_rng(seed)
-    return Scene(random_camera(rng, width, height), (random_box(rng),), random_photometry(rng),
-                 int(rng.integers(0, 6)), seed)
+    return Scene(
+        random_camera(rng, width, height),
+        (random_box(rng),),
+        random_photometry(rng),
+        int(rng.integers(0, 6)),
+        seed,
+    )

@@ -54,7 +54,9 @@ class CameraModel:
         the surface seen across the image at `target` when the camera looks straight down."""
         w, h = image_size
         f = w * height / view_width
-        k = np.array([[f, 0, (w - 1) / 2 + principal_offset[0]], [0, f, (h - 1) / 2 + principal_offset[1]], [0, 0, 1]])
+        k = np.array(
+            [[f, 0, (w - 1) / 2 + principal_offset[0]], [0, f, (h - 1) / 2 + principal_offset[1]], [0, 0, 1]]
+        )
         # Camera axes (columns) in the environment when looking straight down: x -> +X, y -> -Y, z -> -Z.
         axes = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]]).T
         roll = _rot_axis(np.array([0, 0, 1.0]), math.radians(roll_deg))
@@ -93,7 +95,9 @@ class CameraModel:
         )
 
     def to_calibration(self, units: str = "mm") -> PinholeCalibration:
-        return PinholeCalibration(self.camera_matrix, self.dist_coeffs, self.rvec, self.tvec, self.image_size, units)
+        return PinholeCalibration(
+            self.camera_matrix, self.dist_coeffs, self.rvec, self.tvec, self.image_size, units
+        )
 
     @property
     def rotation(self) -> np.ndarray:
@@ -179,8 +183,8 @@ def _face_texture(dims: Dims, side: int, texels_per_cell: int) -> np.ndarray:
     texel = c / texels_per_cell
     pat = pattern_cells_mask(side, texels_per_cell)
     # The face texture is an odd/even number of texels so that the pattern is exactly centred.
-    pad_x = int(round((long / texel - pat.shape[1]) / 2))
-    pad_y = int(round((short / texel - pat.shape[0]) / 2))
+    pad_x = round((long / texel - pat.shape[1]) / 2)
+    pad_y = round((short / texel - pat.shape[0]) / 2)
     pad_x, pad_y = max(pad_x, 1), max(pad_y, 1)
     tex = np.zeros((pat.shape[0] + 2 * pad_y, pat.shape[1] + 2 * pad_x), np.float32)
     tex[pad_y : pad_y + pat.shape[0], pad_x : pad_x + pat.shape[1]] = pat
@@ -199,11 +203,13 @@ def _marker_face_texture(dims: Dims, side: int, marker_id: int, texels_per_modul
     module = marker_side(dims, side) / 6.0
     texel = module / texels_per_module
     dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
-    marker = cv2.aruco.generateImageMarker(dictionary, marker_id, 6 * texels_per_module).astype(np.float32) / 255
+    marker = (
+        cv2.aruco.generateImageMarker(dictionary, marker_id, 6 * texels_per_module).astype(np.float32) / 255
+    )
     white = np.ones((8 * texels_per_module, 8 * texels_per_module), np.float32)
     white[texels_per_module:-texels_per_module, texels_per_module:-texels_per_module] = marker
-    pad_x = max(int(round((long / texel - white.shape[1]) / 2)), 1)
-    pad_y = max(int(round((short / texel - white.shape[0]) / 2)), 1)
+    pad_x = max(round((long / texel - white.shape[1]) / 2), 1)
+    pad_y = max(round((short / texel - white.shape[0]) / 2), 1)
     tex = np.zeros((white.shape[0] + 2 * pad_y, white.shape[1] + 2 * pad_x), np.float32)
     tex[pad_y : pad_y + white.shape[0], pad_x : pad_x + white.shape[1]] = white
     return tex
@@ -226,8 +232,12 @@ def face_quads(box: BoxPlacement, texels_per_cell: int = 16) -> list[tuple[int, 
         u, v = face_axes(side)
         n = np.zeros(3)
         n[g.normal_axis] = g.normal_sign * half[g.normal_axis]
-        corners_obj = [n - half_long * u - half_short * v, n + half_long * u - half_short * v,
-                       n + half_long * u + half_short * v, n - half_long * u + half_short * v]
+        corners_obj = [
+            n - half_long * u - half_short * v,
+            n + half_long * u - half_short * v,
+            n + half_long * u + half_short * v,
+            n - half_long * u + half_short * v,
+        ]
         corners = np.array([p + r @ q for q in corners_obj])
         out.append((side, TexturedQuad(corners, tex, r @ (n / np.linalg.norm(n)))))
     return out
@@ -279,7 +289,7 @@ def render_quads(
     r = camera.rotation
     t = np.asarray(camera.tvec, float)
     centre = camera.centre
-    canvas = np.zeros((h, w), np.float32)
+    canvas: np.ndarray = np.zeros((h, w), np.float32)
     order = sorted(quads, key=lambda q: -float(np.linalg.norm(q.corners.mean(axis=0) - centre)))
     margin = 8  # output pixels: room for the lens distortion to move content in from outside the frame
     for quad in order:
@@ -290,10 +300,10 @@ def render_quads(
             continue  # seen from behind
         img_ss = (k_ss @ cam_pts.T).T
         img_ss = img_ss[:, :2] / img_ss[:, 2:3]
-        x0 = int(math.floor(img_ss[:, 0].min() / s)) - 1
-        y0 = int(math.floor(img_ss[:, 1].min() / s)) - 1
-        x1 = int(math.ceil(img_ss[:, 0].max() / s)) + 2
-        y1 = int(math.ceil(img_ss[:, 1].max() / s)) + 2
+        x0 = math.floor(img_ss[:, 0].min() / s) - 1
+        y0 = math.floor(img_ss[:, 1].min() / s) - 1
+        x1 = math.ceil(img_ss[:, 0].max() / s) + 2
+        y1 = math.ceil(img_ss[:, 1].max() / s) + 2
         x0, y0 = max(x0, -margin), max(y0, -margin)
         x1, y1 = min(x1, w + margin), min(y1, h + margin)
         if x1 <= x0 or y1 <= y0:
@@ -305,7 +315,9 @@ def render_quads(
         shift = np.array([[1, 0, -x0 * s], [0, 1, -y0 * s], [0, 0, 1]], float)
         hom = shift @ hom
         size = ((x1 - x0) * s, (y1 - y0) * s)
-        col = cv2.warpPerspective(quad.texture, hom, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        col = cv2.warpPerspective(
+            quad.texture, hom, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
+        )
         ones = np.ones_like(quad.texture)
         alpha = cv2.warpPerspective(ones, hom, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
         col = cv2.resize(col, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
@@ -324,7 +336,7 @@ def render_quads(
 
 
 def _photometry(canvas: np.ndarray, ph: Photometry, rng: np.random.Generator) -> np.ndarray:
-    grey = ph.black + canvas * (ph.white - ph.black)
+    grey: np.ndarray = ph.black + canvas * (ph.white - ph.black)
     if ph.blur_sigma > 0:
         grey = cv2.GaussianBlur(grey, (0, 0), ph.blur_sigma)
     bgr = np.stack([grey * ph.tint[0], grey * ph.tint[1], grey * ph.tint[2]], axis=2)
@@ -369,8 +381,19 @@ def render(
             m_r = np.column_stack([r @ u, -(r @ v), r @ n])
             m_t = np.array([p[0], p[1], h])
         truths.append(
-            BoxTruth(box.epc, box.dims, box.side_up, box.phi_deg % 360.0, p, r, centre_px,
-                     float(np.linalg.norm(edge_px - centre_px)), m_side, m_r, m_t)
+            BoxTruth(
+                box.epc,
+                box.dims,
+                box.side_up,
+                box.phi_deg % 360.0,
+                p,
+                r,
+                centre_px,
+                float(np.linalg.norm(edge_px - centre_px)),
+                m_side,
+                m_r,
+                m_t,
+            )
         )
     return RenderResult(image, truths)
 
