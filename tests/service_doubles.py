@@ -154,3 +154,83 @@ async def wait_for(predicate: Any, *, timeout_s: float = 30.0, interval_s: float
         if time.monotonic() > deadline:
             raise TimeoutError("condition not met in time")
         await asyncio.sleep(interval_s)
+
+
+class ServerThread:
+    """An ASGI app (lifespan on) served by uvicorn on 127.0.0.1 in a daemon thread with its own loop,
+    so that real sockets, TCP back-pressure and close handshakes are exercised. `url` is http://..."""
+
+    def __init__(self, app: Any, **config: Any) -> None:
+        import socket
+        import threading
+
+        import uvicorn
+
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self._sock.bind(("127.0.0.1", 0))
+        self.port: int = self._sock.getsockname()[1]
+        self.url = f"http://127.0.0.1:{self.port}"
+        cfg = uvicorn.Config(app, log_level="warning", access_log=False, log_config=None, **config)
+        self.server = uvicorn.Server(cfg)
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self._thread = threading.Thread(target=self._run, daemon=True, name="uvicorn test server")
+
+    def _run(self) -> None:
+        self.loop = asyncio.new_event_loop()
+        self.loop.run_until_complete(self.server.serve(sockets=[self._sock]))
+
+    def call(self, fn: Any, *args: Any) -> Any:
+        """Run `fn(*args)` on the server's loop and return its result (thread-safe hand-over)."""
+        import concurrent.futures
+
+        assert self.loop is not None
+        fut: concurrent.futures.Future[Any] = concurrent.futures.Future()
+
+        def run() -> None:
+            try:
+                fut.set_result(fn(*args))
+            except Exception as exc:
+                fut.set_exception(exc)
+
+        self.loop.call_soon_threadsafe(run)
+        return fut.result(timeout=30)
+
+    def __enter__(self) -> ServerThread:
+        self._thread.start()
+        deadline = time.monotonic() + 30
+        while not self.server.started:
+            if time.monotonic() > deadline or not self._thread.is_alive():
+                raise RuntimeError("uvicorn did not start")
+            time.sleep(0.01)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.server.should_exit = True
+        self._thread.join(30)
+
+
+def stalled_websocket(host: str, port: int, path: str, headers: dict[str, str] | None = None) -> Any:
+    """A raw websocket client that completes the handshake and then never reads: the kernel's
+    small receive buffer fills and the server's writes block, as with a frozen browser tab."""
+    import base64
+    import os
+    import socket
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # before connect, so the window stays small
+    sock.connect((host, port))
+    key = base64.b64encode(os.urandom(16)).decode()
+    lines = [f"GET {path} HTTP/1.1", f"Host: {host}:{port}", "Upgrade: websocket", "Connection: Upgrade",
+             f"Sec-WebSocket-Key: {key}", "Sec-WebSocket-Version: 13"]
+    lines += [f"{k}: {v}" for k, v in (headers or {}).items()]
+    sock.sendall(("\r\n".join(lines) + "\r\n\r\n").encode())
+    reply = b""
+    while b"\r\n\r\n" not in reply:
+        chunk = sock.recv(1)
+        if not chunk:
+            raise ConnectionError("server closed during the handshake")
+        reply += chunk
+    if not reply.startswith(b"HTTP/1.1 101"):
+        raise ConnectionError(reply.decode(errors="replace").splitlines()[0])
+    return sock

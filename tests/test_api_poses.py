@@ -209,7 +209,6 @@ async def test_reader_down_shows_in_status_and_readyz():
     async with running(app) as client:
         poller.push([THESIS_EPC])
         await _pose(client, THESIS_EPC)
-        r = await wait_for(lambda: client.get("/readyz"))
         poller.fail()
         orch = app.state.service.orchestrator
         await orch.check_health()

@@ -1,0 +1,136 @@
+"""/ws/poses through Starlette's TestClient (the real app and lifespan), and the hub's conflation,
+bounds and slow-client handling on their own."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import pytest
+from service_doubles import CARTON_EPC, THESIS_EPC, build_test_app, catalogue, service_settings
+from starlette.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
+
+from app.service.hub import CLOSE_TRY_AGAIN_LATER, Hub
+
+pytestmark = pytest.mark.timeout(60)
+
+TOKEN = "another-test-token"
+
+
+def _receive_until(ws, predicate, limit: int = 200):
+    for _ in range(limit):
+        msg = json.loads(ws.receive_text())
+        if predicate(msg):
+            return msg
+    raise AssertionError("message not received")
+
+
+def test_snapshot_then_pose_changes_then_subscribe_filter():
+    app, poller, world = build_test_app()
+    world.put(catalogue()[THESIS_EPC])
+    with TestClient(app) as client:
+        with client.websocket_connect("/ws/poses") as ws:
+            assert json.loads(ws.receive_text()) == []  # snapshot: nothing yet
+            client.portal.call(poller.push, [THESIS_EPC])
+            pose = _receive_until(ws, lambda m: isinstance(m, dict) and m.get("status") == "ok")
+            assert pose["epc"] == THESIS_EPC and pose["P"] is not None
+            rest = client.get(f"/pose/{THESIS_EPC}").json()
+            assert pose == rest  # the websocket delivers the same pose as REST
+
+            ws.send_text(json.dumps({"subscribe": [CARTON_EPC.lower()]}))
+            assert _receive_until(ws, lambda m: isinstance(m, list)) == []  # nothing of the carton yet
+            ws.send_text(json.dumps({"subscribe": None}))
+            snap = _receive_until(ws, lambda m: isinstance(m, list))
+            assert [p["epc"] for p in snap] == [THESIS_EPC]
+
+        with client.websocket_connect("/ws/poses") as ws2:
+            snap = json.loads(ws2.receive_text())
+            assert [p["epc"] for p in snap] == [THESIS_EPC] and snap[0]["status"] == "ok"
+
+
+def test_bad_client_messages_get_a_problem_and_the_socket_stays():
+    app, _, _ = build_test_app()
+    with TestClient(app) as client, client.websocket_connect("/ws/poses") as ws:
+        assert json.loads(ws.receive_text()) == []
+        for bad in ("not json", "[1,2]", '{"subscribe": "x"}', '{"subscribe": ["nothex"]}', '{"other": 1}'):
+            ws.send_text(bad)
+            msg = json.loads(ws.receive_text())
+            assert msg["status"] == 422 and msg["type"] == "urn:rfid-pose:problem:bad-ws-message", bad
+        ws.send_text(json.dumps({"subscribe": [THESIS_EPC]}))
+        assert json.loads(ws.receive_text()) == []
+
+
+def test_websocket_needs_the_token_when_one_is_set():
+    app, _, _ = build_test_app(service_settings(api_token=TOKEN))
+    with TestClient(app) as client:
+        for kwargs in ({}, {"headers": {"Authorization": "Bearer wrong-wrong"}}):
+            with pytest.raises(WebSocketDisconnect) as err, client.websocket_connect("/ws/poses", **kwargs) as ws:
+                ws.receive_text()
+            assert err.value.code == 1008
+        with client.websocket_connect("/ws/poses", headers={"Authorization": f"Bearer {TOKEN}"}) as ws:
+            assert json.loads(ws.receive_text()) == []
+        with client.websocket_connect(f"/ws/poses?token={TOKEN}") as ws:  # browsers cannot set headers
+            assert json.loads(ws.receive_text()) == []
+
+
+# -- the hub on its own ----------------------------------------------------------------------------
+
+
+async def test_a_mailbox_conflates_per_epc_newest_wins():
+    hub = Hub(max_lag_s=60, max_pending=100)
+    client = hub.register()
+    for i in range(50):
+        hub.publish("A", f"a{i}")
+        hub.publish("B", f"b{i}")
+    hub.publish("A", "a-last")
+    assert client.take() == ["b49", "a-last"]  # one per EPC, in order of last change
+    assert client.conflated == 99 and hub.stats.conflated == 99
+    assert client.take() == []
+
+
+async def test_subscription_filters_and_drops_unwanted_pending():
+    hub = Hub()
+    client = hub.register(subscription=["A"])
+    hub.publish("A", "a")
+    hub.publish("B", "b")
+    assert client.take() == ["a"]
+    client.subscribe(None)
+    hub.publish("B", "b2")
+    client.subscribe(["A"])
+    assert client.take() == []
+
+
+async def test_a_stalled_client_is_closed_and_never_slows_the_others():
+    hub = Hub(max_lag_s=0.5, max_pending=1000, check_interval_s=0.05)
+    stalled, fast = hub.register("stalled"), hub.register("fast")
+    hub.start()
+    try:
+        received: list[str] = []
+
+        async def reader():
+            while True:
+                await fast.wake.wait()
+                received.extend(fast.take())
+
+        task = asyncio.create_task(reader())
+        for i in range(200):
+            hub.publish(f"E{i % 7}", str(i))
+            await asyncio.sleep(0.005)
+        await asyncio.wait_for(stalled.close_requested.wait(), 10)
+        assert stalled.close_code == CLOSE_TRY_AGAIN_LATER and hub.stats.closed_slow == 1
+        assert stalled.pending == {}  # its memory is freed at once
+        assert fast.close_code is None and received[-1] == "199"
+        task.cancel()
+    finally:
+        await hub.close()
+
+
+async def test_too_many_pending_epcs_closes_the_client():
+    hub = Hub(max_lag_s=600, max_pending=10)
+    client = hub.register()
+    for i in range(11):
+        hub.publish(f"E{i}", "x")
+    assert client.close_code == CLOSE_TRY_AGAIN_LATER and client.pending == {}
+    hub.publish("E0", "y")  # a closing client gets nothing more
+    assert client.pending == {}
