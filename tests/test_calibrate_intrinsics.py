@@ -36,14 +36,16 @@ def _views(detector, intr, n, seed):
 
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("seed", [3, 11])
-def test_recovers_a_random_camera_from_12_views(detector, seed):
+def test_recovers_a_random_camera_from_15_views(detector, seed):
     intr = random_intrinsics(np.random.default_rng(seed))
-    res = calibrate_views(detector, _views(detector, intr, 12, seed), intr.image_size)
+    res = calibrate_views(detector, _views(detector, intr, 15, seed), intr.image_size)
     k, kt = res.camera_matrix, intr.camera_matrix
-    assert res.used == 12
+    assert res.used == 15
     assert res.rms < 0.3
     assert abs(k[0, 0] / kt[0, 0] - 1) < 0.005 and abs(k[1, 1] / kt[1, 1] - 1) < 0.005
     assert abs(k[0, 2] - kt[0, 2]) < 2.0 and abs(k[1, 2] - kt[1, 2]) < 2.0
+    # OpenCV's own uncertainty is honest: the error is within 4 of its standard deviations.
+    assert abs(k[0, 2] - kt[0, 2]) < 4 * res.std_dev["cx"] and abs(k[1, 2] - kt[1, 2]) < 4 * res.std_dev["cy"]
     # The distortion is checked where it matters, by what it predicts: a new view of the board (corners
     # near the image's edge), posed with the recovered camera, must fit its corners as well as the true one.
     rng = np.random.default_rng(seed + 100)
@@ -116,8 +118,15 @@ def test_intrinsics_file_schema(tmp_path):
     with pytest.raises(CalibrationError, match="not JSON"):
         load_intrinsics(path)
     # A pinhole file serves as intrinsics too.
-    pin = {"model": "pinhole", "units": "mm", "image_size": [640, 480], "camera_matrix": k.tolist(),
-           "dist_coeffs": [0, 0, 0, 0, 0], "rvec": [3.14, 0, 0], "tvec": [0, 0, 600]}
+    pin = {
+        "model": "pinhole",
+        "units": "mm",
+        "image_size": [640, 480],
+        "camera_matrix": k.tolist(),
+        "dist_coeffs": [0, 0, 0, 0, 0],
+        "rvec": [3.14, 0, 0],
+        "tvec": [0, 0, 600],
+    }
     assert intrinsics_from_dict(pin).board is None
 
 

@@ -27,6 +27,7 @@ from app.units import convert_length
 
 ROTATIONS = (0, 90, 180, 270)
 MIN_SURFACE_CORNERS = 6
+SMALL_BOARD_FRACTION = 0.3
 
 
 class SurfaceError(ValueError):
@@ -54,6 +55,23 @@ class SurfaceResult:
     corners: int
     board_rvec: np.ndarray  # board -> camera, mm (for the report and the overlay)
     board_tvec: np.ndarray
+    image_fraction: float  # area of the corners' convex hull / image area
+
+    def warnings(self, corner_total: int) -> list[str]:
+        out = []
+        if self.corners < corner_total // 2:
+            out.append(f"only {self.corners} of {corner_total} corners seen; the frame is less certain")
+        if self.image_fraction < SMALL_BOARD_FRACTION:
+            out.append(
+                f"the board's corners span {100 * self.image_fraction:.0f} % of the image; a small board "
+                "leaves the camera's tilt uncertain: use one covering most of the view (e.g. A3, 9x7 "
+                "squares of 40 mm)"
+            )
+        if self.rms > 1.0:
+            out.append(
+                f"RMS {self.rms:.2f} px is high: wrong intrinsics for this camera, or the board is not flat"
+            )
+        return out
 
 
 def _rms(
@@ -114,7 +132,9 @@ def surface_calibration(
     env_pts = ((a @ det.object_points.T).T + b) / to_mm
     rms = _rms(env_pts, det.image_points, rvec, tvec, k, dist)
     calib = PinholeCalibration(k, dist, rvec, tvec, image_size, units, round(rms, 4))
-    return SurfaceResult(calib, rms, det.count, rvec_b, tvec_b)
+    hull = cv2.convexHull(det.image_points.astype(np.float32))
+    fraction = float(cv2.contourArea(hull)) / float(image_size[0] * image_size[1])
+    return SurfaceResult(calib, rms, det.count, rvec_b, tvec_b, fraction)
 
 
 def tilt_deg(calib: PinholeCalibration) -> float:

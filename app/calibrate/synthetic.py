@@ -95,15 +95,20 @@ def view_poses(
     order = rng.permutation(len(cells))
     poses: list[tuple[np.ndarray, np.ndarray]] = []
     attempts = 0
+    skip = 0  # cells given up on (a corner cell may not fit a big tilted board): take the next one
     while len(poses) < n:
         attempts += 1
         if attempts > 200 * n:
             raise RuntimeError("could not place the board in view; image or board too small")
-        ci, cj = cells[order[len(poses) % len(cells)]]
+        if attempts % 50 == 0:
+            skip += 1
+        ci, cj = cells[order[(len(poses) + skip) % len(cells)]]
         u = (ci + rng.uniform(0.15, 0.85)) / cols * w
         v = (cj + rng.uniform(0.15, 0.85)) / rows * h
-        tilt = math.radians(float(rng.uniform(10.0, max_tilt_deg)))
-        tilt_dir = float(rng.uniform(0, 2 * math.pi))
+        tilt = math.radians(float(rng.uniform(min(20.0, max_tilt_deg), max_tilt_deg)))
+        # Tilt directions spread around the circle: the principal point is fixed by views tilted
+        # every way, not by many tilted the same way.
+        tilt_dir = 2 * math.pi * (len(poses) + float(rng.uniform(-0.3, 0.3))) / n
         roll = math.radians(float(rng.uniform(-30, 30)) + 180.0 * int(rng.integers(0, 2)))
         r = _rot(np.array([math.cos(tilt_dir), math.sin(tilt_dir), 0.0]), tilt) @ _rot(
             np.array([0, 0, 1.0]), roll
@@ -157,9 +162,11 @@ def shelf_board_quad(
     *,
     origin: tuple[float, float] = (0.0, 0.0),
     rotate_deg: int = 0,
+    thickness: float = 0.0,
     texels_per_square: int = 96,
 ) -> TexturedQuad:
-    """The board lying face up on the shelf (Z = 0), its origin corner at `origin`, turned `rotate_deg`
-    about Z: exactly the placement that `calibrate surface --origin-offset --rotate` describes."""
-    a, b = board_to_env(spec, origin, rotate_deg, 0.0)
+    """The board lying face up on the shelf, its face at Z = `thickness`, its origin corner at `origin`
+    (mm), turned `rotate_deg` about Z: the placement `calibrate surface --origin-offset --rotate
+    --board-thickness` describes."""
+    a, b = board_to_env(spec, origin, rotate_deg, thickness)
     return board_quad(spec, a, b, texels_per_square)
