@@ -41,8 +41,7 @@ class SyntheticCamera(Camera):
         from drivers.world import World
 
         self.world = world if world is not None else World()
-        if world is None:
-            log.warning("synthetic camera without a world or scene file: it shows an empty shelf")
+        self._no_world = world is None
         self.model = camera_model or CameraModel.thesis_bench(width or 640, height or 480)
         self.reuse_unchanged = reuse_unchanged
         self.photometry = photometry
@@ -58,6 +57,8 @@ class SyntheticCamera(Camera):
         return self.model.to_calibration()
 
     async def start(self) -> None:
+        if self._no_world:
+            log.warning("synthetic camera without a world or scene file: it shows an empty shelf")
         self._closed = False
         self._status.connected = True
 

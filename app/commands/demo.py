@@ -1,0 +1,150 @@
+"""`rfid-pose demo`: the whole system on simulated hardware, in one command.
+
+- a reader simulator speaking a real protocol (R2000, or `--protocol bri`) on a pseudo-terminal,
+  read by the real driver through the pty, exactly as a USB reader would be;
+- the PML store (`rfid-pose pml-store`) serving `pml_store/` over real HTTP on loopback, as a child
+  process;
+- the synthetic camera rendering the simulated shelf (`drivers.world`), whose boxes arrive, move,
+  flip and leave; the same World puts their tags into the simulator's field, so reader and camera
+  agree;
+- the service on http://127.0.0.1:8000 (`--port`), with every route of `rfid-pose serve`.
+
+Ctrl-C (or SIGTERM) stops the service, the world, the simulator and the store, in that order.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import subprocess
+import sys
+from pathlib import Path
+
+from app.cli import CliError
+
+log = logging.getLogger("app.demo")
+
+
+def _default_store() -> Path:
+    here = Path.cwd() / "pml_store"
+    return here if here.is_dir() else Path(__file__).resolve().parents[2] / "pml_store"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--protocol", choices=("r2000", "bri"), default="r2000", help="simulated protocol")
+    parser.add_argument("--host", default="127.0.0.1", help="address of the service (default %(default)s)")
+    parser.add_argument("--port", type=int, default=8000, help="port of the service (default %(default)s)")
+    parser.add_argument("--pml-dir", type=Path, help="PML documents and boxes.json (default pml_store/)")
+    parser.add_argument("--seed", type=int, default=None, help="seed of the world's choreography")
+    parser.add_argument("--step", type=float, default=3.0, metavar="S", help="seconds between world events")
+    parser.add_argument("--still", action="store_true", help="one box that stays put (no choreography)")
+
+
+async def _start_store(directory: Path) -> tuple[asyncio.subprocess.Process, str]:
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "app", "pml-store", "--dir", str(directory), "--port", "0",
+        stdout=subprocess.PIPE, stdin=subprocess.DEVNULL,
+    )
+    assert proc.stdout is not None
+    try:
+        async with asyncio.timeout(30):
+            line = (await proc.stdout.readline()).decode().strip()
+    except TimeoutError:
+        line = ""
+    if not line.startswith("http"):
+        proc.kill()
+        await proc.wait()
+        raise CliError(f"the PML store did not start (first line: {line!r}); see the log above")
+    return proc, line
+
+
+async def _stop_store(proc: asyncio.subprocess.Process) -> None:
+    if proc.returncode is None:
+        proc.terminate()
+        try:
+            async with asyncio.timeout(5):
+                await proc.wait()
+        except TimeoutError:
+            log.warning("PML store did not stop within 5 s: killing it")
+            proc.kill()
+            await proc.wait()
+
+
+def quiet_libraries() -> None:
+    """httpx logs every request at INFO; the health check asks the PML store every second."""
+    logging.getLogger("httpx").setLevel(logging.WARNING)
+
+
+async def _demo(args: argparse.Namespace) -> int:
+    from app.commands.serve import bind, make_server
+    from app.service.app import Parts, create_app
+    from app.settings import SettingsError, load_settings
+    from drivers.readers.simserver import ReaderSimulator
+    from drivers.world import DemoScript, World, catalogue_from_boxes_json
+
+    directory = args.pml_dir or _default_store()
+    boxes_json = directory / "boxes.json"
+    if not boxes_json.is_file():
+        raise CliError(f"{boxes_json} not found: give --pml-dir with PML files and a boxes.json")
+    catalogue = catalogue_from_boxes_json(boxes_json)
+    sock = bind(args.host, args.port)
+
+    sim = ReaderSimulator(args.protocol, seed=args.seed)
+    pty = await sim.start_pty()
+    log.info("reader simulator: %s protocol on pseudo-terminal %s (-> %s)", args.protocol.upper(), pty,
+             sim.pty_slave_path)
+    store, store_url = await _start_store(directory)
+    log.info("PML store: %s serving %s over HTTP (pid %d)", store_url, directory, store.pid)
+    world = World(sim.field)
+    script_task: asyncio.Task[None] | None = None
+    try:
+        try:
+            settings = load_settings(
+                reader={"protocol": args.protocol, "url": pty},
+                pml={"url_template": store_url + "/{epc}.xml"},
+                camera={"source": "synthetic"},
+                http={"host": args.host, "port": sock.getsockname()[1]},
+            )
+        except SettingsError as exc:
+            raise CliError(str(exc)) from None
+        app = create_app(settings, parts=Parts(world=world))
+        server = make_server(app, settings)
+        url = f"http://{args.host}:{sock.getsockname()[1]}"
+        print(url, flush=True)
+
+        async def choreography() -> None:
+            while not server.started:  # noqa: ASYNC110 (uvicorn exposes only a flag)
+                await asyncio.sleep(0.05)
+            log.info("service: %s  (GET /poses, /pose/{epc}, /tags, websocket /ws/poses, docs at /docs)", url)
+            if args.still:
+                from dataclasses import replace
+
+                box = replace(catalogue[0], phi_deg=30.0)
+                log.info("world: %s stays on the shelf, side 1 up", box.epc)
+                world.put(box)
+                return
+            log.info("world: boxes from %s arrive, move, flip and leave every %.1f s", boxes_json, args.step)
+            await DemoScript(world, catalogue, seed=args.seed, step_s=args.step).run()
+
+        script_task = asyncio.create_task(choreography(), name="demo world")
+        await server.serve(sockets=[sock])
+    finally:
+        if script_task is not None:
+            script_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await script_task
+        world.clear()
+        await sim.stop()
+        log.info("reader simulator stopped")
+        await _stop_store(store)
+        log.info("PML store stopped; demo over")
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    quiet_libraries()
+    return asyncio.run(_demo(args))
+
+

@@ -1,0 +1,122 @@
+"""`rfid-pose serve`: the service as configured (environment `RFID_POSE_*`, `--config FILE`, flags).
+
+Before the port is bound, the settings are validated and the parts that can be checked without
+touching hardware are built (calibration file, camera source, reader protocol), so a mistake stops
+the program with one line naming the setting. The first line on stdout is the base URL actually
+bound (`--port 0` picks a free port). SIGINT/SIGTERM stop it cleanly (exit 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import signal
+import socket
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import uvicorn
+
+from app.cli import CliError
+
+log = logging.getLogger("app.serve")
+
+WS_MAX_MESSAGE = 64 * 1024  # client messages are subscribe lists; nothing bigger is needed
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", type=Path, metavar="FILE", help="TOML settings (env vars override it)")
+    parser.add_argument("--host", help="address to listen on (default: RFID_POSE_HTTP__HOST or 127.0.0.1)")
+    parser.add_argument("--port", type=int, help="port (default: RFID_POSE_HTTP__PORT or 8000; 0 = any free)")
+
+
+class QuietServer(uvicorn.Server):
+    """uvicorn's Server, minus re-raising the stop signal after a clean shutdown (so exit status is 0)."""
+
+    @contextlib.contextmanager
+    def capture_signals(self) -> Iterator[None]:
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        originals = {sig: signal.signal(sig, self.handle_exit) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield
+        finally:
+            for sig, handler in originals.items():
+                signal.signal(sig, handler)
+
+
+def bind(host: str, port: int) -> socket.socket:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise CliError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
+    sock.set_inheritable(True)
+    return sock
+
+
+def base_url(sock: socket.socket) -> str:
+    host, port = sock.getsockname()[:2]
+    return f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
+
+
+def make_server(app: Any, settings: Any) -> QuietServer:
+    config = uvicorn.Config(
+        app,
+        log_config=None,  # keep the CLI's logging setup
+        access_log=settings.http.access_log,
+        ws_max_size=WS_MAX_MESSAGE,
+        lifespan="on",
+        timeout_graceful_shutdown=5,
+    )
+    return QuietServer(config)
+
+
+def load(args: argparse.Namespace) -> Any:
+    from app.service.app import build_parts
+    from app.settings import SettingsError, load_settings
+
+    overrides: dict[str, Any] = {}
+    http = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
+    if http:
+        overrides["http"] = http
+    try:
+        settings = load_settings(args.config, **overrides)
+        preflight(settings, build_parts)
+    except SettingsError as exc:
+        raise CliError(str(exc)) from None
+    return settings
+
+
+def preflight(settings: Any, build_parts: Any) -> None:
+    """Build the parts once and throw them away: every SettingsError surfaces before the port is bound.
+    Nothing here opens a device or a connection (that is the lifespan's job)."""
+    parts = build_parts(settings)
+    pml = parts.pml
+    if pml is not None:
+        import asyncio
+
+        asyncio.run(pml.aclose())
+
+
+def run(args: argparse.Namespace) -> int:
+    from app.service.app import create_app
+
+    settings = load(args)
+    logging.getLogger().setLevel(settings.log_level.upper())
+    logging.getLogger("httpx").setLevel(logging.WARNING)  # it logs every PML request and health check
+    sock = bind(settings.http.host, settings.http.port)
+    print(base_url(sock), flush=True)
+    log.info("rfid-pose serve on %s (docs at %s/docs)", base_url(sock), base_url(sock))
+    server = make_server(create_app(settings), settings)
+    server.run(sockets=[sock])
+    if not server.started:
+        raise CliError("the service did not start; see the log above")
+    return 0

@@ -1,0 +1,123 @@
+"""Settings: env names that are contracts, TOML via --config, precedence, and clear messages."""
+
+from __future__ import annotations
+
+import pytest
+
+from app.settings import SettingsError, load_settings
+
+pytestmark = pytest.mark.timeout(30)
+
+
+@pytest.fixture(autouse=True)
+def clean_env(monkeypatch):
+    import os
+
+    for key in list(os.environ):
+        if key.startswith("RFID_POSE_"):
+            monkeypatch.delenv(key)
+
+
+def test_defaults_are_valid():
+    s = load_settings()
+    assert s.reader.protocol == "r2000" and s.reader.poll_interval_s == 0.1 and s.camera.source == "synthetic"
+    assert s.api_token is None and s.http.port == 8000
+
+
+def test_contract_env_names(monkeypatch, tmp_path):
+    cal = tmp_path / "cal.json"
+    cal.write_text("{}")
+    env = {
+        "RFID_POSE_READER__PROTOCOL": "BRI",
+        "RFID_POSE_READER__URL": "socket://127.0.0.1:2189",
+        "RFID_POSE_READER__POLL_INTERVAL_S": "0.25",
+        "RFID_POSE_READER__ANTENNAS": "1,2",
+        "RFID_POSE_PML__URL_TEMPLATE": "http://ons.local/pml/{epc}.xml",
+        "RFID_POSE_CAMERA__SOURCE": "opencv:0",
+        "RFID_POSE_CAMERA__CALIBRATION": str(cal),
+        "RFID_POSE_API_TOKEN": "0123456789abcdef",
+        "RFID_POSE_HTTP__CORS_ORIGINS": "http://a.example, http://b.example",
+    }
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    s = load_settings()
+    assert s.reader.protocol == "bri" and s.reader.url == "socket://127.0.0.1:2189"
+    assert s.reader.poll_interval_s == 0.25 and s.reader.antennas == [1, 2]
+    assert s.pml.url_template == "http://ons.local/pml/{epc}.xml"
+    assert s.camera.source == "opencv:0" and s.camera.calibration == cal
+    assert s.api_token is not None and s.api_token.get_secret_value() == "0123456789abcdef"
+    assert "0123456789abcdef" not in repr(s)  # a secret stays secret in logs
+    assert s.http.cors_origins == ["http://a.example", "http://b.example"]
+
+
+def test_toml_file_then_env_then_overrides(monkeypatch, tmp_path):
+    cfg = tmp_path / "rfid-pose.toml"
+    cfg.write_text(
+        '[reader]\nprotocol = "bri"\nurl = "/dev/ttyUSB0"\npoll_interval_s = 0.5\n'
+        '[pml]\nurl_template = "http://store/{epc}.xml"\n[http]\nport = 9000\ncors_origins = ["http://x"]\n'
+    )
+    s = load_settings(cfg)
+    assert (s.reader.protocol, s.reader.url, s.reader.poll_interval_s) == ("bri", "/dev/ttyUSB0", 0.5)
+    assert s.http.port == 9000 and s.http.cors_origins == ["http://x"]
+    monkeypatch.setenv("RFID_POSE_READER__POLL_INTERVAL_S", "0.2")
+    s = load_settings(cfg)
+    assert s.reader.poll_interval_s == 0.2 and s.reader.url == "/dev/ttyUSB0"  # env wins, file fills the rest
+    s = load_settings(cfg, http={"port": 1234})
+    assert s.http.port == 1234 and s.http.cors_origins == ["http://x"]
+
+
+@pytest.mark.parametrize(
+    ("env", "message"),
+    [
+        ({"RFID_POSE_READER__POLL_INTERVAL_S": "0"}, "RFID_POSE_READER__POLL_INTERVAL_S: Input should be greater than 0"),
+        ({"RFID_POSE_READER__POLL_INTERVAL_S": "fast"}, "RFID_POSE_READER__POLL_INTERVAL_S: Input should be a valid"),
+        ({"RFID_POSE_CAMERA__SOURCE": "usb:0"}, "RFID_POSE_CAMERA__SOURCE: Value error, unknown camera kind"),
+        ({"RFID_POSE_CAMERA__CALIBRATION": "/no/such.json"}, "RFID_POSE_CAMERA__CALIBRATION: Value error, calibration"),
+        ({"RFID_POSE_PML__URL_TEMPLATE": "http://x/pml.xml"}, "RFID_POSE_PML__URL_TEMPLATE: Value error, must contain"),
+        ({"RFID_POSE_READER__ANTENNAS": "0"}, "RFID_POSE_READER__ANTENNAS: Value error, must be one or more"),
+        ({"RFID_POSE_API_TOKEN": "abc"}, "RFID_POSE_API_TOKEN: Value error, must be at least 8"),
+        ({"RFID_POSE_HTTP__PORT": "70000"}, "RFID_POSE_HTTP__PORT: Input should be less than or equal"),
+    ],
+)
+def test_bad_values_name_the_variable(monkeypatch, env, message):
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    with pytest.raises(SettingsError) as err:
+        load_settings()
+    assert message in str(err.value)
+    assert "Traceback" not in str(err.value)
+    if "API_TOKEN" in message:
+        assert "abc" not in str(err.value).split(":", 1)[1].replace("at least", "")
+
+
+def test_bad_config_files(tmp_path):
+    with pytest.raises(SettingsError, match="does not exist"):
+        load_settings(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[reader\nprotocol=")
+    with pytest.raises(SettingsError, match="not valid TOML"):
+        load_settings(bad)
+    unknown = tmp_path / "unknown.toml"
+    unknown.write_text('[reader]\nprotocl = "bri"\n[nonsense]\nx = 1\n')
+    with pytest.raises(SettingsError) as err:
+        load_settings(unknown)
+    text = str(err.value)
+    assert "RFID_POSE_READER__PROTOCL (or [reader] protocl in the config file): unknown setting" in text
+    assert "RFID_POSE_NONSENSE (or nonsense in the config file): unknown setting" in text
+
+
+def test_building_the_parts_checks_what_the_settings_cannot(tmp_path):
+    from app.service.app import build_parts
+
+    with pytest.raises(SettingsError, match="RFID_POSE_READER__URL is not set"):
+        build_parts(load_settings())
+    with pytest.raises(SettingsError, match="unknown reader protocol 'llrp'"):
+        build_parts(load_settings(reader={"protocol": "llrp", "url": "/dev/null"}))
+    with pytest.raises(SettingsError, match="RFID_POSE_CAMERA__CALIBRATION is not set: a opencv camera"):
+        build_parts(load_settings(reader={"url": "/dev/null"}, camera={"source": "opencv:0"}))
+    bad = tmp_path / "cal.json"
+    bad.write_text('{"model": "pinhole", "units": "mm"}')
+    with pytest.raises(SettingsError, match="RFID_POSE_CAMERA__CALIBRATION: .*cal.json"):
+        build_parts(load_settings(reader={"url": "/dev/null"}, camera={"calibration": str(bad)}))
+    parts = build_parts(load_settings(reader={"url": "/dev/null"}))
+    assert parts.calibration.units == "mm" and tuple(parts.calibration.image_size) == (640, 480)
