@@ -70,36 +70,42 @@ def run_resolution(width: int, height: int, frames: int, seed0: int) -> dict[str
         for m in ("pinhole", "thesis", "aruco")
     }
     stats["aruco"]["pos_xy"] = []
-    for i in range(frames):
-        scene = random_scene(seed0 + i, width, height)
-        calib = scene.camera.to_calibration()
-        pattern = render(scene.boxes, scene.camera, photometry=scene.photometry, specks=scene.specks, seed=i)
-        marked = [dataclasses.replace(b, marker_id=(seed0 + i) % 50) for b in scene.boxes]
-        marker = render(marked, scene.camera, photometry=scene.photometry, specks=scene.specks, seed=i)
-        truth = pattern.truths[0]
-        dims = [b.dims for b in scene.boxes]
-        for method in ("pinhole", "thesis"):
-            t0 = time.perf_counter()
-            analysis = analyse_frame(pattern.image, calib, dims, method=method)
-            stats[method]["time"].append(time.perf_counter() - t0)
-            dets = analysis.detections
-            stats[method]["posed"].append(1.0 if dets else 0.0)
-            if dets:
-                d = dets[0]
-                if d.side != truth.side:
-                    stats[method]["wrong"].append(1.0)
-                    continue
-                stats[method]["pos"].append(float(np.linalg.norm(d.P - truth.P)))
-                stats[method]["rot"].append(rotation_angle_deg(d.R, truth.R))
-        dt, est = aruco_pose(detector, marker.image, calib, marker.truths[0])
-        a = stats["aruco"]
-        a["time"].append(dt)
-        a["posed"].append(1.0 if est else 0.0)
-        if est:
-            mt = marker.truths[0]
-            a["pos"].append(float(np.linalg.norm(est[0] - mt.marker_t)))
-            a["pos_xy"].append(float(np.linalg.norm(est[0][:2] - mt.marker_t[:2])))
-            a["rot"].append(rotation_angle_deg(est[1], mt.marker_R))
+    batch = 25  # frames are rendered a batch at a time, then timed, so rendering does not sit between them
+    for b0 in range(0, frames, batch):
+        rendered = []
+        for i in range(b0, min(b0 + batch, frames)):
+            scene = random_scene(seed0 + i, width, height)
+            calib = scene.camera.to_calibration()
+            pattern = render(
+                scene.boxes, scene.camera, photometry=scene.photometry, specks=scene.specks, seed=i
+            )
+            marked = [dataclasses.replace(b, marker_id=(seed0 + i) % 50) for b in scene.boxes]
+            marker = render(marked, scene.camera, photometry=scene.photometry, specks=scene.specks, seed=i)
+            rendered.append((calib, pattern, marker, [b.dims for b in scene.boxes]))
+        for calib, pattern, marker, dims in rendered:
+            truth = pattern.truths[0]
+            for method in ("pinhole", "thesis"):
+                t0 = time.perf_counter()
+                analysis = analyse_frame(pattern.image, calib, dims, method=method)
+                stats[method]["time"].append(time.perf_counter() - t0)
+                dets = analysis.detections
+                stats[method]["posed"].append(1.0 if dets else 0.0)
+                if dets:
+                    d = dets[0]
+                    if d.side != truth.side:
+                        stats[method]["wrong"].append(1.0)
+                        continue
+                    stats[method]["pos"].append(float(np.linalg.norm(d.P - truth.P)))
+                    stats[method]["rot"].append(rotation_angle_deg(d.R, truth.R))
+            dt, est = aruco_pose(detector, marker.image, calib, marker.truths[0])
+            a = stats["aruco"]
+            a["time"].append(dt)
+            a["posed"].append(1.0 if est else 0.0)
+            if est:
+                mt = marker.truths[0]
+                a["pos"].append(float(np.linalg.norm(est[0] - mt.marker_t)))
+                a["pos_xy"].append(float(np.linalg.norm(est[0][:2] - mt.marker_t[:2])))
+                a["rot"].append(rotation_angle_deg(est[1], mt.marker_R))
     out = {}
     aruco_ms = 1000 * float(np.mean(stats["aruco"]["time"]))
     for m, s in stats.items():

@@ -149,23 +149,28 @@ def _profile_offsets(reach: float) -> np.ndarray:
     """Sample offsets along a profile, -reach .. +reach, cached per whole number of steps."""
     n = math.ceil(reach / _EDGE_STEP)
     if n not in _PROFILE_OFFSETS:
-        _PROFILE_OFFSETS[n] = np.arange(-n, n + 1) * _EDGE_STEP
+        _PROFILE_OFFSETS[n] = (np.arange(-n, n + 1) * _EDGE_STEP).astype(np.float32)
     return _PROFILE_OFFSETS[n]
 
 
 _EDGE_SPAN = (0.15, 0.85)  # the part of each side that is sampled: corners are rounded by blur
 _EDGE_MAX_SAMPLES = 60  # profiles per side; more adds time, not accuracy
 _FRACTIONS = {
-    n: np.linspace(_EDGE_SPAN[0], _EDGE_SPAN[1], n)[:, None] for n in range(6, _EDGE_MAX_SAMPLES + 1)
+    n: np.linspace(_EDGE_SPAN[0], _EDGE_SPAN[1], n, dtype=np.float32)[:, None]
+    for n in range(6, _EDGE_MAX_SAMPLES + 1)
 }
 
 
 def edge_points(
-    roi: _Roi, corners: np.ndarray, black: float, white: float, reach: float = _EDGE_REACH
-) -> tuple[np.ndarray, np.ndarray]:
+    roi: _Roi, corners: np.ndarray, reach: float = _EDGE_REACH
+) -> tuple[np.ndarray, np.ndarray, float, float]:
     """Sub-pixel points (raw pixels) where the grey level crosses half-way between black and white on
     the way in from outside, along the middle of each side of the quad; returns (points N x 2, number
-    of points of each side, in side order).
+    of points of each side in side order, black, white).
+
+    The two levels come from the profiles themselves: black is the median of their outer ends, white
+    a high quantile of their peaks (some peaks are a thin frame's, lowered by blur). Measured right at
+    the pattern, they follow uneven light and vignetting across the shelf.
 
     A profile that never reaches the level (a white frame thinner than the blur, next to a black cell,
     in small patterns at 320x240) gives no point. The per-side geometry is done in Python floats:
@@ -173,28 +178,44 @@ def edge_points(
     pts = corners.tolist()
     cx = (pts[0][0] + pts[1][0] + pts[2][0] + pts[3][0]) / 4
     cy = (pts[0][1] + pts[1][1] + pts[2][1] + pts[3][1]) / 4
-    profiles, bases, normals, counts = [], [], [], []
+    bases, normals, counts = [], [], []
     offsets = _profile_offsets(reach)
-    ss = offsets[None, :, None]
     for i in range(4):
         (x0, y0), (x1, y1) = pts[i], pts[(i + 1) % 4]
         dx, dy = x1 - x0, y1 - y0
         length = math.hypot(dx, dy)
         if length < 2:
-            return np.empty((0, 2)), np.zeros(4, int)
+            return np.empty((0, 2)), np.zeros(4, int), 0.0, 0.0
         nx, ny = -dy / length, dx / length
         if nx * ((x0 + x1) / 2 - cx) + ny * ((y0 + y1) / 2 - cy) < 0:
             nx, ny = -nx, -ny  # outward
         count = min(max(int(length), 6), _EDGE_MAX_SAMPLES)
-        base = _FRACTIONS[count] * (dx, dy) + (x0 - roi.x0, y0 - roi.y0)
-        normal = np.array((nx, ny))
-        profiles.append(base[:, None, :] + ss * normal)
-        bases.append(base)
-        normals.append(np.broadcast_to(normal, (count, 2)))
+        bases.append(
+            _FRACTIONS[count] * np.array((dx, dy), np.float32)
+            + np.array((x0 - roi.x0, y0 - roi.y0), np.float32)
+        )
+        normals.append((nx, ny))
         counts.append(count)
-    grid = np.concatenate(profiles).astype(np.float32)
-    vals = cv2.remap(roi.image, grid[..., 0], grid[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-    level = (black + white) / 2
+    base_all = np.concatenate(bases)
+    normal_all = np.repeat(np.array(normals, np.float32), counts, axis=0)
+    # One two-channel float map: remap reads it without the copies that split x / y maps would need.
+    grid = base_all[:, None, :] + offsets[None, :, None] * normal_all[:, None, :]
+    vals = cv2.remap(roi.image, grid, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    outer = vals[:, -1]
+    peaks = vals.max(axis=1)
+    k_black, k_white = outer.size // 2, int(peaks.size * 0.9)
+    black = float(np.partition(outer, k_black)[k_black])
+    white = float(np.partition(peaks, k_white)[k_white])
+    if white - black < 8:
+        return np.empty((0, 2)), np.zeros(4, int), black, white  # no edge to speak of
+    # Half-way between the plateaus; a profile whose peak falls short of that (a white frame thinner than
+    # the blur, beside a black cell: small patterns at 320x240) is taken half-way up to its own peak,
+    # about a quarter pixel outward there, rather than losing that stretch of the side.
+    mid = (black + white) / 2
+    level = np.where(
+        peaks >= mid, mid, np.where(peaks - black > 0.3 * (white - black), (black + peaks) / 2, np.inf)
+    )
+    level = level[:, None]
     above = vals >= level
     m = len(offsets)
     # The outermost sample at or above the level in each profile; the crossing lies between it and the
@@ -203,32 +224,43 @@ def edge_points(
     good = above.any(axis=1) & (last < m - 1)
     rows = np.flatnonzero(good)
     j = last[rows]
-    g0, g1 = vals[rows, j], vals[rows, j + 1]
-    step = np.divide(g0 - level, g0 - g1, out=np.zeros_like(g0), where=g0 != g1)
-    s_cross = offsets[j] + step * _EDGE_STEP
-    base_all = np.concatenate(bases)[rows]
-    normal_all = np.concatenate(normals)[rows]
-    points = base_all + s_cross[:, None] * normal_all + (roi.x0, roi.y0)
+    g0, g1 = vals[rows, j], vals[rows, j + 1]  # g0 >= level > g1, so g0 - g1 > 0
+    s_cross = offsets[j] + (g0 - level[rows, 0]) / (g0 - g1) * _EDGE_STEP
+    points = (base_all[rows] + s_cross[:, None] * normal_all[rows]).astype(np.float64) + (roi.x0, roi.y0)
     per_side = np.add.reduceat(good, np.cumsum([0, *counts[:-1]])).astype(int)
-    return points, per_side
+    return points, per_side, black, white
 
 
 def fit_side_lines(
     points: np.ndarray, per_side: np.ndarray
 ) -> list[tuple[float, float, float, float]] | None:
-    """A line (x0, y0, cos, sin) through each side's points, fitted with Huber's robust loss so that a
-    speck touching the side or a profile that crossed at the frame's inner edge does not tilt it."""
+    """A total-least-squares line (x0, y0, cos, sin) through each side's points, fitted again without
+    the points more than 3 robust sigmas off it (a speck touching the side, a profile that crossed at
+    the frame's inner edge). Least squares plus one trimmed refit costs a tenth of an M-estimator
+    (cv2.DIST_HUBER iterates), and gives the same lines on these points."""
     if per_side.min() < 3:
         return None
     pts32 = points.astype(np.float32)
     bounds = np.cumsum([0, *per_side.tolist()]).tolist()
-    lines = []
+    fits = [
+        cv2.fitLine(pts32[bounds[i] : bounds[i + 1]], cv2.DIST_L2, 0, 0.01, 0.01).ravel() for i in range(4)
+    ]
+    lines = np.array(fits)[np.repeat(np.arange(4), per_side)]  # (vx, vy, x0, y0) per point
+    resid = np.abs((pts32[:, 0] - lines[:, 2]) * lines[:, 1] - (pts32[:, 1] - lines[:, 3]) * lines[:, 0])
+    k = resid.size // 2
+    cut = 3 * 1.4826 * float(np.partition(resid, k)[k]) + 0.05
+    out = []
     for i in range(4):
-        vx, vy, x0, y0 = (
-            cv2.fitLine(pts32[bounds[i] : bounds[i + 1]], cv2.DIST_HUBER, 0, 0.01, 0.01).ravel().tolist()
-        )
-        lines.append((x0, y0, vx, vy))
-    return lines
+        vx, vy, x0, y0 = fits[i].tolist()
+        keep = resid[bounds[i] : bounds[i + 1]] < cut
+        if not keep.all() and keep.sum() >= 3:
+            vx, vy, x0, y0 = (
+                cv2.fitLine(pts32[bounds[i] : bounds[i + 1]][keep], cv2.DIST_L2, 0, 0.01, 0.01)
+                .ravel()
+                .tolist()
+            )
+        out.append((x0, y0, vx, vy))
+    return out
 
 
 def intersect_consecutive(lines: list[tuple[float, float, float, float]]) -> np.ndarray | None:
@@ -246,21 +278,17 @@ def intersect_consecutive(lines: list[tuple[float, float, float, float]]) -> np.
 
 
 def refine_quad(
-    roi: _Roi,
-    quad: np.ndarray,
-    calibration: Calibration,
-    black: float,
-    white: float,
-    slack: float = 1.0,
-) -> np.ndarray | None:
+    roi: _Roi, quad: np.ndarray, calibration: Calibration, slack: float = 1.0
+) -> tuple[np.ndarray, float, float] | None:
     """Ideal-pixel corners of the pattern outline: a line fitted to each side's sub-pixel edge points
-    after removing lens distortion (a straight edge is straight only in the ideal image). `slack` is
-    how far the outline may stray from the quad's sides."""
-    points, per_side = edge_points(roi, quad, black, white, max(_EDGE_REACH, slack + 1.5))
+    after removing lens distortion (a straight edge is straight only in the ideal image), and the
+    (black, white) levels found around it. `slack` is how far the outline may stray from the quad."""
+    points, per_side, black, white = edge_points(roi, quad, max(_EDGE_REACH, slack + 1.5))
     if len(points) < 16:
         return None
     lines = fit_side_lines(calibration.undistort_px(points), per_side)
-    return None if lines is None else intersect_consecutive(lines)
+    corners = None if lines is None else intersect_consecutive(lines)
+    return None if corners is None else (corners, black, white)
 
 
 _MODEL_CORNERS = np.array(
@@ -288,13 +316,23 @@ def _model_homography(ideal_quad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def pinhole_read(
-    roi: _Roi, hom: np.ndarray, calibration: Calibration, level: float, contrast: float
-) -> CellRead:
+    roi: _Roi,
+    hom: np.ndarray,
+    calibration: Calibration,
+    level: float,
+    contrast: float,
+    extra: np.ndarray | None = None,
+) -> tuple[CellRead, np.ndarray]:
     """Read the cells through the outline's homography: each cell at its place in the standard,
     sampled at its centre and 8 neighbours a quarter of a cell away."""
     ideal = cv2.perspectiveTransform(_CELL_SAMPLE_POINTS, hom).reshape(-1, 2)
-    vals = roi.sample(calibration.distort_px(ideal)).reshape(5, -1)
-    return classify_cells(vals, level, contrast)
+    n = len(ideal)
+    if extra is not None:
+        # Points the caller also needs in raw pixels ride along: one distortion call instead of two.
+        ideal = np.concatenate([ideal, extra])
+    raw = calibration.distort_px(ideal)
+    vals = roi.sample(raw[:n]).reshape(5, -1)
+    return classify_cells(vals, level, contrast), raw[n:]
 
 
 def classify_cells(vals: np.ndarray, level: float, contrast: float) -> CellRead:
@@ -331,15 +369,17 @@ def _pose_pinhole(
     calibration: Calibration,
     dims_list: Sequence[Dims],
     threshold: float,
-    black: float,
-    white: float,
 ) -> Detection | str:
     quad, slack = _initial_quad(cand)
-    ideal_quad = refine_quad(roi, quad, calibration, black, white, slack)
-    if ideal_quad is None:
+    refined = refine_quad(roi, quad, calibration, slack)
+    if refined is None:
         return "outline not found to sub-pixel"
+    ideal_quad, black, white = refined
     q, hom = _model_homography(ideal_quad)
-    read = pinhole_read(roi, hom, calibration, (black + white) / 2, white - black)
+    # The image of the pattern's centre is where the homography puts (0, 0): where the diagonals meet,
+    # a projective invariant, so exact under perspective.
+    centre_ideal = cv2.perspectiveTransform(np.zeros((1, 1, 2)), hom).reshape(1, 2)
+    read, centre_raw = pinhole_read(roi, hom, calibration, (black + white) / 2, white - black, centre_ideal)
     oriented = read.oriented()
     side = side_from_bits(oriented[0]) if oriented else None
     if oriented is None or side is None:
@@ -370,7 +410,7 @@ def _pose_pinhole(
     phi = math.degrees(math.atan2(uy, ux)) % 360.0
     theta, delta = split_direction(phi)
     p, r = _combine(side, phi, centre, h)
-    centre_px = calibration.distort_px(calibration.plane_to_ideal(centre, h))[0].tolist()
+    centre_px = centre_raw[0].tolist()
     e = _side_lengths(q)
     return Detection(
         side,
@@ -402,9 +442,8 @@ def _pose_thesis(
     calibration: Calibration,
     dims_list: Sequence[Dims],
     threshold: float,
-    black: float,
-    white: float,
 ) -> Detection | str:
+    black, white = local_levels(roi.grey, threshold)
     read = thesis_read(roi.image, cand.shifted(-roi.x0, -roi.y0), threshold, white - black)
     oriented = read.oriented()
     side = read.side()
@@ -504,8 +543,7 @@ def analyse_frame(
     detections, rejections = [], []
     for cand in candidates:
         roi = _Roi.around(grey, cand.bbox, margin=4)
-        black, white = local_levels(roi.grey, threshold)
-        result = pose_fn(roi, cand, calibration, dims_list, threshold, black, white)
+        result = pose_fn(roi, cand, calibration, dims_list, threshold)
         if isinstance(result, Detection):
             detections.append(result)
         else:

@@ -189,7 +189,7 @@ def sample_bilinear(grey: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Grey values at sub-pixel points (N x 2, x then y); outside the image reads as 0."""
     pts = np.asarray(points, np.float32).reshape(1, -1, 2)
     src = grey if grey.dtype == np.float32 else grey.astype(np.float32)
-    out = cv2.remap(src, pts[..., 0], pts[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    out = cv2.remap(src, pts, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     return out.ravel().astype(np.float64)
 
 
@@ -303,8 +303,10 @@ def find_candidates_fast(binary: np.ndarray, options: VisionOptions = VisionOpti
     b = options.border_px
     out: list[Candidate] = []
     for i, contour in enumerate(contours):
-        if hier[i][3] != -1 or len(contour) < 8:
-            continue  # a hole's border, or a speck
+        # A hole's border, or a blob whose outline is too short to enclose the smallest pattern (its
+        # outline is about 2 (5.5 + 1.5) / sqrt(5.5 * 1.5) ~ 4.9 times the square root of its area).
+        if hier[i][3] != -1 or len(contour) < 4.0 * math.sqrt(options.min_area_px):
+            continue
         x, y, w, h = cv2.boundingRect(contour)
         if x < b or y < b or x + w > w_img - b or y + h > h_img - b:
             continue
