@@ -1,0 +1,133 @@
+"""End to end with real processes: `rfid-pose reader-sim` on a pseudo-terminal, `rfid-pose pml-store`
+over HTTP, `rfid-pose serve` with the synthetic camera rendering a scene file; the test puts the tag
+into the simulated field through the simulator's control channel (its stdin), then checks that
+`GET /pose/<epc>` gives P within 1 mm and R within 0.5° of the simulated truth, and that the
+websocket delivers the same pose."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+import websockets
+from service_doubles import PML_STORE, REPO, THESIS_EPC
+
+from app.pose.dims import Dims
+from drivers.cameras.synthetic import box_pose
+from drivers.world import WorldBox, save_scene
+
+pytestmark = [pytest.mark.timeout(180), pytest.mark.slow]
+
+
+class Proc:
+    def __init__(self, *args: str, env: dict[str, str] | None = None, stdin: bool = False) -> None:
+        self.popen = subprocess.Popen(
+            [sys.executable, "-m", "app", *args], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            stdin=subprocess.PIPE if stdin else subprocess.DEVNULL, env={**os.environ, **(env or {})}, text=True,
+        )
+
+    def first_line(self) -> str:
+        assert self.popen.stdout is not None
+        line = self.popen.stdout.readline().strip()
+        if not line:
+            raise AssertionError(f"{self.popen.args} printed nothing: {self.popen.stderr.read()[-3000:]}")
+        return line
+
+    def send(self, line: str) -> str:
+        assert self.popen.stdin is not None and self.popen.stdout is not None
+        self.popen.stdin.write(line + "\n")
+        self.popen.stdin.flush()
+        return self.popen.stdout.readline().strip()
+
+    def stop(self) -> tuple[int, str]:
+        if self.popen.poll() is None:
+            self.popen.send_signal(signal.SIGINT)
+        try:
+            _, err = self.popen.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.popen.kill()
+            _, err = self.popen.communicate()
+        return self.popen.returncode, err
+
+
+def _rotation_error_deg(r1: np.ndarray, r2: np.ndarray) -> float:
+    c = (np.trace(r1.T @ r2) - 1) / 2
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+@pytest.mark.parametrize("protocol", ["r2000", "bri"])
+async def test_pose_over_rest_and_websocket_matches_the_simulated_truth(tmp_path: Path, protocol: str):
+    box = WorldBox(THESIS_EPC, Dims.sorted(254.0, 127.0, 50.8), side_up=2, phi_deg=37.5, x=205.0, y=148.0)
+    scene = tmp_path / "scene.json"
+    save_scene(scene, [box])
+    p_true, r_true = box_pose(box.placement())
+
+    procs: list[Proc] = []
+    try:
+        store = Proc("pml-store", "--dir", str(PML_STORE), "--port", "0")
+        procs.append(store)
+        store_url = store.first_line()
+        sim = Proc("reader-sim", "--protocol", protocol, "--pty", "--seed", "1", stdin=True)
+        procs.append(sim)
+        pty = sim.first_line()
+        service = Proc("serve", "--port", "0", env={
+            "RFID_POSE_READER__PROTOCOL": protocol,
+            "RFID_POSE_READER__URL": pty,
+            "RFID_POSE_READER__POLL_INTERVAL_S": "0.05",
+            "RFID_POSE_PML__URL_TEMPLATE": store_url + "/{epc}.xml",
+            "RFID_POSE_CAMERA__SOURCE": f"synthetic:{scene}",
+            "RFID_POSE_API_TOKEN": "e2e-token-123456",
+            "RFID_POSE_POSE__REPOSE_INTERVAL_S": "0",  # one pose per arrival: REST and websocket must agree
+        })
+        procs.append(service)
+        url = service.first_line()
+        headers = {"Authorization": "Bearer e2e-token-123456"}
+
+        async with httpx.AsyncClient(base_url=url, headers=headers, timeout=30) as client:
+            for _ in range(600):
+                try:
+                    if (await client.get("/readyz")).status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                await asyncio.sleep(0.1)
+            else:
+                raise AssertionError("the service never became ready")
+            assert (await client.get(f"/pose/{THESIS_EPC}")).status_code == 404
+
+            ws_url = url.replace("http", "ws") + "/ws/poses"
+            async with websockets.connect(ws_url, additional_headers=headers) as ws:
+                assert json.loads(await ws.recv()) == []  # snapshot: nothing yet
+                assert sim.send(f"put {THESIS_EPC} 1").startswith("ok")  # the box's tag enters the field
+                while True:
+                    msg = json.loads(await asyncio.wait_for(ws.recv(), 60))
+                    if isinstance(msg, dict) and msg.get("epc") == THESIS_EPC and msg["status"] == "ok":
+                        ws_pose = msg
+                        break
+                rest = (await client.get(f"/pose/{THESIS_EPC}")).json()
+                assert rest["status"] == "ok" and rest["present"] is True
+                assert np.linalg.norm(np.array(rest["P"]) - p_true) < 1.0
+                assert _rotation_error_deg(np.array(rest["R"]), r_true) < 0.5
+                assert rest["side"] == 2 and rest["units"] == "mm"
+                assert ws_pose["P"] == rest["P"] and ws_pose["R"] == rest["R"] and ws_pose["frame"] == rest["frame"]
+
+                assert sim.send(f"remove {THESIS_EPC}").startswith("ok")  # it leaves
+                while True:
+                    msg = json.loads(await asyncio.wait_for(ws.recv(), 60))
+                    if isinstance(msg, dict) and msg.get("epc") == THESIS_EPC and msg["present"] is False:
+                        break
+                gone = (await client.get(f"/pose/{THESIS_EPC}")).json()
+                assert gone["present"] is False and gone["P"] == rest["P"]  # the last pose is kept
+    finally:
+        results = [(p.popen.args[3], *p.stop()) for p in reversed(procs)]
+    for name, code, err in results:
+        assert code == 0, f"{name} exited {code}: {err[-2000:]}"
