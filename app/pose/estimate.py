@@ -226,7 +226,8 @@ def edge_points(
     j = last[rows]
     g0, g1 = vals[rows, j], vals[rows, j + 1]  # g0 >= level > g1, so g0 - g1 > 0
     s_cross = offsets[j] + (g0 - level[rows, 0]) / (g0 - g1) * _EDGE_STEP
-    points = (base_all[rows] + s_cross[:, None] * normal_all[rows]).astype(np.float64) + (roi.x0, roi.y0)
+    points = (base_all[rows] + s_cross[:, None] * normal_all[rows]).astype(np.float64)
+    points += (roi.x0, roi.y0)
     per_side = np.add.reduceat(good, np.cumsum([0, *counts[:-1]])).astype(int)
     return points, per_side, black, white
 
