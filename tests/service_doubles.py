@@ -84,8 +84,14 @@ class FakePoller:
 
     def status(self) -> ReaderStatus:
         return ReaderStatus(
-            connected=self.connected, url="fake://reader", protocol="fake", last_read_at=None, rounds=self.rounds,
-            reconnects=0, errors=dict(self.errors), last_error=self.last_error,
+            connected=self.connected,
+            url="fake://reader",
+            protocol="fake",
+            last_read_at=None,
+            rounds=self.rounds,
+            reconnects=0,
+            errors=dict(self.errors),
+            last_error=self.last_error,
         )
 
 
@@ -123,7 +129,9 @@ def build_test_app(
         poller=poller,
         presence=parts.pop(
             "presence",
-            PresenceTracker(settings.reader.reads_to_arrive, settings.reader.window_s, settings.reader.lost_timeout_s),
+            PresenceTracker(
+                settings.reader.reads_to_arrive, settings.reader.window_s, settings.reader.lost_timeout_s
+            ),
         ),
         pml=parts.pop("pml", store_pml_client()),
         world=world,
@@ -221,8 +229,14 @@ def stalled_websocket(host: str, port: int, path: str, headers: dict[str, str] |
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # before connect, so the window stays small
     sock.connect((host, port))
     key = base64.b64encode(os.urandom(16)).decode()
-    lines = [f"GET {path} HTTP/1.1", f"Host: {host}:{port}", "Upgrade: websocket", "Connection: Upgrade",
-             f"Sec-WebSocket-Key: {key}", "Sec-WebSocket-Version: 13"]
+    lines = [
+        f"GET {path} HTTP/1.1",
+        f"Host: {host}:{port}",
+        "Upgrade: websocket",
+        "Connection: Upgrade",
+        f"Sec-WebSocket-Key: {key}",
+        "Sec-WebSocket-Version: 13",
+    ]
     lines += [f"{k}: {v}" for k, v in (headers or {}).items()]
     sock.sendall(("\r\n".join(lines) + "\r\n\r\n").encode())
     reply = b""

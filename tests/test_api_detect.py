@@ -41,8 +41,9 @@ async def test_detect_poses_an_uploaded_image():
     png, truth = _scene()
     app, _, _ = build_test_app()
     async with running(app) as client:
-        r = await client.post("/detect", files={"image": ("shelf.png", png, "image/png")},
-                              data=_form(epc=THESIS_EPC.lower()))
+        r = await client.post(
+            "/detect", files={"image": ("shelf.png", png, "image/png")}, data=_form(epc=THESIS_EPC.lower())
+        )
     assert r.status_code == 200, r.text
     body = r.json()
     assert body["error"] is None and body["image_size"] == [640, 480] and body["elapsed_ms"] > 0
@@ -58,7 +59,8 @@ async def test_detect_with_other_units_and_an_uploaded_calibration():
     app, _, _ = build_test_app()
     async with running(app) as client:
         r = await client.post(
-            "/detect", files={"image": ("s.png", png), "calibration": ("c.json", calib, "application/json")},
+            "/detect",
+            files={"image": ("s.png", png), "calibration": ("c.json", calib, "application/json")},
             data={"length": "10", "width": "5", "height": "2", "unit": "in", "method": "thesis"},
         )
     assert r.status_code == 200, r.text
@@ -98,9 +100,18 @@ def _huge_png_header(width: int, height: int) -> bytes:
         ({"image": ("a.png", b"x")}, _form(height="nan"), 422, None),
         ({"image": ("a.png", b"x")}, _form(unit="furlong"), 422, "invalid-request"),
         ({"image": ("a.png", b"x")}, _form(epc="not-an-epc"), 422, "invalid-epc"),
-        ({"image": ("a.png", b"x"), "calibration": ("c.json", b"{not json")}, _form(), 422, "bad-calibration"),
-        ({"image": ("a.png", b"x"), "calibration": ("c.json", b'{"model": "pinhole"}')}, _form(), 422,
-         "bad-calibration"),
+        (
+            {"image": ("a.png", b"x"), "calibration": ("c.json", b"{not json")},
+            _form(),
+            422,
+            "bad-calibration",
+        ),
+        (
+            {"image": ("a.png", b"x"), "calibration": ("c.json", b'{"model": "pinhole"}')},
+            _form(),
+            422,
+            "bad-calibration",
+        ),
     ],
 )
 async def test_bad_uploads_are_problems(files, data, status, kind):
@@ -136,7 +147,8 @@ async def test_oversized_uploads_are_413_with_and_without_content_length():
                 yield b"\x00" * 10_000
             yield b"\r\n" + boundary + b"--\r\n"
 
-        r = await client.post("/detect", content=chunks(),
-                              headers={"content-type": "multipart/form-data; boundary=xyz"})
+        r = await client.post(
+            "/detect", content=chunks(), headers={"content-type": "multipart/form-data; boundary=xyz"}
+        )
         assert r.status_code == 413, r.text
         assert r.json()["type"] == "urn:rfid-pose:problem:too-large"

@@ -9,7 +9,15 @@ import math
 
 import numpy as np
 import pytest
-from service_doubles import CARTON_EPC, THESIS_EPC, build_test_app, catalogue, running, service_settings, wait_for
+from service_doubles import (
+    CARTON_EPC,
+    THESIS_EPC,
+    build_test_app,
+    catalogue,
+    running,
+    service_settings,
+    wait_for,
+)
 
 from drivers.cameras.synthetic import box_pose
 from drivers.world import World
@@ -43,7 +51,14 @@ async def test_unknown_epc_is_404_problem_and_bad_epc_is_422():
         assert r.headers["content-type"] == "application/problem+json"
         body = r.json()
         assert body["status"] == 404 and body["title"] == "Unknown EPC" and THESIS_EPC in body["detail"]
-        for bad in ("xyz", "354A57182C246FFFFFFFFFF", "354A57182C246FFFFFFFFFFG", "urn:epc:id:sgtin:1.2", "%00", " "):
+        for bad in (
+            "xyz",
+            "354A57182C246FFFFFFFFFF",
+            "354A57182C246FFFFFFFFFFG",
+            "urn:epc:id:sgtin:1.2",
+            "%00",
+            " ",
+        ):
             r = await client.get(f"/pose/{bad}")
             assert r.status_code in (404, 422), bad  # " " and "%00" may not even match the route
             assert r.headers["content-type"] == "application/problem+json"
@@ -159,7 +174,7 @@ async def test_two_epcs_are_ambiguous_then_the_remaining_one_is_posed():
 
 
 async def test_tag_without_a_visible_box_is_no_pattern():
-    app, poller, world = build_test_app()  # empty shelf
+    app, poller, _ = build_test_app()  # empty shelf
     async with running(app) as client:
         poller.push([THESIS_EPC])
         pose = await _pose(client, THESIS_EPC, "no_pattern")
@@ -224,7 +239,9 @@ async def test_reader_down_shows_in_status_and_readyz():
 
 
 async def test_camera_down_is_camera_error(tmp_path):
-    settings = service_settings(camera={"source": f"file:{tmp_path / 'missing.png'}", "capture_timeout_s": 5.0})
+    settings = service_settings(
+        camera={"source": f"file:{tmp_path / 'missing.png'}", "capture_timeout_s": 5.0}
+    )
     world = World()
     from drivers.cameras.synthetic import CameraModel
 

@@ -15,7 +15,12 @@ async def test_unknown_route_and_wrong_method_are_problem_json_never_html():
     async with running(app) as client:
         r = await client.get("/nope")
         assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
-        assert r.json() == {"type": "about:blank", "title": "Not Found", "status": 404, "detail": "no route /nope"}
+        assert r.json() == {
+            "type": "about:blank",
+            "title": "Not Found",
+            "status": 404,
+            "detail": "no route /nope",
+        }
         r = await client.delete(f"/pose/{THESIS_EPC}")
         assert r.status_code == 405 and r.headers["content-type"] == "application/problem+json"
         assert "allow" in r.headers and r.json()["status"] == 405
@@ -43,9 +48,22 @@ async def test_token_guards_everything_but_healthz():
     world.put(catalogue()[THESIS_EPC])
     async with running(app) as client:
         assert (await client.get("/healthz")).status_code == 200
-        for path in (f"/pose/{THESIS_EPC}", "/poses", "/tags", "/readyz", "/metrics", "/openapi.json", "/docs", "/x"):
-            for headers in ({}, {"Authorization": "Bearer wrong-token-xx"}, {"Authorization": f"Basic {TOKEN}"},
-                            {"Authorization": "Bearer"}):
+        for path in (
+            f"/pose/{THESIS_EPC}",
+            "/poses",
+            "/tags",
+            "/readyz",
+            "/metrics",
+            "/openapi.json",
+            "/docs",
+            "/x",
+        ):
+            for headers in (
+                {},
+                {"Authorization": "Bearer wrong-token-xx"},
+                {"Authorization": f"Basic {TOKEN}"},
+                {"Authorization": "Bearer"},
+            ):
                 r = await client.get(path, headers=headers)
                 assert r.status_code == 401, (path, headers)
                 assert r.headers["content-type"] == "application/problem+json"
@@ -67,7 +85,7 @@ async def test_token_guards_everything_but_healthz():
 def test_short_token_is_refused_and_empty_means_none():
     from app.settings import SettingsError, load_settings
 
-    with pytest.raises(SettingsError, match="RFID_POSE_API_TOKEN: .*at least 8"):
+    with pytest.raises(SettingsError, match=r"RFID_POSE_API_TOKEN: .*at least 8"):
         load_settings(api_token="short")
     assert load_settings(api_token="").api_token is None
 
@@ -94,7 +112,9 @@ async def test_healthz_and_readyz():
 async def test_readyz_is_503_while_the_pml_store_is_down():
     from app.pml.client import PmlClient
 
-    dead = PmlClient("http://127.0.0.1:9/{epc}.xml", connect_timeout_s=0.2, retries=0)  # port 9: discard, closed
+    dead = PmlClient(
+        "http://127.0.0.1:9/{epc}.xml", connect_timeout_s=0.2, retries=0
+    )  # port 9: discard, closed
     app, _, _ = build_test_app(pml=dead)
     async with running(app) as client:
         orch = app.state.service.orchestrator
@@ -118,9 +138,16 @@ async def test_metrics_exposes_counters_without_epc_labels():
         r = await client.get("/metrics")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
     text = r.text
-    for name in ("rfid_pose_poses_total", "rfid_pose_http_requests_total", "rfid_pose_pose_core_seconds_bucket",
-                 "rfid_pose_event_loop_lag_seconds_bucket", "rfid_pose_tags_present", "rfid_pose_camera_frames_total",
-                 "rfid_pose_ws_clients", "rfid_pose_presence_events_total"):
+    for name in (
+        "rfid_pose_poses_total",
+        "rfid_pose_http_requests_total",
+        "rfid_pose_pose_core_seconds_bucket",
+        "rfid_pose_event_loop_lag_seconds_bucket",
+        "rfid_pose_tags_present",
+        "rfid_pose_camera_frames_total",
+        "rfid_pose_ws_clients",
+        "rfid_pose_presence_events_total",
+    ):
         assert name in text, name
     assert THESIS_EPC not in text and "nothex" not in text
     assert 'route="/pose/{epc}"' in text and 'status="422"' in text
@@ -141,17 +168,41 @@ async def test_openapi_documents_the_contract():
     assert spec["components"]["securitySchemes"]["bearer"]["scheme"] == "bearer"
     assert "security" not in paths["/healthz"]["get"]
     pose_schema = spec["components"]["schemas"]["Pose"]
-    for field in ("epc", "P", "R", "units", "side", "theta_deg", "delta_deg", "euler_xyz_deg", "euler_zyz_deg",
-                  "quaternion", "image_px", "dims", "captured_at", "frame", "present", "method", "quality", "status"):
+    for field in (
+        "epc",
+        "P",
+        "R",
+        "units",
+        "side",
+        "theta_deg",
+        "delta_deg",
+        "euler_xyz_deg",
+        "euler_zyz_deg",
+        "quaternion",
+        "image_px",
+        "dims",
+        "captured_at",
+        "frame",
+        "present",
+        "method",
+        "quality",
+        "status",
+    ):
         assert field in pose_schema["properties"], field
 
 
 async def test_cors_origins_are_configurable():
-    app, _, _ = build_test_app(service_settings(http={"cors_origins": "http://dash.example"}, api_token=TOKEN))
+    app, _, _ = build_test_app(
+        service_settings(http={"cors_origins": "http://dash.example"}, api_token=TOKEN)
+    )
     async with running(app) as client:
         pre = await client.options(
-            "/poses", headers={"Origin": "http://dash.example", "Access-Control-Request-Method": "GET",
-                               "Access-Control-Request-Headers": "authorization"},
+            "/poses",
+            headers={
+                "Origin": "http://dash.example",
+                "Access-Control-Request-Method": "GET",
+                "Access-Control-Request-Headers": "authorization",
+            },
         )
         assert pre.status_code == 200  # preflight needs no token
         assert pre.headers["access-control-allow-origin"] == "http://dash.example"

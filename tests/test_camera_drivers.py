@@ -5,6 +5,7 @@ and the source registry."""
 from __future__ import annotations
 
 import asyncio
+import re
 import time
 
 import cv2
@@ -64,7 +65,7 @@ class _FlakyUsb:
         _FlakyUsb.opened += 1
         self.left = good
 
-    def isOpened(self) -> bool:  # noqa: N802 (OpenCV's name)
+    def isOpened(self) -> bool:
         return True
 
     def set(self, *args) -> bool:
@@ -100,7 +101,7 @@ async def test_opencv_device_that_fails_is_reopened_and_counted():
 
 async def test_opencv_device_that_never_opens_times_out_with_the_reason():
     class Absent(_FlakyUsb):
-        def isOpened(self) -> bool:  # noqa: N802
+        def isOpened(self) -> bool:
             return False
 
     cam = OpenCVCamera("/dev/video9", reconnect_delay_s=0.01, capture_factory=Absent)
@@ -136,7 +137,9 @@ async def test_still_camera_rereads_the_file_each_capture(tmp_path):
 
 async def test_synthetic_camera_renders_the_world_with_its_truth():
     world = World()
-    box = WorldBox("354A57182C246FFFFFFFFFFF", Dims.sorted(254, 127, 50.8), side_up=3, phi_deg=15, x=200, y=150)
+    box = WorldBox(
+        "354A57182C246FFFFFFFFFFF", Dims.sorted(254, 127, 50.8), side_up=3, phi_deg=15, x=200, y=150
+    )
     cam = SyntheticCamera(world, seed=1)
     await cam.start()
     empty = await cam.capture()
@@ -162,7 +165,7 @@ def test_source_strings():
     assert parse_camera_source("synthetic") == CameraSource("synthetic", None)
     assert parse_camera_source("synthetic:scene.json") == CameraSource("synthetic", "scene.json")
     for bad in ("", "usb:0", "opencv:", "file:", "0"):
-        with pytest.raises(ValueError, match="opencv:<index|path|url>"):
+        with pytest.raises(ValueError, match=re.escape("opencv:<index|path|url>")):
             parse_camera_source(bad)
     assert isinstance(create_camera("file:/nowhere.png"), StillCamera)
     assert isinstance(create_camera("opencv:3"), OpenCVCamera)
@@ -178,7 +181,7 @@ def test_scene_files(tmp_path):
     cam = create_camera(f"synthetic:{tmp_path / 's.json'}")
     assert isinstance(cam, SyntheticCamera) and cam.world.boxes() == [box]
     (tmp_path / "bad.json").write_text('{"boxes": [{"epc": "xyz", "length": 1, "width": 1, "height": 1}]}')
-    with pytest.raises(ValueError, match="bad.json"):
+    with pytest.raises(ValueError, match=r"bad\.json"):
         load_scene(tmp_path / "bad.json")
     (tmp_path / "bad2.json").write_text('{"boxes": [{"epc": "3034257BF7194E4000003039", "length": 1}]}')
     with pytest.raises(ValueError, match="missing 'width'"):

@@ -31,8 +31,13 @@ pytestmark = [pytest.mark.timeout(180), pytest.mark.slow]
 class Proc:
     def __init__(self, *args: str, env: dict[str, str] | None = None, stdin: bool = False) -> None:
         self.popen = subprocess.Popen(
-            [sys.executable, "-m", "app", *args], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-            stdin=subprocess.PIPE if stdin else subprocess.DEVNULL, env={**os.environ, **(env or {})}, text=True,
+            [sys.executable, "-m", "app", *args],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
+            env={**os.environ, **(env or {})},
+            text=True,
         )
 
     def first_line(self) -> str:
@@ -79,15 +84,20 @@ async def test_pose_over_rest_and_websocket_matches_the_simulated_truth(tmp_path
         sim = Proc("reader-sim", "--protocol", protocol, "--pty", "--seed", "1", stdin=True)
         procs.append(sim)
         pty = sim.first_line()
-        service = Proc("serve", "--port", "0", env={
-            "RFID_POSE_READER__PROTOCOL": protocol,
-            "RFID_POSE_READER__URL": pty,
-            "RFID_POSE_READER__POLL_INTERVAL_S": "0.05",
-            "RFID_POSE_PML__URL_TEMPLATE": store_url + "/{epc}.xml",
-            "RFID_POSE_CAMERA__SOURCE": f"synthetic:{scene}",
-            "RFID_POSE_API_TOKEN": "e2e-token-123456",
-            "RFID_POSE_POSE__REPOSE_INTERVAL_S": "0",  # one pose per arrival: REST and websocket must agree
-        })
+        service = Proc(
+            "serve",
+            "--port",
+            "0",
+            env={
+                "RFID_POSE_READER__PROTOCOL": protocol,
+                "RFID_POSE_READER__URL": pty,
+                "RFID_POSE_READER__POLL_INTERVAL_S": "0.05",
+                "RFID_POSE_PML__URL_TEMPLATE": store_url + "/{epc}.xml",
+                "RFID_POSE_CAMERA__SOURCE": f"synthetic:{scene}",
+                "RFID_POSE_API_TOKEN": "e2e-token-123456",
+                "RFID_POSE_POSE__REPOSE_INTERVAL_S": "0",  # one pose per arrival: REST and ws agree
+            },
+        )
         procs.append(service)
         url = service.first_line()
         headers = {"Authorization": "Bearer e2e-token-123456"}
@@ -118,7 +128,11 @@ async def test_pose_over_rest_and_websocket_matches_the_simulated_truth(tmp_path
                 assert np.linalg.norm(np.array(rest["P"]) - p_true) < 1.0
                 assert _rotation_error_deg(np.array(rest["R"]), r_true) < 0.5
                 assert rest["side"] == 2 and rest["units"] == "mm"
-                assert ws_pose["P"] == rest["P"] and ws_pose["R"] == rest["R"] and ws_pose["frame"] == rest["frame"]
+                assert (
+                    ws_pose["P"] == rest["P"]
+                    and ws_pose["R"] == rest["R"]
+                    and ws_pose["frame"] == rest["frame"]
+                )
 
                 assert sim.send(f"remove {THESIS_EPC}").startswith("ok")  # it leaves
                 while True:

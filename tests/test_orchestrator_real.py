@@ -9,7 +9,15 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from service_doubles import CARTON_EPC, THESIS_EPC, catalogue, running, service_settings, store_pml_client, wait_for
+from service_doubles import (
+    CARTON_EPC,
+    THESIS_EPC,
+    catalogue,
+    running,
+    service_settings,
+    store_pml_client,
+    wait_for,
+)
 
 from app.service.app import Parts, create_app
 from drivers.cameras.synthetic import box_pose
@@ -36,19 +44,26 @@ async def sim_world():
 
 def _app(path: str, protocol: str, world: World, **settings):
     s = service_settings(
-        reader={"protocol": protocol, "url": path, "poll_interval_s": 0.05, "reads_to_arrive": 2,
-                "lost_timeout_s": 0.6},
-        pose={"repose_interval_s": 0.3}, **settings,
+        reader={
+            "protocol": protocol,
+            "url": path,
+            "poll_interval_s": 0.05,
+            "reads_to_arrive": 2,
+            "lost_timeout_s": 0.6,
+        },
+        pose={"repose_interval_s": 0.3},
+        **settings,
     )
     return create_app(s, parts=Parts(world=world, pml=store_pml_client()))
 
 
 @pytest.mark.parametrize("protocol", ["r2000", "bri"])
 async def test_arrive_pose_move_leave_with_the_real_reader(sim_world, protocol):
-    sim, path, world = await sim_world(protocol)
+    _, path, world = await sim_world(protocol)
     app = _app(path, protocol, world)
     box = replace(catalogue()[CARTON_EPC], side_up=4, phi_deg=250.0, x=180.0, y=140.0)
     async with running(app) as client:
+
         async def ready():
             return (await client.get("/readyz")).status_code == 200
 
@@ -61,7 +76,9 @@ async def test_arrive_pose_move_leave_with_the_real_reader(sim_world, protocol):
                 return None
             p_true, r_true = box_pose(world.boxes()[0].placement())
             pose = r.json()
-            if np.linalg.norm(np.array(pose["P"]) - p_true) < 1.0 and np.allclose(pose["R"], r_true, atol=0.005):
+            if np.linalg.norm(np.array(pose["P"]) - p_true) < 1.0 and np.allclose(
+                pose["R"], r_true, atol=0.005
+            ):
                 return pose
             return None
 
@@ -85,7 +102,7 @@ async def test_arrive_pose_move_leave_with_the_real_reader(sim_world, protocol):
 
 
 async def test_a_second_box_makes_both_ambiguous(sim_world):
-    sim, path, world = await sim_world("r2000")
+    _, path, world = await sim_world("r2000")
     app = _app(path, "r2000", world)
     cat = catalogue()
     async with running(app) as client:
@@ -105,7 +122,11 @@ async def test_a_second_box_makes_both_ambiguous(sim_world):
 
 async def test_reader_unplug_shows_then_recovers(sim_world):
     sim, path, world = await sim_world("r2000")
-    app = _app(path, "r2000", world, )
+    app = _app(
+        path,
+        "r2000",
+        world,
+    )
     app.state.service  # noqa: B018 (the service exists before the lifespan starts)
     async with running(app) as client:
         world.put(replace(catalogue()[THESIS_EPC], x=200.0, y=150.0))

@@ -69,11 +69,23 @@ def test_toml_file_then_env_then_overrides(monkeypatch, tmp_path):
 @pytest.mark.parametrize(
     ("env", "message"),
     [
-        ({"RFID_POSE_READER__POLL_INTERVAL_S": "0"}, "RFID_POSE_READER__POLL_INTERVAL_S: Input should be greater than 0"),
-        ({"RFID_POSE_READER__POLL_INTERVAL_S": "fast"}, "RFID_POSE_READER__POLL_INTERVAL_S: Input should be a valid"),
+        (
+            {"RFID_POSE_READER__POLL_INTERVAL_S": "0"},
+            "RFID_POSE_READER__POLL_INTERVAL_S: Input should be greater than 0",
+        ),
+        (
+            {"RFID_POSE_READER__POLL_INTERVAL_S": "fast"},
+            "RFID_POSE_READER__POLL_INTERVAL_S: Input should be a valid",
+        ),
         ({"RFID_POSE_CAMERA__SOURCE": "usb:0"}, "RFID_POSE_CAMERA__SOURCE: Value error, unknown camera kind"),
-        ({"RFID_POSE_CAMERA__CALIBRATION": "/no/such.json"}, "RFID_POSE_CAMERA__CALIBRATION: Value error, calibration"),
-        ({"RFID_POSE_PML__URL_TEMPLATE": "http://x/pml.xml"}, "RFID_POSE_PML__URL_TEMPLATE: Value error, must contain"),
+        (
+            {"RFID_POSE_CAMERA__CALIBRATION": "/no/such.json"},
+            "RFID_POSE_CAMERA__CALIBRATION: Value error, calibration",
+        ),
+        (
+            {"RFID_POSE_PML__URL_TEMPLATE": "http://x/pml.xml"},
+            "RFID_POSE_PML__URL_TEMPLATE: Value error, must contain",
+        ),
         ({"RFID_POSE_READER__ANTENNAS": "0"}, "RFID_POSE_READER__ANTENNAS: Value error, must be one or more"),
         ({"RFID_POSE_API_TOKEN": "abc"}, "RFID_POSE_API_TOKEN: Value error, must be at least 8"),
         ({"RFID_POSE_HTTP__PORT": "70000"}, "RFID_POSE_HTTP__PORT: Input should be less than or equal"),
@@ -117,7 +129,7 @@ def test_building_the_parts_checks_what_the_settings_cannot(tmp_path):
         build_parts(load_settings(reader={"url": "/dev/null"}, camera={"source": "opencv:0"}))
     bad = tmp_path / "cal.json"
     bad.write_text('{"model": "pinhole", "units": "mm"}')
-    with pytest.raises(SettingsError, match="RFID_POSE_CAMERA__CALIBRATION: .*cal.json"):
+    with pytest.raises(SettingsError, match=r"RFID_POSE_CAMERA__CALIBRATION: .*cal\.json"):
         build_parts(load_settings(reader={"url": "/dev/null"}, camera={"calibration": str(bad)}))
     parts = build_parts(load_settings(reader={"url": "/dev/null"}))
     assert parts.calibration.units == "mm" and tuple(parts.calibration.image_size) == (640, 480)

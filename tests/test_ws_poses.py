@@ -65,7 +65,10 @@ def test_websocket_needs_the_token_when_one_is_set():
     app, _, _ = build_test_app(service_settings(api_token=TOKEN))
     with TestClient(app) as client:
         for kwargs in ({}, {"headers": {"Authorization": "Bearer wrong-wrong"}}):
-            with pytest.raises(WebSocketDisconnect) as err, client.websocket_connect("/ws/poses", **kwargs) as ws:
+            with (
+                pytest.raises(WebSocketDisconnect) as err,
+                client.websocket_connect("/ws/poses", **kwargs) as ws,
+            ):
                 ws.receive_text()
             assert err.value.code == 1008
         with client.websocket_connect("/ws/poses", headers={"Authorization": f"Bearer {TOKEN}"}) as ws:

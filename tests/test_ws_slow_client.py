@@ -19,7 +19,9 @@ async def test_stalled_client_gets_1013_and_the_reader_keeps_up():
         hub = app.state.service.hub
         stalled = await asyncio.to_thread(stalled_websocket, "127.0.0.1", server.port, "/ws/poses")
         try:
-            async with websockets.connect(server.url.replace("http", "ws") + "/ws/poses", max_size=None) as reader:
+            async with websockets.connect(
+                server.url.replace("http", "ws") + "/ws/poses", max_size=None
+            ) as reader:
                 assert json.loads(await reader.recv()) == []
                 big = json.dumps({"epc": "X", "pad": "x" * 50_000})
                 received = 0

@@ -32,7 +32,7 @@ from app.service.middleware import ServiceMiddleware
 from app.service.orchestrator import Orchestrator
 from app.service.pose_store import PoseStore, StoredPose
 from app.service.problems import install_problem_handlers
-from app.service.routes import detect, health, metrics, poses, tags, ws
+from app.service.routes import dashboard, detect, frame, health, metrics, poses, tags, ws
 from app.service.service import Service
 from app.settings import Settings, SettingsError
 from drivers.cameras.base import Camera
@@ -227,11 +227,13 @@ def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         built = build_parts(settings, parts)
+        assert built.presence is not None and built.pml is not None and built.calibration is not None
+        assert built.analyse is not None and built.to_pose is not None and built.camera is not None
         orch = Orchestrator(
             poller=built.poller,
             presence=built.presence,
             pml=built.pml,
-            camera=built.camera,  # type: ignore[arg-type]
+            camera=built.camera,
             calibration=built.calibration,
             store=store,
             hub=hub,
@@ -280,7 +282,7 @@ def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
     )
     app.state.service = svc
     install_problem_handlers(app)
-    for module in (poses, tags, detect, health, metrics, ws):
+    for module in (poses, tags, detect, health, metrics, ws, frame, dashboard):
         app.include_router(module.router)
     if STATIC_DIR.is_dir():
         from fastapi.staticfiles import StaticFiles

@@ -1,4 +1,5 @@
-"""Bearer-token authentication: when `RFID_POSE_API_TOKEN` is set, every route but /healthz needs it.
+"""Bearer-token authentication: when `RFID_POSE_API_TOKEN` is set, every route but /healthz and the
+dashboard page (`/`, `/static/*`: code, no data) needs it.
 
 HTTP requests carry `Authorization: Bearer <token>`. Websockets may carry the same header; browsers
 cannot set headers on a websocket, so `?token=<token>` is accepted there too (and only there).
@@ -9,9 +10,13 @@ that unauthenticated clients cannot even learn which paths exist.
 from __future__ import annotations
 
 import secrets
+from collections.abc import Mapping
+from typing import Any
 from urllib.parse import parse_qs
 
-OPEN_PATHS = frozenset({"/healthz"})
+OPEN_PATHS = frozenset({"/healthz", "/"})
+# The dashboard's page and its scripts hold no data; every call they make carries the token.
+OPEN_PREFIXES = ("/static/",)
 
 
 def bearer_from_headers(headers: list[tuple[bytes, bytes]]) -> str | None:
@@ -35,9 +40,10 @@ def token_matches(given: str | None, expected: str) -> bool:
     return secrets.compare_digest(given.encode(), expected.encode())
 
 
-def scope_is_authorised(scope: dict, expected: str | None) -> bool:
+def scope_is_authorised(scope: Mapping[str, Any], expected: str | None) -> bool:
     """True when `scope` may proceed: no token configured, an open path, or the right token."""
-    if expected is None or scope.get("path") in OPEN_PATHS:
+    path = scope.get("path", "")
+    if expected is None or path in OPEN_PATHS or path.startswith(OPEN_PREFIXES):
         return True
     given = bearer_from_headers(scope.get("headers", []))
     if given is None and scope["type"] == "websocket":

@@ -216,6 +216,7 @@ class Orchestrator:
         self._in_flight: set[str] = set()
         self._reader_error_marked = False
         self._failing: dict[tuple[str, str], bool] = {}  # (stage, epc) -> already logged
+        self.last_frame: tuple[Frame, Any, str] | None = None  # for GET /frame.jpg
 
     # -- lifecycle ------------------------------------------------------------------------------------
 
@@ -515,6 +516,7 @@ class Orchestrator:
             return
         finally:
             self.metrics.pose_seconds.observe(time.perf_counter() - started)
+        self.last_frame = (frame, analysis, epc)
         present = epc in self.present
         if len(self.present) > 1:
             self._mark_ambiguous()  # someone arrived while we were posing

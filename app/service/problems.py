@@ -91,7 +91,7 @@ async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     if isinstance(cause, ProblemError):  # e.g. FastAPI turns a body-size error while parsing into a 400
         return await _problem_error(request, cause)
     status = exc.status_code
-    detail = exc.detail if isinstance(exc.detail, str) else None
+    detail: str | None = exc.detail if isinstance(exc.detail, str) else None
     if detail == HTTPStatus(status).phrase:
         detail = None  # Starlette repeats the title as the detail; say something useful instead
     if status == 404 and detail is None:
