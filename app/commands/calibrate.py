@@ -255,13 +255,14 @@ def _read_image(path: Path) -> np.ndarray | str:
     return img
 
 
-def _board_from_args(args: argparse.Namespace, fallback: Any = None) -> Any:
-    """The BoardSpec from --board FILE, the parameter options, or `fallback`; CliError when none or bad."""
+def _board_from_args(args: argparse.Namespace, fallback: Any = None, *, defaults: bool = False) -> Any:
+    """The BoardSpec from --board FILE, the parameter options, or `fallback`; CliError when none or bad.
+    With `defaults` (the parameters have default values, as for `calibrate board`), --board FILE wins."""
     from app.calibrate.board import DEFAULT_DICTIONARY, BoardSpec
 
     params = {"squares": args.squares, "square_mm": args.square_mm, "marker_mm": args.marker_mm}
     if args.board:
-        if any(v is not None for v in params.values()) and getattr(args, "action", "") != "board":
+        if not defaults and any(v is not None for v in params.values()):
             raise CliError(
                 "give the board either as --board FILE or as --squares/--square-mm/--marker-mm, not both"
             )
@@ -307,7 +308,7 @@ def _validation(exc: ValidationError) -> str:
 def _run_board(args: argparse.Namespace) -> int:
     from app.calibrate.board import board_raster, board_svg, png_with_dpi
 
-    spec = _board_from_args(args)
+    spec = _board_from_args(args, defaults=True)
     out = Path(args.out)
     stem = (
         f"charuco_{spec.squares_x}x{spec.squares_y}_{spec.square_mm:g}mm_{spec.marker_mm:g}mm_"
@@ -425,12 +426,13 @@ def _run_surface(args: argparse.Namespace) -> int:
         intr = load_intrinsics(args.intrinsics)
     except CalibrationError as exc:
         raise CliError(str(exc)) from None
-    spec = _board_from_args(args, fallback=intr.board)
-    if spec is None:
+    given = args.board or any(v is not None for v in (args.squares, args.square_mm, args.marker_mm))
+    if not given and intr.board is None:
         raise CliError(
             "the board needs --board FILE or --squares/--square-mm/--marker-mm "
             "(the intrinsics file records none)"
         )
+    spec = _board_from_args(args, fallback=intr.board)
     path = Path(args.image)
     img = _read_image(path)
     if isinstance(img, str):
