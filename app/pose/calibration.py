@@ -20,13 +20,15 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from app.pose.distortion import (
-    opencv_distort,
     opencv_undistort,
     thesis_distort,
     thesis_undistort,
 )
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+_ZERO3 = np.zeros(3)
 
 
 class CalibrationError(ValueError):
@@ -62,8 +64,10 @@ class PinholeFile(_FileBase):
     def _camera_matrix(cls, m: tuple[tuple[float, ...], ...]) -> tuple[tuple[float, ...], ...]:
         if m[0][0] <= 0 or m[1][1] <= 0:
             raise ValueError("focal lengths fx = [0][0] and fy = [1][1] must be positive")
-        if m[1][0] != 0 or m[2][0] != 0 or m[2][1] != 0 or m[2][2] != 1:
-            raise ValueError("must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+        if m[0][1] != 0 or m[1][0] != 0 or m[2][0] != 0 or m[2][1] != 0 or m[2][2] != 1:
+            raise ValueError(
+                "must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (OpenCV calibrations have no skew)"
+            )
         return m
 
 
@@ -135,6 +139,8 @@ class PinholeCalibration(Calibration):
         rms: float | None = None,
     ) -> None:
         self.camera_matrix = np.asarray(camera_matrix, float).reshape(3, 3)
+        if self.camera_matrix[0, 1] != 0:
+            raise CalibrationError("camera_matrix: skew [0][1] must be 0 (OpenCV's camera model)")
         self.dist_coeffs = np.asarray(dist_coeffs, float).ravel()
         self.rvec = np.asarray(rvec, float).ravel()
         self.tvec = np.asarray(tvec, float).ravel()
@@ -143,6 +149,8 @@ class PinholeCalibration(Calibration):
         self.rms = rms
         self.rotation = cv2.Rodrigues(self.rvec)[0]
         self._k_inv = np.linalg.inv(self.camera_matrix)
+        self._focal = np.array([self.camera_matrix[0, 0], self.camera_matrix[1, 1]])
+        self._principal = self.camera_matrix[:2, 2].copy()
         self._has_distortion = bool(np.any(self.dist_coeffs))
         self._plane_cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         self.camera_centre = -self.rotation.T @ self.tvec
@@ -180,21 +188,11 @@ class PinholeCalibration(Calibration):
         pts = np.asarray(points, float).reshape(-1, 2)
         if len(pts) == 0 or not self._has_distortion:
             return pts.copy()
-        if len(self.dist_coeffs) > 5:
-            return opencv_distort(pts, self.camera_matrix, self.dist_coeffs)
-        # OpenCV's radial-tangential model, written out: the same numbers as projectPoints without its
-        # per-call overhead, which dominates for the handful of points a pattern needs.
-        k1, k2, p1, p2, *rest = self.dist_coeffs
-        k3 = rest[0] if rest else 0.0
-        ki = self._k_inv
-        x = ki[0, 0] * pts[:, 0] + ki[0, 1] * pts[:, 1] + ki[0, 2]
-        y = ki[1, 1] * pts[:, 1] + ki[1, 2]
-        r2 = x * x + y * y
-        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-        k = self.camera_matrix
-        return np.stack([k[0, 0] * xd + k[0, 1] * yd + k[0, 2], k[1, 1] * yd + k[1, 2]], axis=1)
+        # Back to normalised coordinates (K has no skew here: validated), then OpenCV's own model.
+        homog = np.ones((len(pts), 3))
+        homog[:, :2] = (pts - self._principal) / self._focal
+        out, _ = cv2.projectPoints(homog, _ZERO3, _ZERO3, self.camera_matrix, self.dist_coeffs)
+        return out.reshape(-1, 2)
 
     def plane_homography(self, z: float) -> np.ndarray:
         if z >= self.camera_centre[2]:
