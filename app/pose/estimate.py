@@ -278,18 +278,78 @@ def intersect_consecutive(lines: list[tuple[float, float, float, float]]) -> np.
     return np.array(out)
 
 
-def refine_quad(
-    roi: _Roi, quad: np.ndarray, calibration: Calibration, slack: float = 1.0
-) -> tuple[np.ndarray, float, float] | None:
-    """Ideal-pixel corners of the pattern outline: a line fitted to each side's sub-pixel edge points
-    after removing lens distortion (a straight edge is straight only in the ideal image), and the
-    (black, white) levels found around it. `slack` is how far the outline may stray from the quad."""
+@dataclass
+class Outline:
+    """A pattern's outline in ideal pixels: its corners, the sub-pixel edge points they came from
+    (with the side, 0-3, each lies on) and the grey levels on either side of the edge."""
+
+    corners: np.ndarray
+    points: np.ndarray
+    side_of: np.ndarray
+    black: float
+    white: float
+
+
+def refine_quad(roi: _Roi, quad: np.ndarray, calibration: Calibration, slack: float = 1.0) -> Outline | None:
+    """The outline to sub-pixel precision: a line fitted to each side's edge points after removing lens
+    distortion (a straight edge is straight only in the ideal image), corners where they meet. `slack`
+    is how far the pixel outline may stray from the quad's sides."""
     points, per_side, black, white = edge_points(roi, quad, max(_EDGE_REACH, slack + 1.5))
     if len(points) < 16:
         return None
-    lines = fit_side_lines(calibration.undistort_px(points), per_side)
+    ideal = calibration.undistort_px(points)
+    lines = fit_side_lines(ideal, per_side)
     corners = None if lines is None else intersect_consecutive(lines)
-    return None if corners is None else (corners, black, white)
+    if corners is None:
+        return None
+    return Outline(corners, ideal, np.repeat(np.arange(4), per_side), black, white)
+
+
+def parallel_pair_corners(outline: Outline) -> np.ndarray | None:
+    """Corners from lines fitted with one direction per pair of opposite sides. Not exact under
+    perspective (opposite sides meet at a vanishing point), but steady when one short side has only a
+    few noisy points: used to re-read cells that the free fit left unreadable."""
+    lines = []
+    dirs = []
+    for pair in ((0, 2), (1, 3)):
+        centred = []
+        for k in pair:
+            pts = outline.points[outline.side_of == k]
+            if len(pts) < 2:
+                return None
+            centred.append(pts - pts.mean(axis=0))
+        c = np.concatenate(centred)
+        sxx, syy, sxy = float(c[:, 0] @ c[:, 0]), float(c[:, 1] @ c[:, 1]), float(c[:, 0] @ c[:, 1])
+        a = 0.5 * math.atan2(2 * sxy, sxx - syy)
+        dirs.append((math.cos(a), math.sin(a)))
+    for k in range(4):
+        mx, my = outline.points[outline.side_of == k].mean(axis=0).tolist()
+        lines.append((mx, my, *dirs[k % 2]))
+    return intersect_consecutive(lines)
+
+
+def fit_rectangle_on_plane(
+    plane_pts: np.ndarray, side_of: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """The rectangle through edge points on the surface plane, where the pattern is an exact rectangle:
+    one direction u shared by the four sides (the short sides' points turned a quarter turn), each
+    side's offset the mean of its points. Sides 0 and 2 are the long ones, 1 is at the +u end.
+    Returns (centre, u, length, width)."""
+    means = np.array([plane_pts[side_of == k].mean(axis=0) for k in range(4)])
+    centred = plane_pts - means[side_of]
+    turned = np.where((side_of % 2 == 1)[:, None], np.stack([-centred[:, 1], centred[:, 0]], axis=1), centred)
+    sxx, syy = float(turned[:, 0] @ turned[:, 0]), float(turned[:, 1] @ turned[:, 1])
+    sxy = float(turned[:, 0] @ turned[:, 1])
+    a = 0.5 * math.atan2(2 * sxy, sxx - syy)
+    u = np.array([math.cos(a), math.sin(a)])
+    if float(u @ (means[1] - means[3])) < 0:
+        u = -u
+    n = np.array([-u[1], u[0]])
+    along = 0.5 * float(u @ (means[1] + means[3]))
+    across = 0.5 * float(n @ (means[0] + means[2]))
+    length = abs(float(u @ (means[1] - means[3])))
+    width = abs(float(n @ (means[0] - means[2])))
+    return along * u + across * n, u, length, width
 
 
 _MODEL_CORNERS = np.array(
@@ -308,12 +368,14 @@ def _side_lengths(q: np.ndarray) -> list[float]:
     return [math.dist(pts[i], pts[(i + 1) % 4]) for i in range(4)]
 
 
-def _model_homography(ideal_quad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Corners reordered so that 0-1 and 3-2 are the long sides, and the homography from pattern
-    coordinates (in cells, centre 0, long axis u from corner 0 toward corner 1) to ideal pixels."""
+def _model_homography(ideal_quad: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Corners reordered so that 0-1 and 3-2 are the long sides, the homography from pattern
+    coordinates (in cells, centre 0, long axis u from corner 0 toward corner 1) to ideal pixels, and
+    by how many places the corners were turned (0 or 1)."""
     e = _side_lengths(ideal_quad)
-    q = ideal_quad[[1, 2, 3, 0]] if e[1] + e[3] > e[0] + e[2] else ideal_quad
-    return q, cv2.getPerspectiveTransform(_MODEL_CORNERS, q.astype(np.float32))
+    roll = 1 if e[1] + e[3] > e[0] + e[2] else 0
+    q = ideal_quad[[1, 2, 3, 0]] if roll else ideal_quad
+    return q, cv2.getPerspectiveTransform(_MODEL_CORNERS, q.astype(np.float32)), roll
 
 
 def pinhole_read(
@@ -323,10 +385,13 @@ def pinhole_read(
     level: float,
     contrast: float,
     extra: np.ndarray | None = None,
+    cell_px: float = 100.0,
 ) -> tuple[CellRead, np.ndarray]:
     """Read the cells through the outline's homography: each cell at its place in the standard,
-    sampled at its centre and 8 neighbours a quarter of a cell away."""
-    ideal = cv2.perspectiveTransform(_CELL_SAMPLE_POINTS, hom).reshape(-1, 2)
+    sampled at its centre and its 8 neighbours (9.8): a quarter of a cell away, or one pixel away when
+    a cell is under 4 pixels wide, so that the samples stay clear of the blurred cell borders."""
+    spread = min(0.25, 1.0 / max(cell_px, 1e-6))
+    ideal = cv2.perspectiveTransform(_cell_sample_points(spread), hom).reshape(-1, 2)
     n = len(ideal)
     if extra is not None:
         # Points the caller also needs in raw pixels ride along: one distortion call instead of two.
@@ -348,12 +413,21 @@ def classify_cells(vals: np.ndarray, level: float, contrast: float) -> CellRead:
     )
 
 
-# A cell's centre and 8 neighbours a quarter of a cell away: far enough to see a misplaced read, close
-# enough to stay inside the cell under blur at 320x240. In pattern coordinates (cells), 5 x 9 points.
-_CELL_SAMPLES = np.array([(a, b) for a in (-0.25, 0, 0.25) for b in (-0.25, 0, 0.25)])
-_CELL_SAMPLE_POINTS = (
-    _CELL_SAMPLES[None, :, :] + np.stack([CELL_OFFSETS, np.zeros(5)], 1)[:, None, :]
-).reshape(-1, 1, 2)
+_CELL_CENTRES = np.stack([CELL_OFFSETS, np.zeros(5)], 1)[:, None, :]
+_NEIGHBOURS = np.array([(a, b) for a in (-1, 0, 1) for b in (-1, 0, 1)], float)[None, :, :]
+_SAMPLE_CACHE: dict[float, np.ndarray] = {}
+
+
+def _cell_sample_points(spread: float) -> np.ndarray:
+    """The 5 x 9 sample points in pattern coordinates (cells) for a neighbour spacing, cached by
+    spacing rounded to 1/64 of a cell."""
+    key = round(spread * 64) / 64
+    pts = _SAMPLE_CACHE.get(key)
+    if pts is None:
+        pts = (_CELL_CENTRES + key * _NEIGHBOURS).reshape(-1, 1, 2)
+        if len(_SAMPLE_CACHE) < 64:
+            _SAMPLE_CACHE[key] = pts
+    return pts
 
 
 def _size_error(plane_quad: np.ndarray, c: float) -> float:
@@ -372,47 +446,57 @@ def _pose_pinhole(
     threshold: float,
 ) -> Detection | str:
     quad, slack = _initial_quad(cand)
-    refined = refine_quad(roi, quad, calibration, slack)
-    if refined is None:
+    outline = refine_quad(roi, quad, calibration, slack)
+    if outline is None:
         return "outline not found to sub-pixel"
-    ideal_quad, black, white = refined
-    q, hom = _model_homography(ideal_quad)
+    black, white = outline.black, outline.white
+    q, hom, roll = _model_homography(outline.corners)
+    e = _side_lengths(q)
+    cell_px = (e[0] + e[2]) / 2 / PATTERN_LONG_CELLS
     # The image of the pattern's centre is where the homography puts (0, 0): where the diagonals meet,
     # a projective invariant, so exact under perspective.
     centre_ideal = cv2.perspectiveTransform(np.zeros((1, 1, 2)), hom).reshape(1, 2)
-    read, centre_raw = pinhole_read(roi, hom, calibration, (black + white) / 2, white - black, centre_ideal)
+    read, centre_raw = pinhole_read(
+        roi, hom, calibration, (black + white) / 2, white - black, centre_ideal, cell_px
+    )
+    if read.side() is None:
+        steadier = parallel_pair_corners(outline)
+        if steadier is not None:
+            q, hom, roll = _model_homography(steadier)
+            centre_ideal = cv2.perspectiveTransform(np.zeros((1, 1, 2)), hom).reshape(1, 2)
+            read, centre_raw = pinhole_read(
+                roi, hom, calibration, (black + white) / 2, white - black, centre_ideal, cell_px
+            )
     oriented = read.oriented()
     side = side_from_bits(oriented[0]) if oriented else None
     if oriented is None or side is None:
         return f"cells unreadable {read.bits}"
     _, reversed_, margins = oriented
+    side_of = (outline.side_of - roll) % 4  # in the reordered corners' numbering: 0, 2 long; 1 at +u
     # The box whose up face this is: the one whose pattern, back-projected onto the plane of its up
     # face, has the standard's size. Another face's pattern seen at a slant fails this for every box.
-    best: tuple[float, int, np.ndarray] | None = None
+    best: tuple[float, int, tuple[np.ndarray, np.ndarray, float, float]] | None = None
     for i, dims in enumerate(dims_list):
         try:
-            pq = calibration.ideal_to_plane(q, up_height(dims, side))
+            plane_pts = calibration.ideal_to_plane(outline.points, up_height(dims, side))
         except CalibrationError as exc:
             return str(exc)
-        err = _size_error(pq, cell_size(dims, side))
+        fit = fit_rectangle_on_plane(plane_pts, side_of)
+        c = cell_size(dims, side)
+        err = max(abs(fit[2] / (PATTERN_LONG_CELLS * c) - 1), abs(fit[3] / (PATTERN_SHORT_CELLS * c) - 1))
         if best is None or err < best[0]:
-            best = (err, i, pq)
+            best = (err, i, fit)
     assert best is not None
-    size_err, idx, pq = best
+    size_err, idx, (centre, u, _, _) = best
     if size_err > MAX_SIZE_ERROR:
         return f"side {side}: size off by {size_err:.0%} (not this box's up face)"
     dims = dims_list[idx]
     h = up_height(dims, side)
-    (ax, ay), (bx, by), (cx, cy), (dx, dy) = pq.tolist()
-    centre = np.array([(ax + bx + cx + dx) / 4, (ay + by + cy + dy) / 4])
-    ux, uy = (bx + cx - ax - dx) / 2, (by + cy - ay - dy) / 2  # from the u = -2.75 end to the +2.75 end
-    if reversed_:
-        ux, uy = -ux, -uy
+    ux, uy = (-u if reversed_ else u).tolist()
     phi = math.degrees(math.atan2(uy, ux)) % 360.0
     theta, delta = split_direction(phi)
     p, r = _combine(side, phi, centre, h)
     centre_px = centre_raw[0].tolist()
-    e = _side_lengths(q)
     return Detection(
         side,
         p,

@@ -228,7 +228,9 @@ class VisionOptions:
     threshold: str = "otsu"  # or "valley" (the thesis' histogram valley)
     min_area_px: float = 40.0
     min_short_px: float = 3.0
-    min_rectangularity: float = 0.80  # filled area / area of its minimum bounding rectangle
+    # Filled area / area of the minimum bounding rectangle: blur rounds the corners of small patterns
+    # and perspective makes them trapezoids, so this only weeds out shapes far from a rectangle.
+    min_rectangularity: float = 0.65
     aspect_range: tuple[float, float] = (1.8, 7.0)  # long / short extent; the standard is 5.5/1.5 = 3.67
     max_holes: int = 4
     border_px: int = 1  # blobs touching the image border are cut off: not read
