@@ -21,6 +21,7 @@ import logging
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 from app.cli import CliError
 
@@ -143,8 +144,18 @@ async def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def loop_factory() -> Any:
+    """uvloop when installed (uvicorn[standard] brings it), as `serve` gets from uvicorn itself."""
+    try:
+        import uvloop
+    except ImportError:
+        return None
+    return uvloop.new_event_loop
+
+
 def run(args: argparse.Namespace) -> int:
     quiet_libraries()
-    return asyncio.run(_demo(args))
+    with asyncio.Runner(loop_factory=loop_factory()) as runner:
+        return runner.run(_demo(args))
 
 

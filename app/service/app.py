@@ -294,6 +294,7 @@ def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
         token=token,
         max_body_bytes=settings.http.max_upload_bytes + 64_000,
         metrics=metrics_,
+        lookup=lambda epc: found.json if (found := store.get(epc)) is not None else None,
     )
     if settings.http.cors_origins:
         # Added last = outermost, so that preflight requests (which carry no token) are answered.

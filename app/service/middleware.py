@@ -12,10 +12,12 @@ from __future__ import annotations
 import logging
 import time
 import uuid
+from collections.abc import Callable
 from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from app.epc import is_epc
 from app.service.auth import scope_is_authorised
 from app.service.metrics import ServiceMetrics
 from app.service.problems import PROBLEM_MEDIA_TYPE, ProblemError, problem_body
@@ -43,14 +45,31 @@ async def send_problem(
     await send({"type": "http.response.body", "body": payload})
 
 
+_POSE_PREFIX = "/pose/"
+_POSE_ROUTE = "/pose/{epc}"
+
+
 class ServiceMiddleware:
+    """`lookup(epc) -> bytes | None` serves the hot path: a plain `GET /pose/<canonical EPC>` that is
+    in the store is answered here with the stored JSON, skipping routing and parameter validation
+    (measurably the largest cost per request). Anything else — other spellings, `?fresh=true`,
+    unknown EPCs, errors — goes to the documented FastAPI route, which gives the same answer."""
+
     def __init__(
-        self, app: ASGIApp, *, token: str | None, max_body_bytes: int, metrics: ServiceMetrics
+        self,
+        app: ASGIApp,
+        *,
+        token: str | None,
+        max_body_bytes: int,
+        metrics: ServiceMetrics,
+        lookup: Callable[[str], bytes | None] | None = None,
     ) -> None:
         self.app = app
         self.token = token
         self.max_body_bytes = max_body_bytes
         self.metrics = metrics
+        self.lookup = lookup
+        self._children: dict[tuple[str, str, int], tuple[Any, Any]] = {}
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         kind = scope["type"]
@@ -75,6 +94,27 @@ class ServiceMiddleware:
             return
 
         started = time.perf_counter()
+        if self.lookup is not None and scope["method"] == "GET" and not scope["query_string"]:
+            path: str = scope["path"]
+            if path.startswith(_POSE_PREFIX) and is_epc(path[6:]):
+                cached = self.lookup(path[6:])
+                if cached is not None:
+                    await send(
+                        {
+                            "type": "http.response.start",
+                            "status": 200,
+                            "headers": [
+                                (b"content-type", b"application/json"),
+                                (b"content-length", str(len(cached)).encode()),
+                            ],
+                        }
+                    )
+                    await send({"type": "http.response.body", "body": cached})
+                    self._observe(_POSE_ROUTE, "GET", 200, started)
+                    return
+        if scope["method"] in ("GET", "HEAD", "OPTIONS", "DELETE"):
+            await self._call_plain(scope, receive, send, started)
+            return
         status_holder = [500]
         response_started = False
         limit = self.max_body_bytes
@@ -112,35 +152,64 @@ class ServiceMiddleware:
         try:
             await self.app(scope, limited_receive, tracking_send)
         except Exception as exc:
-            if isinstance(exc, ProblemError) and not response_started:
-                await send_problem(
-                    send, exc.status, problem_body(exc.status, exc.title, exc.detail, kind=exc.kind)
-                )
-                status_holder[0] = exc.status
-            else:
-                error_id = uuid.uuid4().hex[:12]
-                log.error(
-                    "unhandled error %s in %s %s",
-                    error_id,
-                    scope.get("method"),
-                    scope.get("path"),
-                    exc_info=exc,
-                )
-                if not response_started:
-                    body = problem_body(
-                        500,
-                        "Internal server error",
-                        f"unexpected error; quote id {error_id} when reporting it",
-                        kind="internal",
-                        error_id=error_id,
-                    )
-                    await send_problem(send, 500, body)
-                status_holder[0] = 500
+            status_holder[0] = await self._failed(scope, send, exc, response_started)
         self._count(scope, status_holder[0], started)
+
+    async def _call_plain(self, scope: Scope, receive: Receive, send: Send, started: float) -> None:
+        """Requests without a body to bound: only the status is tracked (one closure fewer)."""
+        status = 500
+        response_started = False
+
+        async def tracking_send(message: Message) -> None:
+            nonlocal status, response_started
+            if message["type"] == "http.response.start":
+                response_started = True
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, tracking_send)
+        except Exception as exc:
+            status = await self._failed(scope, send, exc, response_started)
+        self._count(scope, status, started)
+
+    async def _failed(self, scope: Scope, send: Send, exc: Exception, response_started: bool) -> int:
+        if isinstance(exc, ProblemError) and not response_started:
+            await send_problem(
+                send, exc.status, problem_body(exc.status, exc.title, exc.detail, kind=exc.kind)
+            )
+            return exc.status
+        error_id = uuid.uuid4().hex[:12]
+        log.error(
+            "unhandled error %s in %s %s", error_id, scope.get("method"), scope.get("path"), exc_info=exc
+        )
+        if not response_started:
+            body = problem_body(
+                500,
+                "Internal server error",
+                f"unexpected error; quote id {error_id} when reporting it",
+                kind="internal",
+                error_id=error_id,
+            )
+            await send_problem(send, 500, body)
+        return 500
 
     def _count(self, scope: Scope, status: int, started: float | None) -> None:
         route = scope.get("route")
         template = getattr(route, "path", None) or "unmatched"
-        self.metrics.http_requests.labels(template, scope.get("method", "?"), str(status)).inc()
+        self._observe(template, scope.get("method", "?"), status, started)
+
+    def _observe(self, template: str, method: str, status: int, started: float | None) -> None:
+        # prometheus_client's labels() validates and locks on every call; keep the children instead.
+        key = (template, method, status)
+        children = self._children.get(key)
+        if children is None:
+            children = (
+                self.metrics.http_requests.labels(template, method, str(status)),
+                self.metrics.http_seconds.labels(template),
+            )
+            if len(self._children) < 1000:  # bounded: templates x methods x statuses
+                self._children[key] = children
+        children[0].inc()
         if started is not None:
-            self.metrics.http_seconds.labels(template).observe(time.perf_counter() - started)
+            children[1].observe(time.perf_counter() - started)

@@ -1,0 +1,184 @@
+"""Shared pieces of the service benchmarks: child processes that print their URL first, wrk runs,
+an open-loop HTTP load generator, Prometheus histogram quantiles, process memory.
+
+Everything targets 127.0.0.1 only, and every load loop is bounded in count and time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+
+REPO = Path(__file__).resolve().parent.parent
+THESIS_EPC = "354A57182C246FFFFFFFFFFF"
+
+
+class Child:
+    """A child process whose first stdout line is where it listens (or what it made)."""
+
+    def __init__(self, args: list[str], env: dict[str, str] | None = None, stdin: bool = False) -> None:
+        self.popen = subprocess.Popen(
+            args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+            stdin=subprocess.PIPE if stdin else subprocess.DEVNULL, env={**os.environ, **(env or {})}, text=True,
+        )
+        assert self.popen.stdout is not None
+        self.first = self.popen.stdout.readline().strip()
+        if not self.first:
+            raise RuntimeError(f"{args} printed nothing (exit {self.popen.poll()})")
+
+    @classmethod
+    def app(cls, *args: str, env: dict[str, str] | None = None, stdin: bool = False) -> Child:
+        return cls([sys.executable, "-m", "app", *args], env, stdin)
+
+    def send(self, line: str) -> None:
+        assert self.popen.stdin is not None
+        self.popen.stdin.write(line + "\n")
+        self.popen.stdin.flush()
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def stop(self) -> int:
+        if self.popen.poll() is None:
+            self.popen.send_signal(signal.SIGINT)
+            try:
+                self.popen.wait(30)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                self.popen.wait()
+        return self.popen.returncode
+
+
+def wait_http(
+    url: str, *, ok: Callable[[httpx.Response], bool] | None = None, timeout_s: float = 60.0,
+    headers: dict[str, str] | None = None,
+) -> httpx.Response:
+    ok = ok or (lambda r: r.status_code == 200)
+    deadline = time.monotonic() + timeout_s
+    last = None
+    while time.monotonic() < deadline:
+        try:
+            last = httpx.get(url, headers=headers, timeout=5)
+            if ok(last):
+                return last
+        except httpx.TransportError:
+            pass
+        time.sleep(0.1)
+    raise RuntimeError(f"{url} not ready: {last and last.text[:300]}")
+
+
+@dataclass
+class WrkResult:
+    rps: float
+    p50_ms: float
+    p99_ms: float
+
+
+def _ms(text: str) -> float:
+    m = re.fullmatch(r"([\d.]+)(us|ms|s)", text)
+    assert m, text
+    value, unit = float(m.group(1)), m.group(2)
+    return value / 1000 if unit == "us" else value * 1000 if unit == "s" else value
+
+
+def wrk(url: str, *, seconds: int = 10, connections: int = 32, threads: int = 2) -> WrkResult:
+    if shutil.which("wrk") is None:
+        raise RuntimeError("wrk is not installed: apt-get install -y wrk")
+    out = subprocess.run(
+        ["wrk", f"-t{threads}", f"-c{connections}", f"-d{seconds}s", "--latency", url],
+        capture_output=True, text=True, check=True, timeout=seconds + 60,
+    ).stdout
+    rps = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))  # type: ignore[union-attr]
+    p50 = _ms(re.search(r"^\s+50%\s+(\S+)\s*$", out, re.M).group(1))  # type: ignore[union-attr]
+    p99 = _ms(re.search(r"^\s+99%\s+(\S+)\s*$", out, re.M).group(1))  # type: ignore[union-attr]
+    if re.search(r"Non-2xx", out):
+        raise RuntimeError(f"wrk saw errors:\n{out}")
+    return WrkResult(rps, p50, p99)
+
+
+async def open_loop(host: str, port: int, path: str, *, rate: float, seconds: float, connections: int = 16,
+                    headers: str = "") -> list[float]:
+    """Requests at a fixed rate (keep-alive, spread over `connections`), each latency measured from
+    its *scheduled* time, so a stall counts against every request it delays (no coordinated omission).
+    Returns latencies in ms; raises if any response is not 200."""
+    request = f"GET {path} HTTP/1.1\r\nHost: {host}\r\n{headers}\r\n".encode()
+    total = int(rate * seconds)
+    latencies: list[float] = []
+    start = time.perf_counter() + 0.2
+
+    async def conn(k: int) -> None:
+        reader, writer = await asyncio.open_connection(host, port)
+        try:
+            for i in range(k, total, connections):
+                due = start + i / rate
+                delay = due - time.perf_counter()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                writer.write(request)
+                head = await reader.readuntil(b"\r\n\r\n")
+                if not head.startswith(b"HTTP/1.1 200"):
+                    raise RuntimeError(head.decode(errors="replace").splitlines()[0])
+                length = int(re.search(rb"(?i)content-length:\s*(\d+)", head).group(1))  # type: ignore[union-attr]
+                await reader.readexactly(length)
+                latencies.append((time.perf_counter() - due) * 1000)
+        finally:
+            writer.close()
+
+    await asyncio.gather(*(conn(k) for k in range(connections)))
+    return latencies
+
+
+def quantile(values: list[float], q: float) -> float:
+    s = sorted(values)
+    return s[min(len(s) - 1, int(q * len(s)))]
+
+
+def histogram(metrics_text: str, name: str) -> dict[float, float]:
+    """Cumulative bucket counts {le: count} of a Prometheus histogram (no labels)."""
+    out: dict[float, float] = {}
+    for m in re.finditer(rf'^{name}_bucket\{{le="([^"]+)"\}} ([\d.e+]+)$', metrics_text, re.M):
+        out[float("inf") if m.group(1) == "+Inf" else float(m.group(1))] = float(m.group(2))
+    return out
+
+
+def bucket_quantile(before: dict[float, float], after: dict[float, float], q: float) -> tuple[float, int]:
+    """The upper bound of the bucket holding quantile q of the observations between two scrapes."""
+    deltas = {le: after[le] - before.get(le, 0.0) for le in after}
+    n = deltas[float("inf")]
+    for le in sorted(deltas):
+        if deltas[le] >= q * n:
+            return le, int(n)
+    return float("inf"), int(n)
+
+
+def counter(metrics_text: str, name: str, labels: str = "") -> float:
+    m = re.search(rf"^{name}{re.escape(labels)} ([\d.e+]+)$", metrics_text, re.M)
+    return float(m.group(1)) if m else 0.0
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def machine() -> str:
+    cpu = "?"
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            cpu = line.split(":", 1)[1].strip()
+            break
+    return f"{os.cpu_count()} cores ({cpu}), Python {sys.version.split()[0]}"
