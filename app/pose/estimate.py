@@ -154,7 +154,7 @@ def _profile_offsets(reach: float) -> np.ndarray:
 
 
 _EDGE_SPAN = (0.15, 0.85)  # the part of each side that is sampled: corners are rounded by blur
-_EDGE_MAX_SAMPLES = 60  # profiles per side; more adds time, not accuracy
+_EDGE_MAX_SAMPLES = 40  # profiles per side; more adds time, not accuracy
 _FRACTIONS = {
     n: np.linspace(_EDGE_SPAN[0], _EDGE_SPAN[1], n, dtype=np.float32)[:, None]
     for n in range(6, _EDGE_MAX_SAMPLES + 1)
@@ -178,7 +178,7 @@ def edge_points(
     pts = corners.tolist()
     cx = (pts[0][0] + pts[1][0] + pts[2][0] + pts[3][0]) / 4
     cy = (pts[0][1] + pts[1][1] + pts[2][1] + pts[3][1]) / 4
-    bases, normals, counts = [], [], []
+    geometry, counts = [], []
     offsets = _profile_offsets(reach)
     for i in range(4):
         (x0, y0), (x1, y1) = pts[i], pts[(i + 1) % 4]
@@ -189,15 +189,12 @@ def edge_points(
         nx, ny = -dy / length, dx / length
         if nx * ((x0 + x1) / 2 - cx) + ny * ((y0 + y1) / 2 - cy) < 0:
             nx, ny = -nx, -ny  # outward
-        count = min(max(int(length), 6), _EDGE_MAX_SAMPLES)
-        bases.append(
-            _FRACTIONS[count] * np.array((dx, dy), np.float32)
-            + np.array((x0 - roi.x0, y0 - roi.y0), np.float32)
-        )
-        normals.append((nx, ny))
-        counts.append(count)
-    base_all = np.concatenate(bases)
-    normal_all = np.repeat(np.array(normals, np.float32), counts, axis=0)
+        geometry.append((dx, dy, x0 - roi.x0, y0 - roi.y0, nx, ny))
+        counts.append(min(max(int(length), 6), _EDGE_MAX_SAMPLES))
+    per_profile = np.array(geometry, np.float32)[np.repeat(np.arange(4), counts)]
+    fractions = np.concatenate([_FRACTIONS[c] for c in counts])
+    base_all = fractions * per_profile[:, 0:2] + per_profile[:, 2:4]
+    normal_all = per_profile[:, 4:6]
     # One two-channel float map: remap reads it without the copies that split x / y maps would need.
     grid = base_all[:, None, :] + offsets[None, :, None] * normal_all[:, None, :]
     vals = cv2.remap(roi.image, grid, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
@@ -335,7 +332,14 @@ def fit_rectangle_on_plane(
     one direction u shared by the four sides (the short sides' points turned a quarter turn), each
     side's offset the mean of its points. Sides 0 and 2 are the long ones, 1 is at the +u end.
     Returns (centre, u, length, width)."""
-    means = np.array([plane_pts[side_of == k].mean(axis=0) for k in range(4)])
+    counts = np.bincount(side_of, minlength=4)
+    means = np.stack(
+        [
+            np.bincount(side_of, plane_pts[:, 0], 4) / counts,
+            np.bincount(side_of, plane_pts[:, 1], 4) / counts,
+        ],
+        axis=1,
+    )
     centred = plane_pts - means[side_of]
     turned = np.where((side_of % 2 == 1)[:, None], np.stack([-centred[:, 1], centred[:, 0]], axis=1), centred)
     sxx, syy = float(turned[:, 0] @ turned[:, 0]), float(turned[:, 1] @ turned[:, 1])

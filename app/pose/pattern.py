@@ -46,16 +46,20 @@ def half_extents(dims: Dims) -> np.ndarray:
     return np.array([dims.height, dims.width, dims.length]) / 2.0
 
 
+def _extent(dims: Dims, axis: int) -> float:
+    # Plain floats: these run for every pattern of every frame, where numpy's call overhead shows.
+    return (dims.height, dims.width, dims.length)[axis]
+
+
 def face_size(dims: Dims, side: int) -> tuple[float, float]:
     """(long, short) edge lengths of a face."""
     g = SIDES[side]
-    ext = half_extents(dims) * 2.0
-    return float(ext[g.long_axis]), float(ext[g.short_axis])
+    return _extent(dims, g.long_axis), _extent(dims, g.short_axis)
 
 
 def up_height(dims: Dims, side: int) -> float:
     """Height h of the face above the surface when this side faces up (the box's extent along the normal)."""
-    return float(half_extents(dims)[SIDES[side].normal_axis] * 2.0)
+    return _extent(dims, SIDES[side].normal_axis)
 
 
 def cell_size(dims: Dims, side: int) -> float:
