@@ -26,7 +26,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from service_common import (  # noqa: E402
+from service_common import (
     THESIS_EPC,
     Child,
     bucket_quantile,
@@ -84,28 +84,48 @@ def bench_rest(seconds: int) -> dict[str, object]:
         elapsed = time.monotonic() - t0
         after = wait_http(service.first + "/metrics").text
         poses = counter(after, "rfid_pose_poses_total", '{status="ok"}') - counter(
-            before, "rfid_pose_poses_total", '{status="ok"}')
-        rounds_done = counter(after, "rfid_pose_reader_rounds_total") - counter(before, "rfid_pose_reader_rounds_total")
-        lag_q, lag_n = bucket_quantile(histogram(before, "rfid_pose_event_loop_lag_seconds"),
-                                       histogram(after, "rfid_pose_event_loop_lag_seconds"), 0.99)
+            before, "rfid_pose_poses_total", '{status="ok"}'
+        )
+        rounds_done = counter(after, "rfid_pose_reader_rounds_total") - counter(
+            before, "rfid_pose_reader_rounds_total"
+        )
+        lag_q, lag_n = bucket_quantile(
+            histogram(before, "rfid_pose_event_loop_lag_seconds"),
+            histogram(after, "rfid_pose_event_loop_lag_seconds"),
+            0.99,
+        )
 
         fixed = {}
-        for name, child, p in (("service", service, path), ("service_routed", service, routed), ("peer", peer, path)):
+        for name, child, p in (
+            ("service", service, path),
+            ("service_routed", service, routed),
+            ("peer", peer, path),
+        ):
             host, port = child.first.removeprefix("http://").split(":")
             lat = asyncio.run(open_loop(host, int(port), p, rate=1000, seconds=seconds))
-            fixed[name] = {"p50_ms": round(quantile(lat, 0.5), 2), "p99_ms": round(quantile(lat, 0.99), 2),
-                           "max_ms": round(max(lat), 2), "requests": len(lat)}
+            fixed[name] = {
+                "p50_ms": round(quantile(lat, 0.5), 2),
+                "p99_ms": round(quantile(lat, 0.99), 2),
+                "max_ms": round(max(lat), 2),
+                "requests": len(lat),
+            }
         svc = statistics.mean(r.rps for r in rounds["service"])
         svc_routed = statistics.mean(r.rps for r in rounds["service_routed"])
         bare = statistics.mean(r.rps for r in rounds["peer"])
         return {
-            "wrk_rounds": {k: [{"rps": round(r.rps), "p50_ms": r.p50_ms, "p99_ms": r.p99_ms} for r in v]
-                           for k, v in rounds.items()},
-            "service_rps": round(svc), "service_routed_rps": round(svc_routed), "peer_rps": round(bare),
-            "ratio": round(svc / bare, 3), "ratio_routed": round(svc_routed / bare, 3),
+            "wrk_rounds": {
+                k: [{"rps": round(r.rps), "p50_ms": r.p50_ms, "p99_ms": r.p99_ms} for r in v]
+                for k, v in rounds.items()
+            },
+            "service_rps": round(svc),
+            "service_routed_rps": round(svc_routed),
+            "peer_rps": round(bare),
+            "ratio": round(svc / bare, 3),
+            "ratio_routed": round(svc_routed / bare, 3),
             "poses_per_s_during_wrk": round(poses / elapsed, 2),
             "reader_rounds_per_s_during_wrk": round(rounds_done / elapsed, 2),
-            "loop_lag_p99_ms_during_wrk_bucket_bound": lag_q * 1000, "loop_lag_samples": lag_n,
+            "loop_lag_p99_ms_during_wrk_bucket_bound": lag_q * 1000,
+            "loop_lag_samples": lag_n,
             "fixed_1000_rps": fixed,
         }
     finally:
@@ -121,16 +141,25 @@ def bench_loop_lag_1080p(seconds: int) -> dict[str, object]:
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-1080p-"))
     cam = CameraModel.thesis_bench(1920, 1080)
-    image = render([BoxPlacement(Dims.sorted(254, 127, 50.8), 1, 30.0, 200.0, 150.0, THESIS_EPC)], cam, seed=1).image
+    image = render(
+        [BoxPlacement(Dims.sorted(254, 127, 50.8), 1, 30.0, 200.0, 150.0, THESIS_EPC)], cam, seed=1
+    ).image
     cv2.imwrite(str(tmp / "shelf.png"), image)
     (tmp / "cal.json").write_text(json.dumps(cam.to_calibration().to_file()))
     store = Child.app("pml-store", "--dir", "pml_store", "--port", "0")
     sim = Child.app("reader-sim", "--protocol", "r2000", "--pty", "--tag", f"{THESIS_EPC}:1", "--no-stdin")
-    service = Child.app("serve", "--port", "0", env={
-        "RFID_POSE_READER__URL": sim.first, "RFID_POSE_PML__URL_TEMPLATE": store.first + "/{epc}.xml",
-        "RFID_POSE_CAMERA__SOURCE": f"file:{tmp / 'shelf.png'}", "RFID_POSE_CAMERA__CALIBRATION": str(tmp / "cal.json"),
-        "RFID_POSE_POSE__REPOSE_INTERVAL_S": "0.1",
-    })
+    service = Child.app(
+        "serve",
+        "--port",
+        "0",
+        env={
+            "RFID_POSE_READER__URL": sim.first,
+            "RFID_POSE_PML__URL_TEMPLATE": store.first + "/{epc}.xml",
+            "RFID_POSE_CAMERA__SOURCE": f"file:{tmp / 'shelf.png'}",
+            "RFID_POSE_CAMERA__CALIBRATION": str(tmp / "cal.json"),
+            "RFID_POSE_POSE__REPOSE_INTERVAL_S": "0.1",
+        },
+    )
     try:
         wait_http(service.first + f"/pose/{THESIS_EPC}", ok=_pose_ok)
         before = wait_http(service.first + "/metrics").text
@@ -138,16 +167,27 @@ def bench_loop_lag_1080p(seconds: int) -> dict[str, object]:
         time.sleep(seconds)
         after = wait_http(service.first + "/metrics").text
         elapsed = time.monotonic() - t0
-        q99, n = bucket_quantile(histogram(before, "rfid_pose_event_loop_lag_seconds"),
-                                 histogram(after, "rfid_pose_event_loop_lag_seconds"), 0.99)
-        q50, _ = bucket_quantile(histogram(before, "rfid_pose_event_loop_lag_seconds"),
-                                 histogram(after, "rfid_pose_event_loop_lag_seconds"), 0.50)
+        q99, n = bucket_quantile(
+            histogram(before, "rfid_pose_event_loop_lag_seconds"),
+            histogram(after, "rfid_pose_event_loop_lag_seconds"),
+            0.99,
+        )
+        q50, _ = bucket_quantile(
+            histogram(before, "rfid_pose_event_loop_lag_seconds"),
+            histogram(after, "rfid_pose_event_loop_lag_seconds"),
+            0.50,
+        )
         poses = counter(after, "rfid_pose_poses_total", '{status="ok"}') - counter(
-            before, "rfid_pose_poses_total", '{status="ok"}')
+            before, "rfid_pose_poses_total", '{status="ok"}'
+        )
         core = histogram(after, "rfid_pose_pose_core_seconds")
-        return {"poses_per_s": round(poses / elapsed, 2), "loop_lag_p50_ms_bucket_bound": q50 * 1000,
-                "loop_lag_p99_ms_bucket_bound": q99 * 1000, "samples": n,
-                "pose_core_runs": int(core.get(float("inf"), 0))}
+        return {
+            "poses_per_s": round(poses / elapsed, 2),
+            "loop_lag_p50_ms_bucket_bound": q50 * 1000,
+            "loop_lag_p99_ms_bucket_bound": q99 * 1000,
+            "samples": n,
+            "pose_core_runs": int(core.get(float("inf"), 0)),
+        }
     finally:
         service.stop()
         sim.stop()

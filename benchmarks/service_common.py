@@ -29,8 +29,13 @@ class Child:
 
     def __init__(self, args: list[str], env: dict[str, str] | None = None, stdin: bool = False) -> None:
         self.popen = subprocess.Popen(
-            args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-            stdin=subprocess.PIPE if stdin else subprocess.DEVNULL, env={**os.environ, **(env or {})}, text=True,
+            args,
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
+            env={**os.environ, **(env or {})},
+            text=True,
         )
         assert self.popen.stdout is not None
         self.first = self.popen.stdout.readline().strip()
@@ -62,7 +67,10 @@ class Child:
 
 
 def wait_http(
-    url: str, *, ok: Callable[[httpx.Response], bool] | None = None, timeout_s: float = 60.0,
+    url: str,
+    *,
+    ok: Callable[[httpx.Response], bool] | None = None,
+    timeout_s: float = 60.0,
     headers: dict[str, str] | None = None,
 ) -> httpx.Response:
     ok = ok or (lambda r: r.status_code == 200)
@@ -98,7 +106,10 @@ def wrk(url: str, *, seconds: int = 10, connections: int = 32, threads: int = 2)
         raise RuntimeError("wrk is not installed: apt-get install -y wrk")
     out = subprocess.run(
         ["wrk", f"-t{threads}", f"-c{connections}", f"-d{seconds}s", "--latency", url],
-        capture_output=True, text=True, check=True, timeout=seconds + 60,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=seconds + 60,
     ).stdout
     rps = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))  # type: ignore[union-attr]
     p50 = _ms(re.search(r"^\s+50%\s+(\S+)\s*$", out, re.M).group(1))  # type: ignore[union-attr]
@@ -108,8 +119,9 @@ def wrk(url: str, *, seconds: int = 10, connections: int = 32, threads: int = 2)
     return WrkResult(rps, p50, p99)
 
 
-async def open_loop(host: str, port: int, path: str, *, rate: float, seconds: float, connections: int = 16,
-                    headers: str = "") -> list[float]:
+async def open_loop(
+    host: str, port: int, path: str, *, rate: float, seconds: float, connections: int = 16, headers: str = ""
+) -> list[float]:
     """Requests at a fixed rate (keep-alive, spread over `connections`), each latency measured from
     its *scheduled* time, so a stall counts against every request it delays (no coordinated omission).
     Returns latencies in ms; raises if any response is not 200."""

@@ -208,3 +208,29 @@ async def test_cors_origins_are_configurable():
         assert pre.headers["access-control-allow-origin"] == "http://dash.example"
         r = await client.get("/healthz", headers={"Origin": "http://evil.example"})
         assert "access-control-allow-origin" not in r.headers
+
+
+async def test_the_stored_json_fast_path_answers_like_the_route():
+    app, poller, world = build_test_app(service_settings(api_token=TOKEN))
+    world.put(catalogue()[THESIS_EPC])
+    good = {"Authorization": f"Bearer {TOKEN}"}
+    async with running(app) as client:
+        poller.push([THESIS_EPC])
+
+        async def posed():
+            r = await client.get(f"/pose/{THESIS_EPC.lower()}", headers=good)
+            return r.status_code == 200 and r.json()["status"] == "ok"
+
+        await wait_for(posed)
+        fast = await client.get(f"/pose/{THESIS_EPC}", headers=good)  # canonical: middleware fast path
+        routed = await client.get(f"/pose/{THESIS_EPC.lower()}", headers=good)  # through the FastAPI route
+        assert fast.status_code == routed.status_code == 200
+        assert fast.content == routed.content and fast.headers["content-type"] == "application/json"
+        assert (await client.get(f"/pose/{THESIS_EPC}")).status_code == 401  # the fast path is behind auth
+        text = (await client.get("/metrics", headers=good)).text
+    line = next(
+        ln
+        for ln in text.splitlines()
+        if ln.startswith('rfid_pose_http_requests_total{method="GET",route="/pose/{epc}",status="200"}')
+    )
+    assert float(line.split()[-1]) >= 2
