@@ -1,0 +1,332 @@
+"""docker/docker-compose.yml, parsed and cross-checked against the project (no Docker engine here).
+
+Every command in it is a real `rfid-pose` subcommand whose arguments its own parser accepts; every
+port agrees with the Dockerfile, nginx.conf and the commands that listen on it; every RFID_POSE_* key
+(in the compose file and in rfid-pose.env.example) is a setting and its value passes the settings'
+validation (and the parts build from it); every volume's host path exists and every container path a
+setting names is inside a volume; the sim profile's reader and camera show the same boxes, whose PML
+documents exist; healthchecks exist wherever `depends_on` waits for `service_healthy`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import importlib
+import re
+import shlex
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit
+
+import pytest
+import yaml
+from pydantic import BaseModel
+
+from app.cli import COMMANDS
+from app.settings import Settings
+
+REPO = Path(__file__).resolve().parent.parent
+DOCKER = REPO / "docker"
+COMPOSE = DOCKER / "docker-compose.yml"
+ENV_EXAMPLE = DOCKER / "rfid-pose.env.example"
+IMAGE_SERVICES = ("rfid-pose", "reader-sim", "rfid-pose-sim")
+# Host paths the operator provides (docs/deployment.md says how); everything else must be in the repo.
+OPERATOR_PATHS = {"./config"}
+
+pytestmark = pytest.mark.timeout(60)
+
+
+# -- helpers --------------------------------------------------------------------------------------------
+
+
+def interpolate(value: Any, env: dict[str, str] | None = None) -> Any:
+    """Compose's `${VAR}`, `${VAR:-default}` and `$$`, with `env` (defaults when unset), recursively."""
+    env = env or {}
+    if isinstance(value, dict):
+        return {k: interpolate(v, env) for k, v in value.items()}
+    if isinstance(value, list):
+        return [interpolate(v, env) for v in value]
+    if not isinstance(value, str):
+        return value
+
+    def sub(m: re.Match[str]) -> str:
+        if m.group(0) == "$$":
+            return "$"
+        name, default = m.group(1), m.group(3)
+        return env.get(name) or (default if default is not None else "")
+
+    return re.sub(r"\$\$|\$\{(\w+)(:-([^}]*))?\}", sub, value)
+
+
+def compose() -> dict[str, Any]:
+    doc = yaml.safe_load(COMPOSE.read_text())
+    return {k: v for k, v in interpolate(doc).items() if not k.startswith("x-")}
+
+
+def environment_of(service: dict[str, Any]) -> dict[str, str]:
+    env = service.get("environment") or {}
+    if isinstance(env, list):
+        env = dict(item.split("=", 1) for item in env)
+    return {k: str(v) for k, v in env.items()}
+
+
+def env_file_values(path: Path) -> dict[str, str]:
+    out = {}
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if line and not line.startswith("#"):
+            key, sep, value = line.partition("=")
+            assert sep, f"{path.name}: {line!r} is not KEY=VALUE"
+            out[key.strip()] = value.strip()
+    return out
+
+
+def setting_path_of(key: str) -> tuple[str, ...] | None:
+    """RFID_POSE_READER__URL -> ("reader", "url") when that is a field of Settings, else None."""
+    if not key.startswith("RFID_POSE_"):
+        return None
+    parts = tuple(p.lower() for p in key.removeprefix("RFID_POSE_").split("__"))
+    model: Any = Settings
+    for i, part in enumerate(parts):
+        fields = getattr(model, "model_fields", {})
+        if part not in fields:
+            return None
+        annotation = fields[part].annotation
+        if i < len(parts) - 1:
+            if not (isinstance(annotation, type) and issubclass(annotation, BaseModel)):
+                return None
+            model = annotation
+    return parts
+
+
+def volumes_of(service: dict[str, Any]) -> list[tuple[str, str, bool]]:
+    """(host, container, read_only) of each bind mount."""
+    out = []
+    for v in service.get("volumes", []):
+        assert isinstance(v, str), "write volumes as host:container[:ro]"
+        host, container, *mode = v.split(":")
+        out.append((host, container, "ro" in mode))
+    return out
+
+
+def host_path_of(service: dict[str, Any], container_path: str) -> Path | None:
+    """Where a container path comes from on the host, through the service's volumes (None: not mounted)."""
+    for host, target, _ in volumes_of(service):
+        if container_path == target or container_path.startswith(target.rstrip("/") + "/"):
+            return (DOCKER / host / Path(container_path).relative_to(target)).resolve()
+    return None
+
+
+def parse_command(argv: list[str]) -> argparse.Namespace:
+    """argv as `rfid-pose` would take it: the subcommand's own parser must accept the rest."""
+    assert argv[0] == "rfid-pose", argv
+    assert argv[1] in COMMANDS, f"{argv[1]} is not an rfid-pose command"
+    module = importlib.import_module(COMMANDS[argv[1]][0])
+    parser = argparse.ArgumentParser(prog=f"rfid-pose {argv[1]}", exit_on_error=False)
+    module.add_arguments(parser)
+    try:
+        return parser.parse_args(argv[2:])
+    except SystemExit as exc:  # argparse exits on some errors even with exit_on_error=False
+        raise AssertionError(f"rfid-pose {argv[1]} rejects {argv[2:]}") from exc
+
+
+def dockerfile() -> Any:
+    from test_docker_files import parse_dockerfile
+
+    return parse_dockerfile()[1][-1]
+
+
+def nginx_listen_port() -> int:
+    m = re.search(r"^\s*listen\s+(\d+)\s*;", (DOCKER / "nginx.conf").read_text(), re.MULTILINE)
+    assert m, "nginx.conf: no `listen PORT;`"
+    return int(m.group(1))
+
+
+def command_of(name: str, service: dict[str, Any]) -> list[str]:
+    cmd = service.get("command")
+    if cmd is None:
+        exec_form = dockerfile().all("CMD")[-1].exec_form()
+        assert exec_form is not None
+        return exec_form
+    return cmd if isinstance(cmd, list) else shlex.split(cmd)
+
+
+# -- the checks -----------------------------------------------------------------------------------------
+
+
+def test_services_and_profiles() -> None:
+    services = compose()["services"]
+    assert set(services) == {"pml-store", *IMAGE_SERVICES}
+    assert "profiles" not in services["pml-store"]  # the store runs in both modes
+    assert services["rfid-pose"]["profiles"] == ["hardware"]
+    assert services["reader-sim"]["profiles"] == services["rfid-pose-sim"]["profiles"] == ["sim"]
+
+
+def test_image_services_build_the_dockerfile_from_the_repository_root() -> None:
+    services = compose()["services"]
+    images = set()
+    for name in IMAGE_SERVICES:
+        build = services[name]["build"]
+        context = (DOCKER / build["context"]).resolve()
+        assert context == REPO, name
+        assert (context / build["dockerfile"]).resolve() == DOCKER / "Dockerfile"
+        images.add(services[name]["image"])
+    assert len(images) == 1  # one image, built once, for all three
+
+
+def test_every_command_is_an_rfid_pose_command_its_parser_accepts() -> None:
+    services = compose()["services"]
+    for name in IMAGE_SERVICES:
+        argv = command_of(name, services[name])
+        args = parse_command(argv)
+        if name == "reader-sim":
+            assert args.tcp and args.host == "0.0.0.0" and args.no_stdin and args.control_port
+    # pml-store is nginx with its default command (nginx -g 'daemon off;'): the config is ours.
+    assert services["pml-store"]["image"].startswith("nginx:") and "command" not in services["pml-store"]
+
+
+def test_ports_agree_with_the_dockerfile_nginx_and_the_simulator() -> None:
+    services = compose()["services"]
+    final = dockerfile()
+    http_port = final.env()["RFID_POSE_HTTP__PORT"]
+    for name in ("rfid-pose", "rfid-pose-sim"):
+        (mapping,) = services[name]["ports"]
+        host, container = mapping.rsplit(":", 1)
+        assert container == http_port and host == "8000", mapping  # 8000 unless RFID_POSE_PORT says
+    assert services["pml-store"]["expose"] == [str(nginx_listen_port())]
+    sim = parse_command(command_of("reader-sim", services["reader-sim"]))
+    assert set(services["reader-sim"]["expose"]) == {str(sim.tcp), str(sim.control_port)}
+
+
+def test_urls_in_the_settings_point_at_the_services() -> None:
+    services = compose()["services"]
+    sim = parse_command(command_of("reader-sim", services["reader-sim"]))
+    location = re.search(r'location ~ "([^"]+)"', (DOCKER / "nginx.conf").read_text())
+    assert location
+    for name in ("rfid-pose", "rfid-pose-sim"):
+        env = environment_of(services[name])
+        pml = urlsplit(env["RFID_POSE_PML__URL_TEMPLATE"])
+        assert pml.hostname == "pml-store" and pml.port == nginx_listen_port(), name
+        assert re.fullmatch(location.group(1), pml.path.replace("{epc}", "3034257BF7194E4000003039"))
+        assert "pml-store" in services[name]["depends_on"]
+    env = environment_of(services["rfid-pose-sim"])
+    reader = urlsplit(env["RFID_POSE_READER__URL"])
+    assert reader.scheme == "socket" and reader.hostname == "reader-sim" and reader.port == sim.tcp
+    assert env["RFID_POSE_READER__PROTOCOL"] == sim.protocol
+
+
+def test_every_env_key_is_a_setting() -> None:
+    services = compose()["services"]
+    keys = set(env_file_values(ENV_EXAMPLE))
+    for name in IMAGE_SERVICES:
+        keys |= set(environment_of(services[name]))
+    unknown = sorted(k for k in keys if setting_path_of(k) is None)
+    assert not unknown, f"not settings of rfid-pose serve: {unknown}"
+
+
+def _host_env(name: str, service: dict[str, Any], env: dict[str, str]) -> dict[str, str]:
+    """The service's settings with container paths replaced by where they come from on the host
+    (the operator's calibration by the bundled sample one)."""
+    out = dict(env)
+    calib = out.get("RFID_POSE_CAMERA__CALIBRATION")
+    if calib:
+        host = host_path_of(service, calib)
+        assert host is not None, f"{name}: {calib} is not inside a volume"
+        out["RFID_POSE_CAMERA__CALIBRATION"] = str(
+            host if host.is_file() else REPO / "app" / "samples" / "shelf_calibration.json"
+        )
+    source = out.get("RFID_POSE_CAMERA__SOURCE", "")
+    if source.startswith("synthetic:"):
+        path = source.removeprefix("synthetic:")
+        host = host_path_of(service, path)
+        assert host is not None and host.is_file(), f"{name}: scene {path} is not a mounted file"
+        out["RFID_POSE_CAMERA__SOURCE"] = f"synthetic:{host}"
+    return out
+
+
+@pytest.mark.parametrize("name", ["rfid-pose", "rfid-pose-sim"])
+def test_the_settings_of_each_mode_validate_and_build(name: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    from app.service.app import build_parts
+    from app.settings import load_settings
+
+    services = compose()["services"]
+    service = services[name]
+    env: dict[str, str] = {}
+    for entry in service.get("env_file", []):
+        path = entry["path"] if isinstance(entry, dict) else entry
+        example = DOCKER / (path + ".example")
+        assert (DOCKER / path).is_file() or example.is_file(), f"{name}: env_file {path} has no .example"
+        env.update(env_file_values(DOCKER / path if (DOCKER / path).is_file() else example))
+    env.update(environment_of(service))
+    env.update({k: v for k, v in dockerfile().env().items() if k.startswith("RFID_POSE_")})
+    for key in list(__import__("os").environ):
+        if key.startswith("RFID_POSE_"):
+            monkeypatch.delenv(key)
+    for key, value in _host_env(name, service, env).items():
+        monkeypatch.setenv(key, value)
+    settings = load_settings()
+    assert settings.http.host == "0.0.0.0" and settings.http.port == 8000
+    parts = build_parts(settings)  # builds, opens nothing: the reader, camera and PML client as configured
+    asyncio.run(parts.pml.aclose())
+    if name == "rfid-pose":
+        devices = {d.split(":")[1] for d in service["devices"]}
+        assert settings.reader.url in devices  # the serial device it reads is passed through
+        assert settings.camera.source == "opencv:0" and "/dev/video0" in devices
+        assert {"dialout", "video"} <= set(service["group_add"])
+    else:
+        assert type(parts.camera).__name__ == "SyntheticCamera"
+
+
+def test_volumes_exist_and_the_store_is_read_only() -> None:
+    services = compose()["services"]
+    for name, service in services.items():
+        for host, _target, _ro in volumes_of(service):
+            if host in OPERATOR_PATHS:
+                continue
+            assert (DOCKER / host).exists(), f"{name}: volume source {host} does not exist"
+    store = {target: (host, ro) for host, target, ro in volumes_of(services["pml-store"])}
+    conf = (DOCKER / "nginx.conf").read_text()
+    root = re.search(r"^\s*root\s+(\S+)\s*;", conf, re.MULTILINE)
+    assert root and store[root.group(1)] == ("../pml_store", True)
+    assert store["/etc/nginx/nginx.conf"] == ("./nginx.conf", True)
+    assert services["pml-store"].get("read_only") is True
+    guide = (REPO / "docs" / "deployment.md").read_text()
+    for path in OPERATOR_PATHS:
+        assert path.removeprefix("./") in guide, f"docs/deployment.md must say what goes into {path}"
+
+
+def test_the_sim_reader_and_camera_show_the_same_boxes_and_their_pml_exists() -> None:
+    from drivers.world import load_scene
+
+    services = compose()["services"]
+    sim = parse_command(command_of("reader-sim", services["reader-sim"]))
+    tags = {t.split(":")[0]: int(t.split(":")[1]) if ":" in t else 1 for t in sim.tag}
+    source = environment_of(services["rfid-pose-sim"])["RFID_POSE_CAMERA__SOURCE"].removeprefix("synthetic:")
+    scene_file = host_path_of(services["rfid-pose-sim"], source)
+    assert scene_file is not None
+    scene = {b.epc: b.antenna for b in load_scene(scene_file)}
+    assert scene == tags and scene
+    for epc in scene:
+        assert (REPO / "pml_store" / f"{epc}.xml").is_file(), epc
+
+
+def test_healthchecks_wherever_depends_on_waits_for_them() -> None:
+    services = compose()["services"]
+    image_health = dockerfile().all("HEALTHCHECK")
+    for name, service in services.items():
+        for dep, cond in service.get("depends_on", {}).items():
+            assert cond == {"condition": "service_healthy"}, (name, dep)
+            target = services[dep]
+            assert "healthcheck" in target or (dep in IMAGE_SERVICES and image_health), dep
+    store_check = " ".join(services["pml-store"]["healthcheck"]["test"])
+    assert f"127.0.0.1:{nginx_listen_port()}/healthz" in store_check
+    assert "location = /healthz" in (DOCKER / "nginx.conf").read_text()
+    sim = parse_command(command_of("reader-sim", services["reader-sim"]))
+    sim_check = services["reader-sim"]["healthcheck"]["test"]
+    assert f"('127.0.0.1', {sim.control_port})" in sim_check[-1]
+
+
+def test_interpolation_helper() -> None:
+    assert interpolate("${A:-x}-${B}-$$", {"B": "b"}) == "x-b-$"
+    assert interpolate({"k": ["${A:-/dev/ttyUSB0}:/dev/ttyUSB0"]}) == {"k": ["/dev/ttyUSB0:/dev/ttyUSB0"]}
