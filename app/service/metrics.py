@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
@@ -127,7 +126,3 @@ def labelled_counter(name: str, doc: str, label: str, values: dict[str, int]) ->
     for key, value in sorted(values.items()):
         fam.add_metric([key], value)
     return fam
-
-
-def now() -> float:
-    return time.monotonic()

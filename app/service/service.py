@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import asyncio
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from app.service.hub import Hub
@@ -21,6 +22,10 @@ class Service:
     hub: Hub
     metrics: ServiceMetrics
     orchestrator: Orchestrator | None = None  # set by the lifespan once the parts are up
+    # POST /detect decodes and poses whole images: at most this many at once, and few waiting.
+    detect_slots: asyncio.Semaphore = field(default_factory=lambda: asyncio.Semaphore(2))
+    detect_waiting: int = 0
+    max_detect_waiting: int = 4
 
     def require_orchestrator(self) -> Orchestrator:
         from app.service.problems import ProblemError

@@ -118,7 +118,7 @@ def _decode(data: bytes) -> np.ndarray | None:
                 }
             }
         },
-        **problem_responses(413, 415, 422),
+        **problem_responses(413, 415, 422, 503),
     },
 )
 async def detect(
@@ -163,17 +163,27 @@ async def detect(
         raise ProblemError(422, "Bad dimensions", str(exc), kind="bad-dimensions") from None
     data = await image.read()
     check_image_bytes(data)
-    decoded = await asyncio.to_thread(_decode, data)
-    if decoded is None:
-        raise ProblemError(422, "Bad image", "OpenCV could not decode the image", kind="bad-image")
-    started = time.perf_counter()
-    try:
-        poses = await orch.detect(decoded, dims, epc=key, calibration=calib, method=method)
-    except ValueError as exc:  # CalibrationError: the image does not fit the calibration
+    if svc.detect_waiting >= svc.max_detect_waiting:
         raise ProblemError(
-            422, "Image does not fit the calibration", str(exc), kind="calibration-mismatch"
-        ) from None
-    elapsed_ms = (time.perf_counter() - started) * 1000
+            503, "Busy", "too many images are being posed; try again shortly", kind="busy",
+            headers={"Retry-After": "1"},
+        )
+    svc.detect_waiting += 1
+    try:
+        async with svc.detect_slots:
+            decoded = await asyncio.to_thread(_decode, data)
+            if decoded is None:
+                raise ProblemError(422, "Bad image", "OpenCV could not decode the image", kind="bad-image")
+            started = time.perf_counter()
+            try:
+                poses = await orch.detect(decoded, dims, epc=key, calibration=calib, method=method)
+            except ValueError as exc:  # CalibrationError: the image does not fit the calibration
+                raise ProblemError(
+                    422, "Image does not fit the calibration", str(exc), kind="calibration-mismatch"
+                ) from None
+            elapsed_ms = (time.perf_counter() - started) * 1000
+    finally:
+        svc.detect_waiting -= 1
     error = (
         None
         if poses
