@@ -436,7 +436,9 @@ def test_dashboard_in_chromium_follows_the_demo_and_survives_a_dropped_websocket
 
         shot = demo["tmp"] / "dashboard.png"
         page.screenshot(path=str(shot), full_page=True)
-        if not CI:  # the README's picture; a CI clone need not be touched
+        # The README's picture: written when asked (RFID_POSE_UPDATE_SCREENSHOT=1) or missing, so that
+        # running the tests does not change a tracked file every time; never in a CI clone.
+        if not CI and (os.environ.get("RFID_POSE_UPDATE_SCREENSHOT") == "1" or not SCREENSHOT.exists()):
             SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy(shot, SCREENSHOT)
 

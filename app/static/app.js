@@ -10,6 +10,7 @@
 
 const TOKEN_KEY = "rfid-pose-token";
 const STATUS_POLL_MS = 2000;
+const POSES_POLL_MS = 5000;
 const FRAME_POLL_MS = 1000;
 const BACKOFF_MIN_MS = 500;
 const BACKOFF_MAX_MS = 10000;
@@ -605,6 +606,28 @@ async function loadScene() {
   }
 }
 
+// The websocket sends a pose when it changes, not each time a box that stays put is posed again, so
+// the frame and time of a still box's pose go stale on the page while the service keeps re-posing it.
+// GET /poses now and then brings those in (only where it has a newer frame: the websocket may have
+// delivered something newer meanwhile), so the table's ages say how old the pose really is.
+async function pollPoses() {
+  if (!state.ws || state.ws.readyState !== WebSocket.OPEN) return; // the snapshot on reconnect does it
+  try {
+    const r = await api("/poses");
+    if (!r.ok) { setError("poses", await problemText(r)); return; }
+    let changed = false;
+    for (const pose of await r.json()) {
+      const have = state.poses.get(pose.epc);
+      const newer = have && pose.captured_at && (!have.captured_at || Date.parse(pose.captured_at) > Date.parse(have.captured_at));
+      if (!have || newer) { acceptPose(pose); changed = true; }
+    }
+    setError("poses", null);
+    if (changed) render();
+  } catch (err) {
+    if (!(err instanceof AuthError)) setError("poses", `cannot reach the service: ${err.message}`);
+  }
+}
+
 // ----------------------------------------------------------------------------------------------- frame
 
 async function pollFrame() {
@@ -669,6 +692,7 @@ async function start() {
   pollStatus();
   pollFrame();
   timers.push(setInterval(pollStatus, STATUS_POLL_MS));
+  timers.push(setInterval(pollPoses, POSES_POLL_MS));
   timers.push(setInterval(pollFrame, FRAME_POLL_MS));
   timers.push(setInterval(refreshAges, 1000));
 }
