@@ -16,7 +16,6 @@ the board they showed, a default for `calibrate surface`. Unknown keys are an er
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -25,7 +24,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from app.calibrate.board import BoardSpec
-from app.pose.calibration import CalibrationError, PinholeFile
+from app.pose.calibration import CalibrationError, PinholeFile, load_json_file
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 
@@ -132,16 +131,4 @@ def intrinsics_from_dict(doc: Any) -> CameraIntrinsics:
 
 def load_intrinsics(path: str | Path) -> CameraIntrinsics:
     """Read and validate an intrinsics file; CalibrationError names the file and the field."""
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise CalibrationError(f"cannot read intrinsics {p}: {exc.strerror or exc}") from None
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise CalibrationError(f"{p}: not JSON ({exc.msg} at line {exc.lineno})") from None
-    try:
-        return intrinsics_from_dict(doc)
-    except CalibrationError as exc:
-        raise CalibrationError(f"{p}: {exc}") from None
+    return load_json_file(path, "intrinsics", intrinsics_from_dict)

@@ -12,8 +12,9 @@ from __future__ import annotations
 import json
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, TypeVar
 
 import cv2
 import numpy as np
@@ -26,6 +27,7 @@ from app.pose.distortion import (
 )
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+T = TypeVar("T")
 
 
 _ZERO3 = np.zeros(3)
@@ -333,18 +335,24 @@ def calibration_from_dict(doc: Any) -> Calibration:
     raise CalibrationError(f"model: must be 'pinhole' or 'fov', got {model!r}")
 
 
-def load_calibration(path: str | Path) -> Calibration:
-    """Read and validate a SPEC §6 calibration file."""
+def load_json_file(path: str | Path, what: str, parse: Callable[[Any], T]) -> T:
+    """Read a JSON file and hand it to `parse`; every failure is a one-line CalibrationError that
+    names the file (and, from `parse`, the field)."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
-        raise CalibrationError(f"cannot read calibration {p}: {exc.strerror or exc}") from None
+        raise CalibrationError(f"cannot read {what} {p}: {exc.strerror or exc}") from None
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as exc:
         raise CalibrationError(f"{p}: not JSON ({exc.msg} at line {exc.lineno})") from None
     try:
-        return calibration_from_dict(doc)
+        return parse(doc)
     except CalibrationError as exc:
         raise CalibrationError(f"{p}: {exc}") from None
+
+
+def load_calibration(path: str | Path) -> Calibration:
+    """Read and validate a SPEC §6 calibration file."""
+    return load_json_file(path, "calibration", calibration_from_dict)
