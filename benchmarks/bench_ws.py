@@ -4,9 +4,11 @@ stalled client (a raw socket that completes the handshake and never reads).
 The server is the real app (create_app, hub, store, uvicorn on loopback) in a child process, fed by a
 publisher task that stores a moving pose 30 times a second (no reader or camera: this measures the
 fan-out). The clients run in this process. Latency = receive time - the pose's `captured_at` (same
-machine, same wall clock). Runs: baseline, with the stalled client, baseline again. Memory is the
-server's RSS sampled every second. Targets: with the stall, others' p50/p99 <= 1.5x the baseline;
-memory flat.
+machine, same wall clock). Five runs alternate baseline and one stalled client; memory is the
+server's RSS sampled every second (growth per run would show). Targets: with the stall, others'
+p50/p99 <= 1.5x the baseline; memory flat. A stalled client is closed (1013) only once its socket
+blocks, i.e. after the kernel buffers (megabytes on loopback) fill: at 30 poses/s that takes longer
+than a run, which tests/test_ws_slow_client.py covers with big messages instead.
 
 Run: `python benchmarks/bench_ws.py [--clients 200] [--rate 30] [--seconds 15]`
 """
@@ -154,7 +156,9 @@ def main() -> None:
         url = server.first.replace("http", "ws") + "/ws/poses"
         time.sleep(1.0)
         out = {}
-        for name, stalled in (("baseline", False), ("one_stalled", True), ("baseline_again", False)):
+        runs = (("baseline", False), ("one_stalled", True), ("baseline_2", False), ("one_stalled_2", True),
+                ("baseline_3", False))
+        for name, stalled in runs:
             out[name] = asyncio.run(one_run(url, server.pid, args.clients, args.seconds, stalled))
             print(json.dumps({name: out[name]}), flush=True)
         base = out["baseline"]
