@@ -380,14 +380,15 @@ class Orchestrator:
         cam = self.camera.status()
         cam_ok = cam.connected
         if self.health["camera"].set(
-            cam_ok, "frames arrive" if cam_ok else (cam.last_error or "not connected")
+            cam_ok, "connected" if cam_ok else (cam.last_error or "not connected")
         ):
             (log.info if cam_ok else log.warning)("camera %s: %s", cam.source, self.health["camera"].detail)
         try:
             # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a cancel that races completion.
             async with asyncio.timeout(5.0):
                 pml_ok = await self.pml.check()
-            detail = "answers" if pml_ok else "does not answer"
+            why = getattr(self.pml, "last_check_error", None)
+            detail = "answers" if pml_ok else (why or "does not answer")
         except Exception as exc:  # check() should not raise; a broken one must not kill the health loop
             pml_ok, detail = False, f"check failed: {exc}"
         if self.health["pml"].set(pml_ok, detail):
