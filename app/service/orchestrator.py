@@ -162,6 +162,15 @@ def _status_pose(
     )
 
 
+def _moved(old: Pose | None, new: Pose) -> bool:
+    """A pose worth a log line: the first ok one, another side, or a move of 1 unit / 1 degree."""
+    if old is None or old.status != "ok" or old.P is None or new.P is None or old.side != new.side:
+        return True
+    shift = max(abs(a - b) for a, b in zip(old.P, new.P, strict=True))
+    turn = abs(((old.phi_deg or 0.0) - (new.phi_deg or 0.0) + 180.0) % 360.0 - 180.0)
+    return shift >= 1.0 or turn >= 1.0
+
+
 class Orchestrator:
     def __init__(
         self,
@@ -379,9 +388,7 @@ class Orchestrator:
             self._apply_events(list(self.presence.expire()))
         cam = self.camera.status()
         cam_ok = cam.connected
-        if self.health["camera"].set(
-            cam_ok, "connected" if cam_ok else (cam.last_error or "not connected")
-        ):
+        if self.health["camera"].set(cam_ok, "connected" if cam_ok else (cam.last_error or "not connected")):
             (log.info if cam_ok else log.warning)("camera %s: %s", cam.source, self.health["camera"].detail)
         try:
             # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a cancel that races completion.
@@ -569,8 +576,20 @@ class Orchestrator:
             antenna=self.present.get(epc),
             urn=self._epc_to_urn(epc),
         )
+        previous = self.store.get(epc)
         self.store.put(pose, frame_monotonic=frame.monotonic)
         self.metrics.poses.labels("ok").inc()
+        if _moved(previous.pose if previous is not None else None, pose):
+            assert pose.P is not None
+            log.info(
+                "posed %s: side %s up, P = (%.1f, %.1f, %.1f) %s, phi %.1f° (frame %s)",
+                epc,
+                pose.side,
+                *pose.P,
+                pose.units,
+                pose.phi_deg or 0.0,
+                pose.frame,
+            )
         self._succeeded(epc)
         tag = self.tags.get(epc)
         if reason == "arrived" and tag is not None and tag.arrived_at is not None:
