@@ -60,15 +60,37 @@ class WorldBox:
 
     def to_json(self) -> dict[str, Any]:
         return {
-            "epc": self.epc, "length": self.dims.length, "width": self.dims.width, "height": self.dims.height,
-            "unit": "mm", "side_up": self.side_up, "phi_deg": self.phi_deg, "x": self.x, "y": self.y,
-            "antenna": self.antenna, "rssi_dbm": self.rssi_dbm, "miss_probability": self.miss_probability,
+            "epc": self.epc,
+            "length": self.dims.length,
+            "width": self.dims.width,
+            "height": self.dims.height,
+            "unit": "mm",
+            "side_up": self.side_up,
+            "phi_deg": self.phi_deg,
+            "x": self.x,
+            "y": self.y,
+            "antenna": self.antenna,
+            "rssi_dbm": self.rssi_dbm,
+            "miss_probability": self.miss_probability,
             "name": self.name,
         }
 
 
-_BOX_KEYS = {"epc", "length", "width", "height", "unit", "side_up", "phi_deg", "x", "y", "antenna", "rssi_dbm",
-             "miss_probability", "name"}
+_BOX_KEYS = {
+    "epc",
+    "length",
+    "width",
+    "height",
+    "unit",
+    "side_up",
+    "phi_deg",
+    "x",
+    "y",
+    "antenna",
+    "rssi_dbm",
+    "miss_probability",
+    "name",
+}
 
 
 def box_from_json(doc: Any) -> WorldBox:
@@ -87,10 +109,16 @@ def box_from_json(doc: Any) -> WorldBox:
         if not 1 <= side <= 6:
             raise ValueError(f"side_up must be 1..6, got {side}")
         return WorldBox(
-            epc=normalize_epc(str(doc["epc"])), dims=dims, side_up=side, phi_deg=float(doc.get("phi_deg", 0.0)),
-            x=float(doc.get("x", SHELF_MM[0] / 2)), y=float(doc.get("y", SHELF_MM[1] / 2)),
-            antenna=int(doc.get("antenna", 1)), rssi_dbm=float(doc.get("rssi_dbm", -50.0)),
-            miss_probability=float(doc.get("miss_probability", 0.0)), name=str(doc.get("name", "")),
+            epc=normalize_epc(str(doc["epc"])),
+            dims=dims,
+            side_up=side,
+            phi_deg=float(doc.get("phi_deg", 0.0)),
+            x=float(doc.get("x", SHELF_MM[0] / 2)),
+            y=float(doc.get("y", SHELF_MM[1] / 2)),
+            antenna=int(doc.get("antenna", 1)),
+            rssi_dbm=float(doc.get("rssi_dbm", -50.0)),
+            miss_probability=float(doc.get("miss_probability", 0.0)),
+            name=str(doc.get("name", "")),
         )
     except KeyError as exc:
         raise ValueError(f"box is missing {exc.args[0]!r}") from None
@@ -219,8 +247,14 @@ class DemoScript:
     than the presence lost timeout, so its last pose is of the box and not of an empty shelf."""
 
     def __init__(
-        self, world: World, catalogue: Sequence[WorldBox], *, seed: int | None = None, step_s: float = 3.0,
-        linger_s: float = 3.0, pair_every: int = 4,
+        self,
+        world: World,
+        catalogue: Sequence[WorldBox],
+        *,
+        seed: int | None = None,
+        step_s: float = 3.0,
+        linger_s: float = 3.0,
+        pair_every: int = 4,
     ) -> None:
         if not catalogue:
             raise ValueError("the demo needs at least one box")
@@ -242,7 +276,11 @@ class DemoScript:
         best, best_gap = self._place(base, side=1), -math.inf
         for _ in range(30):
             cand = self._place(base, side=1)
-            gap = math.hypot(cand.x - other.x, cand.y - other.y) - footprint_radius(cand) - footprint_radius(other)
+            gap = (
+                math.hypot(cand.x - other.x, cand.y - other.y)
+                - footprint_radius(cand)
+                - footprint_radius(other)
+            )
             if gap > best_gap:
                 best, best_gap = cand, gap
             if gap > 0:
@@ -253,8 +291,13 @@ class DemoScript:
     def _say(what: str, box: WorldBox) -> None:
         log.info(
             "world: %s %s (%s) side %d up, reading toward %.1f°, at (%.1f, %.1f) mm",
-            what, box.epc, box.name or f"{box.dims.length:g}x{box.dims.width:g}x{box.dims.height:g} mm",
-            box.side_up, box.phi_deg, box.x, box.y,
+            what,
+            box.epc,
+            box.name or f"{box.dims.length:g}x{box.dims.width:g}x{box.dims.height:g} mm",
+            box.side_up,
+            box.phi_deg,
+            box.x,
+            box.y,
         )
 
     async def _leave(self, box: WorldBox) -> None:
@@ -278,11 +321,15 @@ class DemoScript:
         self.world.put(box)
         await asyncio.sleep(step)
         x, y = random_spot(box, self.rng)
-        box = self.world.move(box.epc, x=round(x, 1), y=round(y, 1), phi_deg=round(self.rng.uniform(0, 360), 1))
+        box = self.world.move(
+            box.epc, x=round(x, 1), y=round(y, 1), phi_deg=round(self.rng.uniform(0, 360), 1)
+        )
         self._say("moved:", box)
         await asyncio.sleep(step)
         flipped = self._place(box, side=self.rng.choice([s for s in range(1, 7) if s != box.side_up]))
-        box = self.world.move(box.epc, side_up=flipped.side_up, x=flipped.x, y=flipped.y, phi_deg=flipped.phi_deg)
+        box = self.world.move(
+            box.epc, side_up=flipped.side_up, x=flipped.x, y=flipped.y, phi_deg=flipped.phi_deg
+        )
         self._say("flipped:", box)
         await asyncio.sleep(step)
         if with_second:
