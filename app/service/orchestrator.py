@@ -248,27 +248,11 @@ class Orchestrator:
                 await task
         self._tasks.clear()
         if self.poller is not None:
-            await self._stop_poller(self.poller)
+            await self.poller.stop()
         await self.camera.close()
         await self.pml.aclose()
         # Running pose-core calls finish on their own; don't wait for them on shutdown.
         self.executor.shutdown(wait=False, cancel_futures=True)
-
-    @staticmethod
-    async def _stop_poller(poller: PollerLike) -> None:
-        """poller.stop(), cancelling its task again while it runs: on Python 3.11 an
-        `asyncio.wait_for` inside a driver can swallow a cancel that races a reply (the poll loop then
-        just goes on), and a shutdown must not hang on that."""
-        task = getattr(poller, "_task", None)
-        stopping = asyncio.ensure_future(poller.stop())
-        while True:
-            done, _ = await asyncio.wait({stopping}, timeout=1.0)
-            if done:
-                stopping.result()
-                return
-            if isinstance(task, asyncio.Task) and not task.done():
-                log.warning("reader poll loop ignored a cancel; cancelling it again")
-                task.cancel()
 
     # -- reader side ----------------------------------------------------------------------------------
 

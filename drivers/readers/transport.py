@@ -149,8 +149,11 @@ class SerialLink(Generic[T]):
             p.wakeup.clear()
             seen = p.bytes_in
             wait = remaining if idle_done or on_idle is None else min(remaining, idle_after)
+            # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a cancel that arrives together
+            # with the wake-up, and the poll loop would then ignore a shutdown.
             try:
-                await asyncio.wait_for(p.wakeup.wait(), wait)
+                async with asyncio.timeout(wait):
+                    await p.wakeup.wait()
             except TimeoutError:
                 if on_idle is not None and not idle_done and p.bytes_in == seen:
                     idle_done = True
@@ -174,7 +177,8 @@ class SerialLink(Generic[T]):
             # close() would wait to drain it, which a dead or stalled link may never do.
             self._transport.abort()
             try:
-                await asyncio.wait_for(self._protocol.closed_event.wait(), 2.0)
+                async with asyncio.timeout(2.0):
+                    await self._protocol.closed_event.wait()
             except TimeoutError:
                 log.warning("%s: port did not report closed within 2 s", self.url)
 
