@@ -4,7 +4,9 @@ For each resolution, N random scenes of the thesis bench (one box under 152 mm, 
 position, camera tilt up to 15°, lens distortion, blur, noise, gain and tint) are rendered twice: with
 the pattern standard on the up face, and with an ArUco DICT_4X4_50 marker in its place. Our methods
 pose the first; `ArucoDetector.detectMarkers` + `solvePnP(SOLVEPNP_IPPE_SQUARE)` the second. Times are
-single-threaded (`cv2.setNumThreads(1)`), measured in the same run, frame by frame, interleaved.
+single-threaded (`cv2.setNumThreads(1)`), in the same run on the same frames: each method over a
+batch of 25 frames in turn (as a service runs one method frame after frame), and, in a last column,
+interleaved (every method on one frame before the next: colder caches for all).
 
     python benchmarks/bench_pose.py [--frames 300] [--res 320x240,640x480,1920x1080] [--memory-frames 1000]
 """
@@ -66,7 +68,7 @@ def run_resolution(width: int, height: int, frames: int, seed0: int) -> dict[str
         cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50), cv2.aruco.DetectorParameters()
     )
     stats: dict[str, dict[str, list[float]]] = {
-        m: {"pos": [], "rot": [], "time": [], "posed": [], "wrong": []}
+        m: {"pos": [], "rot": [], "time": [], "time_interleaved": [], "posed": [], "wrong": []}
         for m in ("pinhole", "thesis", "aruco")
     }
     stats["aruco"]["pos_xy"] = []
@@ -82,12 +84,15 @@ def run_resolution(width: int, height: int, frames: int, seed0: int) -> dict[str
             marked = [dataclasses.replace(b, marker_id=(seed0 + i) % 50) for b in scene.boxes]
             marker = render(marked, scene.camera, photometry=scene.photometry, specks=scene.specks, seed=i)
             rendered.append((calib, pattern, marker, [b.dims for b in scene.boxes]))
-        for calib, pattern, marker, dims in rendered:
-            truth = pattern.truths[0]
-            for method in ("pinhole", "thesis"):
+        # Each method runs over the whole batch in turn, as a service runs one method frame after
+        # frame; the other order (every method on one frame, then the next) is timed too, to show how
+        # much of a difference warm caches make to each.
+        for method in ("pinhole", "thesis"):
+            for calib, pattern, _, dims in rendered:
                 t0 = time.perf_counter()
                 analysis = analyse_frame(pattern.image, calib, dims, method=method)
                 stats[method]["time"].append(time.perf_counter() - t0)
+                truth = pattern.truths[0]
                 dets = analysis.detections
                 stats[method]["posed"].append(1.0 if dets else 0.0)
                 if dets:
@@ -97,8 +102,9 @@ def run_resolution(width: int, height: int, frames: int, seed0: int) -> dict[str
                         continue
                     stats[method]["pos"].append(float(np.linalg.norm(d.P - truth.P)))
                     stats[method]["rot"].append(rotation_angle_deg(d.R, truth.R))
+        a = stats["aruco"]
+        for calib, _, marker, _ in rendered:
             dt, est = aruco_pose(detector, marker.image, calib, marker.truths[0])
-            a = stats["aruco"]
             a["time"].append(dt)
             a["posed"].append(1.0 if est else 0.0)
             if est:
@@ -106,10 +112,20 @@ def run_resolution(width: int, height: int, frames: int, seed0: int) -> dict[str
                 a["pos"].append(float(np.linalg.norm(est[0] - mt.marker_t)))
                 a["pos_xy"].append(float(np.linalg.norm(est[0][:2] - mt.marker_t[:2])))
                 a["rot"].append(rotation_angle_deg(est[1], mt.marker_R))
+        for calib, pattern, marker, dims in rendered:
+            for method in ("pinhole", "thesis"):
+                t0 = time.perf_counter()
+                analyse_frame(pattern.image, calib, dims, method=method)
+                stats[method]["time_interleaved"].append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            detector.detectMarkers(marker.image)
+            a["time_interleaved"].append(time.perf_counter() - t0)
     out = {}
     aruco_ms = 1000 * float(np.mean(stats["aruco"]["time"]))
+    aruco_il = 1000 * float(np.mean(stats["aruco"]["time_interleaved"]))
     for m, s in stats.items():
         ms = 1000 * float(np.mean(s["time"]))
+        ms_il = 1000 * float(np.mean(s["time_interleaved"]))
         out[m] = {
             "posed": 100 * float(np.mean(s["posed"])),
             "wrong": float(len(s["wrong"])),
@@ -119,6 +135,7 @@ def run_resolution(width: int, height: int, frames: int, seed0: int) -> dict[str
             "rot_p95": pct(s["rot"], 95),
             "ms": ms,
             "ratio": ms / aruco_ms,
+            "ratio_interleaved": ms_il / aruco_il,
         }
         if m == "aruco":
             out[m]["xy_med"] = pct(s["pos_xy"], 50)
@@ -163,9 +180,9 @@ def main() -> None:
     print()
     print(
         "| res | method | posed % | wrong sides | pos err med / p95 (mm) | rot err med / p95 (°) "
-        "| ms / frame | ÷ ArUco detect |"
+        "| ms / frame | ÷ ArUco detect | (interleaved) |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for res in args.res.split(","):
         w, h = (int(v) for v in res.lower().split("x"))
         t0 = time.perf_counter()
@@ -178,7 +195,7 @@ def main() -> None:
             print(
                 f"| {w}x{h} | {label} | {r['posed']:.1f} | {int(r['wrong'])} | {r['pos_med']:.3f} / "
                 f"{r['pos_p95']:.3f}{extra} | {r['rot_med']:.3f} / {r['rot_p95']:.3f} | {r['ms']:.2f} | "
-                f"{r['ratio']:.2f} |",
+                f"{r['ratio']:.2f} | {r['ratio_interleaved']:.2f} |",
                 flush=True,
             )
         print(f"<!-- {res}: {time.perf_counter() - t0:.0f} s including rendering -->", flush=True)

@@ -83,12 +83,13 @@ class CameraModel:
         dist_coeffs: Sequence[float] = (0.0, 0.0, 0.0, 0.0, 0.0),
         camera_height: float = 600.0,
     ) -> CameraModel:
-        """The thesis bench: about 406 x 305 mm of shelf under a camera about 600 mm up."""
+        """The thesis bench: about 406 x 305 mm of shelf under a camera about 600 mm up, the whole shelf in
+        view whatever the image's aspect (a 16:9 sensor sees more than the shelf's width)."""
         return cls.looking_at(
             (SURFACE_MM[0] / 2, SURFACE_MM[1] / 2),
             camera_height,
             (width, height),
-            view_width=SURFACE_MM[0] * 1.02,
+            view_width=max(SURFACE_MM[0], SURFACE_MM[1] * width / height) * 1.02,
             tilt_deg=tilt_deg,
             tilt_dir_deg=tilt_dir_deg,
             dist_coeffs=dist_coeffs,
