@@ -126,18 +126,21 @@ def _combine(side: int, phi_deg: float, centre_xy: np.ndarray, h: float) -> tupl
 
 
 def _initial_quad(cand: Candidate) -> tuple[np.ndarray, float]:
-    """Four corners (image pixels, in outline order) of the filled blob's outline, and how far (pixels)
-    the outline may stray from the quad's sides (lens distortion bows long sides)."""
+    """Four corners (image pixels, in outline order) of the smallest quadrilateral around the blob's
+    convex hull (OpenCV's approxPolyN: area-minimal, so each side hugs the outline), and how far
+    (pixels) the hull strays inside it: the edge search must reach that far, which grows where lens
+    distortion bows the long sides of a large pattern."""
     hull = cv2.convexHull(cand.outline.astype(np.float32))
-    perimeter = cv2.arcLength(hull, True)
-    # The smallest tolerance that leaves four vertices: the sides then stay within about a pixel of the
-    # outline, well inside the edge search's reach, whatever the pattern's size.
-    for eps in (1.0, 1.5, 2.0, 3.0, 0.02 * perimeter, 0.04 * perimeter, 0.08 * perimeter):
-        approx = cv2.approxPolyDP(hull, eps, True)
-        if len(approx) == 4:
-            return approx.reshape(4, 2).astype(np.float64), eps
-    box = cv2.boxPoints(cv2.minAreaRect(cand.outline.astype(np.float32))).astype(np.float64)
-    return box, 0.08 * perimeter
+    try:
+        quad = cv2.approxPolyN(hull, 4).reshape(4, 2).astype(np.float64)
+    except cv2.error:
+        quad = cv2.boxPoints(cv2.minAreaRect(hull)).astype(np.float64)
+    pts = hull.reshape(-1, 2).astype(np.float64)
+    d = np.roll(quad, -1, axis=0) - quad
+    n = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.hypot(d[:, 0], d[:, 1])[:, None]
+    # Distance of every hull point to every side's line; a point's own side is the nearest.
+    dist = np.abs(np.einsum("pkj,kj->pk", pts[:, None, :] - quad[None, :, :], n))
+    return quad, float(dist.min(axis=1).max())
 
 
 _EDGE_STEP = 0.25  # pixels between samples of an edge profile
