@@ -16,10 +16,9 @@ from app.calibrate.board import (
     PrintLayout,
     board_raster,
     board_svg,
-    png_dpi,
-    png_with_dpi,
 )
 from app.calibrate.synthetic import Intrinsics, render_board_view
+from app.png import png_dpi, png_with_dpi
 
 SPEC = BoardSpec(squares_x=7, squares_y=5, square_mm=30, marker_mm=22)
 

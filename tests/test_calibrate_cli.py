@@ -10,9 +10,10 @@ import cv2
 import numpy as np
 import pytest
 
-from app.calibrate.board import BoardSpec, png_dpi
+from app.calibrate.board import BoardSpec
 from app.calibrate.synthetic import Intrinsics, render_views, shelf_board_quad, view_poses
 from app.cli import main
+from app.png import png_dpi
 from app.pose.calibration import load_calibration
 from app.pose.rotation import rotation_angle_deg
 from drivers.cameras.synthetic import CameraModel, render_quads

@@ -12,8 +12,6 @@ rectangles), the same primitives for the SVG and the PNG, so the two can only di
 from __future__ import annotations
 
 import math
-import struct
-import zlib
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Annotated
@@ -358,37 +356,6 @@ def board_raster(spec: BoardSpec, dpi: float = 300.0, margin_mm: float = 10.0) -
             cv2.LINE_AA,
         )
     return img
-
-
-def png_with_dpi(image: np.ndarray, dpi: float) -> bytes:
-    """PNG bytes of `image` with a pHYs chunk saying its resolution (cv2.imwrite writes none), so that
-    viewers and print dialogs size it right."""
-    ok, buf = cv2.imencode(".png", image)
-    if not ok:
-        raise ValueError("PNG encoding failed")
-    data = buf.tobytes()
-    ihdr_end = 8 + 4 + 4 + 13 + 4  # signature, then IHDR: length, type, 13 bytes, CRC
-    if data[12:16] != b"IHDR":
-        raise ValueError("unexpected PNG layout from the encoder (no IHDR first)")
-    ppm = round(dpi / 0.0254)  # pixels per metre, unit specifier 1
-    body = b"pHYs" + struct.pack(">IIB", ppm, ppm, 1)
-    chunk = struct.pack(">I", 9) + body + struct.pack(">I", zlib.crc32(body) & 0xFFFFFFFF)
-    return data[:ihdr_end] + chunk + data[ihdr_end:]
-
-
-def png_dpi(data: bytes) -> float | None:
-    """The resolution in a PNG's pHYs chunk (dots per inch), or None when it has none in metres."""
-    pos = 8
-    while pos + 8 <= len(data):
-        (length,) = struct.unpack(">I", data[pos : pos + 4])
-        kind = data[pos + 4 : pos + 8]
-        if kind == b"pHYs":
-            ppx, _ppy, unit = struct.unpack(">IIB", data[pos + 8 : pos + 17])
-            return ppx * 0.0254 if unit == 1 else None
-        if kind == b"IDAT":
-            return None  # pHYs must come before the image data
-        pos += 12 + length
-    return None
 
 
 def board_texture(spec: BoardSpec, texels_per_square: int = 96, margin_squares: float = 0.5) -> np.ndarray:

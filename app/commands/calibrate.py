@@ -306,7 +306,8 @@ def _validation(exc: ValidationError) -> str:
 
 
 def _run_board(args: argparse.Namespace) -> int:
-    from app.calibrate.board import board_raster, board_svg, png_with_dpi
+    from app.calibrate.board import board_raster, board_svg
+    from app.png import png_with_dpi
 
     spec = _board_from_args(args, defaults=True)
     out = Path(args.out)
