@@ -1,1 +1,10 @@
 """One module per `rfid-pose` subcommand (see `app.cli.COMMANDS`)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_dims_argument(parser: argparse.ArgumentParser, help_text: str) -> None:
+    """`--dims L W H`, the box's three edge lengths in any order (sorted later by `Dims.sorted`)."""
+    parser.add_argument("--dims", nargs=3, type=float, required=True, metavar=("L", "W", "H"), help=help_text)

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from app.cli import CliError
+from app.commands import add_dims_argument
 from app.epc import InvalidEpc, epc_to_urn, normalize_epc
 from app.pose.calibration import Calibration, CalibrationError, load_calibration
 from app.pose.dims import Dims
@@ -27,14 +28,7 @@ from app.pose.estimate import METHODS, analyse_frame, detection_to_pose
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("images", nargs="+", metavar="IMAGE", help="image files (PNG, JPEG, ...)")
     parser.add_argument("--calibration", required=True, type=Path, help="SPEC §6 calibration JSON")
-    parser.add_argument(
-        "--dims",
-        nargs=3,
-        type=float,
-        required=True,
-        metavar=("L", "W", "H"),
-        help="the box's edge lengths in the calibration's units (any order)",
-    )
+    add_dims_argument(parser, "the box's edge lengths in the calibration's units (any order)")
     parser.add_argument("--epc", help="the box's EPC (24 hex digits or a GS1 URN)")
     parser.add_argument("--method", choices=METHODS, default="pinhole", help="pose method (default pinhole)")
 

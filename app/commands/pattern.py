@@ -7,6 +7,7 @@ import logging
 from pathlib import Path
 
 from app.cli import CliError
+from app.commands import add_dims_argument
 from app.pose.dims import Dims
 from app.printing import write_face_sheets
 
@@ -14,14 +15,7 @@ log = logging.getLogger("rfid_pose.pattern")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--dims",
-        nargs=3,
-        type=float,
-        required=True,
-        metavar=("L", "W", "H"),
-        help="the box's edge lengths (any order)",
-    )
+    add_dims_argument(parser, "the box's edge lengths (any order)")
     parser.add_argument("--units", choices=("mm", "in"), default="mm", help="units of --dims (default mm)")
     parser.add_argument("--out", type=Path, required=True, help="directory for side<N>_<name>.svg/.png")
     parser.add_argument("--dpi", type=float, default=300.0, help="PNG resolution (default 300)")
