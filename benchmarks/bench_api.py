@@ -73,9 +73,10 @@ def bench_rest(seconds: int) -> dict[str, object]:
         wait_http(service.first + "/readyz")
         before = wait_http(service.first + "/metrics").text
         t0 = time.monotonic()
-        # The canonical spelling is answered by the middleware's stored-JSON fast path; a lower-case
-        # spelling takes the documented FastAPI route (normalise, validate, look up): both are measured.
-        routed = f"/pose/{THESIS_EPC.lower()}"
+        # A plain hex EPC is answered by the middleware's stored-JSON fast path; a request with a query
+        # (or a URN spelling) takes the documented FastAPI route (normalise, validate, look up): both
+        # are measured.
+        routed = f"/pose/{THESIS_EPC}?fresh=false"
         rounds: dict[str, list] = {"peer": [], "service": [], "service_routed": []}
         for _ in range(2):
             rounds["peer"].append(wrk(peer.first + path, seconds=seconds))

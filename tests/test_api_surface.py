@@ -222,8 +222,10 @@ async def test_the_stored_json_fast_path_answers_like_the_route():
             return r.status_code == 200 and r.json()["status"] == "ok"
 
         await wait_for(posed)
-        fast = await client.get(f"/pose/{THESIS_EPC}", headers=good)  # canonical: middleware fast path
-        routed = await client.get(f"/pose/{THESIS_EPC.lower()}", headers=good)  # through the FastAPI route
+        fast = await client.get(f"/pose/{THESIS_EPC}", headers=good)  # plain hex: middleware fast path
+        lower = await client.get(f"/pose/{THESIS_EPC.lower()}", headers=good)  # either case is the fast path
+        routed = await client.get(f"/pose/{THESIS_EPC}?fresh=false", headers=good)  # a query: the route
+        assert lower.content == fast.content
         assert fast.status_code == routed.status_code == 200
         assert fast.content == routed.content and fast.headers["content-type"] == "application/json"
         assert (await client.get(f"/pose/{THESIS_EPC}")).status_code == 401  # the fast path is behind auth

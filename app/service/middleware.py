@@ -50,9 +50,9 @@ _POSE_ROUTE = "/pose/{epc}"
 
 
 class ServiceMiddleware:
-    """`lookup(epc) -> bytes | None` serves the hot path: a plain `GET /pose/<canonical EPC>` that is
-    in the store is answered here with the stored JSON, skipping routing and parameter validation
-    (measurably the largest cost per request). Anything else — other spellings, `?fresh=true`,
+    """`lookup(epc) -> bytes | None` serves the hot path: a plain `GET /pose/<24 hex digits>` (either
+    case) that is in the store is answered here with the stored JSON, skipping routing and parameter
+    validation (measurably the largest cost per request). Anything else — URNs, `?fresh=true`,
     unknown EPCs, errors — goes to the documented FastAPI route, which gives the same answer."""
 
     def __init__(
@@ -96,8 +96,10 @@ class ServiceMiddleware:
         started = time.perf_counter()
         if self.lookup is not None and scope["method"] == "GET" and not scope["query_string"]:
             path: str = scope["path"]
-            if path.startswith(_POSE_PREFIX) and is_epc(path[6:]):
-                cached = self.lookup(path[6:])
+            # Hex in either case is the same EPC (SPEC §8); URNs and anything else take the route.
+            epc = path[6:].upper()
+            if path.startswith(_POSE_PREFIX) and is_epc(epc):
+                cached = self.lookup(epc)
                 if cached is not None:
                     await send(
                         {
