@@ -82,9 +82,10 @@ def nginx(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     tmp = tmp_path_factory.mktemp("nginx")
     port = _free_port()
     conf = (DOCKER / "nginx.conf").read_text()
+    # /tmp first: the checkout itself may live under /tmp, and its path must not be counted.
+    conf = _rewrite(conf, " /tmp/", f" {tmp}/", 6)
     conf = _rewrite(conf, "listen 8081;", f"listen 127.0.0.1:{port};", 1)
     conf = _rewrite(conf, "root /usr/share/nginx/pml_store;", f"root {PML_STORE};", 1)
-    conf = _rewrite(conf, " /tmp/", f" {tmp}/", 6)
     (tmp / "nginx.conf").write_text(conf)
     # As root, workers would run as Debian's www-data, which may not reach a checkout under a private
     # home; in the image they run as nginx's own user over a volume it can read.
