@@ -21,43 +21,19 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import Field, ValidationError
 
 from app.calibrate.board import BoardSpec
-from app.pose.calibration import CalibrationError, PinholeFile, load_json_file
-
-Finite = Annotated[float, Field(allow_inf_nan=False)]
+from app.pose.calibration import CalibrationError, CameraModelFields, Finite, PinholeFile, load_json_file
 
 
-class IntrinsicsFile(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
+class IntrinsicsFile(CameraModelFields):
     model: Literal["intrinsics"]
     image_size: tuple[Annotated[int, Field(gt=0)], Annotated[int, Field(gt=0)]]
-    camera_matrix: tuple[
-        tuple[Finite, Finite, Finite], tuple[Finite, Finite, Finite], tuple[Finite, Finite, Finite]
-    ]
     dist_coeffs: list[Finite]
     rms: Annotated[float, Field(ge=0, allow_inf_nan=False)]
     views: Annotated[int, Field(ge=1)]
     board: BoardSpec | None = None
-
-    @field_validator("dist_coeffs")
-    @classmethod
-    def _dist_len(cls, v: list[float]) -> list[float]:
-        # The pinhole file's rule, so that whatever passes here makes a valid pinhole file.
-        if len(v) not in (4, 5, 8, 12, 14):
-            raise ValueError(f"must have 4, 5, 8, 12 or 14 numbers (OpenCV's models), got {len(v)}")
-        return v
-
-    @field_validator("camera_matrix")
-    @classmethod
-    def _camera_matrix(cls, m: tuple[tuple[float, ...], ...]) -> tuple[tuple[float, ...], ...]:
-        if m[0][0] <= 0 or m[1][1] <= 0:
-            raise ValueError("focal lengths fx = [0][0] and fy = [1][1] must be positive")
-        if m[1][0] != 0 or m[2][0] != 0 or m[2][1] != 0 or m[2][2] != 1:
-            raise ValueError("must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
-        return m
 
 
 @dataclass(frozen=True)

@@ -44,15 +44,18 @@ class _FileBase(BaseModel):
     image_size: tuple[Annotated[int, Field(gt=0)], Annotated[int, Field(gt=0)]]
 
 
-class PinholeFile(_FileBase):
-    model: Literal["pinhole"]
-    camera_matrix: tuple[
-        tuple[Finite, Finite, Finite], tuple[Finite, Finite, Finite], tuple[Finite, Finite, Finite]
-    ]
+Row3 = tuple[Finite, Finite, Finite]
+CameraMatrix = tuple[Row3, Row3, Row3]
+
+
+class CameraModelFields(BaseModel):
+    """K and the distortion coefficients, validated alike wherever a file carries them (pinhole
+    calibrations, intrinsics files), so that any intrinsics that load make a pinhole file that loads."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    camera_matrix: CameraMatrix
     dist_coeffs: list[Finite] = Field(default_factory=lambda: [0.0] * 5)
-    rvec: tuple[Finite, Finite, Finite]
-    tvec: tuple[Finite, Finite, Finite]
-    rms: Finite | None = Field(default=None, description="re-projection RMS of the calibration, pixels")
 
     @field_validator("dist_coeffs")
     @classmethod
@@ -67,10 +70,15 @@ class PinholeFile(_FileBase):
         if m[0][0] <= 0 or m[1][1] <= 0:
             raise ValueError("focal lengths fx = [0][0] and fy = [1][1] must be positive")
         if m[0][1] != 0 or m[1][0] != 0 or m[2][0] != 0 or m[2][1] != 0 or m[2][2] != 1:
-            raise ValueError(
-                "must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (OpenCV calibrations have no skew)"
-            )
+            raise ValueError("must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew, as OpenCV calibrates)")
         return m
+
+
+class PinholeFile(_FileBase, CameraModelFields):
+    model: Literal["pinhole"]
+    rvec: tuple[Finite, Finite, Finite]
+    tvec: tuple[Finite, Finite, Finite]
+    rms: Finite | None = Field(default=None, description="re-projection RMS of the calibration, pixels")
 
 
 class FovFile(_FileBase):
