@@ -7,10 +7,12 @@ from __future__ import annotations
 
 import math
 
+import httpx
 import numpy as np
 import pytest
 from service_doubles import (
     CARTON_EPC,
+    PML_STORE,
     THESIS_EPC,
     build_test_app,
     catalogue,
@@ -19,6 +21,8 @@ from service_doubles import (
     wait_for,
 )
 
+from app.pml.client import PmlClient
+from app.pml.store_server import create_store_app
 from drivers.cameras.synthetic import box_pose
 from drivers.world import World
 
@@ -253,3 +257,37 @@ async def test_camera_down_is_camera_error(tmp_path):
         assert "missing.png" in pose["detail"]
         r = await client.get("/readyz")
         assert r.status_code == 503 and r.json()["components"]["camera"]["ok"] is False
+
+
+async def test_a_pose_from_a_stale_pml_copy_says_so():
+    """The store answers once, then fails: the pose is still made (from the cached copy) and says so."""
+    store = create_store_app(PML_STORE)
+    down = {"now": False}
+
+    async def flaky(scope, receive, send):
+        if scope["type"] == "http" and down["now"]:
+            await send({"type": "http.response.start", "status": 503, "headers": []})
+            await send({"type": "http.response.body", "body": b"down"})
+            return
+        await store(scope, receive, send)
+
+    pml = PmlClient(
+        "http://pml.test/{epc}.xml", transport=httpx.ASGITransport(app=flaky), ttl_s=0.0, retries=0
+    )
+    app, poller, world = build_test_app(pml=pml)
+    world.put(catalogue()[THESIS_EPC])
+    async with running(app) as client:
+        poller.push([THESIS_EPC], times=3)
+
+        async def posed():
+            r = await client.get(f"/pose/{THESIS_EPC}")
+            return r.status_code == 200 and r.json()["status"] == "ok"
+
+        await wait_for(posed)
+        assert (await client.get(f"/pose/{THESIS_EPC}")).json()["detail"] is None
+        down["now"] = True
+        poller.push([THESIS_EPC], times=3)
+        r = await client.get(f"/pose/{THESIS_EPC}", params={"fresh": "true"})
+        assert r.status_code == 200, r.text
+        body = r.json()
+        assert body["status"] == "ok" and "cached PML copy" in body["detail"]

@@ -444,7 +444,9 @@ class Orchestrator:
             log.warning(message, *args)
 
     def _succeeded(self, epc: str) -> None:
-        for key in [k for k in self._failing if k[1] == epc]:
+        # A pose from a stale PML copy is a success, but the store is still down: that flag is
+        # cleared when the store answers again, not here.
+        for key in [k for k in self._failing if k[1] == epc and k[0] != "pml_stale"]:
             del self._failing[key]
 
     def _put_status(
@@ -472,7 +474,9 @@ class Orchestrator:
         self.metrics.poses.labels(status).inc()
         return self.store.put(pose, frame_monotonic=frame.monotonic if frame is not None else None)
 
-    async def _dims_for(self, epc: str) -> Dims | None:
+    async def _dims_for(self, epc: str) -> tuple[Dims, bool] | None:
+        """The box's dimensions in the calibration's unit, and whether they come from a stale cached
+        copy (the store did not answer); None when there are none (the EPC's status says why)."""
         from app.pml.errors import PmlError
 
         started = time.perf_counter()
@@ -489,7 +493,11 @@ class Orchestrator:
         dims: Dims = obj.dims
         if obj.unit != self.units:
             dims = dims.converted(obj.unit, self.units)
-        return dims
+        if result.stale:
+            self._once("pml_stale", epc, "PML for %s: store not answering, using the cached copy", epc)
+        elif self._failing.pop(("pml_stale", epc), False):
+            log.info("PML for %s: the store answers again", epc)
+        return dims, result.stale
 
     async def _pose_one(self, epc: str, reason: str) -> None:
         if epc not in self.present:
@@ -497,9 +505,10 @@ class Orchestrator:
         if len(self.present) > 1:
             self._mark_ambiguous()
             return
-        dims = await self._dims_for(epc)
-        if dims is None:
+        found = await self._dims_for(epc)
+        if found is None:
             return
+        dims, stale_pml = found
         asked = time.perf_counter()
         try:
             frame = await self.camera.capture(timeout_s=self.capture_timeout_s)
@@ -560,6 +569,10 @@ class Orchestrator:
             antenna=self.present.get(epc),
             urn=self._epc_to_urn(epc),
         )
+        if stale_pml:
+            pose = pose.model_copy(
+                update={"detail": "dimensions from a cached PML copy: the PML store did not answer"}
+            )
         previous = self.store.get(epc)
         self.store.put(pose, frame_monotonic=frame.monotonic)
         self.metrics.poses.labels("ok").inc()
