@@ -135,12 +135,17 @@ def _initial_quad(cand: Candidate) -> tuple[np.ndarray, float]:
         quad = cv2.approxPolyN(hull, 4).reshape(4, 2).astype(np.float64)
     except cv2.error:
         quad = cv2.boxPoints(cv2.minAreaRect(hull)).astype(np.float64)
+    if cv2.arcLength(hull, True) < _SMALL_OUTLINE_PX:
+        return quad, 0.5  # too small for lens distortion to bow its sides: the pixel staircase only
     pts = hull.reshape(-1, 2).astype(np.float64)
     d = np.roll(quad, -1, axis=0) - quad
     n = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.hypot(d[:, 0], d[:, 1])[:, None]
     # Distance of every hull point to every side's line; a point's own side is the nearest.
     dist = np.abs(np.einsum("pkj,kj->pk", pts[:, None, :] - quad[None, :, :], n))
     return quad, float(dist.min(axis=1).max())
+
+
+_SMALL_OUTLINE_PX = 200.0  # outline length below which the hull's slack is not worth measuring
 
 
 _EDGE_STEP = 0.25  # pixels between samples of an edge profile
@@ -221,7 +226,7 @@ def edge_points(
     # The outermost sample at or above the level in each profile; the crossing lies between it and the
     # next sample out.
     last = m - 1 - np.argmax(above[:, ::-1], axis=1)
-    good = above.any(axis=1) & (last < m - 1)
+    good = last < m - 1  # a row with no sample above the level has argmax 0, so last = m - 1 too
     rows = np.flatnonzero(good)
     j = last[rows]
     g0, g1 = vals[rows, j], vals[rows, j + 1]  # g0 >= level > g1, so g0 - g1 > 0
@@ -410,14 +415,24 @@ def pinhole_read(
 
 def classify_cells(vals: np.ndarray, level: float, contrast: float) -> CellRead:
     """Rows of samples, one row per cell: all above the level -> 1, all below -> 0, else mixed (9.8)."""
-    above = vals > level
-    white = np.all(above, axis=1).tolist()
-    black = np.logical_not(np.any(above, axis=1)).tolist()
-    margins = np.abs(vals - level).min(axis=1) / max(contrast, 1e-6)
-    bits = tuple(1 if w else 0 if b else None for w, b in zip(white, black, strict=True))
-    return CellRead(
-        bits, tuple(float(m) if b is not None else 0.0 for m, b in zip(margins, bits, strict=True))
-    )
+    # A cell is all white when its darkest sample is above the level, all black when its brightest is
+    # below; its margin is how far the nearer of the two sits from the level.
+    lows = vals.min(axis=1).tolist()
+    highs = vals.max(axis=1).tolist()
+    scale = 1.0 / max(contrast, 1e-6)
+    bits: list[int | None] = []
+    margins: list[float] = []
+    for lo, hi in zip(lows, highs, strict=True):
+        if lo > level:
+            bits.append(1)
+            margins.append((lo - level) * scale)
+        elif hi <= level:
+            bits.append(0)
+            margins.append((level - hi) * scale)
+        else:
+            bits.append(None)
+            margins.append(0.0)
+    return CellRead(tuple(bits), tuple(margins))
 
 
 _CELL_CENTRES = np.stack([CELL_OFFSETS, np.zeros(5)], 1)[:, None, :]
@@ -484,11 +499,11 @@ def _pose_pinhole(
     # face, has the standard's size. Another face's pattern seen at a slant fails this for every box.
     best: tuple[float, int, tuple[np.ndarray, np.ndarray, float, float]] | None = None
     for i, dims in enumerate(dims_list):
+        h_i = up_height(dims, side)
         try:
-            plane_pts = calibration.ideal_to_plane(outline.points, up_height(dims, side))
+            fit = fit_rectangle_on_plane(calibration.ideal_to_plane(outline.points, h_i), side_of)
         except CalibrationError as exc:
             return str(exc)
-        fit = fit_rectangle_on_plane(plane_pts, side_of)
         c = cell_size(dims, side)
         err = max(abs(fit[2] / (PATTERN_LONG_CELLS * c) - 1), abs(fit[3] / (PATTERN_SHORT_CELLS * c) - 1))
         if best is None or err < best[0]:
