@@ -73,7 +73,6 @@ def test_thresholds_split_two_peaks_and_follow_gain(black, white, seed):
     img = bimodal(np.random.default_rng(seed), black, white)
     otsu = V.otsu_threshold(img)
     assert black < otsu < white
-    assert V.otsu_from_histogram(V.grey_histogram(img)) == pytest.approx(otsu, abs=1)
     valley = V.valley_threshold(img)
     assert black + 10 < valley < white - 10
     # A darker frame (auto gain) moves the threshold with it.

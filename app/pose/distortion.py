@@ -60,13 +60,3 @@ def opencv_undistort(points: np.ndarray, camera_matrix: np.ndarray, dist: np.nda
     pts = np.asarray(points, np.float64).reshape(-1, 1, 2)
     out = cv2.undistortPoints(pts, camera_matrix, dist, None, camera_matrix, criteria=UNDISTORT_CRITERIA)
     return out.reshape(-1, 2)
-
-
-def opencv_distort(points: np.ndarray, camera_matrix: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    """Ideal pixels -> distorted pixels."""
-    pts = np.asarray(points, np.float64).reshape(-1, 2)
-    k_inv = np.linalg.inv(camera_matrix)
-    norm = (np.c_[pts, np.ones(len(pts))] @ k_inv.T)[:, :2]
-    obj = np.c_[norm, np.ones(len(norm))]
-    out, _ = cv2.projectPoints(obj, np.zeros(3), np.zeros(3), camera_matrix, dist)
-    return out.reshape(-1, 2)

@@ -34,28 +34,6 @@ def otsu_threshold(grey: np.ndarray) -> float:
     return float(thr)
 
 
-def grey_histogram(grey: np.ndarray) -> np.ndarray:
-    """256-bin histogram of a uint8 image (one pass, shared by the threshold and the levels)."""
-    return cv2.calcHist([grey], [0], None, [256], [0, 256]).ravel()
-
-
-def otsu_from_histogram(hist: np.ndarray) -> float:
-    """Otsu's threshold from a histogram: the level t maximising the between-class variance, pixels
-    <= t being black. Same result as `otsu_threshold` without a second pass over the image."""
-    h = hist.astype(np.float64)
-    total = h.sum()
-    if total == 0:
-        return 127.0
-    levels = np.arange(256, dtype=np.float64)
-    w0 = np.cumsum(h)
-    s0 = np.cumsum(h * levels)
-    w1 = total - w0
-    mu0 = np.divide(s0, w0, out=np.zeros_like(s0), where=w0 > 0)
-    mu1 = np.divide(s0[-1] - s0, w1, out=np.zeros_like(s0), where=w1 > 0)
-    between = w0 * w1 * (mu0 - mu1) ** 2
-    return float(np.argmax(between))
-
-
 def valley_threshold(grey: np.ndarray, smooth: int = 5) -> float:
     """The thesis' threshold (9.4): the lowest point of the smoothed histogram between its two peaks.
 
@@ -236,9 +214,9 @@ class VisionOptions:
     border_px: int = 1  # blobs touching the image border are cut off: not read
 
 
-def frame_threshold(grey: np.ndarray, method: str = "otsu", hist: np.ndarray | None = None) -> float:
+def frame_threshold(grey: np.ndarray, method: str = "otsu") -> float:
     if method == "otsu":
-        return otsu_from_histogram(hist) if hist is not None else otsu_threshold(grey)
+        return otsu_threshold(grey)
     if method == "valley":
         return valley_threshold(grey)
     raise ValueError(f"unknown threshold method {method!r} (otsu or valley)")
@@ -354,23 +332,6 @@ def fast_median(values: np.ndarray) -> float:
     matters at the few hundred microseconds a pattern takes."""
     k = values.size // 2
     return float(np.partition(values.ravel(), k)[k])
-
-
-def class_levels(hist: np.ndarray, threshold: float) -> tuple[float, float]:
-    """(black, white): the median grey level of each side of the threshold, the two plateaus an edge
-    runs between. Medians, so that anti-aliased edge pixels and specks do not pull them."""
-    t = int(threshold)
-    lo, hi = hist[: t + 1], hist[t + 1 :]
-
-    def median(h: np.ndarray, offset: int) -> float | None:
-        total = h.sum()
-        if total == 0:
-            return None
-        return float(offset + np.searchsorted(np.cumsum(h), total / 2))
-
-    black = median(lo, 0)
-    white = median(hi, t + 1)
-    return (black if black is not None else threshold - 1), (white if white is not None else threshold + 1)
 
 
 def thesis_read(grey: np.ndarray, cand: Candidate, threshold: float, contrast: float) -> CellRead:
