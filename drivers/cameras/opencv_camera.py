@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import threading
 import time
@@ -214,17 +215,8 @@ class OpenCVCamera(Camera):
 
     def status(self) -> CameraStatus:
         with self._lock:
-            s = self._status
-            return CameraStatus(
-                source=s.source,
-                connected=s.connected,
-                frames=s.frames,
-                dropped=s.dropped,
-                reconnects=s.reconnects,
-                last_frame_at=s.last_frame_at,
-                last_error=s.last_error,
-                errors=dict(s.errors),
-            )
+            # A copy, with its own errors dict, so the caller never sees the thread mutate it.
+            return dataclasses.replace(self._status, errors=dict(self._status.errors))
 
     async def close(self) -> None:
         self._stop.set()
