@@ -21,6 +21,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from app.pose.distortion import (
+    UNDISTORT_CRITERIA,
     opencv_undistort,
     thesis_distort,
     thesis_undistort,
@@ -124,6 +125,24 @@ class Calibration(ABC):
         pts = np.asarray(ideal, float).reshape(-1, 1, 2)
         return cv2.perspectiveTransform(pts, np.linalg.inv(self.plane_homography(z))).reshape(-1, 2)
 
+    def raw_to_plane(self, raw: np.ndarray, z: float) -> np.ndarray:
+        """Raw image pixels (N x 2) -> (X, Y) on the plane Z = z."""
+        return self.ideal_to_plane(self.undistort_px(raw), z)
+
+    def plane_to_raw(self, xy: np.ndarray, z: float, pre: np.ndarray | None = None) -> np.ndarray:
+        """(X, Y) on the plane Z = z (N x 2) -> raw image pixels; `pre`, a 3x3 planar map, is applied
+        to the points first (pattern coordinates -> plane, say)."""
+        pts = np.asarray(xy, float).reshape(-1, 1, 2)
+        if pre is not None:
+            pts = cv2.perspectiveTransform(pts, np.asarray(pre, float))
+        return self.distort_px(self.plane_to_ideal(pts, z))
+
+    def plane_scaling(self, z_from: float, z_to: float) -> tuple[float, float, float] | None:
+        """(cx, cy, s) when whatever the camera sees on the plane Z = z_from, back-projected onto the
+        plane Z = z_to instead, is scaled by s about (cx, cy); None when the model has no such
+        relation (then the caller back-projects onto each plane itself)."""
+        return None
+
     def check_image(self, image: np.ndarray) -> None:
         h, w = image.shape[:2]
         if (w, h) != tuple(self.image_size):
@@ -162,8 +181,9 @@ class PinholeCalibration(Calibration):
         self._focal = np.array([self.camera_matrix[0, 0], self.camera_matrix[1, 1]])
         self._principal = self.camera_matrix[:2, 2].copy()
         self._has_distortion = bool(np.any(self.dist_coeffs))
-        self._plane_cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        self._plane_cache: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
         self.camera_centre = -self.rotation.T @ self.tvec
+        self._camera_z = float(self.camera_centre[2])
         self._validate_view()
 
     def _validate_view(self) -> None:
@@ -204,34 +224,77 @@ class PinholeCalibration(Calibration):
         out, _ = cv2.projectPoints(homog, _ZERO3, _ZERO3, self.camera_matrix, self.dist_coeffs)
         return out.reshape(-1, 2)
 
-    def plane_homography(self, z: float) -> np.ndarray:
-        if z >= self.camera_centre[2]:
+    def _check_plane(self, z: float) -> None:
+        if z >= self._camera_z:
             raise CalibrationError(
-                f"the plane Z = {z:.4g} {self.units} is not below the camera "
-                f"(Z = {self.camera_centre[2]:.4g})"
+                f"the plane Z = {z:.4g} {self.units} is not below the camera (Z = {self._camera_z:.4g})"
             )
+
+    def plane_homography(self, z: float) -> np.ndarray:
+        self._check_plane(z)
         return self._plane(z)[0]
 
-    def _plane(self, z: float) -> tuple[np.ndarray, np.ndarray]:
-        """(H, H⁻¹) of the plane Z = z, cached: a box's few heights are asked for every frame."""
+    def _plane(self, z: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(H, H⁻¹, G, G⁻¹) of the plane Z = z, with G the plane -> normalised camera coordinates
+        (H = K·G); cached: a box's few heights are asked for every frame."""
         hit = self._plane_cache.get(z)
         if hit is None:
-            r = self.rotation
-            hom = self.camera_matrix @ np.column_stack([r[:, 0], r[:, 1], z * r[:, 2] + self.tvec])
-            hit = (hom, np.linalg.inv(hom))
+            (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self.rotation.tolist()
+            t0, t1, t2 = self.tvec.tolist()
+            to_camera = np.array(
+                [[r00, r01, z * r02 + t0], [r10, r11, z * r12 + t1], [r20, r21, z * r22 + t2]]
+            )
+            # OpenCV's LU for a 3x3: numpy.linalg goes through OpenBLAS, whose threads, asleep between
+            # frames, take tens of microseconds to wake (measured with benchmarks/bench_pose.py).
+            from_camera = cv2.invert(to_camera, flags=cv2.DECOMP_LU)[1]
+            hit = (self.camera_matrix @ to_camera, from_camera @ self._k_inv, to_camera, from_camera)
             if len(self._plane_cache) > 64:
                 self._plane_cache.clear()
             self._plane_cache[z] = hit
         return hit
 
     def ideal_to_plane(self, ideal: np.ndarray, z: float) -> np.ndarray:
-        self.plane_homography(z)  # validates the plane
+        self._check_plane(z)
         pts = np.asarray(ideal, float).reshape(-1, 1, 2)
         return cv2.perspectiveTransform(pts, self._plane(z)[1]).reshape(-1, 2)
 
     def plane_to_ideal(self, xy: np.ndarray, z: float) -> np.ndarray:
         pts = np.asarray(xy, float).reshape(-1, 1, 2)
         return cv2.perspectiveTransform(pts, self.plane_homography(z)).reshape(-1, 2)
+
+    def raw_to_plane(self, raw: np.ndarray, z: float) -> np.ndarray:
+        # One OpenCV call: undistortPoints applies R, here the plane's inverse homography in normalised
+        # coordinates, with the perspective division, after removing the distortion.
+        self._check_plane(z)
+        pts = np.asarray(raw).reshape(-1, 1, 2)
+        if pts.dtype not in (np.float32, np.float64):
+            pts = pts.astype(np.float64)
+        out = cv2.undistortPoints(
+            pts,
+            self.camera_matrix,
+            self.dist_coeffs,
+            R=self._plane(z)[3],
+            P=None,
+            criteria=UNDISTORT_CRITERIA,
+        )
+        return out.reshape(-1, 2)
+
+    def plane_to_raw(self, xy: np.ndarray, z: float, pre: np.ndarray | None = None) -> np.ndarray:
+        # Plane -> camera coordinates by one 3x3 product (projectPoints divides by depth itself), then
+        # OpenCV's distortion and K.
+        self._check_plane(z)
+        to_camera = self._plane(z)[2] if pre is None else self._plane(z)[2] @ pre
+        cam = cv2.transform(np.asarray(xy, float).reshape(-1, 1, 2), to_camera)
+        out, _ = cv2.projectPoints(cam, _ZERO3, _ZERO3, self.camera_matrix, self.dist_coeffs)
+        return out.reshape(-1, 2)
+
+    def plane_scaling(self, z_from: float, z_to: float) -> tuple[float, float, float] | None:
+        # Back-projection through the camera centre from one horizontal plane to another is a
+        # homothety about the centre's foot point.
+        self._check_plane(z_from)
+        self._check_plane(z_to)
+        cx, cy, cz = self.camera_centre.tolist()
+        return cx, cy, (cz - z_to) / (cz - z_from)
 
     def project(self, points_env: np.ndarray) -> np.ndarray:
         """Environment points (N x 3) -> raw pixels, with distortion."""

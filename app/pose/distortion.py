@@ -10,8 +10,10 @@ import cv2
 import numpy as np
 
 # OpenCV's default undistortPoints stops after 5 iterations, which leaves ~0.1 px of error in the
-# corners of a strongly distorted image; an iteration to convergence costs microseconds per point.
-UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+# corners of a strongly distorted image. With EPS, OpenCV iterates until the point re-projects within
+# epsilon pixels of the raw one: 1e-5 px is far below any edge's precision, and converging to 1e-12
+# cost twice the time.
+UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-5)
 
 
 def image_centre(image_size: tuple[int, int]) -> np.ndarray:

@@ -29,8 +29,14 @@ def to_grey(image: np.ndarray) -> np.ndarray:
 
 def otsu_threshold(grey: np.ndarray) -> float:
     """The grey level between the histogram's two classes that maximises their separation (Otsu).
-    Computed per frame, so it follows auto-gain and white-balance changes (11.3)."""
-    thr, _ = cv2.threshold(grey, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+    Computed per frame, so it follows auto-gain and white-balance changes (11.3).
+
+    The histogram is taken over every fourth row (every second below 240 rows): a quarter of the pixels
+    has the same two peaks, and the histogram is most of a threshold's time. Otsu's criterion is flat
+    across the valley, so the level may move by a few grey levels; anywhere in the valley separates the
+    patterns from the surface alike."""
+    step = max(1, min(4, grey.shape[0] // 60))
+    thr, _ = cv2.threshold(grey[::step], 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
     return float(thr)
 
 
@@ -55,7 +61,8 @@ def valley_threshold(grey: np.ndarray, smooth: int = 5) -> float:
 
 def binarize(grey: np.ndarray, threshold: float) -> np.ndarray:
     """1 where the pixel is brighter than the threshold (white), 0 elsewhere; uint8."""
-    return (grey > threshold).astype(np.uint8)
+    # OpenCV floors the level for 8-bit images: grey > floor(t) is grey > t for whole grey levels.
+    return cv2.threshold(grey, threshold, 1, cv2.THRESH_BINARY)[1]
 
 
 def label_components(binary: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
@@ -176,7 +183,7 @@ class Candidate:
     """A white blob that passed the shape tests: maybe a pattern."""
 
     bbox: tuple[int, int, int, int]  # x, y, w, h in the image
-    outline: np.ndarray  # the filled blob's outer boundary, N x 2 image pixels
+    outline: np.ndarray  # the filled blob's outer boundary, N x 2 image pixels (int32 or float)
     area: float  # filled area, pixels
     holes: int
     centre: tuple[float, float]  # centre of area of the filled blob, image pixels
@@ -278,14 +285,22 @@ def find_candidates_fast(binary: np.ndarray, options: VisionOptions = VisionOpti
     contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     if hierarchy is None:
         return []
-    hier = hierarchy[0]
+    hier = hierarchy[0].tolist()  # Python lists: the loop indexes it a few times per contour
     h_img, w_img = binary.shape[:2]
     b = options.border_px
+    # A blob whose outline is too short to enclose the smallest pattern is skipped first (the outline is
+    # about 2 (5.5 + 1.5) / sqrt(5.5 * 1.5) ~ 4.9 times the square root of the area).
+    min_outline = 4.0 * math.sqrt(options.min_area_px)
     out: list[Candidate] = []
     for i, contour in enumerate(contours):
-        # A hole's border, or a blob whose outline is too short to enclose the smallest pattern (its
-        # outline is about 2 (5.5 + 1.5) / sqrt(5.5 * 1.5) ~ 4.9 times the square root of its area).
-        if hier[i][3] != -1 or len(contour) < 4.0 * math.sqrt(options.min_area_px):
+        _, _, child, parent = hier[i]
+        if parent != -1 or len(contour) < min_outline:
+            continue  # a hole's border, or too small
+        holes = 0
+        while child != -1:
+            holes += 1
+            child = hier[child][0]
+        if not 1 <= holes <= options.max_holes:
             continue
         x, y, w, h = cv2.boundingRect(contour)
         if x < b or y < b or x + w > w_img - b or y + h > h_img - b:
@@ -294,12 +309,6 @@ def find_candidates_fast(binary: np.ndarray, options: VisionOptions = VisionOpti
         # Polygon area through the pixel centres is half a pixel short all round of the pixel count.
         farea = mom["m00"] + 0.5 * cv2.arcLength(contour, True)
         if farea < options.min_area_px:
-            continue
-        holes, child = 0, hier[i][2]
-        while child != -1:
-            holes += 1
-            child = hier[child][0]
-        if not 1 <= holes <= options.max_holes:
             continue
         (_, _), (rw, rh), _ = cv2.minAreaRect(contour)
         long_px, short_px = max(rw, rh) + 1.0, min(rw, rh) + 1.0
@@ -311,7 +320,7 @@ def find_candidates_fast(binary: np.ndarray, options: VisionOptions = VisionOpti
             continue
         cx, cy = mom["m10"] / mom["m00"], mom["m01"] / mom["m00"]
         theta = 0.5 * math.atan2(2.0 * mom["mu11"], mom["mu20"] - mom["mu02"])
-        outline = contour.reshape(-1, 2).astype(np.float64)
+        outline = contour.reshape(-1, 2)  # int32: the hull and the quad take it as it is
         out.append(Candidate((x, y, w, h), outline, farea, holes, (cx, cy), theta, long_px, short_px))
     return out
 

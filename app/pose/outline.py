@@ -1,0 +1,282 @@
+"""A pattern's outline to sub-pixel precision, and the rectangle it is on the surface.
+
+The pinhole method's geometry, in three steps:
+- `initial_quad`: the smallest quadrilateral around the blob's pixel outline, good to a pixel or two;
+- `edge_points`: grey-level profiles across each side of that quad, one image resampling for all of
+  them, and on each profile the centre of the fall from the white frame to the black surface;
+- `fit_rectangle`: those points, once back-projected onto a plane parallel to the surface (where the
+  pattern is an exact rectangle), fitted with one rectangle: a direction shared by all four sides,
+  each side's offset its points' mean, points far off their side dropped and the fit made again.
+
+Every step works on whole arrays (4 sides x K profiles) rather than side by side: at 320x240 a
+pattern's pixels are few and the time goes to the number of numpy calls, not to their size.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from app.pose.vision import Candidate, sample_bilinear
+
+PROFILES_PER_SIDE = 24  # more adds time, not accuracy: the line through them is already steady
+EDGE_STEP = 0.25  # pixels between samples along a profile
+# How far a profile reaches inside the quad's side when the quad fits the outline to a pixel. The quad
+# encloses the outline, so the edge lies inside its side where approxPolyN's greedy corners leave it
+# off the outline, or up to about half a pixel outside it (the quad runs through pixel centres).
+EDGE_REACH = 2.5
+_EDGE_REACH_OUT = 2.5  # how far outside: that half pixel, plus the blurred fall to the black plateau
+_EDGE_SPAN = (0.15, 0.85)  # the part of each side that is profiled: blur rounds the corners
+# A fall between two samples counts only above this fraction of the pattern's contrast: without it,
+# noise on the plateaus would pull every profile's centre of fall toward the middle of the profile.
+_NOISE_FLOOR = 0.015
+_MIN_FALL = 0.25  # a profile whose total fall is below this fraction of the contrast crosses no edge
+_MIN_CONTRAST = 8.0  # grey levels between the surface and the white frame, below which there is no edge
+_SMALL_OUTLINE_PX = 200.0  # outline length below which the hull's slack is not worth measuring
+
+
+@dataclass
+class Window:
+    """A float copy of the image around one candidate: sub-pixel sampling needs floats, and converting
+    only this window instead of the frame keeps the cost in the candidate's size."""
+
+    image: np.ndarray
+    x0: int
+    y0: int
+    grey: np.ndarray  # the same window, uint8
+
+    @classmethod
+    def around(cls, grey: np.ndarray, bbox: tuple[int, int, int, int], margin: int) -> Window:
+        x, y, w, h = bbox
+        x0, y0 = max(x - margin, 0), max(y - margin, 0)
+        x1, y1 = min(x + w + margin, grey.shape[1]), min(y + h + margin, grey.shape[0])
+        window = grey[y0:y1, x0:x1]
+        return cls(window.astype(np.float32), x0, y0, window)
+
+    def sample(self, points: np.ndarray) -> np.ndarray:
+        """Bilinear grey values at image points (N x 2); outside the window reads as 0."""
+        return sample_bilinear(self.image, np.asarray(points, np.float32) - (self.x0, self.y0))
+
+
+def initial_quad(cand: Candidate) -> tuple[np.ndarray, float]:
+    """Four corners (image pixels, in outline order) of the smallest quadrilateral around the blob's
+    convex hull (OpenCV's approxPolyN: area-minimal, so each side hugs the outline), and how far
+    (pixels) the hull strays inside it: the edge search must reach that far, which grows where lens
+    distortion bows the long sides of a large pattern."""
+    outline = (
+        cand.outline if cand.outline.dtype in (np.int32, np.float32) else cand.outline.astype(np.float32)
+    )
+    hull = cv2.convexHull(outline).astype(np.float32)
+    try:
+        quad = cv2.approxPolyN(hull, 4).reshape(4, 2).astype(np.float64)
+    except cv2.error:
+        quad = cv2.boxPoints(cv2.minAreaRect(hull)).astype(np.float64)
+    if cv2.arcLength(hull, True) < _SMALL_OUTLINE_PX:
+        return quad, 0.5  # too small for lens distortion to bow its sides: the pixel staircase only
+    pts = hull.reshape(-1, 2).astype(np.float64)
+    d = np.roll(quad, -1, axis=0) - quad
+    n = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.hypot(d[:, 0], d[:, 1])[:, None]
+    # Distance of every hull point to every side's line; a point's own side is the nearest.
+    dist = np.abs(np.einsum("pkj,kj->pk", pts[:, None, :] - quad[None, :, :], n))
+    return quad, float(dist.min(axis=1).max())
+
+
+@dataclass
+class EdgePoints:
+    """Where each profile crosses the pattern's outer edge."""
+
+    points: np.ndarray  # 4 x K x 2 raw image pixels, side i running from quad corner i to i + 1
+    valid: np.ndarray  # 4 x K: the profile crossed an edge
+    black: float  # grey level of the surface just outside the pattern
+    white: float  # grey level of the white frame
+    side_px: list[float]  # the quad's side lengths, pixels
+
+
+_BASES: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _profile_basis(reach: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For profiles from `reach` inside the quad's side to `_EDGE_REACH_OUT` outside: rows (1, f, s) of
+    every sample (f: where along the side, s: how far out), so that one matrix product per side turns
+    them into image points; rows (1, f, 0) of the profiles' feet; and the positions s between
+    consecutive samples. Cached per whole number of steps."""
+    n = math.ceil(reach / EDGE_STEP)
+    hit = _BASES.get(n)
+    if hit is None:
+        offsets = np.arange(-n, round(_EDGE_REACH_OUT / EDGE_STEP) + 1) * EDGE_STEP
+        k, m = PROFILES_PER_SIDE, len(offsets)
+        f = np.linspace(_EDGE_SPAN[0], _EDGE_SPAN[1], k)
+        samples = np.stack([np.ones(k * m), np.repeat(f, m), np.tile(offsets, k)], axis=1)
+        feet = np.stack([np.ones(k), f, np.zeros(k)], axis=1)
+        between = (offsets[:-1] + offsets[1:]) / 2
+        hit = (samples.astype(np.float32), feet.astype(np.float32), between.astype(np.float32))
+        _BASES[n] = hit
+    return hit
+
+
+def edge_points(window: Window, quad: np.ndarray, reach: float = EDGE_REACH) -> EdgePoints | None:
+    """Sub-pixel points of the pattern's outer edge along the middle of each side of the quad.
+
+    Each profile runs from inside the pattern outward; its edge is the centre of the fall (the mean
+    position of the drops between consecutive samples, drops under the noise floor left out). For a
+    blur that is the same either way across the edge that is where the grey level is half-way between
+    the plateaus, without choosing the level: a white frame thinner than the blur, whose peak never
+    reaches the white level (small patterns at 320x240), still gives its edge. The rise from a black
+    cell into the frame is a climb, not a fall, and does not count.
+
+    The two levels come from the profiles themselves: black is the median of their outer ends, white
+    a high quantile of their peaks. Measured at the pattern, they follow uneven light across the shelf.
+    None when the quad is degenerate or there is no edge to speak of."""
+    pts = quad.tolist()
+    cx = (pts[0][0] + pts[1][0] + pts[2][0] + pts[3][0]) / 4
+    cy = (pts[0][1] + pts[1][1] + pts[2][1] + pts[3][1]) / 4
+    sides, lengths = [], []
+    for i in range(4):  # four sides: Python floats cost less than numpy calls here
+        (x0, y0), (x1, y1) = pts[i], pts[(i + 1) % 4]
+        dx, dy = x1 - x0, y1 - y0
+        length = math.hypot(dx, dy)
+        if length < 2:
+            return None
+        nx, ny = -dy / length, dx / length
+        if nx * ((x0 + x1) / 2 - cx) + ny * ((y0 + y1) / 2 - cy) < 0:
+            nx, ny = -nx, -ny  # outward
+        sides.append(((x0 - window.x0, y0 - window.y0), (dx, dy), (nx, ny)))
+        lengths.append(length)
+    samples, feet, between = _profile_basis(reach)
+    k = PROFILES_PER_SIDE
+    frames = np.array(sides, np.float32)  # per side: origin, direction and outward normal, as rows
+    grid = (samples @ frames).reshape(4 * k, -1, 2)
+    vals = cv2.remap(window.image, grid, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    k_black, k_white = 2 * k, int(4 * k * 0.9)
+    black = float(np.partition(vals[:, -1], k_black)[k_black])
+    white = float(np.partition(vals.max(axis=1), k_white)[k_white])
+    contrast = white - black
+    if contrast < _MIN_CONTRAST:
+        return None
+    fall = vals[:, :-1] - vals[:, 1:]
+    fall -= _NOISE_FLOOR * contrast
+    np.maximum(fall, 0.0, out=fall)
+    total = fall.sum(axis=1)
+    valid = total > _MIN_FALL * contrast
+    s = np.divide(fall @ between, total, out=np.zeros_like(total), where=valid)
+    points = feet @ frames + s.reshape(4, k, 1) * frames[:, None, 2, :]
+    points += (window.x0, window.y0)
+    return EdgePoints(points, valid.reshape(4, k), black, white, lengths)
+
+
+@dataclass
+class Rectangle:
+    """A rectangle on a plane: centre, unit direction u of its long sides (toward side 1 of the
+    numbering the fit was given), the lengths along and across u, and which points it was fitted to."""
+
+    centre: tuple[float, float]
+    u: tuple[float, float]
+    length: float
+    width: float
+    kept: np.ndarray  # 4 x K
+
+    def model_to_plane(self, long_units: float, short_units: float) -> np.ndarray:
+        """3x3 affine map from pattern coordinates (long_units along u end to end, short_units across,
+        centre 0) to the plane."""
+        ux, uy = self.u
+        a, b = self.length / long_units, self.width / short_units
+        return np.array(
+            [[ux * a, -uy * b, self.centre[0]], [uy * a, ux * b, self.centre[1]], [0.0, 0.0, 1.0]]
+        )
+
+
+_TRIM_SIGMAS = 3.0
+_TRIM_FLOOR_PX = 0.05  # residuals under this many pixels are never trimmed (clean, noise-free edges)
+# Trimming is skipped when every side's points scatter less than this (pixels, RMS about the side):
+# one point holding all of that scatter would then be off by at most sqrt(K) times as much, and would
+# move its side by a fiftieth of a pixel. Clean edges at 320x240 scatter about 0.08 px.
+_TRIM_SKIP_RMS_PX = 0.1
+
+
+def _side_sums(
+    points: np.ndarray, w: np.ndarray
+) -> tuple[list[float], list[list[float]], list[list[list[float]]]]:
+    """Per side: the weight, the weighted sums of x and y, and of the products x·x, x·y, y·y: all a
+    line fit needs, in four numpy calls."""
+    first = (w[:, None, :] @ points)[:, 0, :]
+    second = (points * w[:, :, None]).transpose(0, 2, 1) @ points
+    return w.sum(axis=1).tolist(), first.tolist(), second.tolist()
+
+
+def _rectangle_from_sums(
+    n: list[float], first: list[list[float]], second: list[list[list[float]]], roll: int
+) -> tuple[list[tuple[float, float]], float, float, float]:
+    """Side means, the shared direction (cos, sin) and the largest side's RMS distance of its points
+    to its line, from per-side sums (Python floats: a handful of numbers). Each side's scatter about
+    its own mean, the short sides' turned a quarter turn (x, y -> -y, x swaps xx and yy and negates
+    xy), summed: the direction is its principal axis."""
+    means, scatters = [], []
+    sxx = syy = sxy = 0.0
+    for i in range(4):
+        mx, my = first[i][0] / n[i], first[i][1] / n[i]
+        cxx = second[i][0][0] - n[i] * mx * mx
+        cyy = second[i][1][1] - n[i] * my * my
+        cxy = second[i][0][1] - n[i] * mx * my
+        if (i - roll) % 2:
+            cxx, cyy, cxy = cyy, cxx, -cxy
+        sxx, syy, sxy = sxx + cxx, syy + cyy, sxy + cxy
+        means.append((mx, my))
+        scatters.append((cxx, cyy, cxy))
+    a = 0.5 * math.atan2(2 * sxy, sxx - syy)
+    ux, uy = math.cos(a), math.sin(a)
+    # Every side, turned, runs along u: its residuals are across u, the scatter's n·C·n with n = (-uy, ux).
+    worst = max(
+        (uy * uy * cxx + ux * ux * cyy - 2 * ux * uy * cxy) / n_i
+        for (cxx, cyy, cxy), n_i in zip(scatters, n, strict=True)
+    )
+    return means, ux, uy, math.sqrt(max(worst, 0.0))
+
+
+def fit_rectangle(
+    points: np.ndarray, valid: np.ndarray, roll: int, pattern_px: float, trim: bool = True
+) -> Rectangle | None:
+    """The rectangle through edge points (4 x K x 2) on a plane where the pattern is an exact
+    rectangle. Sides roll and roll + 2 are the long ones; u points toward side roll + 1. One direction
+    shared by the four sides (total least squares on the short sides' points turned a quarter turn),
+    each side's offset the mean of its points; then, with `trim`, the points more than 3 robust sigmas
+    off their side (a speck touching the side, a profile that caught another edge) are dropped and the
+    rectangle fitted again. `pattern_px`, the pattern's length in pixels, turns the 0.05 px floor of
+    that cut into plane units. None with fewer than 3 points on a side."""
+    w = valid.astype(np.float64)
+    n, first, second = _side_sums(points, w)
+    if min(n) < 3:
+        return None
+    means, ux, uy, worst_rms = _rectangle_from_sums(n, first, second, roll)
+    kept = valid
+    px = math.dist(means[(1 + roll) % 4], means[(3 + roll) % 4]) / pattern_px  # plane units per pixel
+    if trim and worst_rms > _TRIM_SKIP_RMS_PX * px:
+        # Each point's distance to its side's line: across u on the long sides, along u on the short.
+        coef = []
+        for i, (mx, my) in enumerate(means):
+            ax, ay = (ux, uy) if (i - roll) % 2 else (-uy, ux)
+            coef.append((ax, ay, -(ax * mx + ay * my)))
+        c = np.array(coef)
+        resid = np.abs((points @ c[:, :2, None])[..., 0] + c[:, 2:])
+        inliers = resid[valid]
+        k = inliers.size // 2
+        cut = _TRIM_SIGMAS * 1.4826 * float(np.partition(inliers, k)[k])
+        keep = valid & (resid < cut + _TRIM_FLOOR_PX * px)
+        if int(keep.sum()) < inliers.size:
+            n, first, second = _side_sums(points, keep.astype(np.float64))
+            if min(n) < 3:
+                return None
+            means, ux, uy, _ = _rectangle_from_sums(n, first, second, roll)
+            kept = keep
+    s0, s1, s2, s3 = (means[(roll + i) % 4] for i in range(4))
+    if ux * (s1[0] - s3[0]) + uy * (s1[1] - s3[1]) < 0:
+        ux, uy = -ux, -uy
+    nx, ny = -uy, ux
+    along = 0.5 * (ux * (s1[0] + s3[0]) + uy * (s1[1] + s3[1]))
+    across = 0.5 * (nx * (s0[0] + s2[0]) + ny * (s0[1] + s2[1]))
+    length = abs(ux * (s1[0] - s3[0]) + uy * (s1[1] - s3[1]))
+    width = abs(nx * (s0[0] - s2[0]) + ny * (s0[1] - s2[1]))
+    centre = (along * ux + across * nx, along * uy + across * ny)
+    return Rectangle(centre, (ux, uy), length, width, kept)
