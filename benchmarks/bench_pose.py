@@ -5,8 +5,9 @@ position, camera tilt up to 15°, lens distortion, blur, noise, gain and tint) a
 the pattern standard on the up face, and with an ArUco DICT_4X4_50 marker in its place. Our methods
 pose the first; `ArucoDetector.detectMarkers` + `solvePnP(SOLVEPNP_IPPE_SQUARE)` the second. Times are
 single-threaded (`cv2.setNumThreads(1)`), in the same run on the same frames: each method over a
-batch of 25 frames in turn (as a service runs one method frame after frame), and, in a last column,
-interleaved (every method on one frame before the next: colder caches for all).
+batch of 25 frames in turn (as a service runs one method frame after frame; which method goes first
+after rendering rotates from batch to batch), and, in a last column, interleaved (every method on one
+frame before the next: colder caches for all).
 
     python benchmarks/bench_pose.py [--frames 300] [--res 320x240,640x480,1920x1080] [--memory-frames 1000]
 """
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import gc
 import platform
 import resource
@@ -63,6 +65,36 @@ def aruco_pose(detector, image, calib, truth):
     return dt, (t_env, r_env)
 
 
+def time_ours(method: str, rendered: list, stats: dict) -> None:
+    for calib, pattern, _, dims in rendered:
+        t0 = time.perf_counter()
+        analysis = analyse_frame(pattern.image, calib, dims, method=method)
+        stats[method]["time"].append(time.perf_counter() - t0)
+        truth = pattern.truths[0]
+        dets = analysis.detections
+        stats[method]["posed"].append(1.0 if dets else 0.0)
+        if dets:
+            d = dets[0]
+            if d.side != truth.side:
+                stats[method]["wrong"].append(1.0)
+                continue
+            stats[method]["pos"].append(float(np.linalg.norm(d.P - truth.P)))
+            stats[method]["rot"].append(rotation_angle_deg(d.R, truth.R))
+
+
+def time_aruco(detector, rendered: list, stats: dict) -> None:
+    a = stats["aruco"]
+    for calib, _, marker, _ in rendered:
+        dt, est = aruco_pose(detector, marker.image, calib, marker.truths[0])
+        a["time"].append(dt)
+        a["posed"].append(1.0 if est else 0.0)
+        if est:
+            mt = marker.truths[0]
+            a["pos"].append(float(np.linalg.norm(est[0] - mt.marker_t)))
+            a["pos_xy"].append(float(np.linalg.norm(est[0][:2] - mt.marker_t[:2])))
+            a["rot"].append(rotation_angle_deg(est[1], mt.marker_R))
+
+
 def run_resolution(width: int, height: int, frames: int, seed0: int) -> dict[str, dict[str, float]]:
     detector = cv2.aruco.ArucoDetector(
         cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50), cv2.aruco.DetectorParameters()
@@ -85,41 +117,26 @@ def run_resolution(width: int, height: int, frames: int, seed0: int) -> dict[str
             marker = render(marked, scene.camera, photometry=scene.photometry, specks=scene.specks, seed=i)
             rendered.append((calib, pattern, marker, [b.dims for b in scene.boxes]))
         # Each method runs over the whole batch in turn, as a service runs one method frame after
-        # frame; the other order (every method on one frame, then the next) is timed too, to show how
-        # much of a difference warm caches make to each.
-        for method in ("pinhole", "thesis"):
-            for calib, pattern, _, dims in rendered:
+        # frame; which one goes first, right after rendering has filled the caches with other data,
+        # rotates from batch to batch so that no method always pays for it. The other order (every
+        # method on one frame, then the next) is timed too, to show how much warm caches matter to each.
+        runs = [
+            functools.partial(time_ours, "pinhole", rendered, stats),
+            functools.partial(time_ours, "thesis", rendered, stats),
+            functools.partial(time_aruco, detector, rendered, stats),
+        ]
+        first = (b0 // batch) % len(runs)
+        for run in runs[first:] + runs[:first]:
+            run()
+        for j, (calib, pattern, marker, dims) in enumerate(rendered):
+            order = ["pinhole", "thesis", "aruco"]
+            for method in order[j % 3 :] + order[: j % 3]:  # the order rotates from frame to frame too
                 t0 = time.perf_counter()
-                analysis = analyse_frame(pattern.image, calib, dims, method=method)
-                stats[method]["time"].append(time.perf_counter() - t0)
-                truth = pattern.truths[0]
-                dets = analysis.detections
-                stats[method]["posed"].append(1.0 if dets else 0.0)
-                if dets:
-                    d = dets[0]
-                    if d.side != truth.side:
-                        stats[method]["wrong"].append(1.0)
-                        continue
-                    stats[method]["pos"].append(float(np.linalg.norm(d.P - truth.P)))
-                    stats[method]["rot"].append(rotation_angle_deg(d.R, truth.R))
-        a = stats["aruco"]
-        for calib, _, marker, _ in rendered:
-            dt, est = aruco_pose(detector, marker.image, calib, marker.truths[0])
-            a["time"].append(dt)
-            a["posed"].append(1.0 if est else 0.0)
-            if est:
-                mt = marker.truths[0]
-                a["pos"].append(float(np.linalg.norm(est[0] - mt.marker_t)))
-                a["pos_xy"].append(float(np.linalg.norm(est[0][:2] - mt.marker_t[:2])))
-                a["rot"].append(rotation_angle_deg(est[1], mt.marker_R))
-        for calib, pattern, marker, dims in rendered:
-            for method in ("pinhole", "thesis"):
-                t0 = time.perf_counter()
-                analyse_frame(pattern.image, calib, dims, method=method)
+                if method == "aruco":
+                    detector.detectMarkers(marker.image)
+                else:
+                    analyse_frame(pattern.image, calib, dims, method=method)
                 stats[method]["time_interleaved"].append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            detector.detectMarkers(marker.image)
-            a["time_interleaved"].append(time.perf_counter() - t0)
     out = {}
     aruco_ms = 1000 * float(np.mean(stats["aruco"]["time"]))
     aruco_il = 1000 * float(np.mean(stats["aruco"]["time_interleaved"]))

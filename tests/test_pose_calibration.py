@@ -172,4 +172,60 @@ def test_thesis_image_correction_moves_pixels_like_the_point_model():
 def test_pinhole_distortion_round_trip():
     cal = calibration_from_dict(PINHOLE)
     pts = np.random.default_rng(1).uniform([0, 0], [639, 479], (100, 2))
-    assert np.allclose(cal.distort_px(cal.undistort_px(pts)), pts, atol=1e-6)
+    # Undistortion iterates until a point re-projects within 1e-5 px (UNDISTORT_CRITERIA).
+    assert np.allclose(cal.distort_px(cal.undistort_px(pts)), pts, atol=2e-5)
+
+
+def _generic_raw_to_plane(cal, raw, z):
+    return cal.ideal_to_plane(cal.undistort_px(raw), z)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(0, 639), st.floats(0, 479), st.floats(0, 150), st.integers(0, 2**31 - 1))
+def test_pinhole_fused_plane_maps_agree_with_the_two_step_ones(u, v, z, seed):
+    """raw_to_plane / plane_to_raw (one OpenCV call each) are the generic undistort + homography."""
+    cal = calibration_from_dict(PINHOLE)
+    raw = np.array([[u, v]])
+    on_plane = cal.raw_to_plane(raw, z)
+    assert np.allclose(on_plane, _generic_raw_to_plane(cal, raw, z), atol=1e-4)
+    assert np.allclose(cal.plane_to_raw(on_plane, z), raw, atol=1e-4)
+    # `pre` maps the points before projection: a pattern-to-plane affine, say.
+    rng = np.random.default_rng(seed)
+    a = rng.uniform(-2, 2)
+    pre = np.array(
+        [
+            [math.cos(a) * 3, -math.sin(a) * 3, on_plane[0, 0]],
+            [math.sin(a) * 3, math.cos(a) * 3, on_plane[0, 1]],
+            [0, 0, 1],
+        ]
+    )
+    model = rng.uniform(-5, 5, (4, 2))
+    expected = cal.plane_to_raw(model @ pre[:2, :2].T + pre[:2, 2], z)
+    assert np.allclose(cal.plane_to_raw(model, z, pre=pre), expected, atol=1e-6)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(0, 639), st.floats(0, 479), st.floats(0, 150), st.floats(0, 150))
+def test_pinhole_planes_are_a_scaling_of_each_other(u, v, z_from, z_to):
+    """What a pixel sees on one horizontal plane and on another lie on one ray from the camera centre:
+    plane_scaling's homothety maps the one onto the other."""
+    cal = calibration_from_dict(PINHOLE)
+    raw = np.array([[u, v]])
+    cx, cy, s = cal.plane_scaling(z_from, z_to)
+    a, b = cal.raw_to_plane(raw, z_from)[0], cal.raw_to_plane(raw, z_to)[0]
+    assert np.allclose([cx + s * (a[0] - cx), cy + s * (a[1] - cy)], b, atol=1e-6 * 600)
+
+
+def test_plane_maps_refuse_planes_above_the_camera_and_fov_has_no_scaling():
+    cal = calibration_from_dict(PINHOLE)
+    for call in (
+        lambda: cal.raw_to_plane(np.zeros((1, 2)), 700.0),
+        lambda: cal.plane_to_raw(np.zeros((1, 2)), 700.0),
+        lambda: cal.plane_scaling(0.0, 700.0),
+    ):
+        with pytest.raises(CalibrationError, match="not below the camera"):
+            call()
+    fov = calibration_from_dict(FOV)
+    assert fov.plane_scaling(0.0, 2.0) is None
+    raw = np.array([[100.0, 80.0]])
+    assert np.allclose(fov.plane_to_raw(fov.raw_to_plane(raw, 2.0), 2.0), raw, atol=1e-6)

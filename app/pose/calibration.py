@@ -185,6 +185,9 @@ class PinholeCalibration(Calibration):
         self.camera_centre = -self.rotation.T @ self.tvec
         self._camera_z = float(self.camera_centre[2])
         self._validate_view()
+        # The surface plane's matrices, which the pinhole method fits every pattern on, are made when
+        # the calibration is, not in the first frame that needs them.
+        self._plane(0.0)
 
     def _validate_view(self) -> None:
         if self.camera_centre[2] <= 0:

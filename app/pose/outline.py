@@ -95,25 +95,28 @@ class EdgePoints:
     side_px: list[float]  # the quad's side lengths, pixels
 
 
-_BASES: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+_FEET = np.stack(
+    [
+        np.ones(PROFILES_PER_SIDE),
+        np.linspace(_EDGE_SPAN[0], _EDGE_SPAN[1], PROFILES_PER_SIDE),
+        np.zeros(PROFILES_PER_SIDE),
+    ],
+    axis=1,
+).astype(np.float32)  # rows (1, f, 0): times a side's (origin, direction, normal), its profiles' feet
+_OFFSETS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
 
-def _profile_basis(reach: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For profiles from `reach` inside the quad's side to `_EDGE_REACH_OUT` outside: rows (1, f, s) of
-    every sample (f: where along the side, s: how far out), so that one matrix product per side turns
-    them into image points; rows (1, f, 0) of the profiles' feet; and the positions s between
-    consecutive samples. Cached per whole number of steps."""
+def _profile_offsets(reach: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sample positions along a profile, from `reach` inside the quad's side to `_EDGE_REACH_OUT`
+    outside (m x 1 x 1, to broadcast over profiles and x, y), and the m - 1 positions between
+    consecutive samples; cached per whole number of steps."""
     n = math.ceil(reach / EDGE_STEP)
-    hit = _BASES.get(n)
+    hit = _OFFSETS.get(n)
     if hit is None:
         offsets = np.arange(-n, round(_EDGE_REACH_OUT / EDGE_STEP) + 1) * EDGE_STEP
-        k, m = PROFILES_PER_SIDE, len(offsets)
-        f = np.linspace(_EDGE_SPAN[0], _EDGE_SPAN[1], k)
-        samples = np.stack([np.ones(k * m), np.repeat(f, m), np.tile(offsets, k)], axis=1)
-        feet = np.stack([np.ones(k), f, np.zeros(k)], axis=1)
         between = (offsets[:-1] + offsets[1:]) / 2
-        hit = (samples.astype(np.float32), feet.astype(np.float32), between.astype(np.float32))
-        _BASES[n] = hit
+        hit = (offsets.astype(np.float32)[:, None, None], between.astype(np.float32))
+        _OFFSETS[n] = hit
     return hit
 
 
@@ -145,24 +148,28 @@ def edge_points(window: Window, quad: np.ndarray, reach: float = EDGE_REACH) -> 
             nx, ny = -nx, -ny  # outward
         sides.append(((x0 - window.x0, y0 - window.y0), (dx, dy), (nx, ny)))
         lengths.append(length)
-    samples, feet, between = _profile_basis(reach)
     k = PROFILES_PER_SIDE
     frames = np.array(sides, np.float32)  # per side: origin, direction and outward normal, as rows
-    grid = (samples @ frames).reshape(4 * k, -1, 2)
+    feet = (_FEET @ frames).reshape(4 * k, 2)
+    normals = np.repeat(frames[:, 2], k, axis=0)
+    offsets, between = _profile_offsets(reach)
+    # Samples x profiles: numpy reduces along the first axis of a C-ordered array several times faster
+    # than along the last, and every reduction below runs across the samples of each profile.
+    grid = feet + offsets * normals
     vals = cv2.remap(window.image, grid, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     k_black, k_white = 2 * k, int(4 * k * 0.9)
-    black = float(np.partition(vals[:, -1], k_black)[k_black])
-    white = float(np.partition(vals.max(axis=1), k_white)[k_white])
+    black = float(np.partition(vals[-1], k_black)[k_black])
+    white = float(np.partition(vals.max(axis=0), k_white)[k_white])
     contrast = white - black
     if contrast < _MIN_CONTRAST:
         return None
-    fall = vals[:, :-1] - vals[:, 1:]
+    fall = vals[:-1] - vals[1:]
     fall -= _NOISE_FLOOR * contrast
     np.maximum(fall, 0.0, out=fall)
-    total = fall.sum(axis=1)
+    total = fall.sum(axis=0)
     valid = total > _MIN_FALL * contrast
-    s = np.divide(fall @ between, total, out=np.zeros_like(total), where=valid)
-    points = feet @ frames + s.reshape(4, k, 1) * frames[:, None, 2, :]
+    s = (between @ fall) / np.maximum(total, 1e-6)  # invalid profiles get a finite s of no weight
+    points = (feet + s[:, None] * normals).reshape(4, k, 2)
     points += (window.x0, window.y0)
     return EdgePoints(points, valid.reshape(4, k), black, white, lengths)
 
@@ -192,8 +199,8 @@ _TRIM_SIGMAS = 3.0
 _TRIM_FLOOR_PX = 0.05  # residuals under this many pixels are never trimmed (clean, noise-free edges)
 # Trimming is skipped when every side's points scatter less than this (pixels, RMS about the side):
 # one point holding all of that scatter would then be off by at most sqrt(K) times as much, and would
-# move its side by a fiftieth of a pixel. Clean edges at 320x240 scatter about 0.08 px.
-_TRIM_SKIP_RMS_PX = 0.1
+# move its side by a thirtieth of a pixel. Clean edges at 320x240 scatter about 0.08 px.
+_TRIM_SKIP_RMS_PX = 0.15
 
 
 def _side_sums(
@@ -259,7 +266,12 @@ def fit_rectangle(
             ax, ay = (ux, uy) if (i - roll) % 2 else (-uy, ux)
             coef.append((ax, ay, -(ax * mx + ay * my)))
         c = np.array(coef)
-        resid = np.abs((points @ c[:, :2, None])[..., 0] + c[:, 2:])
+        signed = (points @ c[:, :2, None])[..., 0] + c[:, 2:]
+        # Measured from each side's median offset, not its mean: a speck that drags a side's mean would
+        # otherwise put that side's good points off the line as well.
+        ranked = np.sort(np.where(valid, signed, np.inf), axis=1)  # each side's valid points first
+        middle = ranked[np.arange(4), [int(c - 1) // 2 for c in n]]
+        resid = np.abs(signed - middle[:, None])
         inliers = resid[valid]
         k = inliers.size // 2
         cut = _TRIM_SIGMAS * 1.4826 * float(np.partition(inliers, k)[k])
