@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from app.pose.vision import Candidate, sample_bilinear
+from app.pose.vision import Candidate
 
 PROFILES_PER_SIDE = 24  # more adds time, not accuracy: the line through them is already steady
 EDGE_STEP = 0.25  # pixels between samples along a profile
@@ -55,10 +55,6 @@ class Window:
         x1, y1 = min(x + w + margin, grey.shape[1]), min(y + h + margin, grey.shape[0])
         window = grey[y0:y1, x0:x1]
         return cls(window.astype(np.float32), x0, y0, window)
-
-    def sample(self, points: np.ndarray) -> np.ndarray:
-        """Bilinear grey values at image points (N x 2); outside the window reads as 0."""
-        return sample_bilinear(self.image, np.asarray(points, np.float32) - (self.x0, self.y0))
 
 
 def initial_quad(cand: Candidate) -> tuple[np.ndarray, float]:
