@@ -60,7 +60,7 @@ def _edges_of(grey):
     (cand,) = find_candidates_fast(binary, VisionOptions())
     window = Window.around(grey, cand.bbox, margin=4)
     quad, slack = initial_quad(cand)
-    return edge_points(window, quad, max(2.5, slack + 2.0))
+    return edge_points(window, quad, slack)
 
 
 @pytest.mark.parametrize("angle", [0.0, 0.3, 1.1, 2.0])

@@ -24,7 +24,6 @@ from app.models import DimsModel, Pose, PoseQuality
 from app.pose.calibration import Calibration, CalibrationError
 from app.pose.dims import Dims
 from app.pose.outline import (
-    EDGE_REACH,
     EdgePoints,
     Rectangle,
     Window,
@@ -205,7 +204,7 @@ def _pose_pinhole(
     threshold: float,
 ) -> Detection | str:
     quad, slack = initial_quad(cand)
-    edges = edge_points(window, quad, max(EDGE_REACH, slack + 2.0))
+    edges = edge_points(window, quad, slack)
     if edges is None:
         return "no edge around the blob"
     e = edges.side_px

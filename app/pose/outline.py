@@ -27,7 +27,8 @@ EDGE_STEP = 0.25  # pixels between samples along a profile
 # How far a profile reaches inside the quad's side when the quad fits the outline to a pixel. The quad
 # encloses the outline, so the edge lies inside its side where approxPolyN's greedy corners leave it
 # off the outline, or up to about half a pixel outside it (the quad runs through pixel centres).
-EDGE_REACH = 2.5
+_EDGE_REACH = 2.5
+_EDGE_REACH_BEYOND_SLACK = 2.0  # where the outline strays further inside the quad: that far past it
 _EDGE_REACH_OUT = 2.5  # how far outside: that half pixel, plus the blurred fall to the black plateau
 _EDGE_SPAN = (0.15, 0.85)  # the part of each side that is profiled: blur rounds the corners
 # A fall between two samples counts only above this fraction of the pattern's contrast: without it,
@@ -116,8 +117,9 @@ def _profile_offsets(reach: float) -> tuple[np.ndarray, np.ndarray]:
     return hit
 
 
-def edge_points(window: Window, quad: np.ndarray, reach: float = EDGE_REACH) -> EdgePoints | None:
-    """Sub-pixel points of the pattern's outer edge along the middle of each side of the quad.
+def edge_points(window: Window, quad: np.ndarray, slack: float = 0.5) -> EdgePoints | None:
+    """Sub-pixel points of the pattern's outer edge along the middle of each side of the quad, whose
+    sides the outline strays up to `slack` pixels inside (as `initial_quad` measures it).
 
     Each profile runs from inside the pattern outward; its edge is the centre of the fall (the mean
     position of the drops between consecutive samples, drops under the noise floor left out). For a
@@ -148,7 +150,7 @@ def edge_points(window: Window, quad: np.ndarray, reach: float = EDGE_REACH) -> 
     frames = np.array(sides, np.float32)  # per side: origin, direction and outward normal, as rows
     feet = (_FEET @ frames).reshape(4 * k, 2)
     normals = np.repeat(frames[:, 2], k, axis=0)
-    offsets, between = _profile_offsets(reach)
+    offsets, between = _profile_offsets(max(_EDGE_REACH, slack + _EDGE_REACH_BEYOND_SLACK))
     # Samples x profiles: numpy reduces along the first axis of a C-ordered array several times faster
     # than along the last, and every reduction below runs across the samples of each profile.
     grid = feet + offsets * normals
