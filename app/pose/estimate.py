@@ -102,6 +102,12 @@ def split_direction(phi: float) -> tuple[float, float]:
     return phi - 180.0, 180.0
 
 
+def size_error(length: float, width: float, c: float) -> float:
+    """How far a pattern measured length x width on its plane is from the standard's 5.5c x 1.5c, as
+    the larger of the two relative errors."""
+    return max(abs(length / (PATTERN_LONG_CELLS * c) - 1), abs(width / (PATTERN_SHORT_CELLS * c) - 1))
+
+
 def _combine(
     side: int, phi_deg: float, centre_xy: Sequence[float], h: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -244,10 +250,7 @@ def _pose_pinhole(
             return str(exc)
         if at_h is None:
             continue
-        c = cell_size(dims, side)
-        err = max(
-            abs(at_h.length / (PATTERN_LONG_CELLS * c) - 1), abs(at_h.width / (PATTERN_SHORT_CELLS * c) - 1)
-        )
+        err = size_error(at_h.length, at_h.width, cell_size(dims, side))
         if best is None or err < best[0]:
             best = (err, i, at_h)
     if best is None:
@@ -319,10 +322,9 @@ def _pose_thesis(
             pl = calibration.ideal_to_plane(ideal, up_height(dims, side))
         except CalibrationError as exc:
             return str(exc)
-        c = cell_size(dims, side)
-        long = np.linalg.norm(pl[2] - pl[1]) / PATTERN_LONG_CELLS
-        short = np.linalg.norm(pl[4] - pl[3]) / PATTERN_SHORT_CELLS
-        err = max(abs(long / c - 1), abs(short / c - 1))
+        err = size_error(
+            float(np.linalg.norm(pl[2] - pl[1])), float(np.linalg.norm(pl[4] - pl[3])), cell_size(dims, side)
+        )
         if best is None or err < best[1]:
             best = (i, float(err), pl)
     assert best is not None
