@@ -34,6 +34,12 @@ T = TypeVar("T")
 _ZERO3 = np.zeros(3)
 
 
+def invert_3x3(m: np.ndarray) -> np.ndarray:
+    """A 3x3 inverse by OpenCV's LU. Not numpy.linalg: that goes through OpenBLAS, whose threads, asleep
+    between frames, take tens of microseconds to wake (measured with benchmarks/bench_pose.py)."""
+    return cv2.invert(np.asarray(m, float), flags=cv2.DECOMP_LU)[1]
+
+
 class CalibrationError(ValueError):
     """A calibration file or model that cannot be used; the message names the field."""
 
@@ -123,7 +129,7 @@ class Calibration(ABC):
 
     def ideal_to_plane(self, ideal: np.ndarray, z: float) -> np.ndarray:
         pts = np.asarray(ideal, float).reshape(-1, 1, 2)
-        return cv2.perspectiveTransform(pts, np.linalg.inv(self.plane_homography(z))).reshape(-1, 2)
+        return cv2.perspectiveTransform(pts, invert_3x3(self.plane_homography(z))).reshape(-1, 2)
 
     def raw_to_plane(self, raw: np.ndarray, z: float) -> np.ndarray:
         """Raw image pixels (N x 2) -> (X, Y) on the plane Z = z."""
@@ -177,7 +183,7 @@ class PinholeCalibration(Calibration):
         self.units = units
         self.rms = rms
         self.rotation = cv2.Rodrigues(self.rvec)[0]
-        self._k_inv = np.linalg.inv(self.camera_matrix)
+        self._k_inv = invert_3x3(self.camera_matrix)
         self._focal = np.array([self.camera_matrix[0, 0], self.camera_matrix[1, 1]])
         self._principal = self.camera_matrix[:2, 2].copy()
         self._has_distortion = bool(np.any(self.dist_coeffs))
@@ -209,7 +215,7 @@ class PinholeCalibration(Calibration):
 
     def _rays(self, ideal: np.ndarray) -> np.ndarray:
         homog = np.c_[ideal, np.ones(len(ideal))]
-        return (self.rotation.T @ np.linalg.inv(self.camera_matrix) @ homog.T).T
+        return (self.rotation.T @ self._k_inv @ homog.T).T
 
     def undistort_px(self, points: np.ndarray) -> np.ndarray:
         pts = np.asarray(points, float).reshape(-1, 2)
@@ -247,9 +253,7 @@ class PinholeCalibration(Calibration):
             to_camera = np.array(
                 [[r00, r01, z * r02 + t0], [r10, r11, z * r12 + t1], [r20, r21, z * r22 + t2]]
             )
-            # OpenCV's LU for a 3x3: numpy.linalg goes through OpenBLAS, whose threads, asleep between
-            # frames, take tens of microseconds to wake (measured with benchmarks/bench_pose.py).
-            from_camera = cv2.invert(to_camera, flags=cv2.DECOMP_LU)[1]
+            from_camera = invert_3x3(to_camera)
             hit = (self.camera_matrix @ to_camera, from_camera @ self._k_inv, to_camera, from_camera)
             if len(self._plane_cache) > 64:
                 self._plane_cache.clear()
@@ -369,7 +373,7 @@ class FovCalibration(Calibration):
                 [0.0, 0.0, 1.0],
             ]
         )
-        return np.linalg.inv(a)
+        return invert_3x3(a)
 
     def to_file(self) -> dict[str, Any]:
         doc = self.spec.model_dump()
