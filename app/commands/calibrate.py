@@ -18,13 +18,16 @@ import json
 import math
 import re
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from pydantic import ValidationError
 
 from app.cli import CliError
+
+T = TypeVar("T")
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm"}
 
@@ -243,6 +246,18 @@ def _write_json(path: Path, doc: dict[str, Any]) -> None:
     _write_text(path, "{\n" + body + "\n}\n")
 
 
+def _write_and_read_back(path: Path, doc: dict[str, Any], load: Callable[[Path], T]) -> T:
+    """Write the JSON document, then load it with the loader its users will use: a file this command
+    writes must load, and a one-line error says so when it does not."""
+    from app.pose.calibration import CalibrationError
+
+    _write_json(path, doc)
+    try:
+        return load(path)
+    except CalibrationError as exc:
+        raise CliError(f"the file written does not load back: {exc}") from None
+
+
 def _read_image(path: Path) -> np.ndarray | str:
     """The image (BGR), or why it cannot be read."""
     import cv2
@@ -406,8 +421,7 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
     print("dist " + " ".join(f"{v:.5g}" for v in d))
     doc = intrinsics_document(k, d, size, round(res.rms, 5), res.used, spec)
     out = Path(args.out)
-    _write_json(out, doc)
-    load_intrinsics(out)  # what was written must read back
+    _write_and_read_back(out, doc, load_intrinsics)
     print(f"wrote {out}")
     for w in res.warnings:
         _warn(w)
@@ -467,11 +481,7 @@ def _run_surface(args: argparse.Namespace) -> int:
     except (SurfaceError, CalibrationError) as exc:
         raise CliError(f"{path}: {exc}") from None
     out = Path(args.out)
-    _write_json(out, res.calibration.to_file())
-    try:
-        back = load_calibration(out)
-    except CalibrationError as exc:
-        raise CliError(f"the file written does not load back: {exc}") from None
+    back = _write_and_read_back(out, res.calibration.to_file(), load_calibration)
     centre = getattr(back, "camera_centre", np.zeros(3))
     print(f"{path}: {res.corners}/{spec.corner_count} corners, {det.markers} markers, RMS {res.rms:.3f} px")
     print(
@@ -510,11 +520,7 @@ def _run_fov(args: argparse.Namespace) -> int:
     except CalibrationError as exc:
         raise CliError(str(exc)) from None
     out = Path(args.out)
-    _write_json(out, check.calibration.to_file())
-    try:
-        load_calibration(out)
-    except CalibrationError as exc:
-        raise CliError(f"the file written does not load back: {exc}") from None
+    _write_and_read_back(out, check.calibration.to_file(), load_calibration)
     print(
         f"camera height from alpha1/alpha2 {check.height_front_back:.4g} {args.units}, "
         f"from beta1/beta2 {check.height_left_right:.4g} {args.units}"
