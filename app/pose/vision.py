@@ -31,8 +31,9 @@ def otsu_threshold(grey: np.ndarray) -> float:
     """The grey level between the histogram's two classes that maximises their separation (Otsu).
     Computed per frame, so it follows auto-gain and white-balance changes (11.3).
 
-    The histogram is taken over every fourth row (every second below 240 rows): a quarter of the pixels
-    has the same two peaks, and the histogram is most of a threshold's time. Otsu's criterion is flat
+    The histogram is taken over every fourth row (in images under 240 rows, every second or third, so
+    that at least 60 rows count): a quarter of the pixels has the same two peaks, and the histogram is
+    most of a threshold's time. Otsu's criterion is flat
     across the valley, so the level may move by a few grey levels; anywhere in the valley separates the
     patterns from the surface alike."""
     step = max(1, min(4, grey.shape[0] // 60))
