@@ -138,7 +138,7 @@ def bench_loop_lag_1080p(seconds: int) -> dict[str, object]:
     import cv2
 
     from app.pose.dims import Dims
-    from drivers.cameras.synthetic import BoxPlacement, CameraModel, render
+    from app.sim.render import BoxPlacement, CameraModel, render
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-1080p-"))
     cam = CameraModel.thesis_bench(1920, 1080)

@@ -29,7 +29,7 @@ from app.calibrate.synthetic import Intrinsics, random_intrinsics, render_views,
 from app.pose.dims import Dims
 from app.pose.estimate import estimate_poses
 from app.pose.rotation import rotation_angle_deg
-from drivers.cameras.synthetic import BoxPlacement, CameraModel, render, render_quads
+from app.sim.render import BoxPlacement, CameraModel, render, render_quads
 
 A4 = BoardSpec(squares_x=7, squares_y=5, square_mm=30, marker_mm=22)
 A3 = BoardSpec(squares_x=9, squares_y=7, square_mm=40, marker_mm=30)

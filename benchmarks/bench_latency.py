@@ -40,8 +40,8 @@ def serve(reads: int) -> None:
     from app.commands.serve import bind, make_server
     from app.service.app import Parts, create_app
     from app.settings import Settings
+    from app.sim.world import World, catalogue_from_boxes_json, random_spot
     from drivers.readers.simserver import ReaderSimulator
-    from drivers.world import World, catalogue_from_boxes_json, random_spot
 
     logging.basicConfig(level=logging.WARNING)
     quiet_libraries()

@@ -27,8 +27,8 @@ import numpy as np
 
 from app.pose.estimate import analyse_frame
 from app.pose.rotation import rotation_angle_deg
-from drivers.cameras.scenes import random_scene
-from drivers.cameras.synthetic import render
+from app.sim.render import render
+from app.sim.scenes import random_scene
 
 
 def rss_mb() -> float:

@@ -22,8 +22,8 @@ from app.pml.store_server import create_store_app
 from app.presence import PresenceTracker
 from app.service.app import Parts, create_app
 from app.settings import Settings
+from app.sim.world import World, WorldBox, catalogue_from_boxes_json
 from drivers.readers.base import ReaderStatus, TagRead
-from drivers.world import World, WorldBox, catalogue_from_boxes_json
 
 REPO = Path(__file__).resolve().parent.parent
 PML_STORE = REPO / "pml_store"

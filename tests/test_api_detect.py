@@ -12,7 +12,7 @@ import pytest
 from service_doubles import THESIS_EPC, build_test_app, running, service_settings
 
 from app.pose.dims import Dims
-from drivers.cameras.synthetic import BoxPlacement, CameraModel, render
+from app.sim.render import BoxPlacement, CameraModel, render
 
 pytestmark = pytest.mark.timeout(60)
 

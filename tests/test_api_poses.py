@@ -23,8 +23,8 @@ from service_doubles import (
 
 from app.pml.client import PmlClient
 from app.pml.store_server import create_store_app
-from drivers.cameras.synthetic import box_pose
-from drivers.world import World
+from app.sim.render import box_pose
+from app.sim.world import World
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -247,7 +247,7 @@ async def test_camera_down_is_camera_error(tmp_path):
         camera={"source": f"file:{tmp_path / 'missing.png'}", "capture_timeout_s": 5.0}
     )
     world = World()
-    from drivers.cameras.synthetic import CameraModel
+    from app.sim.render import CameraModel
 
     calibration = CameraModel.thesis_bench(640, 480).to_calibration()
     app, poller, _ = build_test_app(settings, world=world, calibration=calibration)

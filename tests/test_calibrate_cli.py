@@ -16,7 +16,7 @@ from app.cli import main
 from app.png import png_dpi
 from app.pose.calibration import load_calibration
 from app.pose.rotation import rotation_angle_deg
-from drivers.cameras.synthetic import CameraModel, render_quads
+from app.sim.render import CameraModel, render_quads
 
 SPEC = BoardSpec(squares_x=7, squares_y=5, square_mm=30, marker_mm=22)
 BOARD_ARGS = ["--squares", "7x5", "--square-mm", "30", "--marker-mm", "22"]

@@ -8,7 +8,7 @@ import pytest
 from app.calibrate.fov import build_fov
 from app.calibrate.overlay import draw_check, project
 from app.pose.calibration import CalibrationError
-from drivers.cameras.synthetic import CameraModel
+from app.sim.render import CameraModel
 
 
 def _cam(dist=(-0.3, 0.08, 0.0, 0.0, 0.0), tilt=8.0):

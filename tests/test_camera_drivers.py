@@ -12,13 +12,14 @@ import cv2
 import numpy as np
 import pytest
 
+from app.cameras import create_camera
 from app.pose.dims import Dims
+from app.sim.camera import SyntheticCamera
+from app.sim.world import World, WorldBox
 from drivers.cameras.base import CameraError
 from drivers.cameras.opencv_camera import OpenCVCamera
-from drivers.cameras.registry import CameraSource, create_camera, parse_camera_source
+from drivers.cameras.registry import CameraSource, parse_camera_source
 from drivers.cameras.still import StillCamera
-from drivers.cameras.synthetic_camera import SyntheticCamera
-from drivers.world import World, WorldBox
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -173,7 +174,7 @@ def test_source_strings():
 
 
 def test_scene_files(tmp_path):
-    from drivers.world import load_scene, save_scene
+    from app.sim.world import load_scene, save_scene
 
     box = WorldBox("3034257BF7194E4000003039", Dims.sorted(152, 102, 76), side_up=5, phi_deg=90, x=100, y=120)
     save_scene(tmp_path / "s.json", [box])

@@ -15,7 +15,7 @@ from app.pose.estimate import estimate_poses
 from app.pose.pattern import face_size
 from app.pose.rotation import rotation_angle_deg
 from app.printing import MARGIN_MM
-from drivers.cameras.synthetic import BoxPlacement, CameraModel, TexturedQuad, face_quads, render
+from app.sim.render import BoxPlacement, CameraModel, TexturedQuad, face_quads, render
 
 SAMPLES = Path(__file__).resolve().parents[1] / "app" / "samples"
 

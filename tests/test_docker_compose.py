@@ -297,7 +297,7 @@ def test_volumes_exist_and_the_store_is_read_only() -> None:
 
 
 def test_the_sim_reader_and_camera_show_the_same_boxes_and_their_pml_exists() -> None:
-    from drivers.world import load_scene
+    from app.sim.world import load_scene
 
     services = compose()["services"]
     sim = parse_command(command_of("reader-sim", services["reader-sim"]))

@@ -22,8 +22,8 @@ import websockets
 from service_doubles import PML_STORE, REPO, THESIS_EPC
 
 from app.pose.dims import Dims
-from drivers.cameras.synthetic import box_pose
-from drivers.world import WorldBox, save_scene
+from app.sim.render import box_pose
+from app.sim.world import WorldBox, save_scene
 
 pytestmark = [pytest.mark.timeout(180), pytest.mark.slow]
 

@@ -20,9 +20,9 @@ from service_doubles import (
 )
 
 from app.service.app import Parts, create_app
-from drivers.cameras.synthetic import box_pose
+from app.sim.render import box_pose
+from app.sim.world import World
 from drivers.readers.simserver import ReaderSimulator
-from drivers.world import World
 
 pytestmark = pytest.mark.timeout(120)
 

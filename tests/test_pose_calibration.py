@@ -16,7 +16,7 @@ from app.pose.calibration import (
     load_calibration,
 )
 from app.pose.distortion import thesis_correct_image, thesis_distort, thesis_undistort
-from drivers.cameras.synthetic import CameraModel
+from app.sim.render import CameraModel
 
 PINHOLE = {
     "model": "pinhole",

@@ -10,8 +10,8 @@ from app.pose.calibration import CalibrationError
 from app.pose.dims import Dims
 from app.pose.estimate import analyse_frame, detection_to_pose, estimate_poses, split_direction
 from app.pose.rotation import from_quaternion, rotation_angle_deg
-from drivers.cameras.scenes import random_scene
-from drivers.cameras.synthetic import BoxPlacement, CameraModel, Photometry, render
+from app.sim.render import BoxPlacement, CameraModel, Photometry, render
+from app.sim.scenes import random_scene
 
 DIMS = Dims(140.0, 90.0, 55.0)
 CAM = CameraModel.thesis_bench(640, 480, tilt_deg=12, tilt_dir_deg=40, dist_coeffs=(-0.18, 0.05, 0.001, 0, 0))

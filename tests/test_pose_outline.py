@@ -10,8 +10,8 @@ from hypothesis import strategies as st
 
 from app.pose.outline import Window, edge_points, fit_rectangle, initial_quad
 from app.pose.vision import VisionOptions, binarize, find_candidates_fast, otsu_threshold, to_grey
-from drivers.cameras.scenes import random_scene
-from drivers.cameras.synthetic import render
+from app.sim.render import render
+from app.sim.scenes import random_scene
 
 SUPER = 16  # supersampling of the test renders: edges placed to 1/16 px before the area average
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from app.calibrate.board import BoardSpec, board_texture
 from app.calibrate.surface import board_to_env
-from drivers.cameras.synthetic import CameraModel, Photometry, TexturedQuad, render_quads
+from app.sim.render import CameraModel, Photometry, TexturedQuad, render_quads
 
 MARGIN_SQUARES = 0.5  # white paper around the printed squares
 

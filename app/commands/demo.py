@@ -4,7 +4,7 @@
   read by the real driver through the pty, exactly as a USB reader would be;
 - the PML store (`rfid-pose pml-store`) serving `pml_store/` over real HTTP on loopback, as a child
   process;
-- the synthetic camera rendering the simulated shelf (`drivers.world`), whose boxes arrive, move,
+- the synthetic camera rendering the simulated shelf (`app.sim.world`), whose boxes arrive, move,
   flip and leave; the same World puts their tags into the simulator's field, so reader and camera
   agree;
 - the service on http://127.0.0.1:8000 (`--port`), with every route of `rfid-pose serve`.
@@ -82,8 +82,8 @@ async def _demo(args: argparse.Namespace) -> int:
     from app.commands.serve import bind, make_server
     from app.service.app import Parts, create_app
     from app.settings import SettingsError, load_settings
+    from app.sim.world import DemoScript, World, catalogue_from_boxes_json
     from drivers.readers.simserver import ReaderSimulator
-    from drivers.world import DemoScript, World, catalogue_from_boxes_json
 
     directory = args.pml_dir or _default_store()
     boxes_json = directory / "boxes.json"

@@ -51,8 +51,8 @@ class Parts:
     pml: Any | None = None
     camera: Camera | None = None
     calibration: Any | None = None
-    world: Any | None = None  # the synthetic camera's scene (drivers.world.World), for the demo
-    camera_model: Any | None = None  # drivers.cameras.synthetic.CameraModel of the synthetic camera
+    world: Any | None = None  # the synthetic camera's scene (app.sim.world.World), for the demo
+    camera_model: Any | None = None  # app.sim.render.CameraModel of the synthetic camera
     analyse: Any | None = None  # (image, calibration, dims, method) -> FrameAnalysis
     to_pose: Any | None = None  # detection_to_pose
     no_reader: bool = False  # run without any reader (tests of the HTTP surface only)
@@ -79,7 +79,7 @@ def _calibration(settings: Settings, parts: Parts) -> Any:
 
 def _camera_model(settings: Settings, parts: Parts) -> Any:
     if parts.camera_model is None:
-        from drivers.cameras.synthetic import CameraModel
+        from app.sim.render import CameraModel
 
         parts.camera_model = CameraModel.thesis_bench(
             settings.camera.width or 640, settings.camera.height or 480
@@ -92,7 +92,8 @@ def build_parts(settings: Settings, parts: Parts | None = None) -> Parts:
     parts = Parts(**vars(parts)) if parts is not None else Parts()
     parts.calibration = _calibration(settings, parts)
     if parts.camera is None:
-        from drivers.cameras.registry import create_camera, parse_camera_source
+        from app.cameras import create_camera
+        from drivers.cameras.registry import parse_camera_source
 
         kind = parse_camera_source(settings.camera.source).kind
         extra: dict[str, Any] = {}

@@ -16,7 +16,7 @@ class Frame:
     index: int  # counter of frames produced by this camera
     captured_at: datetime  # UTC wall clock, for the pose JSON
     monotonic: float  # time.monotonic() at exposure, for "newer than the request"
-    truth: Any = None  # ground truth from a synthetic camera (list of drivers.cameras.synthetic.BoxTruth)
+    truth: Any = None  # ground truth from a synthetic camera (list of app.sim.render.BoxTruth)
 
 
 @dataclass(slots=True)

@@ -1,20 +1,18 @@
 """Camera sources by name: `opencv:<index|path|url>`, `file:<path>`, `synthetic[:<scene.json>]`.
 
 `parse_camera_source` is pure and cheap (settings validation uses it); `create_camera` imports the
-implementation only when it is asked for.
+implementation only when it is asked for. The `synthetic` kind renders the simulated shelf, which
+needs the pose core, so it lives above the drivers (`app.sim.camera`); `app.cameras.create_camera`
+is the factory that knows every kind.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 from drivers.cameras.base import Camera
-
-if TYPE_CHECKING:
-    from drivers.cameras.synthetic import CameraModel
-    from drivers.world import World
 
 FORMS = "opencv:<index|path|url>, file:<image path>, synthetic or synthetic:<scene.json>"
 
@@ -43,15 +41,9 @@ def parse_camera_source(source: str) -> CameraSource:
 
 
 def create_camera(
-    source: str,
-    *,
-    world: World | None = None,
-    camera_model: CameraModel | None = None,
-    width: int | None = None,
-    height: int | None = None,
-    **options: Any,
+    source: str, *, width: int | None = None, height: int | None = None, **options: Any
 ) -> Camera:
-    """A camera, not yet started. `synthetic` renders `world` (or the scene file it names)."""
+    """A hardware or still-image camera, not yet started; `synthetic` is refused here (see above)."""
     parsed = parse_camera_source(source)
     if parsed.kind == "opencv":
         from drivers.cameras.opencv_camera import OpenCVCamera
@@ -62,14 +54,4 @@ def create_camera(
         from drivers.cameras.still import StillCamera
 
         return StillCamera(Path(str(parsed.target)), source=source)
-    from drivers.cameras.synthetic_camera import SyntheticCamera
-
-    if parsed.target is not None:
-        from drivers.world import World
-
-        if world is not None:
-            raise ValueError("give either a scene file in the source or a world, not both")
-        world = World.from_scene_file(Path(str(parsed.target)))
-    return SyntheticCamera(
-        world, camera_model=camera_model, width=width, height=height, source=source, **options
-    )
+    raise ValueError("synthetic cameras are made by app.cameras.create_camera, not by the drivers")

@@ -9,7 +9,7 @@ every call it makes (REST with `Authorization`, the websocket with `?token=`) is
 The scene is what the top view needs besides the poses: the camera's field of view on the surface
 (the image border back-projected through the calibration onto Z = 0) and the antenna zones. No
 setting describes an antenna's read range yet, so the zones are what the service can know: with the
-synthetic camera, the simulated shelf (`drivers.world.SHELF_MM`), where the simulated reader reads every
+synthetic camera, the simulated shelf (`app.sim.world.SHELF_MM`), where the simulated reader reads every
 box; with a real camera, the field of view itself, marked `assumed` (SPEC §1: the camera's view is set
 up to cover the antenna's read range).
 """
@@ -83,8 +83,8 @@ def _zones(settings: Any, units: str, fov: list[list[float]]) -> list[AntennaZon
 
     antennas = list(settings.reader.antennas)
     if parse_camera_source(settings.camera.source).kind == "synthetic":
+        from app.sim.world import SHELF_MM
         from app.units import convert_length
-        from drivers.world import SHELF_MM
 
         sx, sy = (convert_length(v, "mm", units) for v in SHELF_MM)
         shelf = [[0.0, 0.0], [sx, 0.0], [sx, sy], [0.0, sy]]

@@ -54,7 +54,7 @@ class WorldBox:
     name: str = ""
 
     def placement(self) -> Any:
-        from drivers.cameras.synthetic import BoxPlacement
+        from app.sim.render import BoxPlacement
 
         return BoxPlacement(self.dims, self.side_up, self.phi_deg, self.x, self.y, self.epc)
 

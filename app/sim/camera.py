@@ -1,5 +1,5 @@
-"""`synthetic`: a Camera that renders the simulated shelf (`drivers.world.World`) with the project's
-renderer (`drivers.cameras.synthetic`), each frame carrying the ground truth of every box in it.
+"""`synthetic`: a Camera that renders the simulated shelf (`app.sim.world.World`) with the project's
+renderer (`app.sim.render`), each frame carrying the ground truth of every box in it.
 
 A capture takes the world's state *after* the request and renders it in a worker thread, so the
 frame is current by construction, and the event loop never runs the renderer. Rendering a frame
@@ -37,8 +37,8 @@ class SyntheticCamera(Camera):
         reuse_unchanged: bool = True,
         photometry: Any | None = None,
     ) -> None:
-        from drivers.cameras.synthetic import CameraModel
-        from drivers.world import World
+        from app.sim.render import CameraModel
+        from app.sim.world import World
 
         self.world = world if world is not None else World()
         self._no_world = world is None
@@ -63,7 +63,7 @@ class SyntheticCamera(Camera):
         self._status.connected = True
 
     def _render(self) -> tuple[Any, float]:
-        from drivers.cameras.synthetic import render
+        from app.sim.render import render
 
         with self._render_lock:
             version, placements = self.world.snapshot()

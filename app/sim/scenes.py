@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from app.pose.dims import Dims
-from drivers.cameras.synthetic import SURFACE_MM, BoxPlacement, CameraModel, Photometry
+from app.sim.render import SURFACE_MM, BoxPlacement, CameraModel, Photometry
 
 
 @dataclass(frozen=True)
