@@ -7,7 +7,9 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-PoseStatus = Literal["ok", "no_pattern", "ambiguous", "pml_error", "camera_error", "reader_error", "pending"]
+PoseStatus = Literal[
+    "ok", "no_pattern", "ambiguous", "pml_error", "camera_error", "reader_error", "pending", "not_in_view"
+]
 
 
 class DimsModel(BaseModel):
@@ -32,6 +34,45 @@ class PoseQuality(BaseModel):
         default=None, description="relative difference between the measured and the expected pattern size"
     )
     threshold: float | None = Field(default=None, description="grey level that split white from black")
+    support: Literal["surface", "stack", "measured"] | None = Field(
+        default=None,
+        description="what the box stands on: the surface, a stack of the given boxes (the measured height "
+        "snapped to it), or neither (the height as measured)",
+    )
+    support_z: float | None = Field(default=None, description="Z of the face the box rests on, in `units`")
+    height_measured: float | None = Field(
+        default=None, description="the up face's Z measured from the pattern's size in the image"
+    )
+    height_sigma: float | None = Field(default=None, description="standard uncertainty of height_measured")
+    edge_rms_px: float | None = Field(
+        default=None, description="largest side's RMS distance of the outline's edge points to the fit, pixels"
+    )
+    edge_points: list[int] | None = Field(
+        default=None, description="edge points kept per side of the outline fit (4 sides)"
+    )
+    edge_px_per_unit: float | None = Field(
+        default=None, description="pixels per `units` on the up face's plane at the pattern"
+    )
+    aspect_error: float | None = Field(
+        default=None, description="relative difference of the pattern's length / width from 5.5 / 1.5"
+    )
+    skew_deg: float | None = Field(
+        default=None, description="largest angle between opposite sides of the fitted outline on its plane"
+    )
+
+
+class PoseCandidate(BaseModel):
+    """One pattern that may be an ambiguous box's (SPEC §12): where that box would be if it were."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    P: list[float]
+    R: list[list[float]]
+    side: int = Field(ge=1, le=6)
+    phi_deg: float
+    quaternion: list[float]
+    image_px: list[float]
+    support: Literal["surface", "stack", "measured"] | None = None
 
 
 class Pose(BaseModel):
@@ -67,6 +108,10 @@ class Pose(BaseModel):
     quality: PoseQuality | None = None
     antenna: int | None = None
     urn: str | None = Field(default=None, description="GS1 pure-identity URN of the EPC, where it decodes")
+    candidates: list[PoseCandidate] | None = Field(
+        default=None,
+        description="status ambiguous: every pattern that may be this box's (SPEC §12), never a guess",
+    )
 
 
 class Problem(BaseModel):

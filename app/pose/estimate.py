@@ -23,6 +23,7 @@ import numpy as np
 from app.models import DimsModel, Pose, PoseQuality
 from app.pose.calibration import Calibration, CalibrationError
 from app.pose.dims import Dims
+from app.pose.isolate import expected_cell_px, find_candidates_bounded, local_binary
 from app.pose.outline import (
     EdgePoints,
     Rectangle,
@@ -30,6 +31,7 @@ from app.pose.outline import (
     edge_points,
     fit_rectangle,
     initial_quad,
+    thin_frame_bias,
 )
 from app.pose.pattern import (
     CELL_OFFSETS,
@@ -58,10 +60,47 @@ METHODS = ("pinhole", "thesis")
 # A pattern whose size on its supposed plane differs from the standard by more than this is not the up
 # face of that box: usually another face's pattern seen at a slant, or a box of other dimensions.
 MAX_SIZE_ERROR = 0.2
+# Opposite sides of a pattern on a level face are parallel on its plane to a fraction of a degree;
+# a vertical face's pattern back-projected onto a level plane converges toward the camera's foot point.
+MAX_SKEW_DEG = 4.0
+SUPPORT_SIGMAS = 3.0  # a feasible support this many standard uncertainties from the measured one snaps
+EDGE_BIAS_PX = 0.3  # per side: the blur bias of a thin white frame, which no averaging removes
+MAX_STACK = 2  # boxes under a box, at most, when feasible supports are enumerated
+# A height neither the surface nor a stack explains is reported as measured only for a clean outline.
+MEASURED_MAX_ASPECT_ERROR = 0.06
+MEASURED_MAX_SKEW_DEG = 2.0
+
+
+@dataclass
+class Fit:
+    """One box a pattern may be the up face of: where that box would be (SPEC §12)."""
+
+    dims_index: int
+    support: float  # Z of the face the box rests on
+    support_kind: str  # "surface", "stack" or "measured"
+    size_error: float
+    P: np.ndarray | None
+    R: np.ndarray | None
+    phi_deg: float = 0.0
+    score: float = 0.0  # lower is likelier
+    z_measured: float | None = None  # the up face's Z from the pattern's size
+    z_sigma: float | None = None
+
+    def quality(self) -> dict[str, object]:
+        return {
+            "size_error": self.size_error,
+            "support": self.support_kind,
+            "support_z": self.support,
+            "height_measured": self.z_measured,
+            "height_sigma": self.z_sigma,
+        }
 
 
 @dataclass
 class Detection:
+    """A posed pattern: the fields describe its likeliest box (`dims_index`); `fits` lists every given
+    box it may belong to, likeliest first (the assignment by dimensions reads them)."""
+
     side: int
     P: np.ndarray
     R: np.ndarray
@@ -73,6 +112,7 @@ class Detection:
     dims_index: int
     method: str
     quality: dict[str, object] = field(default_factory=dict)
+    fits: list[Fit] = field(default_factory=list)
 
 
 @dataclass
@@ -142,7 +182,7 @@ def classify_cells(vals: np.ndarray, level: float, contrast: float) -> CellRead:
         else:
             bits.append(None)
             margins.append(0.0)
-    return CellRead(tuple(bits), tuple(margins))
+    return CellRead(tuple(bits), tuple(margins), tuple(lo if b != 0 else hi for lo, hi, b in zip(lows, highs, bits, strict=True)))
 
 
 _CELL_CENTRES = np.stack([CELL_OFFSETS, np.zeros(5)], 1)[:, None, :]
@@ -208,6 +248,7 @@ def _pose_pinhole(
     calibration: Calibration,
     dims_list: Sequence[Dims],
     threshold: float,
+    supports: Sequence[Sequence[tuple[float, int]]] | None = None,
 ) -> Detection | str:
     quad, slack = initial_quad(cand)
     edges = edge_points(window, quad, slack)
@@ -239,10 +280,150 @@ def _pose_pinhole(
     side = side_from_bits(oriented[0]) if oriented else None
     if oriented is None or side is None:
         return f"cells unreadable {read.bits}"
-    _, reversed_, margins = oriented
-    # The box whose up face this is: the one whose pattern, on the plane of its up face, has the
-    # standard's size. Another face's pattern seen at a slant fails this for every box.
-    best: tuple[float, int, Rectangle] | None = None
+    bits, reversed_, margins = oriented
+    rect = _without_thin_frame_bias(rect, plane, edges, read, bits, reversed_, roll, pattern_px)
+    aspect_err = abs((rect.length / rect.width) / (PATTERN_LONG_CELLS / PATTERN_SHORT_CELLS) - 1)
+    if aspect_err > MAX_SIZE_ERROR:
+        return f"side {side}: shape off by {aspect_err:.0%} (not a pattern on a level face)"
+    px_per_unit = pattern_px / rect.length
+    if rect.skew_deg > MAX_SKEW_DEG:
+        return f"side {side}: sides {rect.skew_deg:.1f}° from parallel (a face seen at a slant)"
+    kept = [int(v) for v in rect.kept.sum(axis=1).tolist()]
+    quality: dict[str, object] = {
+        "pattern_px": pattern_px,
+        "pattern_area_px": cand.area,
+        "cell_margins": list(margins),
+        "threshold": threshold,
+        "edge_rms_px": rect.rms * px_per_unit,
+        "edge_points": kept,
+        "aspect_error": aspect_err,
+        "skew_deg": rect.skew_deg,
+    }
+    cam_z = _camera_height(calibration)
+    fits: list[Fit] = []
+    if cam_z is None or supports is None:
+        fits = _fits_on_surface(rect, edges, calibration, dims_list, side, roll, pattern_px)
+    else:
+        fits = _fits_by_size(
+            rect, calibration, dims_list, side, cam_z, supports, px_per_unit, kept, aspect_err, quality
+        )
+    if isinstance(fits, str):
+        return fits
+    if not fits:
+        return f"side {side}: size fits none of the boxes at a feasible height (not a box's up face)"
+    out: list[Fit] = []
+    for fit in fits:
+        dims = dims_list[fit.dims_index]
+        h = up_height(dims, side)
+        try:
+            at_h = _rectangle_at(fit.support + h, rect, edges, calibration, roll, pattern_px)
+        except CalibrationError as exc:
+            return str(exc)
+        if at_h is None:
+            continue
+        ux, uy = at_h.u
+        if reversed_:
+            ux, uy = -ux, -uy
+        phi = math.degrees(math.atan2(uy, ux)) % 360.0
+        fit.phi_deg = phi
+        fit.size_error = size_error(at_h.length, at_h.width, cell_size(dims, side))
+        fit.P = np.array([at_h.centre[0], at_h.centre[1], fit.support + h / 2.0])
+        fit.R = rotation_for(side, math.radians(phi))
+        out.append(fit)
+    if not out:
+        return "outline not found to sub-pixel"
+    best = out[0]
+    theta, delta = split_direction(best.phi_deg)
+    quality.update(best.quality())
+    return Detection(
+        side,
+        best.P,
+        best.R,
+        theta,
+        delta,
+        best.phi_deg,
+        centre_px,
+        dims_list[best.dims_index],
+        best.dims_index,
+        "pinhole",
+        quality,
+        out,
+    )
+
+
+def _without_thin_frame_bias(
+    rect: Rectangle,
+    plane: np.ndarray,
+    edges: EdgePoints,
+    read: CellRead,
+    bits: tuple[int, ...],
+    reversed_: bool,
+    roll: int,
+    pattern_px: float,
+) -> Rectangle:
+    """The rectangle fitted again with the edge points that lie along a black cell moved back inward
+    by the thin frame's bias (`thin_frame_bias`, for the blur the profiles show): a white frame
+    thinner than about twice the blur puts its edge outward there, and only there (next to a white
+    cell the white is wide), which would make the pattern look larger (a wrong height) and move its
+    centre toward the black end."""
+    cell_px = pattern_px / PATTERN_LONG_CELLS
+    black_levels = [lv for lv, b in zip(read.levels, read.bits, strict=True) if b == 0] if read.levels else []
+    ink = min(black_levels) if black_levels else edges.black - 0.5 * (edges.white - edges.black)
+    bias_px = thin_frame_bias(edges.blur_px, cell_px / 4, edges.black, edges.white, ink)
+    if bias_px < 0.02:
+        return rect
+    bias = bias_px * rect.length / pattern_px  # plane units
+    ux, uy = rect.u
+    nx, ny = -uy, ux
+    rel = plane - np.array(rect.centre)
+    t = (rel[..., 0] * ux + rel[..., 1] * uy) / (rect.length / PATTERN_LONG_CELLS)  # cells along u
+    r = -t if reversed_ else t  # cells along the read direction
+    k = np.clip(np.floor(r + 2.5), 0, 4).astype(int)
+    black = np.array(bits)[k] == 0
+    shift = np.zeros(plane.shape[:2])
+    for i in range(4):
+        if (i - roll) % 2 == 0:  # a long side: biased along its black cells
+            shift[i] = np.where(black[i], bias, 0.0)
+        elif float(np.median(r[i])) > 0:  # the short side at the end of bit 4, always black
+            shift[i] = bias
+    # Inward: toward the centre, across u on the long sides, along u on the short ones.
+    along = np.sign(np.sum(rel * np.array([ux, uy]), axis=-1))
+    across = np.sign(np.sum(rel * np.array([nx, ny]), axis=-1))
+    direction = np.zeros(plane.shape)
+    for i in range(4):
+        if (i - roll) % 2 == 0:
+            direction[i] = -across[i][:, None] * np.array([nx, ny])
+        else:
+            direction[i] = -along[i][:, None] * np.array([ux, uy])
+    moved = plane + direction * shift[..., None]
+    refit = fit_rectangle(moved, edges.valid, roll, pattern_px)
+    return rect if refit is None else refit
+
+
+def _camera_height_or_inf(calibration: Calibration) -> float:
+    z = _camera_height(calibration)
+    return math.inf if z is None else z
+
+
+def _camera_height(calibration: Calibration) -> float | None:
+    """The camera centre's Z where the model has one (pinhole), else None."""
+    if calibration.plane_scaling(_FIT_PLANE_Z, _FIT_PLANE_Z) is None:
+        return None
+    centre = getattr(calibration, "camera_centre", None)
+    return None if centre is None else float(centre[2])
+
+
+def _fits_on_surface(
+    rect: Rectangle,
+    edges: EdgePoints,
+    calibration: Calibration,
+    dims_list: Sequence[Dims],
+    side: int,
+    roll: int,
+    pattern_px: float,
+) -> list[Fit] | str:
+    """Models without a camera centre (fov): every box on the surface, the size checked there."""
+    fits = []
     for i, dims in enumerate(dims_list):
         try:
             at_h = _rectangle_at(up_height(dims, side), rect, edges, calibration, roll, pattern_px)
@@ -251,39 +432,70 @@ def _pose_pinhole(
         if at_h is None:
             continue
         err = size_error(at_h.length, at_h.width, cell_size(dims, side))
-        if best is None or err < best[0]:
-            best = (err, i, at_h)
-    if best is None:
-        return "outline not found to sub-pixel"
-    size_err, idx, at_h = best
-    if size_err > MAX_SIZE_ERROR:
-        return f"side {side}: size off by {size_err:.0%} (not this box's up face)"
-    dims = dims_list[idx]
-    ux, uy = at_h.u
-    if reversed_:
-        ux, uy = -ux, -uy
-    phi = math.degrees(math.atan2(uy, ux)) % 360.0
-    theta, delta = split_direction(phi)
-    p, r = _combine(side, phi, at_h.centre, up_height(dims, side))
-    return Detection(
-        side,
-        p,
-        r,
-        theta,
-        delta,
-        phi,
-        centre_px,
-        dims,
-        idx,
-        "pinhole",
-        {
-            "pattern_px": pattern_px,
-            "pattern_area_px": cand.area,
-            "cell_margins": list(margins),
-            "size_error": size_err,
-            "threshold": threshold,
-        },
-    )
+        if err <= MAX_SIZE_ERROR:
+            fits.append(Fit(i, 0.0, "surface", err, None, None))
+    fits.sort(key=lambda f: f.size_error)
+    return fits
+
+
+def _fits_by_size(
+    rect: Rectangle,
+    calibration: Calibration,
+    dims_list: Sequence[Dims],
+    side: int,
+    cam_z: float,
+    supports: Sequence[Sequence[tuple[float, int]]],
+    px_per_unit: float,
+    kept: list[int],
+    aspect_err: float,
+    quality: dict[str, object],
+) -> list[Fit]:
+    """The up face's height from the pattern's size (its physical size follows from each box's
+    dimensions, its size on the plane Z = 0 scales with the distance to the camera), snapped to the
+    nearest feasible support within the measurement's uncertainty (SPEC §12)."""
+    # Each side's offset is known to rms / sqrt(points), and no better than EDGE_BIAS_PX (the blur
+    # bias of thin frames); the length plus the width has four such offsets.
+    rms_px = rect.rms * px_per_unit
+    side_sigma = math.sqrt(rms_px * rms_px / max(min(kept), 1) + EDGE_BIAS_PX * EDGE_BIAS_PX)
+    sum_px = (rect.length + rect.width) * px_per_unit
+    rel_sigma = 2.0 * side_sigma / sum_px
+    fits: list[Fit] = []
+    measured_best: Fit | None = None
+    for i, dims in enumerate(dims_list):
+        c = cell_size(dims, side)
+        h = up_height(dims, side)
+        scale = (PATTERN_LONG_CELLS + PATTERN_SHORT_CELLS) * c / (rect.length + rect.width)
+        z_meas = cam_z * (1.0 - scale)
+        z_sigma = max((cam_z - z_meas) * rel_sigma, 1e-9)
+        tol = SUPPORT_SIGMAS * z_sigma
+        support_meas = z_meas - h
+        best: tuple[float, float, int] | None = None
+        for z_support, depth in supports[i]:
+            d = abs(support_meas - z_support)
+            if d <= tol:
+                score = d / z_sigma + depth  # the fewer boxes under it the likelier, at equal fit
+                if best is None or score < best[0]:
+                    best = (score, z_support, depth)
+        if best is not None:
+            fit = Fit(i, best[1], "surface" if best[2] == 0 else "stack", 0.0, None, None)
+            fit.score, fit.z_measured, fit.z_sigma = best[0], z_meas, z_sigma
+            fits.append(fit)
+        elif (
+            support_meas > tol
+            and aspect_err <= MEASURED_MAX_ASPECT_ERROR
+            and rect.skew_deg <= MEASURED_MAX_SKEW_DEG
+            and z_meas < cam_z
+        ):
+            fit = Fit(i, support_meas, "measured", 0.0, None, None)
+            fit.score, fit.z_measured, fit.z_sigma = 1e6, z_meas, z_sigma
+            if measured_best is None:
+                measured_best = fit
+    fits.sort(key=lambda f: f.score)
+    if not fits and measured_best is not None:
+        fits = [measured_best]
+    if not fits:
+        quality["height_sigma"] = None
+    return fits
 
 
 # --- thesis method ----------------------------------------------------------------------------------
@@ -355,11 +567,33 @@ def _pose_thesis(
             "cell_margins": list(margins),
             "size_error": size_err,
             "threshold": threshold,
+            "support": "surface",
+            "support_z": 0.0,
         },
+        [Fit(idx, 0.0, "surface", size_err, p, r, phi)],
     )
 
 
 # --- entry points -----------------------------------------------------------------------------------
+
+
+def feasible_supports(dims_list: Sequence[Dims], index: int, max_stack: int = MAX_STACK) -> list[tuple[float, int]]:
+    """(Z, boxes under) of every face box `index` may rest on: the surface, or the top of a stack of up
+    to `max_stack` of the other given boxes, each standing on any of its faces (SPEC §12)."""
+    others = [d for j, d in enumerate(dims_list) if j != index]
+    found: dict[float, int] = {0.0: 0}
+    level: dict[float, int] = {0.0: 0}
+    for depth in range(1, max_stack + 1):
+        nxt: dict[float, int] = {}
+        for z in level:
+            for d in others:
+                for h in {d.length, d.width, d.height}:
+                    key = round(z + h, 6)
+                    if key not in found and key not in nxt:
+                        nxt[key] = depth
+        found.update(nxt)
+        level = nxt
+    return sorted(found.items())
 
 
 def analyse_frame(
@@ -371,7 +605,13 @@ def analyse_frame(
     options: VisionOptions = VisionOptions(),
 ) -> FrameAnalysis:
     """Every pattern in the frame that is the up face of one of the given boxes, and why each other
-    candidate blob was rejected. Raises CalibrationError when the image does not fit the calibration."""
+    candidate blob was rejected. Raises CalibrationError when the image does not fit the calibration.
+
+    `dims` lists the boxes in the field (repeats allowed: boxes of one SKU). With the pinhole method and
+    a pinhole calibration, each pattern's height is measured from its size and snapped to a feasible
+    support: the surface or the top of a stack of the other given boxes (`Detection.fits`,
+    `quality.support`); each detection's `dims_index` is the first index of its likeliest box's
+    dimensions. Cost is bounded by the image size on any content (`app.pose.isolate`)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r} (use one of {', '.join(METHODS)})")
     dims_list = [dims] if isinstance(dims, Dims) else list(dims)
@@ -379,7 +619,31 @@ def analyse_frame(
         raise ValueError("at least one box's dimensions are needed")
     calibration.check_image(image)
     grey = to_grey(image)
-    threshold = frame_threshold(grey, options.threshold)
+    if method == "pinhole" and options.threshold == "local":
+        # Fit each distinct box once; a repeated box still counts in the others' stacks.
+        unique = [i for i, d in enumerate(dims_list) if d not in dims_list[:i]]
+        fit_dims = [dims_list[i] for i in unique]
+        supports = [feasible_supports(dims_list, i) for i in unique]
+        heights = sorted({z for sup in supports for z, _ in sup if z < _camera_height_or_inf(calibration)})
+        cell_px = expected_cell_px(calibration, fit_dims, heights)
+        # The local window suits the boxes on the surface, the usual case; higher faces show larger
+        # cells, which the window still spans by a cell or more.
+        on_surface = expected_cell_px(calibration, fit_dims, (0.0,))
+        binary = local_binary(grey, math.sqrt(on_surface[0] * on_surface[1]))
+        candidates = find_candidates_bounded(binary, cell_px, options)
+        detections, rejections = [], []
+        for cand in candidates:
+            window = Window.around(grey, cand.bbox, margin=4)
+            result = _pose_pinhole(window, cand, calibration, fit_dims, -1.0, supports)
+            if isinstance(result, Detection):
+                for fit in result.fits:
+                    fit.dims_index = unique[fit.dims_index]
+                result.dims_index = unique[result.dims_index]
+                detections.append(result)
+            else:
+                rejections.append(Rejection(cand.centre, result))
+        return FrameAnalysis(_distinct(detections), rejections, -1.0, len(candidates))
+    threshold = frame_threshold(grey, "otsu" if options.threshold == "local" else options.threshold)
     binary = binarize(grey, threshold)
     if method == "pinhole":
         candidates = find_candidates_fast(binary, options)
@@ -396,6 +660,16 @@ def analyse_frame(
         else:
             rejections.append(Rejection(cand.centre, result))
     return FrameAnalysis(detections, rejections, threshold, len(candidates))
+
+
+def _distinct(detections: list[Detection]) -> list[Detection]:
+    """One detection per pattern: two blobs posed within a cell of each other are one pattern (a
+    frame split by a glint, say); the one read with the larger cell margins stays."""
+    out: list[Detection] = []
+    for det in sorted(detections, key=lambda d: -min(d.quality.get("cell_margins", [0.0]))):  # type: ignore[type-var]
+        if all(math.dist(det.image_px, o.image_px) > 0.5 * float(o.quality["pattern_px"]) / 5.5 for o in out):  # type: ignore[arg-type]
+            out.append(det)
+    return out
 
 
 def estimate_poses(

@@ -90,6 +90,7 @@ class EdgePoints:
     black: float  # grey level of the surface just outside the pattern
     white: float  # grey level of the white frame
     side_px: list[float]  # the quad's side lengths, pixels
+    blur_px: float = 0.0  # median spread (standard deviation) of the profiles' falls: the edge's blur
 
 
 _FEET = np.stack(
@@ -169,7 +170,62 @@ def edge_points(window: Window, quad: np.ndarray, slack: float = 0.5) -> EdgePoi
     s = (between @ fall) / np.maximum(total, 1e-6)  # invalid profiles get a finite s of no weight
     points = (feet + s[:, None] * normals).reshape(4, k, 2)
     points += (window.x0, window.y0)
-    return EdgePoints(points, valid.reshape(4, k), black, white, lengths)
+    spread = (between * between) @ fall / np.maximum(total, 1e-6) - s * s
+    blur = float(np.sqrt(max(float(np.median(spread[valid])) if valid.any() else 0.0, 0.0)))
+    return EdgePoints(points, valid.reshape(4, k), black, white, lengths, blur)
+
+
+_BIAS_CACHE: dict[tuple[int, int, int], float] = {}
+
+
+def _measured_spread(sigma: float) -> float:
+    """The fall spread `edge_points` measures on a plain step edge blurred by `sigma`: the noise floor
+    cuts the fall's tails, so it is narrower than the blur."""
+    x = np.arange(-_EDGE_REACH - 1, _EDGE_REACH_OUT + 0.001, EDGE_STEP)
+    vals = 0.5 * (1 - np.array([math.erf(v / sigma / math.sqrt(2)) for v in x]))
+    between = (x[:-1] + x[1:]) / 2
+    fall = np.maximum(vals[:-1] - vals[1:] - _NOISE_FLOOR, 0.0)
+    s = between @ fall / fall.sum()
+    return math.sqrt(max(float((between * between) @ fall / fall.sum()) - s * s, 0.0))
+
+
+_SPREAD_SIGMAS = np.arange(0.2, 3.01, 0.05)
+_SPREADS = np.array([_measured_spread(v) for v in _SPREAD_SIGMAS])
+
+
+def blur_from_spread(spread: float) -> float:
+    """The blur whose plain step edge `edge_points` would measure with this fall spread."""
+    return float(np.interp(spread, _SPREADS, _SPREAD_SIGMAS))
+
+
+def thin_frame_bias(blur_px: float, frame_px: float, black: float, white: float, ink: float) -> float:
+    """How far outward (pixels) `edge_points` puts the outer edge of a white frame `frame_px` wide with
+    a dark cell (grey `ink`) inside it and the surface (`black`) outside, under a Gaussian blur of
+    `blur_px`: where the blur is wider than the frame, the cell's rise into the frame eats the inner
+    part of the frame's fall and its centre moves out. Computed from the same profile, sampling and
+    noise floor as `edge_points`, for the blur measured from the profiles' own spread; cached."""
+    contrast = white - black
+    if contrast <= 0 or blur_px <= 0.05:
+        return 0.0
+    key = (round(blur_from_spread(blur_px) * 20), round(frame_px * 10), round(10 * (white - ink) / contrast))
+    hit = _BIAS_CACHE.get(key)
+    if hit is not None:
+        return hit
+    sigma, f = key[0] / 20, key[1] / 10
+    x = np.arange(-max(_EDGE_REACH, f + 3 * sigma) - 1, _EDGE_REACH_OUT + 0.001, EDGE_STEP)
+    z_out = x / sigma / math.sqrt(2)
+    z_in = (x + f) / sigma / math.sqrt(2)
+    erf = np.vectorize(math.erf)
+    # Outward along x: inside the cell (ink) up to -f, the frame (white) to 0, then the surface.
+    ink_level = white - key[2] / 10 * contrast
+    vals = black + (white - black) * 0.5 * (1 - erf(z_out)) - (white - ink_level) * 0.5 * (1 - erf(z_in))
+    between = (x[:-1] + x[1:]) / 2
+    keep = between > -f / 2 - _EDGE_REACH  # the profile starts about _EDGE_REACH inside the edge
+    fall = np.maximum(vals[:-1] - vals[1:] - _NOISE_FLOOR * contrast, 0.0) * keep
+    bias = float(between @ fall / max(float(fall.sum()), 1e-9))
+    if len(_BIAS_CACHE) < 4096:
+        _BIAS_CACHE[key] = bias
+    return bias
 
 
 @dataclass
@@ -182,6 +238,11 @@ class Rectangle:
     length: float
     width: float
     kept: np.ndarray  # 4 x K
+    # How well the points fit: the largest side's RMS distance of its points to its line (plane units)
+    # and the largest angle between opposite sides' own directions (degrees). A rectangle on this plane
+    # has parallel sides; another face's pattern, seen at a slant and back-projected here, does not.
+    rms: float = 0.0
+    skew_deg: float = 0.0
 
     def model_to_plane(self, long_units: float, short_units: float) -> np.ndarray:
         """3x3 affine map from pattern coordinates (long_units along u end to end, short_units across,
@@ -209,6 +270,17 @@ def _side_sums(
     first = (w[:, None, :] @ points)[:, 0, :]
     second = (points * w[:, :, None]).transpose(0, 2, 1) @ points
     return w.sum(axis=1).tolist(), first.tolist(), second.tolist()
+
+
+def _skew_deg(scatters: list[tuple[float, float, float]]) -> float:
+    """The larger angle between opposite sides' own principal directions (the short sides' scatters
+    come turned a quarter turn, which changes no angle between them)."""
+    angles = [0.5 * math.atan2(2 * cxy, cxx - cyy) for cxx, cyy, cxy in scatters]
+    worst = 0.0
+    for i in (0, 1):
+        d = abs(angles[i] - angles[i + 2]) % math.pi
+        worst = max(worst, min(d, math.pi - d))
+    return math.degrees(worst)
 
 
 def _rectangle_from_sums(
@@ -255,6 +327,7 @@ def fit_rectangle(
     if min(n) < 3:
         return None
     means, ux, uy, worst_rms = _rectangle_from_sums(n, first, second, roll)
+    skew = _skew_deg(_scatters(n, first, second))
     kept = valid
     px = math.dist(means[(1 + roll) % 4], means[(3 + roll) % 4]) / pattern_px  # plane units per pixel
     if trim and worst_rms > _TRIM_SKIP_RMS_PX * px:
@@ -278,7 +351,8 @@ def fit_rectangle(
             n, first, second = _side_sums(points, keep.astype(np.float64))
             if min(n) < 3:
                 return None
-            means, ux, uy, _ = _rectangle_from_sums(n, first, second, roll)
+            means, ux, uy, worst_rms = _rectangle_from_sums(n, first, second, roll)
+            skew = _skew_deg(_scatters(n, first, second))
             kept = keep
     s0, s1, s2, s3 = (means[(roll + i) % 4] for i in range(4))
     if ux * (s1[0] - s3[0]) + uy * (s1[1] - s3[1]) < 0:
@@ -289,4 +363,20 @@ def fit_rectangle(
     length = abs(ux * (s1[0] - s3[0]) + uy * (s1[1] - s3[1]))
     width = abs(nx * (s0[0] - s2[0]) + ny * (s0[1] - s2[1]))
     centre = (along * ux + across * nx, along * uy + across * ny)
-    return Rectangle(centre, (ux, uy), length, width, kept)
+    return Rectangle(centre, (ux, uy), length, width, kept, worst_rms, skew)
+
+
+def _scatters(
+    n: list[float], first: list[list[float]], second: list[list[list[float]]]
+) -> list[tuple[float, float, float]]:
+    out = []
+    for i in range(4):
+        mx, my = first[i][0] / n[i], first[i][1] / n[i]
+        out.append(
+            (
+                second[i][0][0] - n[i] * mx * mx,
+                second[i][1][1] - n[i] * my * my,
+                second[i][0][1] - n[i] * mx * my,
+            )
+        )
+    return out

@@ -116,6 +116,7 @@ class CellRead:
 
     bits: tuple[int | None, ...]  # None for a mixed (invalid) cell
     margins: tuple[float, ...]  # per cell: min |sample - threshold| / contrast, 0..1
+    levels: tuple[float, ...] = ()  # per cell, where known: a black cell's brightest sample, else darkest
 
     @property
     def valid(self) -> bool:
@@ -211,7 +212,9 @@ class Candidate:
 class VisionOptions:
     """Tunable limits of pattern isolation; the defaults suit 320x240 up to 1920x1080."""
 
-    threshold: str = "otsu"  # or "valley" (the thesis' histogram valley)
+    # "local": the pinhole method's per-pixel level against its neighbourhood (app.pose.isolate), the
+    # thesis method's Otsu; "otsu" or "valley" (the thesis' histogram valley): one level per frame.
+    threshold: str = "local"
     min_area_px: float = 40.0
     min_short_px: float = 3.0
     # Filled area / area of the minimum bounding rectangle: blur rounds the corners of small patterns

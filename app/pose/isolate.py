@@ -1,0 +1,182 @@
+"""Isolating the patterns on a real shelf (SPEC §3, §4.2-4.3, §12): local contrast, bounded cost.
+
+A pattern is white paper with dark cells against *any* surround darker than the paper: kraft
+cardboard at grey 100-170 on a shelf that may be darker or about as bright. One threshold for the whole
+frame falls between the cardboard and the shelf, not between the paper and the cardboard, so the
+pinhole method thresholds each pixel against its neighbourhood instead:
+
+    white  <=>  g > mean + max(floor, BETA · (max - mean))
+
+with `g` the lightly smoothed grey, and `mean` / `max` the local mean and maximum over a window of a
+few cells (the expected cell size in pixels follows from the calibration and the boxes' dimensions).
+Near a pattern the local maximum is the paper, so the cardboard around it falls below the level and the
+white frame stands alone, whatever the shelf does further out; a black cell, darker than its
+surroundings, is a hole in it. Because the level is a fraction of the local range, it follows
+vignetting, light gradients, a glare spot, gain, offset and white-balance drift. The floor keeps
+sensor noise on flat cardboard black.
+
+Cost is bounded by the image size on any content: the local statistics are computed on an image
+downsampled to about a third of a cell per pixel, the components come from one linear-time labelling
+pass, every component is judged first on its statistics (area, extent, fill), and only the few of
+plausible size are traced, each in its own small window, at most `max_traced` of them. A noise frame
+therefore costs about what a clean one does (the unbounded contour hierarchy of a noise frame grows
+much faster than its pixel count).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+
+from app.pose.calibration import Calibration, CalibrationError
+from app.pose.dims import Dims
+from app.pose.pattern import PATTERN_LONG_CELLS, PATTERN_SHORT_CELLS, cell_size, up_height
+from app.pose.vision import Candidate, VisionOptions
+
+BETA = 0.3  # fraction of the local range (mean to max) a white pixel must rise above the local mean
+FLOOR = 10.0  # ... and at least this many grey levels: flat cardboard with sensor noise stays black
+WINDOW_CELLS = 2.5  # the local window, in expected cells: a cell's centre sees the frame and bit 0
+MAX_TRACED = 400  # components traced per frame at most; the rest, by plausibility, are dropped
+_MIN_HOLE_FRACTION = 0.02  # holes smaller than this share of the filled area are specks, not cells
+
+
+def expected_cell_px(
+    calibration: Calibration, dims_list: Sequence[Dims], supports: Sequence[float] = (0.0,)
+) -> tuple[float, float]:
+    """The smallest and largest cell size in pixels any given box's up face can show, at the image
+    centre: the smallest cell on the lowest face, the largest on the highest face above any of the
+    feasible supports."""
+    cells = [cell_size(d, s) for d in dims_list for s in range(1, 7)]
+    heights = [up_height(d, s) for d in dims_list for s in range(1, 7)]
+    z_lo = min(supports) + min(heights)
+    z_hi = max(supports) + max(heights)
+    lo = min(cells) * _pixels_per_unit(calibration, z_lo)
+    try:
+        hi = max(cells) * _pixels_per_unit(calibration, z_hi)
+    except CalibrationError:
+        hi = max(cells) * _pixels_per_unit(calibration, max(supports[:1]) + max(heights))
+    return lo, hi
+
+
+def _pixels_per_unit(calibration: Calibration, z: float) -> float:
+    w, h = calibration.image_size
+    centre = np.array([[(w - 1) / 2, (h - 1) / 2]], float)
+    xy = calibration.raw_to_plane(centre, z)[0]
+    pts = calibration.plane_to_raw(np.array([xy, xy + (1.0, 0.0), xy + (0.0, 1.0)]), z)
+    return 0.5 * (math.dist(pts[0], pts[1]) + math.dist(pts[0], pts[2]))
+
+
+def local_binary(grey: np.ndarray, cell_px: float) -> np.ndarray:
+    """1 where a pixel is white against its neighbourhood (see the module docstring), else 0; uint8."""
+    smooth = cv2.GaussianBlur(grey, (3, 3), 0.8) if cell_px >= 3 else grey
+    down = max(1, int(cell_px / 3))
+    h, w = grey.shape[:2]
+    small = (
+        cv2.resize(smooth, (max(1, w // down), max(1, h // down)), interpolation=cv2.INTER_AREA)
+        if down > 1
+        else smooth
+    )
+    k = max(3, int(round(WINDOW_CELLS * cell_px / down)) | 1)
+    kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))
+    local_max = cv2.dilate(small, kernel).astype(np.float32)
+    local_mean = cv2.blur(small.astype(np.float32), (k, k), borderType=cv2.BORDER_REFLECT)
+    level = local_mean + np.maximum(FLOOR, BETA * (local_max - local_mean))
+    if down > 1:
+        level = cv2.resize(level, (w, h), interpolation=cv2.INTER_LINEAR)
+    return (smooth.astype(np.float32) > level).view(np.uint8)
+
+
+def find_candidates_bounded(
+    binary: np.ndarray,
+    cell_px: tuple[float, float],
+    options: VisionOptions = VisionOptions(),
+    max_traced: int = MAX_TRACED,
+) -> list[Candidate]:
+    """The pattern-like white blobs of a binary image, in time bounded by its size: components are
+    labelled in one linear pass and judged on their statistics before any is traced."""
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8, ltype=cv2.CV_32S)
+    if n <= 1:
+        return []
+    st = stats[1:]
+    x, y, bw, bh, area = st[:, 0], st[:, 1], st[:, 2], st[:, 3], st[:, 4]
+    h_img, w_img = binary.shape[:2]
+    b = options.border_px
+    c_lo, c_hi = cell_px
+    # The white part of a pattern (frame and white cells) is at least 3.25 of its 8.25 cells²; its
+    # extent lies between its short side (seen end on) and its diagonal, with blur and a slanted
+    # view allowing a factor of about 1.6 either way.
+    min_extent = max(options.min_short_px, 0.6 * PATTERN_SHORT_CELLS * c_lo)
+    max_extent = 1.6 * math.hypot(PATTERN_LONG_CELLS, PATTERN_SHORT_CELLS) * c_hi
+    min_area = max(options.min_area_px / 2, 0.3 * 3.25 * c_lo * c_lo)
+    extent = np.maximum(bw, bh)
+    ok = (
+        (area >= min_area)
+        & (extent >= min_extent)
+        & (extent <= max_extent)
+        & (np.minimum(bw, bh) >= options.min_short_px)
+        & (x >= b)
+        & (y >= b)
+        & (x + bw <= w_img - b)
+        & (y + bh <= h_img - b)
+        & (area >= 0.06 * bw * bh)  # a frame at 45° fills 3.25 / 24.5 of its box; lacy noise much less
+    )
+    idx = np.nonzero(ok)[0]
+    if idx.size > max_traced:
+        # The most pattern-like first: the extent nearest the expected length of a pattern.
+        expect = PATTERN_LONG_CELLS * math.sqrt(c_lo * c_hi)
+        order = np.argsort(np.abs(np.log(extent[idx] / expect)))
+        idx = idx[order[:max_traced]]
+    out: list[Candidate] = []
+    for i in idx.tolist():
+        cand = _trace(labels, i + 1, stats[i + 1], options)
+        if cand is not None:
+            out.append(cand)
+    return out
+
+
+def _trace(labels: np.ndarray, lab: int, stat: np.ndarray, options: VisionOptions) -> Candidate | None:
+    """One component's outline and holes, traced in its own window; None when its shape is not a
+    pattern's (holes, area, aspect, rectangularity as `find_candidates_fast` judges them)."""
+    x, y, w, h, _ = (int(v) for v in stat)
+    h_img, w_img = labels.shape[:2]
+    x0, y0 = max(x - 1, 0), max(y - 1, 0)
+    x1, y1 = min(x + w + 1, w_img), min(y + h + 1, h_img)
+    mask = (labels[y0:y1, x0:x1] == lab).view(np.uint8)
+    contours, hierarchy = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    if hierarchy is None:
+        return None
+    hier = hierarchy[0]
+    outer = [i for i in range(len(contours)) if hier[i][3] == -1]
+    if not outer:
+        return None
+    top = max(outer, key=lambda i: len(contours[i]))
+    contour = contours[top]
+    mom = cv2.moments(contour)
+    if mom["m00"] <= 0:
+        return None
+    farea = mom["m00"] + 0.5 * cv2.arcLength(contour, True)
+    if farea < options.min_area_px:
+        return None
+    holes = 0
+    child = int(hier[top][2])
+    while child != -1:
+        if cv2.contourArea(contours[child]) >= _MIN_HOLE_FRACTION * farea:
+            holes += 1
+        child = int(hier[child][0])
+    if not 1 <= holes <= options.max_holes:
+        return None
+    (_, _), (rw, rh), _ = cv2.minAreaRect(contour)
+    long_px, short_px = max(rw, rh) + 1.0, min(rw, rh) + 1.0
+    if short_px < options.min_short_px:
+        return None
+    if not options.aspect_range[0] <= long_px / short_px <= options.aspect_range[1]:
+        return None
+    if farea / (long_px * short_px) < options.min_rectangularity:
+        return None
+    cx, cy = mom["m10"] / mom["m00"] + x0, mom["m01"] / mom["m00"] + y0
+    theta = 0.5 * math.atan2(2.0 * mom["mu11"], mom["mu20"] - mom["mu02"])
+    outline = contour.reshape(-1, 2) + np.array([x0, y0], np.int32)
+    return Candidate((x, y, w, h), outline, farea, holes, (cx, cy), theta, long_px, short_px)
