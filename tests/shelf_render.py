@@ -22,7 +22,14 @@ import cv2
 import numpy as np
 
 # SPEC §2: side -> (normal axis, sign, long axis, short axis); axes 0 = x ∥ H, 1 = y ∥ W, 2 = z ∥ L.
-SIDE_AXES = {1: (0, 1, 2, 1), 2: (0, -1, 2, 1), 3: (1, 1, 2, 0), 4: (1, -1, 2, 0), 5: (2, 1, 1, 0), 6: (2, -1, 1, 0)}
+SIDE_AXES = {
+    1: (0, 1, 2, 1),
+    2: (0, -1, 2, 1),
+    3: (1, 1, 2, 0),
+    4: (1, -1, 2, 0),
+    5: (2, 1, 1, 0),
+    6: (2, -1, 1, 0),
+}
 
 
 def extents(dims: tuple[float, float, float]) -> tuple[float, float, float]:
@@ -77,6 +84,7 @@ class Box:
     tape: bool = False
     shade: float = 140.0  # cardboard grey
     epc: str | None = None
+    pattern: bool = True  # False: a plain box (labels and tape only), for the rejection tests
 
     @property
     def h(self) -> float:
@@ -95,7 +103,16 @@ class Box:
         e = np.array(extents(self.dims)) / 2
         r = self.R
         pts = []
-        for sx, sy, sz in [(-1, -1, -1), (1, -1, -1), (1, 1, -1), (-1, 1, -1), (-1, -1, 1), (1, -1, 1), (1, 1, 1), (-1, 1, 1)]:
+        for sx, sy, sz in [
+            (-1, -1, -1),
+            (1, -1, -1),
+            (1, 1, -1),
+            (-1, 1, -1),
+            (-1, -1, 1),
+            (1, -1, 1),
+            (1, 1, 1),
+            (-1, 1, 1),
+        ]:
             pts.append(self.P + r @ (e * (sx, sy, sz)))
         p = np.array(pts)
         low = p[np.argsort(p[:, 2])[:4], :2]
@@ -134,8 +151,13 @@ class Camera:
 
     @classmethod
     def above(
-        cls, target: tuple[float, float], height: float, size: tuple[int, int], view_width: float,
-        tilt_deg: float = 0.0, tilt_dir_deg: float = 0.0,
+        cls,
+        target: tuple[float, float],
+        height: float,
+        size: tuple[int, int],
+        view_width: float,
+        tilt_deg: float = 0.0,
+        tilt_dir_deg: float = 0.0,
     ) -> Camera:
         w, h = size
         f = w * height / view_width
@@ -229,19 +251,37 @@ def _paint_rect(tex: np.ndarray, texel: float, u0: float, v0: float, u1: float, 
     sl[...] = sl * (1 - a) + np.asarray(value, np.float32) * a
 
 
-def _pattern(tex: np.ndarray, texel: float, long_: float, short: float, c: float, side: int,
-             paper: float, ink: float) -> None:
+def _pattern(
+    tex: np.ndarray, texel: float, long_: float, short: float, c: float, side: int, paper: float, ink: float
+) -> None:
     """SPEC §3 on a face texture whose columns run along the face's long axis (+) from u = 0."""
     cu, cv = long_ / 2, short / 2
-    _paint_rect(tex, texel, cu - 2.75 * c, cv - 0.75 * c, cu + 2.75 * c, cv + 0.75 * c, (paper * 0.97, paper, paper * 0.99))
+    _paint_rect(
+        tex,
+        texel,
+        cu - 2.75 * c,
+        cv - 0.75 * c,
+        cu + 2.75 * c,
+        cv + 0.75 * c,
+        (paper * 0.97, paper, paper * 0.99),
+    )
     for k, b in enumerate(bits(side)):
         if b == 0:
             x0 = cu + (k - 2) * c - c / 2
             _paint_rect(tex, texel, x0, cv - c / 2, x0 + c, cv + c / 2, (ink, ink, ink))
 
 
-def _marker(tex: np.ndarray, texel: float, long_: float, short: float, dims, side: int, marker_id: int,
-            paper: float, ink: float) -> None:
+def _marker(
+    tex: np.ndarray,
+    texel: float,
+    long_: float,
+    short: float,
+    dims,
+    side: int,
+    marker_id: int,
+    paper: float,
+    ink: float,
+) -> None:
     s = marker_side(dims, side)
     module = s / 6.0
     cu, cv = long_ / 2, short / 2
@@ -254,7 +294,9 @@ def _marker(tex: np.ndarray, texel: float, long_: float, short: float, dims, sid
                 _paint_rect(tex, texel, u0, v0, u0 + module, v0 + module, (ink,) * 3)
 
 
-def _label(tex: np.ndarray, texel: float, rng: np.random.Generator, u0: float, v0: float, lw: float, lh: float) -> None:
+def _label(
+    tex: np.ndarray, texel: float, rng: np.random.Generator, u0: float, v0: float, lw: float, lh: float
+) -> None:
     """A shipping label: white paper, a barcode, lines of text and a box or two."""
     _paint_rect(tex, texel, u0, v0, u0 + lw, v0 + lh, (238, 240, 236))
     ink = (25, 25, 25)
@@ -296,7 +338,9 @@ def _face(scene: Scene, box_index: int, side: int, rng: np.random.Generator, tex
     tex = _cardboard(rng, (h, w), box.shade * (0.93 if side != box.side_up else 1.0))
     paper = float(rng.uniform(235, 250))
     ink = float(rng.uniform(18, 40))
-    if scene.markers:
+    if not box.pattern:
+        pass
+    elif scene.markers:
         _marker(tex, texel, long_, short, box.dims, side, 6 * box_index + side - 1, paper, ink)
     else:
         _pattern(tex, texel, long_, short, cell(box.dims, side), side, paper, ink)
@@ -308,7 +352,15 @@ def _face(scene: Scene, box_index: int, side: int, rng: np.random.Generator, tex
         if end + lw < long_:
             _label(tex, texel, rng, end, 0.05 * short, lw, lh)
         else:
-            _label(tex, texel, rng, 0.5 * long_ - lw / 2, 0.02 * short, lw, min(lh, long_ / 2 - 0.75 * c - 0.04 * short))
+            _label(
+                tex,
+                texel,
+                rng,
+                0.5 * long_ - lw / 2,
+                0.02 * short,
+                lw,
+                min(lh, long_ / 2 - 0.75 * c - 0.04 * short),
+            )
     if box.tape and side == box.side_up:
         # Tape across the face at one end, from edge to edge, clear of the pattern.
         t0 = long_ / 2 + 2.75 * c + 0.06 * long_
@@ -502,21 +554,43 @@ def shelf_scene(
         if math.hypot(*foot) > min(sw, sd) * 0.98:
             side = 5 if rng.random() < 0.5 else 6  # the smallest footprint (W x H)
         boxes.append(
-            Box(dims, side, float(rng.uniform(0, 360)), x, y, 0.0,
-                label=bool(rng.random() < 0.6), tape=bool(rng.random() < 0.5),
-                shade=float(rng.uniform(100, 170)))
+            Box(
+                dims,
+                side,
+                float(rng.uniform(0, 360)),
+                x,
+                y,
+                0.0,
+                label=bool(rng.random() < 0.6),
+                tape=bool(rng.random() < 0.5),
+                shade=float(rng.uniform(100, 170)),
+            )
         )
     if stacked and n >= 2:
         base = boxes[-1]
         top_dims = random_dims(rng)
-        top_dims = (min(top_dims[0], 0.8 * base.dims[0]), min(top_dims[1], 0.8 * base.dims[1]), min(top_dims[2], 0.8 * base.dims[2]))
+        top_dims = (
+            min(top_dims[0], 0.8 * base.dims[0]),
+            min(top_dims[1], 0.8 * base.dims[1]),
+            min(top_dims[2], 0.8 * base.dims[2]),
+        )
         top_dims = tuple(sorted(top_dims, reverse=True))  # type: ignore[assignment]
         # the top box lies flat-ish (largest face down) so that it is stable, centred on the base
         top_side = int(rng.choice([1, 2]))
         base_top = base.support + base.h
-        boxes.append(Box(top_dims, top_side, float(rng.uniform(0, 360)), base.x + float(rng.uniform(-10, 10)),
-                         base.y + float(rng.uniform(-10, 10)), base_top, label=bool(rng.random() < 0.5),
-                         tape=bool(rng.random() < 0.5), shade=float(rng.uniform(100, 170))))
+        boxes.append(
+            Box(
+                top_dims,
+                top_side,
+                float(rng.uniform(0, 360)),
+                base.x + float(rng.uniform(-10, 10)),
+                base.y + float(rng.uniform(-10, 10)),
+                base_top,
+                label=bool(rng.random() < 0.5),
+                tape=bool(rng.random() < 0.5),
+                shade=float(rng.uniform(100, 170)),
+            )
+        )
     look = Look(
         blur=float(rng.uniform(0.5, 1.0)),
         noise=float(rng.uniform(1, 4)),
@@ -539,9 +613,14 @@ def shelf_scene(
         look.noise = float(rng.uniform(4, 9))
         look.glare = float(rng.uniform(40, 90))
         look.jpeg = int(rng.integers(50, 71))
-    cam = Camera.above((shelf_w / 2, shelf_d / 2), float(rng.uniform(1050, 1200)), size,
-                       view_width=shelf_w * 1.15 * max(1.0, (shelf_d / shelf_w) / (size[1] / size[0])),
-                       tilt_deg=float(rng.uniform(0, 12)), tilt_dir_deg=float(rng.uniform(0, 360)))
+    cam = Camera.above(
+        (shelf_w / 2, shelf_d / 2),
+        float(rng.uniform(1050, 1200)),
+        size,
+        view_width=shelf_w * 1.15 * max(1.0, (shelf_d / shelf_w) / (size[1] / size[0])),
+        tilt_deg=float(rng.uniform(0, 12)),
+        tilt_dir_deg=float(rng.uniform(0, 360)),
+    )
     return Scene(cam, boxes, look, seed, markers)
 
 
@@ -561,4 +640,6 @@ def fully_visible(scene: Scene, box_index: int, margin_px: float = 3.0) -> bool:
     pts = [top + r[:, la] * a * 2.75 * c + r[:, sa] * b * 0.75 * c for a in (-1, 1) for b in (-1, 1)]
     uv = scene.camera.project(np.array(pts))
     w, h = scene.camera.size
-    return bool(np.all(uv >= margin_px) and np.all(uv[:, 0] < w - margin_px) and np.all(uv[:, 1] < h - margin_px))
+    return bool(
+        np.all(uv >= margin_px) and np.all(uv[:, 0] < w - margin_px) and np.all(uv[:, 1] < h - margin_px)
+    )

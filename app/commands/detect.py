@@ -1,4 +1,9 @@
-"""`rfid-pose detect`: find patterns in image files and print one JSON line per image (SPEC §11).
+"""`rfid-pose detect`: find patterns in image files and print one JSON line per image (SPEC §11, §12).
+
+Two ways to say what is in the field: `--dims L W H [--epc EPC]` (one box; every pattern of its size
+is listed), or `--box [EPC=]L,W,H` repeated, one per box (SPEC §12): each line's `poses` then has one
+entry per `--box`, in the order given, `ok`, `ambiguous` (with `candidates`) or `not_in_view` /
+`no_pattern` (with `detail`), assigned by dimensions (`app.pose.assign`).
 
 Exit status 0 even when an image has no pose (its line says why); 2 for bad arguments, a bad
 calibration, or an image that cannot be read (its line is still printed, with the reason).
@@ -20,6 +25,8 @@ import numpy as np
 from app.cli import CliError
 from app.commands import add_dims_argument
 from app.epc import InvalidEpc, epc_to_urn, normalize_epc
+from app.pose.assign import box_poses
+from app.pose.box_spec import Box, parse_box
 from app.pose.calibration import Calibration, CalibrationError, load_calibration
 from app.pose.dims import Dims
 from app.pose.estimate import METHODS, analyse_frame, detection_to_pose
@@ -28,8 +35,17 @@ from app.pose.estimate import METHODS, analyse_frame, detection_to_pose
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("images", nargs="+", metavar="IMAGE", help="image files (PNG, JPEG, ...)")
     parser.add_argument("--calibration", required=True, type=Path, help="SPEC §6 calibration JSON")
-    add_dims_argument(parser, "the box's edge lengths in the calibration's units (any order)")
-    parser.add_argument("--epc", help="the box's EPC (24 hex digits or a GS1 URN)")
+    add_dims_argument(
+        parser, "the box's edge lengths in the calibration's units (any order)", required=False
+    )
+    parser.add_argument("--epc", help="the box's EPC (24 hex digits or a GS1 URN); with --dims")
+    parser.add_argument(
+        "--box",
+        action="append",
+        metavar="[EPC=]L,W,H",
+        help="a box in the field, its edges in the calibration's units (any order), optionally its EPC; "
+        "repeat once per box; exclusive with --dims/--epc (SPEC §12)",
+    )
     parser.add_argument("--method", choices=METHODS, default="pinhole", help="pose method (default pinhole)")
 
 
@@ -45,7 +61,13 @@ def _captured_at(path: str) -> datetime:
 
 
 def detect_one(
-    path: str, index: int, calibration: Calibration, dims: Dims, epc: str | None, method: str
+    path: str,
+    index: int,
+    calibration: Calibration,
+    dims: Dims,
+    epc: str | None,
+    method: str,
+    boxes: list[Box] | None = None,
 ) -> tuple[dict[str, Any], bool]:
     """(the JSON line for one image, whether it was a hard failure)."""
     line: dict[str, Any] = {"image": path, "poses": [], "error": None, "elapsed_ms": 0.0}
@@ -61,13 +83,27 @@ def detect_one(
         return line, True
     t0 = time.perf_counter()
     try:
-        analysis = analyse_frame(image, calibration, dims, method=method)
+        analysis = analyse_frame(
+            image, calibration, [d for _, d in boxes] if boxes else dims, method=method
+        )
     except CalibrationError as exc:
         line["elapsed_ms"] = (time.perf_counter() - t0) * 1000
         line["error"] = str(exc)
         return line, True
     line["elapsed_ms"] = round((time.perf_counter() - t0) * 1000, 3)
     dets = analysis.detections
+    if boxes:
+        poses = box_poses(
+            dets,
+            boxes,
+            units=calibration.units,
+            captured_at=_captured_at(path),
+            frame=index,
+            method=method,
+            urn_of=epc_to_urn,
+        )
+        line["poses"] = [json.loads(p.model_dump_json()) for p in poses]
+        return line, False
     pose_epc = epc if len(dets) == 1 else None
     captured = _captured_at(path)
     urn = epc_to_urn(pose_epc) if pose_epc else None
@@ -92,10 +128,22 @@ def detect_one(
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        dims = Dims.sorted(*args.dims)
-    except ValueError as exc:
-        raise CliError(f"--dims: {exc}") from None
+    boxes: list[Box] | None = None
+    if args.box:
+        if args.dims is not None or args.epc is not None:
+            raise CliError("--box is exclusive with --dims/--epc (give every box as --box [EPC=]L,W,H)")
+        try:
+            boxes = [parse_box(b) for b in args.box]
+        except ValueError as exc:
+            raise CliError(f"--box {exc}") from None
+        dims = boxes[0][1]
+    elif args.dims is None:
+        raise CliError("give the box as --dims L W H [--epc EPC], or each box as --box [EPC=]L,W,H")
+    else:
+        try:
+            dims = Dims.sorted(*args.dims)
+        except ValueError as exc:
+            raise CliError(f"--dims: {exc}") from None
     epc = None
     if args.epc is not None:
         try:
@@ -108,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     failures = []
     for i, path in enumerate(args.images):
-        line, failed = detect_one(path, i, calibration, dims, epc, args.method)
+        line, failed = detect_one(path, i, calibration, dims, epc, args.method, boxes)
         print(json.dumps(line), flush=True)
         if failed:
             failures.append(f"{path}: {line['error']}")

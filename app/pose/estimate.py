@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -20,7 +21,7 @@ from datetime import datetime
 import cv2
 import numpy as np
 
-from app.models import DimsModel, Pose, PoseQuality
+from app.models import DimsModel, Pose, PoseCandidate, PoseQuality
 from app.pose.calibration import Calibration, CalibrationError
 from app.pose.dims import Dims
 from app.pose.isolate import expected_cell_px, find_candidates_bounded, local_binary
@@ -62,13 +63,15 @@ METHODS = ("pinhole", "thesis")
 MAX_SIZE_ERROR = 0.2
 # Opposite sides of a pattern on a level face are parallel on its plane to a fraction of a degree;
 # a vertical face's pattern back-projected onto a level plane converges toward the camera's foot point.
-MAX_SKEW_DEG = 4.0
+MAX_SKEW_DEG = 7.0
 SUPPORT_SIGMAS = 3.0  # a feasible support this many standard uncertainties from the measured one snaps
 EDGE_BIAS_PX = 0.3  # per side: the blur bias of a thin white frame, which no averaging removes
+DEPTH_PENALTY = 2.0  # a fit's score: its distance in standard uncertainties, plus this per box under it
+FIT_MARGIN = 1.0  # fits scoring more than this above the best one are dropped
 MAX_STACK = 2  # boxes under a box, at most, when feasible supports are enumerated
 # A height neither the surface nor a stack explains is reported as measured only for a clean outline.
 MEASURED_MAX_ASPECT_ERROR = 0.06
-MEASURED_MAX_SKEW_DEG = 2.0
+MEASURED_MAX_SKEW_DEG = 3.0
 
 
 @dataclass
@@ -384,7 +387,7 @@ def _without_thin_frame_bias(
     for i in range(4):
         if (i - roll) % 2 == 0:  # a long side: biased along its black cells
             shift[i] = np.where(black[i], bias, 0.0)
-        elif float(np.median(r[i])) > 0:  # the short side at the end of bit 4, always black
+        elif float(r[i].mean()) > 0:  # the short side at the end of bit 4, always black
             shift[i] = bias
     # Inward: toward the centre, across u on the long sides, along u on the short ones.
     along = np.sign(np.sum(rel * np.array([ux, uy]), axis=-1))
@@ -473,7 +476,7 @@ def _fits_by_size(
         for z_support, depth in supports[i]:
             d = abs(support_meas - z_support)
             if d <= tol:
-                score = d / z_sigma + depth  # the fewer boxes under it the likelier, at equal fit
+                score = d / z_sigma + DEPTH_PENALTY * depth  # fewer boxes under it: likelier
                 if best is None or score < best[0]:
                     best = (score, z_support, depth)
         if best is not None:
@@ -491,6 +494,10 @@ def _fits_by_size(
             if measured_best is None:
                 measured_best = fit
     fits.sort(key=lambda f: f.score)
+    # Stack heights lie close together when many boxes are given, so a pattern may fit other boxes on
+    # some stack by chance: only fits about as likely as the best one stay (SPEC §12 wants every
+    # plausible box listed, not every arithmetically possible one).
+    fits = [f for f in fits if f.score <= fits[0].score + FIT_MARGIN]
     if not fits and measured_best is not None:
         fits = [measured_best]
     if not fits:
@@ -596,6 +603,12 @@ def feasible_supports(dims_list: Sequence[Dims], index: int, max_stack: int = MA
     return sorted(found.items())
 
 
+@functools.lru_cache(maxsize=256)
+def _supports_cached(dims_list: tuple[Dims, ...], index: int) -> list[tuple[float, int]]:
+    # The same boxes are in the field frame after frame.
+    return feasible_supports(dims_list, index)
+
+
 def analyse_frame(
     image: np.ndarray,
     calibration: Calibration,
@@ -623,8 +636,9 @@ def analyse_frame(
         # Fit each distinct box once; a repeated box still counts in the others' stacks.
         unique = [i for i, d in enumerate(dims_list) if d not in dims_list[:i]]
         fit_dims = [dims_list[i] for i in unique]
-        supports = [feasible_supports(dims_list, i) for i in unique]
-        heights = sorted({z for sup in supports for z, _ in sup if z < _camera_height_or_inf(calibration)})
+        supports = [_supports_cached(tuple(dims_list), i) for i in unique]
+        top = _camera_height_or_inf(calibration)
+        heights = sorted({z for sup in supports for z, _ in sup if z < top})
         cell_px = expected_cell_px(calibration, fit_dims, heights)
         # The local window suits the boxes on the surface, the usual case; higher faces show larger
         # cells, which the window still spans by a cell or more.
@@ -716,5 +730,58 @@ def detection_to_pose(
         method=det.method,
         quality=PoseQuality.model_validate(det.quality),
         antenna=antenna,
+        urn=urn,
+    )
+
+
+def candidate_of(det: Detection) -> PoseCandidate:
+    """Where a box would be if this pattern were its (an entry of an ambiguous pose's `candidates`)."""
+    r = det.R
+    return PoseCandidate(
+        P=[float(x) for x in det.P],
+        R=[[float(x) for x in row] for row in r],
+        side=det.side,
+        phi_deg=det.phi_deg,
+        quaternion=list(quaternion(r)),
+        image_px=[det.image_px[0], det.image_px[1]],
+        support=det.quality.get("support"),  # type: ignore[arg-type]
+    )
+
+
+def unposed(
+    status: str,
+    *,
+    epc: str | None,
+    dims: Dims,
+    units: str,
+    detail: str | None,
+    captured_at: datetime | None,
+    frame: int | None,
+    present: bool = True,
+    method: str | None = None,
+    candidates: list[PoseCandidate] | None = None,
+    urn: str | None = None,
+) -> Pose:
+    """A box's Pose without a position: `ambiguous` (with candidates), `not_in_view` or `no_pattern`."""
+    return Pose(
+        epc=epc,
+        status=status,  # type: ignore[arg-type]
+        detail=detail,
+        P=None,
+        R=None,
+        units=units,
+        side=None,
+        theta_deg=None,
+        delta_deg=None,
+        euler_xyz_deg=None,
+        euler_zyz_deg=None,
+        quaternion=None,
+        image_px=None,
+        dims=DimsModel(**dims.as_dict()),
+        captured_at=captured_at,
+        frame=frame,
+        present=present,
+        method=method,
+        candidates=candidates,
         urn=urn,
     )

@@ -39,6 +39,8 @@ from app.pose.vision import Candidate, VisionOptions
 BETA = 0.3  # fraction of the local range (mean to max) a white pixel must rise above the local mean
 FLOOR = 10.0  # ... and at least this many grey levels: flat cardboard with sensor noise stays black
 WINDOW_CELLS = 2.5  # the local window, in expected cells: a cell's centre sees the frame and bit 0
+_CLOSE_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+LOCAL_RECTANGULARITY = 0.75  # times VisionOptions.min_rectangularity
 MAX_TRACED = 400  # components traced per frame at most; the rest, by plausibility, are dropped
 _MIN_HOLE_FRACTION = 0.02  # holes smaller than this share of the filled area are specks, not cells
 
@@ -86,7 +88,14 @@ def local_binary(grey: np.ndarray, cell_px: float) -> np.ndarray:
     level = local_mean + np.maximum(FLOOR, BETA * (local_max - local_mean))
     if down > 1:
         level = cv2.resize(level, (w, h), interpolation=cv2.INTER_LINEAR)
-    return (smooth.astype(np.float32) > level).view(np.uint8)
+    g = smooth.astype(np.float32)
+    binary = (g > level).view(np.uint8)
+    if cell_px >= 6:
+        # A white frame thinner than the blur dips under the level where it runs between a black cell
+        # and bright cardboard; closing bridges such a gap of a pixel or two, and fills no cell (cells
+        # are several pixels wide at this size).
+        binary = cv2.morphologyEx(binary, cv2.MORPH_CLOSE, _CLOSE_KERNEL)
+    return binary
 
 
 def find_candidates_bounded(
@@ -94,6 +103,7 @@ def find_candidates_bounded(
     cell_px: tuple[float, float],
     options: VisionOptions = VisionOptions(),
     max_traced: int = MAX_TRACED,
+    min_holes: int = 1,
 ) -> list[Candidate]:
     """The pattern-like white blobs of a binary image, in time bounded by its size: components are
     labelled in one linear pass and judged on their statistics before any is traced."""
@@ -131,13 +141,15 @@ def find_candidates_bounded(
         idx = idx[order[:max_traced]]
     out: list[Candidate] = []
     for i in idx.tolist():
-        cand = _trace(labels, i + 1, stats[i + 1], options)
+        cand = _trace(labels, i + 1, stats[i + 1], options, min_holes)
         if cand is not None:
             out.append(cand)
     return out
 
 
-def _trace(labels: np.ndarray, lab: int, stat: np.ndarray, options: VisionOptions) -> Candidate | None:
+def _trace(
+    labels: np.ndarray, lab: int, stat: np.ndarray, options: VisionOptions, min_holes: int = 1
+) -> Candidate | None:
     """One component's outline and holes, traced in its own window; None when its shape is not a
     pattern's (holes, area, aspect, rectangularity as `find_candidates_fast` judges them)."""
     x, y, w, h, _ = (int(v) for v in stat)
@@ -166,7 +178,7 @@ def _trace(labels: np.ndarray, lab: int, stat: np.ndarray, options: VisionOption
         if cv2.contourArea(contours[child]) >= _MIN_HOLE_FRACTION * farea:
             holes += 1
         child = int(hier[child][0])
-    if not 1 <= holes <= options.max_holes:
+    if not min_holes <= holes <= options.max_holes:
         return None
     (_, _), (rw, rh), _ = cv2.minAreaRect(contour)
     long_px, short_px = max(rw, rh) + 1.0, min(rw, rh) + 1.0
@@ -174,7 +186,9 @@ def _trace(labels: np.ndarray, lab: int, stat: np.ndarray, options: VisionOption
         return None
     if not options.aspect_range[0] <= long_px / short_px <= options.aspect_range[1]:
         return None
-    if farea / (long_px * short_px) < options.min_rectangularity:
+    # Looser than on a clean binary: bright cardboard beside a black cell may cling to the frame's
+    # corner here; the sub-pixel fit trims what does not lie on the outline.
+    if farea / (long_px * short_px) < LOCAL_RECTANGULARITY * options.min_rectangularity:
         return None
     cx, cy = mom["m10"] / mom["m00"] + x0, mom["m01"] / mom["m00"] + y0
     theta = 0.5 * math.atan2(2.0 * mom["mu11"], mom["mu20"] - mom["mu02"])

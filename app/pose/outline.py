@@ -171,7 +171,8 @@ def edge_points(window: Window, quad: np.ndarray, slack: float = 0.5) -> EdgePoi
     points = (feet + s[:, None] * normals).reshape(4, k, 2)
     points += (window.x0, window.y0)
     spread = (between * between) @ fall / np.maximum(total, 1e-6) - s * s
-    blur = float(np.sqrt(max(float(np.median(spread[valid])) if valid.any() else 0.0, 0.0)))
+    sv = spread[valid]
+    blur = math.sqrt(max(float(np.partition(sv, sv.size // 2)[sv.size // 2]), 0.0)) if sv.size else 0.0
     return EdgePoints(points, valid.reshape(4, k), black, white, lengths, blur)
 
 

@@ -625,6 +625,21 @@ class Orchestrator:
             for d in analysis.detections
         ]
 
+    async def analyse_upload(
+        self,
+        image: np.ndarray,
+        dims_list: list[Dims],
+        *,
+        calibration: Any | None = None,
+        method: str | None = None,
+    ) -> FrameAnalysisLike:
+        """The frame analysis of an uploaded image for several boxes (POST /detect with `box`), in the
+        pose executor; raises ValueError when the image does not fit the calibration."""
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(
+            self.executor, self._analyse, image, calibration or self.calibration, dims_list, method or self.method
+        )
+
     # -- views ------------------------------------------------------------------------------------------
 
     def stats(self) -> dict[str, Any]:

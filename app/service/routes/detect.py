@@ -12,12 +12,16 @@ import asyncio
 import json
 import struct
 import time
+from datetime import UTC, datetime
 from typing import Annotated, Literal
 
 import cv2
 import numpy as np
 from fastapi import APIRouter, File, Form, Request, UploadFile
 
+from app.epc import epc_to_urn
+from app.pose.assign import box_poses
+from app.pose.box_spec import parse_box
 from app.pose.calibration import CalibrationError, calibration_from_dict
 from app.pose.dims import Dims
 from app.service.problems import ProblemError, problem_responses
@@ -25,6 +29,36 @@ from app.service.routes.common import parse_epc, service_of
 from app.service.schemas import EXAMPLE_POSE, DetectResult
 
 router = APIRouter(tags=["detect"])
+
+_EXAMPLE_CANDIDATE = {
+    "P": [120.0, 80.0, 50.0],
+    "R": [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]],
+    "side": 5,
+    "phi_deg": 90.0,
+    "quaternion": [0.7071, 0.0, 0.0, 0.7071],
+    "image_px": [301.5, 222.0],
+    "support": "surface",
+}
+EXAMPLE_AMBIGUOUS_BOX = {
+    **{k: None for k in EXAMPLE_POSE},
+    "epc": None,
+    "status": "ambiguous",
+    "detail": "2 boxes of 200 x 150 x 100 given; 2 patterns fit 200 x 150 x 100: dimensions alone cannot "
+    "tell which is which",
+    "units": "mm",
+    "dims": {"length": 200.0, "width": 150.0, "height": 100.0},
+    "present": False,
+    "method": "pinhole",
+    "candidates": [_EXAMPLE_CANDIDATE, {**_EXAMPLE_CANDIDATE, "P": [300.0, 90.0, 50.0], "image_px": [480.2, 230.0]}],
+}
+EXAMPLE_NOT_IN_VIEW = {
+    **EXAMPLE_AMBIGUOUS_BOX,
+    "status": "not_in_view",
+    "detail": "2 pattern(s) read, none of a 300 x 200 x 100 box's size (occluded, outside the view, or its up "
+    "face has no pattern)",
+    "dims": {"length": 300.0, "width": 200.0, "height": 100.0},
+    "candidates": None,
+}
 
 MAX_PIXELS = 40_000_000
 MAX_CALIBRATION_BYTES = 64_000
@@ -90,6 +124,39 @@ def check_image_bytes(data: bytes) -> None:
         )
 
 
+def _parse_boxes(
+    box: list[str] | None,
+    edges: tuple[float | None, float | None, float | None],
+    epc: str | None,
+    unit: str | None,
+    calib_units: str,
+) -> list[tuple[str | None, Dims]] | None:
+    """The `box` fields as (EPC, dims in the calibration's units), or None when the one-box fields are
+    used; ProblemError 422 when neither or both are given, or a box is malformed."""
+    given = [e is not None for e in edges]
+    if not box:
+        if not all(given):
+            raise ProblemError(
+                422, "Bad dimensions", "give length, width and height, or one `box` field per box",
+                kind="bad-dimensions",
+            )
+        return None
+    if any(given) or epc is not None:
+        raise ProblemError(
+            422, "Bad dimensions", "`box` is exclusive with length/width/height/epc", kind="bad-dimensions"
+        )
+    out = []
+    for text in box:
+        try:
+            e, d = parse_box(text)
+            if unit is not None and unit != calib_units:
+                d = d.converted(unit, calib_units)
+        except ValueError as exc:
+            raise ProblemError(422, "Bad box", str(exc), kind="bad-dimensions") from None
+        out.append((e, d))
+    return out
+
+
 def _decode(data: bytes) -> np.ndarray | None:
     image: np.ndarray | None = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     return image
@@ -103,17 +170,32 @@ def _decode(data: bytes) -> np.ndarray | None:
         "Finds every pattern in the uploaded image that is the up face of a box of the given dimensions and "
         "returns their poses, using the service's calibration unless a calibration file (SPEC §6) is "
         "uploaded too. Nothing is stored. No pattern found is **200** with `poses: []` and `error` "
-        "saying why."
+        "saying why. Several boxes: instead of length/width/height/epc send one `box` field "
+        "`[EPC=]L,W,H` per box; `poses` then has one entry per box in order, `ok`, `ambiguous` (P and R "
+        "null, `candidates`: every pattern that may be this box's) or `not_in_view`/`no_pattern` "
+        "(with `detail`), assigned by dimensions (SPEC §12)."
     ),
     responses={
         200: {
             "content": {
                 "application/json": {
-                    "example": {
-                        "poses": [EXAMPLE_POSE],
-                        "error": None,
-                        "elapsed_ms": 12.5,
-                        "image_size": [640, 480],
+                    "examples": {
+                        "one box": {
+                            "value": {
+                                "poses": [EXAMPLE_POSE],
+                                "error": None,
+                                "elapsed_ms": 12.5,
+                                "image_size": [640, 480],
+                            }
+                        },
+                        "several boxes (box=...=200,150,100, box=200,150,100, box=300,200,100)": {
+                            "value": {
+                                "poses": [EXAMPLE_AMBIGUOUS_BOX, EXAMPLE_AMBIGUOUS_BOX, EXAMPLE_NOT_IN_VIEW],
+                                "error": "no box posed: see each entry's status and detail",
+                                "elapsed_ms": 20.1,
+                                "image_size": [640, 480],
+                            }
+                        },
                     }
                 }
             }
@@ -124,9 +206,17 @@ def _decode(data: bytes) -> np.ndarray | None:
 async def detect(
     request: Request,
     image: Annotated[UploadFile, File(description="PNG, JPEG or BMP")],
-    length: Annotated[float, Form(gt=0, description="one edge of the box")],
-    width: Annotated[float, Form(gt=0, description="another edge (any order: they are sorted)")],
-    height: Annotated[float, Form(gt=0, description="the third edge")],
+    length: Annotated[float | None, Form(gt=0, description="one edge of the box")] = None,
+    width: Annotated[float | None, Form(gt=0, description="another edge (any order: they are sorted)")] = None,
+    height: Annotated[float | None, Form(gt=0, description="the third edge")] = None,
+    box: Annotated[
+        list[str] | None,
+        Form(
+            description="several boxes instead of length/width/height: one `[EPC=]L,W,H` per box in the "
+            "field, repeated; `poses` then has one entry per box, in order (SPEC §12)",
+            examples=[["354A57182C246FFFFFFFFFFF=200,150,100", "200,150,100"]],
+        ),
+    ] = None,
     unit: Annotated[
         Literal["mm", "cm", "m", "in"] | None,
         Form(description="unit of the edges; default: the calibration's"),
@@ -155,9 +245,10 @@ async def detect(
             raise ProblemError(422, "Bad calibration", f"not JSON: {exc}", kind="bad-calibration") from None
         except CalibrationError as exc:
             raise ProblemError(422, "Bad calibration", str(exc), kind="bad-calibration") from None
+    boxes = _parse_boxes(box, (length, width, height), epc, unit, calib.units)
     try:
-        dims = Dims.sorted(length, width, height)
-        if unit is not None and unit != calib.units:
+        dims = Dims.sorted(length, width, height) if boxes is None else boxes[0][1]  # type: ignore[arg-type]
+        if boxes is None and unit is not None and unit != calib.units:
             dims = dims.converted(unit, calib.units)
     except ValueError as exc:
         raise ProblemError(422, "Bad dimensions", str(exc), kind="bad-dimensions") from None
@@ -176,7 +267,22 @@ async def detect(
                 raise ProblemError(422, "Bad image", "OpenCV could not decode the image", kind="bad-image")
             started = time.perf_counter()
             try:
-                poses = await orch.detect(decoded, dims, epc=key, calibration=calib, method=method)
+                if boxes is not None:
+                    analysis = await orch.analyse_upload(
+                        decoded, [d for _, d in boxes], calibration=calib, method=method
+                    )
+                    poses = box_poses(
+                        analysis.detections,
+                        boxes,
+                        units=calib.units,
+                        captured_at=datetime.now(UTC),
+                        frame=None,
+                        present=False,
+                        method=method or orch.method,
+                        urn_of=epc_to_urn,
+                    )
+                else:
+                    poses = await orch.detect(decoded, dims, epc=key, calibration=calib, method=method)
             except ValueError as exc:  # CalibrationError: the image does not fit the calibration
                 raise ProblemError(
                     422, "Image does not fit the calibration", str(exc), kind="calibration-mismatch"
@@ -186,7 +292,9 @@ async def detect(
         svc.detect_waiting -= 1
     error = (
         None
-        if poses
+        if poses and (boxes is None or any(p.status == "ok" for p in poses))
+        else "no box posed: see each entry's status and detail"
+        if boxes is not None
         else f"no pattern of a {dims.length:g} x {dims.width:g} x {dims.height:g} {calib.units} box found"
     )
     return DetectResult(

@@ -1,0 +1,337 @@
+"""The pose core on a real shelf (SPEC §3, §12): cardboard, labels, tape, slanted faces, stacks, equal
+boxes, poor light. Scenes come from tests/shelf_render.py, which draws the pattern from SPEC §3's
+literal geometry, not through the pose core's own pattern code."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from shelf_render import Box, Camera, Look, Scene, fully_visible, render, shelf_scene
+
+from app.pose.assign import assign_by_dimensions
+from app.pose.calibration import calibration_from_dict
+from app.pose.dims import Dims
+from app.pose.estimate import Detection, Fit, analyse_frame, feasible_supports
+from app.pose.isolate import MAX_TRACED
+from app.pose.rotation import rotation_angle_deg
+
+pytestmark = pytest.mark.timeout(120)
+
+SHELF = (900.0, 640.0)
+VGA = (640, 480)
+
+
+def camera(size=VGA, tilt=6.0, tilt_dir=30.0, height=1100.0) -> Camera:
+    return Camera.above((SHELF[0] / 2, SHELF[1] / 2), height, size, view_width=SHELF[0] * 1.15,
+                        tilt_deg=tilt, tilt_dir_deg=tilt_dir)
+
+
+def analyse(scene: Scene, dims: list[Dims] | None = None):
+    image = render(scene)
+    cal = calibration_from_dict(scene.camera.calibration_doc())
+    dims = dims if dims is not None else [Dims(*b.dims) for b in scene.boxes]
+    return image, cal, analyse_frame(image, cal, dims)
+
+
+def matches(scene: Scene, analysis, box_index: int, tol_px: float = 8.0) -> list[Detection]:
+    box = scene.boxes[box_index]
+    top = box.P + np.array([0.0, 0.0, box.h / 2])
+    uv = scene.camera.project(top[None])[0]
+    return [d for d in analysis.detections if np.hypot(*(np.array(d.image_px) - uv)) < tol_px]
+
+
+def assert_posed(scene: Scene, analysis, pos_mm: float = 0.5, rot_deg: float = 0.5) -> None:
+    """Every fully visible pattern posed once, on its side, at its pose; nothing else reported."""
+    wanted = 0
+    dims = [Dims(*b.dims) for b in scene.boxes]
+    for i, box in enumerate(scene.boxes):
+        if not fully_visible(scene, i):
+            continue
+        wanted += 1
+        found = matches(scene, analysis, i)
+        assert len(found) == 1, (i, [r.reason for r in analysis.rejections])
+        det = found[0]
+        assert det.side == box.side_up
+        fit = next(f for f in det.fits if dims[f.dims_index] == dims[i])
+        assert np.linalg.norm(fit.P - box.P) < pos_mm, (fit.P, box.P)
+        assert rotation_angle_deg(fit.R, box.R) < rot_deg
+    assert len(analysis.detections) == wanted, [(d.side, d.image_px) for d in analysis.detections]
+
+
+# --- appearance ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("shade", [100.0, 135.0, 170.0])
+@pytest.mark.parametrize("shelf", ["metal", "wood"])
+def test_cardboard_shades_on_metal_and_wood(shade, shelf):
+    boxes = [
+        Box((240.0, 180.0, 120.0), 1, 30.0, 250.0, 220.0, shade=shade),
+        Box((200.0, 150.0, 100.0), 3, 200.0, 640.0, 230.0, shade=shade),
+        Box((180.0, 160.0, 90.0), 5, 110.0, 450.0, 470.0, shade=shade),
+    ]
+    scene = Scene(camera(), boxes, Look(shelf=shelf, shelf_grey=70.0 if shelf == "metal" else 95.0), seed=3)
+    assert_posed(scene, analyse(scene)[2])
+
+
+@pytest.mark.parametrize(
+    "look",
+    [
+        Look(vignetting=0.45, gradient=0.3, gradient_dir=20.0),
+        Look(glare=70.0, glare_at=(0.3, 0.45), glare_radius=0.1),
+        Look(blur=0.7, noise=4.0),
+        pytest.param(
+            Look(blur=0.9, noise=4.0),
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="known limit: a 2 px frame between a black cell and bright (160) cardboard, "
+                "blurred by 0.9 px, breaks or grows a sliver; its 9 px cells are missed",
+            ),
+        ),
+        Look(jpeg=60, noise=3.0),
+        Look(gain=0.6, offset=35.0, noise=5.0),
+        Look(wb=(0.8, 1.0, 1.2), gain=0.9),
+    ],
+    ids=["vignetting+gradient", "glare", "blur", "heavier-blur", "jpeg", "low-contrast", "white-balance"],
+)
+def test_poor_light_and_camera_artefacts(look):
+    boxes = [
+        Box((240.0, 180.0, 120.0), 2, 300.0, 250.0, 220.0, shade=150.0),
+        Box((200.0, 150.0, 100.0), 4, 75.0, 640.0, 230.0, shade=120.0),
+        Box((220.0, 160.0, 90.0), 6, 160.0, 450.0, 470.0, shade=160.0),
+    ]
+    scene = Scene(camera(), boxes, look, seed=5)
+    # A weaker image measures less exactly: the pose must still be right to a couple of millimetres.
+    assert_posed(scene, analyse(scene)[2], pos_mm=2.0, rot_deg=1.5)
+
+
+def test_full_hd_shelf():
+    scene = shelf_scene(21, (1920, 1080), n_boxes=4, same_sku=False, stack=False)
+    assert_posed(scene, analyse(scene)[2], pos_mm=0.5, rot_deg=0.5)
+
+
+# --- rejections ------------------------------------------------------------------------------------
+
+
+def test_labels_barcodes_and_tape_alone_are_not_patterns():
+    boxes = [
+        Box((300.0, 220.0, 150.0), 1, 20.0, 250.0, 220.0, label=True, tape=True, pattern=False),
+        Box((260.0, 200.0, 120.0), 1, 120.0, 640.0, 240.0, label=True, tape=True, pattern=False),
+        Box((280.0, 200.0, 100.0), 5, 70.0, 450.0, 470.0, label=True, tape=True, pattern=False),
+    ]
+    scene = Scene(camera(), boxes, Look(), seed=8)
+    _, _, analysis = analyse(scene)
+    assert analysis.detections == []
+    assert analysis.candidates + len(analysis.rejections) >= 1  # the labels were seen and turned down
+
+
+def test_labels_and_tape_beside_patterns_are_rejected_and_the_patterns_posed():
+    boxes = [
+        Box((300.0, 220.0, 150.0), 1, 20.0, 250.0, 220.0, label=True, tape=True),
+        Box((280.0, 240.0, 120.0), 2, 120.0, 640.0, 240.0, label=True, tape=True),
+        Box((280.0, 200.0, 100.0), 5, 70.0, 450.0, 470.0, label=True, tape=True),
+    ]
+    scene = Scene(camera(), boxes, Look(), seed=9)
+    assert_posed(scene, analyse(scene)[2])
+
+
+def test_other_faces_at_a_slant_are_never_reported():
+    # Tall boxes near the edges of a tilted view: their side faces (with patterns) face the camera.
+    boxes = [
+        Box((300.0, 160.0, 150.0), 5, 0.0, 90.0, 110.0),
+        Box((300.0, 160.0, 150.0), 6, 90.0, 820.0, 120.0),
+        Box((280.0, 170.0, 140.0), 5, 45.0, 800.0, 530.0),
+        Box((260.0, 150.0, 120.0), 6, 135.0, 110.0, 520.0),
+    ]
+    for tilt_dir in (0.0, 120.0, 240.0):
+        scene = Scene(camera(tilt=12.0, tilt_dir=tilt_dir, height=1000.0), boxes, Look(), seed=11)
+        _, _, analysis = analyse(scene)
+        for det in analysis.detections:
+            owner = [i for i in range(len(boxes)) if det in matches(scene, analysis, i)]
+            assert owner, f"a pattern posed where no up face is: side {det.side} at {det.image_px}"
+            assert det.side == boxes[owner[0]].side_up
+        assert_posed(scene, analysis)
+
+
+@pytest.mark.parametrize("shelf", ["metal", "wood"])
+def test_shelf_texture_alone_gives_nothing(shelf):
+    scene = Scene(camera(), [], Look(shelf=shelf, noise=4.0, jpeg=70), seed=2)
+    image = render(scene)
+    cal = calibration_from_dict(scene.camera.calibration_doc())
+    assert analyse_frame(image, cal, [Dims(200.0, 150.0, 100.0)]).detections == []
+
+
+def test_a_noise_frame_traces_a_bounded_number_of_blobs():
+    rng = np.random.default_rng(0)
+    noise = rng.integers(0, 256, (1080, 1920, 3), dtype=np.uint8)
+    cal = calibration_from_dict(camera((1920, 1080)).calibration_doc())
+    analysis = analyse_frame(noise, cal, [Dims(200.0, 150.0, 100.0), Dims(300.0, 200.0, 100.0)])
+    assert analysis.candidates <= MAX_TRACED
+    assert analysis.detections == []
+
+
+def test_random_shelves_never_give_a_wrong_side():
+    wrong = posed = visible = 0
+    for seed in range(6):
+        scene = shelf_scene(100 + seed, VGA)
+        _, _, analysis = analyse(scene)
+        for i, box in enumerate(scene.boxes):
+            found = matches(scene, analysis, i)
+            wrong += sum(d.side != box.side_up for d in found)
+            if fully_visible(scene, i):
+                visible += 1
+                posed += bool(found)
+    assert wrong == 0
+    assert posed >= 0.9 * visible
+
+
+# --- stacks ----------------------------------------------------------------------------------------
+
+
+def test_stacked_box_height_snaps_to_the_top_of_the_box_under_it():
+    base = Box((300.0, 240.0, 160.0), 1, 10.0, 450.0, 320.0)  # side 1 up: its top at H = 160
+    top = Box((200.0, 150.0, 100.0), 2, 80.0, 455.0, 318.0, support=160.0)
+    other = Box((220.0, 170.0, 90.0), 5, 40.0, 160.0, 180.0)
+    scene = Scene(camera(), [base, top, other], Look(), seed=4)
+    _, _, analysis = analyse(scene)
+    (det,) = matches(scene, analysis, 1)
+    assert det.quality["support"] == "stack" and det.quality["support_z"] == pytest.approx(160.0)
+    assert det.P[2] == pytest.approx(160.0 + 50.0)
+    assert abs(float(det.quality["height_measured"]) - 260.0) < 3 * float(det.quality["height_sigma"])
+    (flat,) = matches(scene, analysis, 2)
+    assert flat.quality["support"] == "surface" and flat.P[2] == pytest.approx(110.0)
+
+
+def test_a_box_on_something_unknown_is_reported_at_its_measured_height():
+    # On a 70 mm pallet that is not one of the given boxes: neither the surface nor a stack.
+    box = Box((240.0, 180.0, 120.0), 1, 30.0, 450.0, 320.0, support=70.0)
+    scene = Scene(camera(), [box], Look(), seed=6)
+    _, _, analysis = analyse(scene)
+    (det,) = matches(scene, analysis, 0)
+    assert det.quality["support"] == "measured"
+    assert abs(det.P[2] - box.P[2]) < 3 * float(det.quality["height_sigma"]) + 0.5
+
+
+def test_feasible_supports_are_stacks_of_the_other_boxes():
+    a, b = Dims(300.0, 200.0, 100.0), Dims(150.0, 120.0, 80.0)
+    sup = dict(feasible_supports([a, b, b], 0))
+    assert sup[0.0] == 0 and sup[80.0] == 1 and sup[160.0] == 2 and sup[150.0 + 120.0] == 2
+    assert 100.0 not in sup  # a box is not its own support
+    assert dict(feasible_supports([a], 0)) == {0.0: 0}
+
+
+# --- assignment by dimensions ----------------------------------------------------------------------
+
+
+def test_equal_boxes_are_ambiguous_with_the_same_candidates_never_a_guess():
+    sku = (220.0, 160.0, 110.0)
+    boxes = [Box(sku, 1, 30.0, 250.0, 220.0), Box(sku, 2, 200.0, 640.0, 240.0),
+             Box((300.0, 200.0, 120.0), 5, 70.0, 450.0, 480.0)]
+    scene = Scene(camera(), boxes, Look(), seed=12)
+    _, _, analysis = analyse(scene)
+    dims = [Dims(*b.dims) for b in boxes]
+    first, second, third = assign_by_dimensions(analysis.detections, dims)
+    assert first.status == second.status == "ambiguous"
+    assert [c.detection for c in first.candidates] == [c.detection for c in second.candidates]
+    truths = sorted(tuple(np.round(b.P[:2])) for b in boxes[:2])
+    assert sorted(tuple(np.round(c.fit.P[:2])) for c in first.candidates) == truths
+    assert third.status == "ok" and np.linalg.norm(third.choice.fit.P - boxes[2].P) < 0.5
+    # One of the pair given, both patterns visible: still ambiguous (either pattern may be it).
+    (alone,) = assign_by_dimensions(analysis.detections, dims[:1])
+    assert alone.status == "ambiguous" and len(alone.candidates) == 2
+
+
+def test_one_box_of_a_pair_visible_and_both_given_is_ambiguous():
+    sku = (220.0, 160.0, 110.0)
+    scene = Scene(camera(), [Box(sku, 1, 30.0, 250.0, 220.0)], Look(), seed=13)
+    _, _, analysis = analyse(scene)
+    a, b = assign_by_dimensions(analysis.detections, [Dims(*sku), Dims(*sku)])
+    assert a.status == b.status == "ambiguous" and len(a.candidates) == len(b.candidates) == 1
+    (only,) = assign_by_dimensions(analysis.detections, [Dims(*sku)])
+    assert only.status == "ok"
+    missing = assign_by_dimensions(analysis.detections, [Dims(*sku), Dims(400.0, 300.0, 250.0)])[1]
+    assert missing.status == "not_in_view" and "none of a 400 x 300 x 250" in missing.detail
+    assert assign_by_dimensions([], [Dims(*sku)])[0].status == "no_pattern"
+
+
+def _det(fits: list[int]) -> Detection:
+    return Detection(
+        5, np.zeros(3), np.eye(3), 0.0, 0.0, 0.0, (1.0, 2.0), Dims(3.0, 2.0, 1.0), fits[0], "pinhole",
+        {"pattern_px": 50.0}, [Fit(i, 0.0, "surface", 0.0, np.zeros(3), np.eye(3)) for i in fits],
+    )
+
+
+def test_assignment_rules_on_plain_detections():
+    a, b = Dims(3.0, 2.0, 1.0), Dims(4.0, 2.0, 1.0)
+    # A pattern fitting two different boxes is a candidate of both, not an assignment.
+    x, y = assign_by_dimensions([_det([0, 1])], [a, b])
+    assert x.status == y.status == "ambiguous"
+    # With a second pattern that fits only b, a keeps the shared one as its only candidate.
+    x, y = assign_by_dimensions([_det([0, 1]), _det([1])], [a, b])
+    assert x.status == "ambiguous" and len(x.candidates) == 1 and len(y.candidates) == 2
+    (z,) = assign_by_dimensions([_det([0])], [a])
+    assert z.status == "ok"
+
+
+# --- the CLI contract (SPEC §12) -------------------------------------------------------------------
+
+
+def cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "app", *args], capture_output=True, text=True, timeout=90)
+
+
+def test_cli_box_gives_one_entry_per_box_in_order(tmp_path: Path):
+    sku = (220.0, 160.0, 110.0)
+    boxes = [Box(sku, 1, 30.0, 250.0, 220.0), Box(sku, 2, 200.0, 640.0, 240.0),
+             Box((300.0, 200.0, 120.0), 5, 70.0, 450.0, 480.0)]
+    scene = Scene(camera(), boxes, Look(), seed=12)
+    img = tmp_path / "shelf.png"
+    cv2.imwrite(str(img), render(scene))
+    cal = tmp_path / "cal.json"
+    cal.write_text(json.dumps(scene.camera.calibration_doc()))
+    epc = "354A57182C246FFFFFFFFFFF"
+    r = cli("detect", str(img), "--calibration", str(cal),
+            "--box", "400,300,250",
+            "--box", f"{epc.lower()}=120,300,200",
+            "--box", "220,160,110", "--box", "160,110,220")
+    assert r.returncode == 0, r.stderr
+    (line,) = [json.loads(s) for s in r.stdout.splitlines()]
+    assert line["error"] is None and line["image"] == str(img)
+    missing, ok, amb1, amb2 = line["poses"]
+    assert missing["status"] == "not_in_view" and missing["P"] is None and missing["detail"]
+    assert ok["status"] == "ok" and ok["epc"] == epc and ok["side"] == 5
+    assert np.linalg.norm(np.array(ok["P"]) - boxes[2].P) < 0.5 and ok["quality"]["support"] == "surface"
+    assert "urn" in ok and ok["dims"] == {"length": 300.0, "width": 200.0, "height": 120.0}
+    for amb in (amb1, amb2):
+        assert amb["status"] == "ambiguous" and amb["P"] is None and amb["R"] is None
+        assert len(amb["candidates"]) == 2
+        for c in amb["candidates"]:
+            assert set(c) >= {"P", "R", "side", "phi_deg", "quaternion", "image_px"}
+    assert amb1["candidates"] == amb2["candidates"]
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--box", "1,2"], "three comma-separated"),
+        (["--box", "a,b,c"], "numbers"),
+        (["--box", "0,1,2"], "positive"),
+        (["--box", "XYZ=1,2,3"], "XYZ"),
+        (["--box", "1,2,3", "--dims", "1", "2", "3"], "exclusive"),
+        (["--box", "1,2,3", "--epc", "354A57182C246FFFFFFFFFFF"], "exclusive"),
+        ([], "--box"),
+    ],
+)
+def test_cli_bad_box_is_one_line_and_exit_2(tmp_path: Path, args, needle):
+    img = tmp_path / "i.png"
+    cv2.imwrite(str(img), np.zeros((480, 640, 3), np.uint8))
+    cal = tmp_path / "cal.json"
+    cal.write_text(json.dumps(camera().calibration_doc()))
+    r = cli("detect", str(img), "--calibration", str(cal), *args)
+    assert r.returncode == 2 and r.stdout == ""
+    assert len(r.stderr.strip().splitlines()) == 1 and needle in r.stderr, r.stderr
