@@ -165,3 +165,39 @@ async def test_too_many_waiting_detects_are_503_busy():
         svc.detect_waiting = 0
         r = await client.post("/detect", files={"image": ("s.png", png)}, data=_form())
         assert r.status_code == 200 and svc.detect_waiting == 0
+
+
+async def test_detect_with_several_boxes_gives_one_entry_per_box():
+    from shelf_render import Box, Camera, Look, Scene
+    from shelf_render import render as render_shelf
+
+    cam = Camera.above((450.0, 320.0), 1100.0, (640, 480), view_width=1035.0, tilt_deg=5.0)
+    sku = (220.0, 160.0, 110.0)
+    boxes = [Box(sku, 1, 30.0, 250.0, 220.0), Box((300.0, 200.0, 120.0), 5, 70.0, 450.0, 480.0)]
+    png = _png(render_shelf(Scene(cam, boxes, Look(), seed=3)))
+    calib = json.dumps(cam.calibration_doc()).encode()
+    app, _, _ = build_test_app()
+    async with running(app) as client:
+        r = await client.post(
+            "/detect",
+            files={"image": ("s.png", png), "calibration": ("c.json", calib, "application/json")},
+            data={"box": [f"{THESIS_EPC}=300,120,200", "110,160,220", "220,160,110", "50,40,30"]},
+        )
+        bad = await client.post(
+            "/detect", files={"image": ("s.png", png)}, data={"box": "1,2", "length": "3"}
+        )
+        malformed = await client.post("/detect", files={"image": ("s.png", png)}, data={"box": "1,2"})
+        spec = (await client.get("/openapi.json")).json()
+    assert r.status_code == 200, r.text
+    ok, amb1, amb2, missing = r.json()["poses"]
+    assert ok["status"] == "ok" and ok["epc"] == THESIS_EPC and ok["side"] == 5
+    assert np.linalg.norm(np.array(ok["P"]) - boxes[1].P) < 0.5
+    assert amb1["status"] == amb2["status"] == "ambiguous" and amb1["P"] is None
+    assert amb1["candidates"] == amb2["candidates"] and len(amb1["candidates"]) == 1
+    assert np.linalg.norm(np.array(amb1["candidates"][0]["P"]) - boxes[0].P) < 0.5
+    assert missing["status"] == "not_in_view" and missing["detail"]
+    assert bad.status_code == 422 and "exclusive" in bad.json()["detail"]
+    assert malformed.status_code == 422 and "three" in malformed.json()["detail"]
+    body = spec["paths"]["/detect"]["post"]
+    form = spec["components"]["schemas"]["Body_detect_detect_post"]["properties"]
+    assert "box" in form and "several boxes" in json.dumps(body["responses"]["200"])

@@ -137,8 +137,8 @@ def _parse_boxes(
     if not box:
         if not all(given):
             raise ProblemError(
-                422, "Bad dimensions", "give length, width and height, or one `box` field per box",
-                kind="bad-dimensions",
+                422, "Invalid request", "give length, width and height, or one `box` field per box",
+                kind="invalid-request",
             )
         return None
     if any(given) or epc is not None:
