@@ -9,13 +9,23 @@ batch of 25 frames in turn (as a service runs one method frame after frame; whic
 after rendering rotates from batch to batch), and, in a last column, interleaved (every method on one
 frame before the next: colder caches for all).
 
+Then the shelf sets (SPEC §12): renders of 2-5 kraft cardboard boxes (same-SKU pairs, stacks, labels,
+tape, shadows, vignetting, glare, JPEG) at 640x480 and 1920x1080, and a harsh set at 640x480 (blur
+1.2-2.2 px, gain 0.45-0.7 plus an offset, noise 4-9, strong glare, JPEG 50-70), drawn by the
+independent renderer of tests/shelf_render.py; the same scenes with ArUco DICT_4X4_50 markers of the
+same size in place of the patterns (id = 6 x box + side - 1) go to `detectMarkers` + IPPE_SQUARE.
+Last, the cost of a random-noise frame against a clean one at 1, 2 and 4 Mpx (and, for comparison,
+the frame-wide contour hierarchy of the single-threshold path, which grows much faster on noise).
+
     python benchmarks/bench_pose.py [--frames 300] [--res 320x240,640x480,1920x1080] [--memory-frames 1000]
+        [--shelf-frames 40] [--noise]
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import functools
 import gc
 import platform
@@ -25,10 +35,20 @@ import time
 import cv2
 import numpy as np
 
+import sys
+from pathlib import Path
+
+from app.pose.assign import assign_by_dimensions
+from app.pose.calibration import calibration_from_dict
+from app.pose.dims import Dims
 from app.pose.estimate import analyse_frame
 from app.pose.rotation import rotation_angle_deg
+from app.pose.vision import VisionOptions
 from app.sim.render import render
 from app.sim.scenes import random_scene
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+import shelf_render  # noqa: E402  (the independent renderer the tests use)
 
 
 def rss_mb() -> float:
@@ -182,12 +202,118 @@ def memory_run(frames: int) -> tuple[float, float, float]:
     return before, after, after - before
 
 
+def shelf_set(size: tuple[int, int], frames: int, seed0: int, harsh: bool, detector) -> dict[str, float]:
+    """Ours and ArUco on the same random shelves; shares over fully visible up faces."""
+    st: dict[str, list[float]] = {k: [] for k in ("t", "ta", "pos", "rot", "apos", "arot")}
+    n = dict(visible=0, posed=0, wrong=0, guess=0, ambiguous=0, aruco=0, aruco_wrong=0, stacked=0)
+    for k in range(frames):
+        scene = shelf_render.shelf_scene(seed0 + k, size, harsh=harsh)
+        image = shelf_render.render(scene)
+        scene.markers = True
+        marked = shelf_render.render(scene)
+        scene.markers = False
+        cal = calibration_from_dict(scene.camera.calibration_doc())
+        dims = [Dims(*b.dims) for b in scene.boxes]
+        t0 = time.perf_counter()
+        analysis = analyse_frame(image, cal, dims)
+        st["t"].append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        corners, ids, _ = detector.detectMarkers(marked)
+        st["ta"].append(time.perf_counter() - t0)
+        decided = assign_by_dimensions(analysis.detections, dims)
+        found_ids = {} if ids is None else {int(i): c for i, c in zip(ids.ravel(), corners, strict=True)}
+        for i, box in enumerate(scene.boxes):
+            same = [j for j, d in enumerate(dims) if d == dims[i]]
+            a = decided[i]
+            if a.status == "ok" and len(same) > 1:
+                n["guess"] += 1
+            if a.status == "ambiguous":
+                n["ambiguous"] += 1
+            if not shelf_render.fully_visible(scene, i):
+                continue
+            n["visible"] += 1
+            n["stacked"] += box.support > 0
+            top = box.P + np.array([0.0, 0.0, box.h / 2])
+            uv = scene.camera.project(top[None])[0]
+            near = [d for d in analysis.detections if math.dist(d.image_px, uv) < 0.02 * size[0]]
+            n["wrong"] += sum(d.side != box.side_up for d in near)
+            good = [d for d in near if d.side == box.side_up]
+            if good:
+                n["posed"] += 1
+                fit = next((f for f in good[0].fits if dims[f.dims_index] == dims[i]), None)
+                if fit is not None:
+                    st["pos"].append(float(np.linalg.norm(fit.P - box.P)))
+                    st["rot"].append(rotation_angle_deg(fit.R, box.R))
+            mid = 6 * i + box.side_up - 1
+            if mid in found_ids:
+                n["aruco"] += 1
+                centre, r_true = shelf_render.up_marker_frame(box)
+                side = shelf_render.marker_side(box.dims, box.side_up)
+                obj = np.array([[-side / 2, side / 2, 0], [side / 2, side / 2, 0], [side / 2, -side / 2, 0],
+                                [-side / 2, -side / 2, 0]], np.float64)
+                ok, rvec, tvec = cv2.solvePnP(obj, found_ids[mid].reshape(4, 2).astype(np.float64), cal.camera_matrix,
+                                              cal.dist_coeffs, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+                if ok:
+                    r_env = cal.rotation.T @ cv2.Rodrigues(rvec)[0]
+                    t_env = cal.rotation.T @ (tvec.ravel() - cal.tvec)
+                    st["apos"].append(float(np.linalg.norm(t_env - centre)))
+                    st["arot"].append(rotation_angle_deg(r_env, r_true))
+        # A marker of some face decoded where that face is not up is ArUco's wrong side.
+        for mid in found_ids:
+            b, side = divmod(mid, 6)
+            if b < len(scene.boxes) and scene.boxes[b].side_up != side + 1:
+                n["aruco_wrong"] += 1
+    vis = max(n["visible"], 1)
+    return {
+        "visible": n["visible"], "stacked": n["stacked"],
+        "posed": 100 * n["posed"] / vis, "wrong": n["wrong"], "guess": n["guess"], "ambiguous": n["ambiguous"],
+        "pos_med": pct(st["pos"], 50), "pos_p95": pct(st["pos"], 95),
+        "rot_med": pct(st["rot"], 50), "rot_p95": pct(st["rot"], 95),
+        "ms": 1000 * float(np.mean(st["t"])), "aruco_ms": 1000 * float(np.mean(st["ta"])),
+        "aruco": 100 * n["aruco"] / vis, "aruco_wrong": n["aruco_wrong"],
+        "apos_med": pct(st["apos"], 50), "apos_p95": pct(st["apos"], 95),
+        "arot_med": pct(st["arot"], 50), "arot_p95": pct(st["arot"], 95),
+    }
+
+
+def noise_costs() -> None:
+    """Seconds per frame, clean shelf against uniform noise, at 1, 2 and 4 Mpx."""
+    print()
+    print("| frame | clean shelf (s) | noise (s) | noise ÷ clean | single threshold + frame-wide contours on noise (s) |")
+    print("|---|---|---|---|---|")
+    dims = [Dims(240.0, 180.0, 120.0), Dims(200.0, 150.0, 100.0), Dims(300.0, 200.0, 150.0)]
+    rng = np.random.default_rng(0)
+    for w, h in ((1280, 800), (1920, 1080), (2560, 1600)):
+        scene = shelf_render.shelf_scene(7, (w, h), n_boxes=3, same_sku=False, stack=False)
+        clean = shelf_render.render(scene, supersample=1)
+        cal = calibration_from_dict(scene.camera.calibration_doc())
+        noise = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+
+        def best(img, **kw):
+            times = []
+            for _ in range(3):
+                t0 = time.perf_counter()
+                analyse_frame(img, cal, dims, **kw)
+                times.append(time.perf_counter() - t0)
+            return min(times)
+
+        c, nz = best(clean), best(noise)
+        t0 = time.perf_counter()
+        grey = cv2.cvtColor(noise, cv2.COLOR_BGR2GRAY)
+        _, binary = cv2.threshold(grey, 0, 1, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+        cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+        old = time.perf_counter() - t0
+        print(f"| {w}x{h} ({w * h / 1e6:.1f} Mpx) | {c:.3f} | {nz:.3f} | {nz / c:.2f} | {old:.3f} |", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--res", default="320x240,640x480,1920x1080")
     ap.add_argument("--memory-frames", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--shelf-frames", type=int, default=40, help="frames per shelf set (0: skip)")
+    ap.add_argument("--noise", action="store_true", help="also time noise frames at 1, 2 and 4 Mpx")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     print(
@@ -216,6 +342,30 @@ def main() -> None:
                 flush=True,
             )
         print(f"<!-- {res}: {time.perf_counter() - t0:.0f} s including rendering -->", flush=True)
+    if args.shelf_frames:
+        detector = cv2.aruco.ArucoDetector(
+            cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50), cv2.aruco.DetectorParameters()
+        )
+        print()
+        print(
+            "| set | up faces fully visible (stacked) | posed % | wrong sides | guesses between equal boxes "
+            "| pos err med / p95 (mm) | rot err med / p95 (°) | ms / frame | ArUco decoded % | ArUco wrong sides "
+            "| ArUco pos med / p95 (mm) | ArUco rot med / p95 (°) | ArUco detect ms | ÷ ArUco |"
+        )
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+        sets = [("shelf 640x480", (640, 480), False), ("shelf 1920x1080", (1920, 1080), False),
+                ("harsh 640x480", (640, 480), True)]
+        for name, size, harsh in sets:
+            r = shelf_set(size, args.shelf_frames, 50_000 + 1000 * args.seed, harsh, detector)
+            print(
+                f"| {name} | {r['visible']} ({r['stacked']}) | {r['posed']:.1f} | {r['wrong']} | {r['guess']} | "
+                f"{r['pos_med']:.3f} / {r['pos_p95']:.3f} | {r['rot_med']:.3f} / {r['rot_p95']:.3f} | {r['ms']:.2f} | "
+                f"{r['aruco']:.1f} | {r['aruco_wrong']} | {r['apos_med']:.2f} / {r['apos_p95']:.2f} | "
+                f"{r['arot_med']:.2f} / {r['arot_p95']:.2f} | {r['aruco_ms']:.2f} | {r['ms'] / r['aruco_ms']:.2f} |",
+                flush=True,
+            )
+    if args.noise:
+        noise_costs()
     if args.memory_frames:
         before, after, growth = memory_run(args.memory_frames)
         print()

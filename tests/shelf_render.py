@@ -643,3 +643,16 @@ def fully_visible(scene: Scene, box_index: int, margin_px: float = 3.0) -> bool:
     return bool(
         np.all(uv >= margin_px) and np.all(uv[:, 0] < w - margin_px) and np.all(uv[:, 1] < h - margin_px)
     )
+
+
+def up_marker_frame(box: Box) -> tuple[np.ndarray, np.ndarray]:
+    """(centre, R) of the ArUco marker on the box's up face as `render` draws it: marker x along the
+    texture's columns (the face's +long axis), y against its rows, z out of the face."""
+    na, sign, la, sa = SIDE_AXES[box.side_up]
+    r = box.R
+    normal = r[:, na] * sign
+    e_long, e_short = r[:, la], r[:, sa]
+    if np.dot(np.cross(e_long, e_short), normal) > 0:
+        e_short = -e_short
+    centre = box.P + normal * extents(box.dims)[na] / 2
+    return centre, np.c_[e_long, -e_short, np.cross(e_long, -e_short)]

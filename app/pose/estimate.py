@@ -52,6 +52,7 @@ from app.pose.vision import (
     find_candidates_fast,
     frame_threshold,
     local_levels,
+    otsu_threshold,
     thesis_read,
     to_grey,
 )
@@ -633,30 +634,7 @@ def analyse_frame(
     calibration.check_image(image)
     grey = to_grey(image)
     if method == "pinhole" and options.threshold == "local":
-        # Fit each distinct box once; a repeated box still counts in the others' stacks.
-        unique = [i for i, d in enumerate(dims_list) if d not in dims_list[:i]]
-        fit_dims = [dims_list[i] for i in unique]
-        supports = [_supports_cached(tuple(dims_list), i) for i in unique]
-        top = _camera_height_or_inf(calibration)
-        heights = sorted({z for sup in supports for z, _ in sup if z < top})
-        cell_px = expected_cell_px(calibration, fit_dims, heights)
-        # The local window suits the boxes on the surface, the usual case; higher faces show larger
-        # cells, which the window still spans by a cell or more.
-        on_surface = expected_cell_px(calibration, fit_dims, (0.0,))
-        binary = local_binary(grey, math.sqrt(on_surface[0] * on_surface[1]))
-        candidates = find_candidates_bounded(binary, cell_px, options)
-        detections, rejections = [], []
-        for cand in candidates:
-            window = Window.around(grey, cand.bbox, margin=4)
-            result = _pose_pinhole(window, cand, calibration, fit_dims, -1.0, supports)
-            if isinstance(result, Detection):
-                for fit in result.fits:
-                    fit.dims_index = unique[fit.dims_index]
-                result.dims_index = unique[result.dims_index]
-                detections.append(result)
-            else:
-                rejections.append(Rejection(cand.centre, result))
-        return FrameAnalysis(_distinct(detections), rejections, -1.0, len(candidates))
+        return _analyse_shelf(grey, calibration, dims_list, options)
     threshold = frame_threshold(grey, "otsu" if options.threshold == "local" else options.threshold)
     binary = binarize(grey, threshold)
     if method == "pinhole":
@@ -674,6 +652,86 @@ def analyse_frame(
         else:
             rejections.append(Rejection(cand.centre, result))
     return FrameAnalysis(detections, rejections, threshold, len(candidates))
+
+
+def _analyse_shelf(
+    grey: np.ndarray, calibration: Calibration, dims_list: list[Dims], options: VisionOptions
+) -> FrameAnalysis:
+    """The pinhole method on a real shelf. First the frame's own threshold (Otsu) and one pass of
+    border following: on a dark surround, or whenever every given box is found that way, that is all
+    (the thesis bench's cost). Otherwise the local-contrast isolation of `app.pose.isolate` looks
+    again for the patterns the global threshold merged with their cardboard."""
+    # Fit each distinct box once; a repeated box still counts in the others' stacks.
+    unique = [i for i, d in enumerate(dims_list) if d not in dims_list[:i]]
+    fit_dims = [dims_list[i] for i in unique]
+    supports = [_supports_cached(tuple(dims_list), i) for i in unique]
+    threshold = otsu_threshold(grey)
+    cell_px, on_surface = _cell_sizes(calibration, tuple(fit_dims), supports)
+    # Both passes judge components on their statistics before tracing any (linear in the pixels on
+    # any content): a frame-wide contour hierarchy costs seconds on a noise frame.
+    candidates = find_candidates_bounded(binarize(grey, threshold), cell_px, options)
+    detections, rejections = _pose_all(grey, candidates, calibration, fit_dims, unique, supports, threshold)
+    traced = len(candidates)
+    wanted = {i: dims_list.count(dims_list[i]) for i in unique}
+    # Local windows for the typical cell on the surface, then, where boxes of very different sizes
+    # are given, for the smallest (a small pattern's dark ring is too thin for a wide window).
+    scales = [math.sqrt(on_surface[0] * on_surface[1])]
+    if on_surface[0] < 0.7 * scales[0]:
+        scales.append(on_surface[0])
+    for scale in scales:
+        found = {i: sum(any(f.dims_index == i for f in d.fits) for d in _distinct(detections)) for i in unique}
+        if all(found[i] >= wanted[i] for i in unique):
+            break
+        local = find_candidates_bounded(local_binary(grey, scale), cell_px, options)
+        more, why = _pose_all(grey, local, calibration, fit_dims, unique, supports, -1.0)
+        detections += more
+        rejections += why
+        traced += len(local)
+    return FrameAnalysis(_distinct(detections), rejections, threshold, traced)
+
+
+def _cell_sizes(
+    calibration: Calibration, fit_dims: tuple[Dims, ...], supports: list[list[tuple[float, int]]]
+) -> tuple[tuple[float, float], tuple[float, float]]:
+    """(cell px range over every feasible height, the range on the surface): the local window suits
+    boxes on the surface, the usual case; higher faces show larger cells, which it still spans."""
+    key = (id(calibration), fit_dims, tuple(tuple(s) for s in supports))
+    hit = _CELL_CACHE.get(key)
+    if hit is None or hit[0] is not calibration:
+        top = _camera_height_or_inf(calibration)
+        heights = sorted({z for sup in supports for z, _ in sup if z < top})
+        sizes = (expected_cell_px(calibration, fit_dims, heights), expected_cell_px(calibration, fit_dims, (0.0,)))
+        if len(_CELL_CACHE) > 64:
+            _CELL_CACHE.clear()
+        _CELL_CACHE[key] = (calibration, sizes)
+        return sizes
+    return hit[1]
+
+
+_CELL_CACHE: dict[tuple, tuple[Calibration, tuple[tuple[float, float], tuple[float, float]]]] = {}
+
+
+def _pose_all(
+    grey: np.ndarray,
+    candidates: list[Candidate],
+    calibration: Calibration,
+    fit_dims: list[Dims],
+    unique: list[int],
+    supports: list[list[tuple[float, int]]],
+    threshold: float,
+) -> tuple[list[Detection], list[Rejection]]:
+    detections, rejections = [], []
+    for cand in candidates:
+        window = Window.around(grey, cand.bbox, margin=4)
+        result = _pose_pinhole(window, cand, calibration, fit_dims, threshold, supports)
+        if isinstance(result, Detection):
+            for fit in result.fits:
+                fit.dims_index = unique[fit.dims_index]
+            result.dims_index = unique[result.dims_index]
+            detections.append(result)
+        else:
+            rejections.append(Rejection(cand.centre, result))
+    return detections, rejections
 
 
 def _distinct(detections: list[Detection]) -> list[Detection]:

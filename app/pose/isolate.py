@@ -73,7 +73,9 @@ def _pixels_per_unit(calibration: Calibration, z: float) -> float:
 
 def local_binary(grey: np.ndarray, cell_px: float) -> np.ndarray:
     """1 where a pixel is white against its neighbourhood (see the module docstring), else 0; uint8."""
-    smooth = cv2.GaussianBlur(grey, (3, 3), 0.8) if cell_px >= 3 else grey
+    # Smoothing takes the edge off sensor noise, but would wipe out the frame of patterns whose cells
+    # are only a few pixels (a frame of a pixel or two).
+    smooth = cv2.GaussianBlur(grey, (3, 3), 0.8) if cell_px >= 8 else grey
     down = max(1, int(cell_px / 3))
     h, w = grey.shape[:2]
     small = (
