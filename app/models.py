@@ -45,7 +45,7 @@ class PoseQuality(BaseModel):
     )
     height_sigma: float | None = Field(default=None, description="standard uncertainty of height_measured")
     edge_rms_px: float | None = Field(
-        default=None, description="largest side's RMS distance of the outline's edge points to the fit, pixels"
+        default=None, description="largest side's RMS distance of the outline's edge points to its fit, px"
     )
     edge_points: list[int] | None = Field(
         default=None, description="edge points kept per side of the outline fit (4 sides)"

@@ -25,30 +25,28 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 import functools
 import gc
+import math
 import platform
 import resource
+import sys
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
-
-import sys
-from pathlib import Path
 
 from app.pose.assign import assign_by_dimensions
 from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
 from app.pose.estimate import analyse_frame
 from app.pose.rotation import rotation_angle_deg
-from app.pose.vision import VisionOptions
 from app.sim.render import render
 from app.sim.scenes import random_scene
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-import shelf_render  # noqa: E402  (the independent renderer the tests use)
+import shelf_render
 
 
 def rss_mb() -> float:
@@ -249,10 +247,22 @@ def shelf_set(size: tuple[int, int], frames: int, seed0: int, harsh: bool, detec
                 n["aruco"] += 1
                 centre, r_true = shelf_render.up_marker_frame(box)
                 side = shelf_render.marker_side(box.dims, box.side_up)
-                obj = np.array([[-side / 2, side / 2, 0], [side / 2, side / 2, 0], [side / 2, -side / 2, 0],
-                                [-side / 2, -side / 2, 0]], np.float64)
-                ok, rvec, tvec = cv2.solvePnP(obj, found_ids[mid].reshape(4, 2).astype(np.float64), cal.camera_matrix,
-                                              cal.dist_coeffs, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+                obj = np.array(
+                    [
+                        [-side / 2, side / 2, 0],
+                        [side / 2, side / 2, 0],
+                        [side / 2, -side / 2, 0],
+                        [-side / 2, -side / 2, 0],
+                    ],
+                    np.float64,
+                )
+                ok, rvec, tvec = cv2.solvePnP(
+                    obj,
+                    found_ids[mid].reshape(4, 2).astype(np.float64),
+                    cal.camera_matrix,
+                    cal.dist_coeffs,
+                    flags=cv2.SOLVEPNP_IPPE_SQUARE,
+                )
                 if ok:
                     r_env = cal.rotation.T @ cv2.Rodrigues(rvec)[0]
                     t_env = cal.rotation.T @ (tvec.ravel() - cal.tvec)
@@ -265,21 +275,34 @@ def shelf_set(size: tuple[int, int], frames: int, seed0: int, harsh: bool, detec
                 n["aruco_wrong"] += 1
     vis = max(n["visible"], 1)
     return {
-        "visible": n["visible"], "stacked": n["stacked"],
-        "posed": 100 * n["posed"] / vis, "wrong": n["wrong"], "guess": n["guess"], "ambiguous": n["ambiguous"],
-        "pos_med": pct(st["pos"], 50), "pos_p95": pct(st["pos"], 95),
-        "rot_med": pct(st["rot"], 50), "rot_p95": pct(st["rot"], 95),
-        "ms": 1000 * float(np.mean(st["t"])), "aruco_ms": 1000 * float(np.mean(st["ta"])),
-        "aruco": 100 * n["aruco"] / vis, "aruco_wrong": n["aruco_wrong"],
-        "apos_med": pct(st["apos"], 50), "apos_p95": pct(st["apos"], 95),
-        "arot_med": pct(st["arot"], 50), "arot_p95": pct(st["arot"], 95),
+        "visible": n["visible"],
+        "stacked": n["stacked"],
+        "posed": 100 * n["posed"] / vis,
+        "wrong": n["wrong"],
+        "guess": n["guess"],
+        "ambiguous": n["ambiguous"],
+        "pos_med": pct(st["pos"], 50),
+        "pos_p95": pct(st["pos"], 95),
+        "rot_med": pct(st["rot"], 50),
+        "rot_p95": pct(st["rot"], 95),
+        "ms": 1000 * float(np.mean(st["t"])),
+        "aruco_ms": 1000 * float(np.mean(st["ta"])),
+        "aruco": 100 * n["aruco"] / vis,
+        "aruco_wrong": n["aruco_wrong"],
+        "apos_med": pct(st["apos"], 50),
+        "apos_p95": pct(st["apos"], 95),
+        "arot_med": pct(st["arot"], 50),
+        "arot_p95": pct(st["arot"], 95),
     }
 
 
 def noise_costs() -> None:
     """Seconds per frame, clean shelf against uniform noise, at 1, 2 and 4 Mpx."""
     print()
-    print("| frame | clean shelf (s) | noise (s) | noise ÷ clean | single threshold + frame-wide contours on noise (s) |")
+    print(
+        "| frame | clean shelf (s) | noise (s) | noise ÷ clean "
+        "| single threshold + frame-wide contours on noise (s) |"
+    )
     print("|---|---|---|---|---|")
     dims = [Dims(240.0, 180.0, 120.0), Dims(200.0, 150.0, 100.0), Dims(300.0, 200.0, 150.0)]
     rng = np.random.default_rng(0)
@@ -289,11 +312,11 @@ def noise_costs() -> None:
         cal = calibration_from_dict(scene.camera.calibration_doc())
         noise = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
 
-        def best(img, **kw):
+        def best(img, cal=cal):
             times = []
             for _ in range(3):
                 t0 = time.perf_counter()
-                analyse_frame(img, cal, dims, **kw)
+                analyse_frame(img, cal, dims)
                 times.append(time.perf_counter() - t0)
             return min(times)
 
@@ -303,7 +326,9 @@ def noise_costs() -> None:
         _, binary = cv2.threshold(grey, 0, 1, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
         cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
         old = time.perf_counter() - t0
-        print(f"| {w}x{h} ({w * h / 1e6:.1f} Mpx) | {c:.3f} | {nz:.3f} | {nz / c:.2f} | {old:.3f} |", flush=True)
+        print(
+            f"| {w}x{h} ({w * h / 1e6:.1f} Mpx) | {c:.3f} | {nz:.3f} | {nz / c:.2f} | {old:.3f} |", flush=True
+        )
 
 
 def main() -> None:
@@ -349,19 +374,25 @@ def main() -> None:
         print()
         print(
             "| set | up faces fully visible (stacked) | posed % | wrong sides | guesses between equal boxes "
-            "| pos err med / p95 (mm) | rot err med / p95 (°) | ms / frame | ArUco decoded % | ArUco wrong sides "
+            "| pos err med / p95 (mm) | rot err med / p95 (°) | ms / frame | ArUco decoded % "
+            "| ArUco wrong sides "
             "| ArUco pos med / p95 (mm) | ArUco rot med / p95 (°) | ArUco detect ms | ÷ ArUco |"
         )
         print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-        sets = [("shelf 640x480", (640, 480), False), ("shelf 1920x1080", (1920, 1080), False),
-                ("harsh 640x480", (640, 480), True)]
+        sets = [
+            ("shelf 640x480", (640, 480), False),
+            ("shelf 1920x1080", (1920, 1080), False),
+            ("harsh 640x480", (640, 480), True),
+        ]
         for name, size, harsh in sets:
             r = shelf_set(size, args.shelf_frames, 50_000 + 1000 * args.seed, harsh, detector)
             print(
-                f"| {name} | {r['visible']} ({r['stacked']}) | {r['posed']:.1f} | {r['wrong']} | {r['guess']} | "
-                f"{r['pos_med']:.3f} / {r['pos_p95']:.3f} | {r['rot_med']:.3f} / {r['rot_p95']:.3f} | {r['ms']:.2f} | "
-                f"{r['aruco']:.1f} | {r['aruco_wrong']} | {r['apos_med']:.2f} / {r['apos_p95']:.2f} | "
-                f"{r['arot_med']:.2f} / {r['arot_p95']:.2f} | {r['aruco_ms']:.2f} | {r['ms'] / r['aruco_ms']:.2f} |",
+                f"| {name} | {r['visible']} ({r['stacked']}) | {r['posed']:.1f} | {r['wrong']} "
+                f"| {r['guess']} | {r['pos_med']:.3f} / {r['pos_p95']:.3f} "
+                f"| {r['rot_med']:.3f} / {r['rot_p95']:.3f} | {r['ms']:.2f} "
+                f"| {r['aruco']:.1f} | {r['aruco_wrong']} | {r['apos_med']:.2f} / {r['apos_p95']:.2f} "
+                f"| {r['arot_med']:.2f} / {r['arot_p95']:.2f} | {r['aruco_ms']:.2f} "
+                f"| {r['ms'] / r['aruco_ms']:.2f} |",
                 flush=True,
             )
     if args.noise:

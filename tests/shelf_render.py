@@ -415,7 +415,7 @@ def render(scene: Scene, supersample: int = 2) -> np.ndarray:
     if scene.look.shadows:
         shade = np.ones(big, np.float32)
         for box in scene.boxes:
-            fp = np.c_[box.footprint() + (6.0, -8.0), np.full(4, box.support)]
+            fp = np.c_[box.footprint() + np.array([6.0, -8.0]), np.full(4, box.support)]
             fp_big = np.c_[box.footprint() * 1.0, np.full(4, box.support)]
             ctr = fp[:, :2].mean(axis=0)
             grown = np.c_[ctr + (fp[:, :2] - ctr) * 1.08, fp[:, 2]]
@@ -632,7 +632,6 @@ def fully_visible(scene: Scene, box_index: int, margin_px: float = 3.0) -> bool:
             d = np.hypot(other.x - box.x, other.y - box.y)
             if d < max(other.dims[:2]):
                 return False
-    long_, short = face_long_short(box.dims, box.side_up)
     c = cell(box.dims, box.side_up)
     na, sign, la, sa = SIDE_AXES[box.side_up]
     r = box.R

@@ -102,7 +102,12 @@ def test_nothing_in_view_and_wrong_box():
     res = render([BoxPlacement(DIMS, 5, 0, 200, 150)], CAM, seed=1)
     other = Dims(60.0, 50.0, 30.0)  # PML of another box: the pattern's size does not fit
     analysis = analyse_frame(res.image, cal, other)
-    assert analysis.detections == [] and "size" in analysis.rejections[0].reason
+    # Too large for this box's pattern at any feasible height: dropped before it is traced.
+    assert analysis.detections == [] and not any("side 5" in r.reason for r in analysis.rejections)
+    # A box whose pattern is near the size is traced, read, and turned down by the size test.
+    near = Dims(DIMS.length * 1.3, DIMS.width * 1.3, DIMS.height * 1.3)
+    analysis = analyse_frame(res.image, cal, near)
+    assert analysis.detections == [] and any("side 5: size" in r.reason for r in analysis.rejections)
 
 
 def test_image_that_does_not_fit_the_calibration():

@@ -28,8 +28,14 @@ VGA = (640, 480)
 
 
 def camera(size=VGA, tilt=6.0, tilt_dir=30.0, height=1100.0) -> Camera:
-    return Camera.above((SHELF[0] / 2, SHELF[1] / 2), height, size, view_width=SHELF[0] * 1.15,
-                        tilt_deg=tilt, tilt_dir_deg=tilt_dir)
+    return Camera.above(
+        (SHELF[0] / 2, SHELF[1] / 2),
+        height,
+        size,
+        view_width=SHELF[0] * 1.15,
+        tilt_deg=tilt,
+        tilt_dir_deg=tilt_dir,
+    )
 
 
 def analyse(scene: Scene, dims: list[Dims] | None = None):
@@ -230,8 +236,11 @@ def test_feasible_supports_are_stacks_of_the_other_boxes():
 
 def test_equal_boxes_are_ambiguous_with_the_same_candidates_never_a_guess():
     sku = (220.0, 160.0, 110.0)
-    boxes = [Box(sku, 1, 30.0, 250.0, 220.0), Box(sku, 2, 200.0, 640.0, 240.0),
-             Box((300.0, 200.0, 120.0), 5, 70.0, 450.0, 480.0)]
+    boxes = [
+        Box(sku, 1, 30.0, 250.0, 220.0),
+        Box(sku, 2, 200.0, 640.0, 240.0),
+        Box((300.0, 200.0, 120.0), 5, 70.0, 450.0, 480.0),
+    ]
     scene = Scene(camera(), boxes, Look(), seed=12)
     _, _, analysis = analyse(scene)
     dims = [Dims(*b.dims) for b in boxes]
@@ -261,8 +270,18 @@ def test_one_box_of_a_pair_visible_and_both_given_is_ambiguous():
 
 def _det(fits: list[int]) -> Detection:
     return Detection(
-        5, np.zeros(3), np.eye(3), 0.0, 0.0, 0.0, (1.0, 2.0), Dims(3.0, 2.0, 1.0), fits[0], "pinhole",
-        {"pattern_px": 50.0}, [Fit(i, 0.0, "surface", 0.0, np.zeros(3), np.eye(3)) for i in fits],
+        5,
+        np.zeros(3),
+        np.eye(3),
+        0.0,
+        0.0,
+        0.0,
+        (1.0, 2.0),
+        Dims(3.0, 2.0, 1.0),
+        fits[0],
+        "pinhole",
+        {"pattern_px": 50.0},
+        [Fit(i, 0.0, "surface", 0.0, np.zeros(3), np.eye(3)) for i in fits],
     )
 
 
@@ -287,18 +306,31 @@ def cli(*args: str) -> subprocess.CompletedProcess:
 
 def test_cli_box_gives_one_entry_per_box_in_order(tmp_path: Path):
     sku = (220.0, 160.0, 110.0)
-    boxes = [Box(sku, 1, 30.0, 250.0, 220.0), Box(sku, 2, 200.0, 640.0, 240.0),
-             Box((300.0, 200.0, 120.0), 5, 70.0, 450.0, 480.0)]
+    boxes = [
+        Box(sku, 1, 30.0, 250.0, 220.0),
+        Box(sku, 2, 200.0, 640.0, 240.0),
+        Box((300.0, 200.0, 120.0), 5, 70.0, 450.0, 480.0),
+    ]
     scene = Scene(camera(), boxes, Look(), seed=12)
     img = tmp_path / "shelf.png"
     cv2.imwrite(str(img), render(scene))
     cal = tmp_path / "cal.json"
     cal.write_text(json.dumps(scene.camera.calibration_doc()))
     epc = "354A57182C246FFFFFFFFFFF"
-    r = cli("detect", str(img), "--calibration", str(cal),
-            "--box", "400,300,250",
-            "--box", f"{epc.lower()}=120,300,200",
-            "--box", "220,160,110", "--box", "160,110,220")
+    r = cli(
+        "detect",
+        str(img),
+        "--calibration",
+        str(cal),
+        "--box",
+        "400,300,250",
+        "--box",
+        f"{epc.lower()}=120,300,200",
+        "--box",
+        "220,160,110",
+        "--box",
+        "160,110,220",
+    )
     assert r.returncode == 0, r.stderr
     (line,) = [json.loads(s) for s in r.stdout.splitlines()]
     assert line["error"] is None and line["image"] == str(img)

@@ -35,9 +35,7 @@ from app.pose.estimate import METHODS, analyse_frame, detection_to_pose
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("images", nargs="+", metavar="IMAGE", help="image files (PNG, JPEG, ...)")
     parser.add_argument("--calibration", required=True, type=Path, help="SPEC §6 calibration JSON")
-    add_dims_argument(
-        parser, "the box's edge lengths in the calibration's units (any order)", required=False
-    )
+    add_dims_argument(parser, "the box's edge lengths in the calibration's units (any order)", required=False)
     parser.add_argument("--epc", help="the box's EPC (24 hex digits or a GS1 URN); with --dims")
     parser.add_argument(
         "--box",
@@ -83,9 +81,7 @@ def detect_one(
         return line, True
     t0 = time.perf_counter()
     try:
-        analysis = analyse_frame(
-            image, calibration, [d for _, d in boxes] if boxes else dims, method=method
-        )
+        analysis = analyse_frame(image, calibration, [d for _, d in boxes] if boxes else dims, method=method)
     except CalibrationError as exc:
         line["elapsed_ms"] = (time.perf_counter() - t0) * 1000
         line["error"] = str(exc)

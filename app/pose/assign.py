@@ -61,8 +61,10 @@ def assign_by_dimensions(detections: Sequence[Detection], dims_list: Sequence[Di
     for det in detections:
         seen: set[int] = set()
         for fit in det.fits:
-            g = groups[fit.dims_index] if 0 <= fit.dims_index < len(groups) else None
-            if g is None or g in seen:
+            if not 0 <= fit.dims_index < len(groups):
+                continue
+            g = groups[fit.dims_index]
+            if g in seen:
                 continue
             seen.add(g)
             fitting[g].append(Choice(det, fit))

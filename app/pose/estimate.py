@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
 
@@ -186,7 +186,11 @@ def classify_cells(vals: np.ndarray, level: float, contrast: float) -> CellRead:
         else:
             bits.append(None)
             margins.append(0.0)
-    return CellRead(tuple(bits), tuple(margins), tuple(lo if b != 0 else hi for lo, hi, b in zip(lows, highs, bits, strict=True)))
+    return CellRead(
+        tuple(bits),
+        tuple(margins),
+        tuple(lo if b != 0 else hi for lo, hi, b in zip(lows, highs, bits, strict=True)),
+    )
 
 
 _CELL_CENTRES = np.stack([CELL_OFFSETS, np.zeros(5)], 1)[:, None, :]
@@ -304,7 +308,7 @@ def _pose_pinhole(
         "skew_deg": rect.skew_deg,
     }
     cam_z = _camera_height(calibration)
-    fits: list[Fit] = []
+    fits: list[Fit] | str
     if cam_z is None or supports is None:
         fits = _fits_on_surface(rect, edges, calibration, dims_list, side, roll, pattern_px)
     else:
@@ -337,6 +341,7 @@ def _pose_pinhole(
     if not out:
         return "outline not found to sub-pixel"
     best = out[0]
+    assert best.P is not None and best.R is not None
     theta, delta = split_direction(best.phi_deg)
     quality.update(best.quality())
     return Detection(
@@ -585,7 +590,9 @@ def _pose_thesis(
 # --- entry points -----------------------------------------------------------------------------------
 
 
-def feasible_supports(dims_list: Sequence[Dims], index: int, max_stack: int = MAX_STACK) -> list[tuple[float, int]]:
+def feasible_supports(
+    dims_list: Sequence[Dims], index: int, max_stack: int = MAX_STACK
+) -> list[tuple[float, int]]:
     """(Z, boxes under) of every face box `index` may rest on: the surface, or the top of a stack of up
     to `max_stack` of the other given boxes, each standing on any of its faces (SPEC §12)."""
     others = [d for j, d in enumerate(dims_list) if j != index]
@@ -637,6 +644,7 @@ def analyse_frame(
         return _analyse_shelf(grey, calibration, dims_list, options)
     threshold = frame_threshold(grey, "otsu" if options.threshold == "local" else options.threshold)
     binary = binarize(grey, threshold)
+    pose_fn: Callable[[Window, Candidate, Calibration, Sequence[Dims], float], Detection | str]
     if method == "pinhole":
         candidates = find_candidates_fast(binary, options)
         pose_fn = _pose_pinhole
@@ -679,10 +687,18 @@ def _analyse_shelf(
     if on_surface[0] < 0.7 * scales[0]:
         scales.append(on_surface[0])
     for scale in scales:
-        found = {i: sum(any(f.dims_index == i for f in d.fits) for d in _distinct(detections)) for i in unique}
+        found = {
+            i: sum(any(f.dims_index == i for f in d.fits) for d in _distinct(detections)) for i in unique
+        }
         if all(found[i] >= wanted[i] for i in unique):
             break
         local = find_candidates_bounded(local_binary(grey, scale), cell_px, options)
+        # A pattern already posed is not posed again from this pass's blob of it.
+        local = [
+            c
+            for c in local
+            if all(math.dist(c.centre, d.image_px) > 0.25 * _pattern_px(d) for d in detections)
+        ]
         more, why = _pose_all(grey, local, calibration, fit_dims, unique, supports, -1.0)
         detections += more
         rejections += why
@@ -700,7 +716,10 @@ def _cell_sizes(
     if hit is None or hit[0] is not calibration:
         top = _camera_height_or_inf(calibration)
         heights = sorted({z for sup in supports for z, _ in sup if z < top})
-        sizes = (expected_cell_px(calibration, fit_dims, heights), expected_cell_px(calibration, fit_dims, (0.0,)))
+        sizes = (
+            expected_cell_px(calibration, fit_dims, heights),
+            expected_cell_px(calibration, fit_dims, (0.0,)),
+        )
         if len(_CELL_CACHE) > 64:
             _CELL_CACHE.clear()
         _CELL_CACHE[key] = (calibration, sizes)
@@ -734,12 +753,22 @@ def _pose_all(
     return detections, rejections
 
 
+def _weakest_margin(det: Detection) -> float:
+    margins = det.quality.get("cell_margins")
+    return min(margins) if isinstance(margins, list) and margins else 0.0
+
+
+def _pattern_px(det: Detection) -> float:
+    value = det.quality.get("pattern_px")
+    return float(value) if isinstance(value, int | float) else 0.0
+
+
 def _distinct(detections: list[Detection]) -> list[Detection]:
     """One detection per pattern: two blobs posed within a cell of each other are one pattern (a
     frame split by a glint, say); the one read with the larger cell margins stays."""
     out: list[Detection] = []
-    for det in sorted(detections, key=lambda d: -min(d.quality.get("cell_margins", [0.0]))):  # type: ignore[type-var]
-        if all(math.dist(det.image_px, o.image_px) > 0.5 * float(o.quality["pattern_px"]) / 5.5 for o in out):  # type: ignore[arg-type]
+    for det in sorted(detections, key=_weakest_margin, reverse=True):
+        if all(math.dist(det.image_px, o.image_px) > _pattern_px(o) / PATTERN_LONG_CELLS / 2 for o in out):
             out.append(det)
     return out
 

@@ -67,7 +67,7 @@ def _pixels_per_unit(calibration: Calibration, z: float) -> float:
     w, h = calibration.image_size
     centre = np.array([[(w - 1) / 2, (h - 1) / 2]], float)
     xy = calibration.raw_to_plane(centre, z)[0]
-    pts = calibration.plane_to_raw(np.array([xy, xy + (1.0, 0.0), xy + (0.0, 1.0)]), z)
+    pts = calibration.plane_to_raw(np.array([xy, xy + np.array([1.0, 0.0]), xy + np.array([0.0, 1.0])]), z)
     return 0.5 * (math.dist(pts[0], pts[1]) + math.dist(pts[0], pts[2]))
 
 
@@ -83,7 +83,7 @@ def local_binary(grey: np.ndarray, cell_px: float) -> np.ndarray:
         if down > 1
         else smooth
     )
-    k = max(3, int(round(WINDOW_CELLS * cell_px / down)) | 1)
+    k = max(3, round(WINDOW_CELLS * cell_px / down) | 1)
     kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))
     local_max = cv2.dilate(small, kernel).astype(np.float32)
     local_mean = cv2.blur(small.astype(np.float32), (k, k), borderType=cv2.BORDER_REFLECT)

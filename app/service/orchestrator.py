@@ -91,7 +91,7 @@ class FrameAnalysisLike(Protocol):
     candidates: int
 
 
-Analyse = Callable[[np.ndarray, Any, Dims, str], FrameAnalysisLike]
+Analyse = Callable[[np.ndarray, Any, Any, str], FrameAnalysisLike]  # dims: one Dims or a list of them
 ToPose = Callable[..., Pose]
 
 
@@ -637,7 +637,12 @@ class Orchestrator:
         pose executor; raises ValueError when the image does not fit the calibration."""
         loop = asyncio.get_running_loop()
         return await loop.run_in_executor(
-            self.executor, self._analyse, image, calibration or self.calibration, dims_list, method or self.method
+            self.executor,
+            self._analyse,
+            image,
+            calibration or self.calibration,
+            dims_list,
+            method or self.method,
         )
 
     # -- views ------------------------------------------------------------------------------------------

@@ -49,13 +49,16 @@ EXAMPLE_AMBIGUOUS_BOX = {
     "dims": {"length": 200.0, "width": 150.0, "height": 100.0},
     "present": False,
     "method": "pinhole",
-    "candidates": [_EXAMPLE_CANDIDATE, {**_EXAMPLE_CANDIDATE, "P": [300.0, 90.0, 50.0], "image_px": [480.2, 230.0]}],
+    "candidates": [
+        _EXAMPLE_CANDIDATE,
+        {**_EXAMPLE_CANDIDATE, "P": [300.0, 90.0, 50.0], "image_px": [480.2, 230.0]},
+    ],
 }
 EXAMPLE_NOT_IN_VIEW = {
     **EXAMPLE_AMBIGUOUS_BOX,
     "status": "not_in_view",
-    "detail": "2 pattern(s) read, none of a 300 x 200 x 100 box's size (occluded, outside the view, or its up "
-    "face has no pattern)",
+    "detail": "2 pattern(s) read, none of a 300 x 200 x 100 box's size (occluded, outside the view, "
+    "or its up face has no pattern)",
     "dims": {"length": 300.0, "width": 200.0, "height": 100.0},
     "candidates": None,
 }
@@ -137,7 +140,9 @@ def _parse_boxes(
     if not box:
         if not all(given):
             raise ProblemError(
-                422, "Invalid request", "give length, width and height, or one `box` field per box",
+                422,
+                "Invalid request",
+                "give length, width and height, or one `box` field per box",
                 kind="invalid-request",
             )
         return None
@@ -207,7 +212,9 @@ async def detect(
     request: Request,
     image: Annotated[UploadFile, File(description="PNG, JPEG or BMP")],
     length: Annotated[float | None, Form(gt=0, description="one edge of the box")] = None,
-    width: Annotated[float | None, Form(gt=0, description="another edge (any order: they are sorted)")] = None,
+    width: Annotated[
+        float | None, Form(gt=0, description="another edge (any order: they are sorted)")
+    ] = None,
     height: Annotated[float | None, Form(gt=0, description="the third edge")] = None,
     box: Annotated[
         list[str] | None,
@@ -256,7 +263,10 @@ async def detect(
     check_image_bytes(data)
     if svc.detect_waiting >= svc.max_detect_waiting:
         raise ProblemError(
-            503, "Busy", "too many images are being posed; try again shortly", kind="busy",
+            503,
+            "Busy",
+            "too many images are being posed; try again shortly",
+            kind="busy",
             headers={"Retry-After": "1"},
         )
     svc.detect_waiting += 1
