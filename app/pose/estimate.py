@@ -24,7 +24,7 @@ import numpy as np
 from app.models import DimsModel, Pose, PoseCandidate, PoseQuality
 from app.pose.calibration import Calibration, CalibrationError
 from app.pose.dims import Dims
-from app.pose.isolate import expected_cell_px, find_candidates_bounded, local_binary
+from app.pose.isolate import expected_cell_px, find_candidates_bounded, is_noise, local_binary
 from app.pose.outline import (
     EdgePoints,
     Rectangle,
@@ -677,7 +677,9 @@ def _analyse_shelf(
     cell_px, on_surface = _cell_sizes(calibration, tuple(fit_dims), supports)
     # Both passes judge components on their statistics before tracing any (linear in the pixels on
     # any content): a frame-wide contour hierarchy costs seconds on a noise frame.
-    candidates = find_candidates_bounded(binarize(grey, threshold), cell_px, options)
+    binary = binarize(grey, threshold)
+    counts: list[int] = []
+    candidates = find_candidates_bounded(binary, cell_px, options, counts=counts)
     detections, rejections = _pose_all(grey, candidates, calibration, fit_dims, unique, supports, threshold)
     traced = len(candidates)
     wanted = {i: dims_list.count(dims_list[i]) for i in unique}
@@ -692,7 +694,11 @@ def _analyse_shelf(
         }
         if all(found[i] >= wanted[i] for i in unique):
             break
-        local = find_candidates_bounded(local_binary(grey, scale), cell_px, options)
+        if is_noise(binary, counts[-1]):
+            rejections.append(Rejection((0.0, 0.0), f"noise: {counts[-1]} blobs, not searched further"))
+            break
+        binary = local_binary(grey, scale)
+        local = find_candidates_bounded(binary, cell_px, options, counts=counts)
         # A pattern already posed is not posed again from this pass's blob of it.
         local = [
             c

@@ -41,7 +41,10 @@ FLOOR = 10.0  # ... and at least this many grey levels: flat cardboard with sens
 WINDOW_CELLS = 2.5  # the local window, in expected cells: a cell's centre sees the frame and bit 0
 _CLOSE_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 LOCAL_RECTANGULARITY = 0.75  # times VisionOptions.min_rectangularity
-MAX_TRACED = 400  # components traced per frame at most; the rest, by plausibility, are dropped
+MAX_TRACED = 200  # components traced per pass at most; the rest, by plausibility, are dropped
+# A binary image with more components than one per this many pixels is noise (a camera at night on
+# high gain, a hostile upload): the caller stops looking further in that frame.
+NOISE_PIXELS_PER_COMPONENT = 64
 _MIN_HOLE_FRACTION = 0.02  # holes smaller than this share of the filled area are specks, not cells
 
 
@@ -100,16 +103,25 @@ def local_binary(grey: np.ndarray, cell_px: float) -> np.ndarray:
     return binary
 
 
+def is_noise(binary: np.ndarray, components: int) -> bool:
+    """Whether a binary image with this many components is noise rather than a scene."""
+    return components * NOISE_PIXELS_PER_COMPONENT > binary.size
+
+
 def find_candidates_bounded(
     binary: np.ndarray,
     cell_px: tuple[float, float],
     options: VisionOptions = VisionOptions(),
     max_traced: int = MAX_TRACED,
     min_holes: int = 1,
+    counts: list[int] | None = None,
 ) -> list[Candidate]:
     """The pattern-like white blobs of a binary image, in time bounded by its size: components are
-    labelled in one linear pass and judged on their statistics before any is traced."""
+    labelled in one linear pass and judged on their statistics before any is traced. `counts`, when
+    given, gets the number of components appended (see `is_noise`)."""
     n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8, ltype=cv2.CV_32S)
+    if counts is not None:
+        counts.append(n - 1)
     if n <= 1:
         return []
     st = stats[1:]
