@@ -679,7 +679,13 @@ def _analyse_shelf(
     # any content): a frame-wide contour hierarchy costs seconds on a noise frame.
     binary = binarize(grey, threshold)
     counts: list[int] = []
-    candidates = find_candidates_bounded(binary, cell_px, options, counts=counts)
+    if _few_edges(binary):
+        # A clean binary image (few edges) has few contours: one pass of border following is the
+        # cheapest way to all of them, and its hierarchy stays small.
+        candidates = find_candidates_fast(binary, options)
+        counts.append(0)
+    else:
+        candidates = find_candidates_bounded(binary, cell_px, options, counts=counts)
     detections, rejections = _pose_all(grey, candidates, calibration, fit_dims, unique, supports, threshold)
     traced = len(candidates)
     wanted = {i: dims_list.count(dims_list[i]) for i in unique}
@@ -710,6 +716,13 @@ def _analyse_shelf(
         rejections += why
         traced += len(local)
     return FrameAnalysis(_distinct(detections), rejections, threshold, traced)
+
+
+def _few_edges(binary: np.ndarray) -> bool:
+    """Whether under 2 % of horizontally adjacent pixel pairs differ (one linear pass over every
+    fourth row): a scene, not noise."""
+    rows = binary[::4]
+    return int(np.count_nonzero(rows[:, 1:] != rows[:, :-1])) < 0.02 * rows.size
 
 
 def _cell_sizes(
