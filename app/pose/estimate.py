@@ -470,6 +470,10 @@ def _fits_by_size(
     rel_sigma = 2.0 * side_sigma / sum_px
     fits: list[Fit] = []
     measured_best: Fit | None = None
+    # An unknown support (a pallet, a box not given) is believed up to the height of a pile of every
+    # given box on its longest edge: any pattern's size is explained by *some* height, the wrong
+    # box's pattern included.
+    max_support = sum(d.length for d in dims_list)
     for i, dims in enumerate(dims_list):
         c = cell_size(dims, side)
         h = up_height(dims, side)
@@ -490,7 +494,7 @@ def _fits_by_size(
             fit.score, fit.z_measured, fit.z_sigma = best[0], z_meas, z_sigma
             fits.append(fit)
         elif (
-            support_meas > tol
+            tol < support_meas <= max_support + tol
             and aspect_err <= MEASURED_MAX_ASPECT_ERROR
             and rect.skew_deg <= MEASURED_MAX_SKEW_DEG
             and z_meas < cam_z
