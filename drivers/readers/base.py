@@ -28,6 +28,9 @@ class TagRead:
     antenna: int  # 1-based on every protocol
     rssi_dbm: float | None  # None where the protocol does not report it (BRI)
     seen_at: float  # time.monotonic() when the bytes carrying it arrived
+    # The reader's own time of the sighting (LLRP FirstSeenTimestampUTC), seconds since the Unix
+    # epoch on the reader's clock; None where the protocol has none. Presence uses seen_at.
+    reader_time: float | None = None
 
 
 @dataclass
@@ -55,12 +58,15 @@ class ReaderSettings:
     antennas: tuple[int, ...] = (1,)  # 1-based
     poll_interval_s: float = 0.1  # start-to-start period of inventory rounds (used by ReaderPoller)
     reply_timeout_s: float = 1.0  # longest silence allowed while a reply is due
+    keepalive_s: float = 5.0  # LLRP: KEEPALIVE period asked of the reader; two missed = dead link
 
     def __post_init__(self) -> None:
         if not self.antennas or any(not 1 <= a <= 255 for a in self.antennas):
             raise ValueError(f"antennas must be 1-based antenna numbers, got {self.antennas!r}")
         if self.reply_timeout_s <= 0 or self.poll_interval_s < 0:
             raise ValueError("reply_timeout_s must be > 0 and poll_interval_s >= 0")
+        if self.keepalive_s <= 0:
+            raise ValueError(f"keepalive_s must be > 0, got {self.keepalive_s}")
         if not 0 <= self.address <= 0xFF:
             raise ValueError(f"address must be 0..255, got {self.address}")
 
@@ -107,9 +113,15 @@ class ReaderNotConnected(ReaderError):
 
 
 class Reader(ABC):
-    """One RFID reader. Not safe for concurrent rounds: one task drives it (the poller)."""
+    """One RFID reader. Not safe for concurrent rounds: one task drives it (the poller).
+
+    A *streaming* reader (`streaming = True`, e.g. LLRP) pushes reads on its own instead of
+    answering polls: its `inventory()` returns the reads that arrived since the last call, waiting
+    up to `poll_interval_s` for the first one, so the poller calls it back to back and each read
+    reaches presence as soon as it arrives; an empty list still means "nothing seen meanwhile"."""
 
     protocol: ClassVar[str] = "?"
+    streaming: ClassVar[bool] = False
 
     def __init__(self, settings: ReaderSettings) -> None:
         self.settings = settings

@@ -1,7 +1,8 @@
 """The poll loop around a Reader: rounds at a steady period, recovery from every fault, quiet logs.
 
 `ReaderPoller` connects, runs one inventory round every `poll_interval_s` (start to start) and
-hands each round's reads (an empty list is a round too: it tells presence tracking that nothing
+hands each round's reads (a streaming reader's `inventory()` paces itself and is called back to
+back, see `Reader.streaming`; an empty list is a round too: it tells presence tracking that nothing
 was seen) to a callback and/or to `async for` consumers. On a ReaderError it waits a capped
 exponential backoff with jitter, reopens the port when the error says the link is suspect, and
 carries on; it only stops when stopped or cancelled.
@@ -40,6 +41,9 @@ NOISE_KINDS = frozenset(
         "unsupported_epc",
         "overflow",
         "antenna_fault",
+        "bad_frame",
+        "oversized",
+        "unknown_antenna",
     }
 )
 
@@ -151,7 +155,10 @@ class ReaderPoller:
         next_start = loop.time()
         while True:
             delay = await self._attempt()
-            if delay is None:
+            if delay is None and self.reader.streaming:
+                next_start = loop.time()  # the reader paces itself (see Reader.streaming)
+                await asyncio.sleep(0)
+            elif delay is None:
                 next_start = max(next_start + self.poll_interval_s, loop.time())
                 await asyncio.sleep(next_start - loop.time())
             else:

@@ -16,6 +16,7 @@ from drivers.readers.base import Reader, ReaderSettings
 READERS: dict[str, tuple[str, str]] = {
     "r2000": ("drivers.readers.r2000.driver", "R2000Reader"),
     "bri": ("drivers.readers.bri.driver", "BriReader"),
+    "llrp": ("drivers.readers.llrp.driver", "LlrpReader"),
 }
 
 
@@ -30,7 +31,7 @@ def _antennas(value: int | str | Iterable[int | str]) -> tuple[int, ...]:
 
 def create_reader(protocol: str, url: str, **options: Any) -> Reader:
     """A reader for `protocol` at `url`; options are ReaderSettings fields (baudrate, address,
-    antennas, poll_interval_s, reply_timeout_s). Unknown protocols and options are ValueErrors."""
+    antennas, poll_interval_s, reply_timeout_s, keepalive_s). Unknown protocols and options are ValueErrors."""
     key = protocol.strip().lower()
     try:
         module_name, class_name = READERS[key]

@@ -240,6 +240,9 @@ async def _finish(tasks: set[asyncio.Task[Any]]) -> None:
 
 
 class ReaderSimulator:
+    protocols: tuple[str, ...] = ("r2000", "bri")  # what this class simulates (subclasses: others)
+    faults: tuple[str, ...] = FAULTS
+
     def __init__(
         self,
         protocol: Literal["r2000", "bri"] | str,
@@ -255,8 +258,8 @@ class ReaderSimulator:
         """`antennas` are the 1-based antenna ports with a cable; `reply_delay_s` is how long a
         reply takes to start (a real round takes milliseconds); `split_delay_s` is the pause
         between pieces of a split reply."""
-        if protocol not in ("r2000", "bri"):
-            raise ValueError(f"unknown simulator protocol {protocol!r}; known: r2000, bri")
+        if protocol not in self.protocols:
+            raise ValueError(f"unknown simulator protocol {protocol!r}; known: {', '.join(self.protocols)}")
         self.protocol = protocol
         self.field = field if field is not None else TagField(seed)
         self.address = address
@@ -360,8 +363,8 @@ class ReaderSimulator:
 
     def inject(self, fault: str, count: int = 1, *, downtime_s: float | None = None) -> None:
         """Queue `count` of `fault` for the next commands; "unplug" acts now (count ignored)."""
-        if fault not in FAULTS:
-            raise ValueError(f"unknown fault {fault!r}; known: {', '.join(FAULTS)}")
+        if fault not in self.faults:
+            raise ValueError(f"unknown fault {fault!r}; known: {', '.join(self.faults)}")
         if count < 1:
             raise ValueError("count must be >= 1")
         self.stats[f"injected_{fault}"] += count if fault != "unplug" else 1
@@ -444,7 +447,7 @@ class ReaderSimulator:
             if cmd == "help":
                 return (
                     "ok put EPC [ANT] [RSSI] [MISS] | remove EPC [ANT] | clear | fault KIND [COUNT] "
-                    f"| fault unplug [SECONDS] | list | status; faults: {' '.join(FAULTS)}"
+                    f"| fault unplug [SECONDS] | list | status; faults: {' '.join(self.faults)}"
                 )
         except ValueError as exc:
             return f"err {exc}"
