@@ -14,7 +14,15 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SecretStr,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+)
 from pydantic_settings import (
     BaseSettings,
     NoDecode,
@@ -47,10 +55,11 @@ def _split_list(value: Any) -> Any:
 class ReaderSettings(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    protocol: str = Field(default="r2000", description="reader protocol: r2000, bri, ...")
+    protocol: str = Field(default="r2000", description="reader protocol: r2000, bri, llrp")
     url: str | None = Field(
         default=None,
-        description="device path (/dev/ttyUSB0, /dev/pts/3) or pyserial URL (socket://host:2189)",
+        description="device path (/dev/ttyUSB0, /dev/pts/3) or pyserial URL (socket://host:2189); "
+        "llrp: tcp://host:5084 or host:5084",
     )
     poll_interval_s: float = Field(
         default=0.1, gt=0, le=60, description="time between inventory rounds, start to start"
@@ -67,6 +76,12 @@ class ReaderSettings(BaseModel):
     )
     window_s: float = Field(default=1.0, gt=0, le=600, description="window for reads_to_arrive")
     lost_timeout_s: float = Field(default=2.0, gt=0, le=3600, description="unread this long -> departed")
+    keepalive_s: float = Field(
+        default=5.0,
+        ge=0.05,
+        le=3600,
+        description="llrp: KEEPALIVE period asked of the reader; two missed periods = dead link, reconnect",
+    )
 
     @field_validator("protocol")
     @classmethod
@@ -74,6 +89,15 @@ class ReaderSettings(BaseModel):
         v = v.strip().lower()
         if not v:
             raise ValueError("must not be empty")
+        return v
+
+    @field_validator("url")
+    @classmethod
+    def _url_fits_protocol(cls, v: str | None, info: ValidationInfo) -> str | None:
+        if v is not None and info.data.get("protocol") == "llrp":
+            from drivers.readers.llrp.driver import parse_llrp_url
+
+            parse_llrp_url(v)  # raises ValueError with the accepted forms
         return v
 
     @field_validator("antennas", mode="before")
@@ -95,6 +119,7 @@ class ReaderSettings(BaseModel):
             "baudrate": self.baudrate,
             "poll_interval_s": self.poll_interval_s,
             "reply_timeout_s": self.reply_timeout_s,
+            "keepalive_s": self.keepalive_s,
         }
 
 

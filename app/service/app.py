@@ -114,7 +114,8 @@ def build_parts(settings: Settings, parts: Parts | None = None) -> Parts:
         if not settings.reader.url:
             raise SettingsError(
                 "RFID_POSE_READER__URL is not set: give the reader's device path (/dev/ttyUSB0) or a "
-                "pyserial URL (socket://host:2189); `rfid-pose demo` runs with a simulated reader instead"
+                "pyserial URL (socket://host:2189), for LLRP tcp://host:5084; `rfid-pose demo` runs with a "
+                "simulated reader instead"
             )
         try:
             reader = create_reader(

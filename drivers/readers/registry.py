@@ -31,7 +31,8 @@ def _antennas(value: int | str | Iterable[int | str]) -> tuple[int, ...]:
 
 def create_reader(protocol: str, url: str, **options: Any) -> Reader:
     """A reader for `protocol` at `url`; options are ReaderSettings fields (baudrate, address,
-    antennas, poll_interval_s, reply_timeout_s, keepalive_s). Unknown protocols and options are ValueErrors."""
+    antennas, poll_interval_s, reply_timeout_s, keepalive_s). Unknown protocols and options are
+    ValueErrors."""
     key = protocol.strip().lower()
     try:
         module_name, class_name = READERS[key]

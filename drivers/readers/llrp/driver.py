@@ -83,7 +83,7 @@ def parse_llrp_url(url: str) -> tuple[str, int]:
     port = int(m.group(2)) if m and m.group(2) else p.PORT
     if m is None or not 1 <= port <= 65535:
         raise ValueError(
-            f"an LLRP reader URL is tcp://HOST:PORT or HOST:PORT (LLRP's port is {p.PORT}), got {url!r}"
+            f"an LLRP reader URL is tcp://HOST:PORT or HOST:PORT (LLRP's port is {p.PORT})"
         )
     host = urlsplit(f"tcp://{m.group(1)}").hostname or m.group(1)
     return host, port
@@ -153,7 +153,10 @@ class LlrpReader(Reader):
                 raise ReaderSetupRejected(f"{self.where}: undecodable answer during setup: {exc}") from None
         except ReaderError as exc:
             lost = self._lost
-            await self._drop()
+            if isinstance(exc, ReaderConfigMismatch | ReaderSetupRejected):
+                await self.close()  # the link works: leave it politely, with CLOSE_CONNECTION
+            else:
+                await self._drop()
             if lost is exc:
                 raise  # the pump counted it when the link went
             raise self._fail(exc) from exc
@@ -183,13 +186,15 @@ class LlrpReader(Reader):
         missing = sorted(a for a in self.settings.antennas if a > caps.max_antennas)
         if missing:
             raise ReaderConfigMismatch(
-                f"RFID_POSE_READER__ANTENNAS asks for antenna(s) {','.join(map(str, missing))} but the reader "
-                f"at {self.where} has {caps.max_antennas} (1..{caps.max_antennas})"
+                f"RFID_POSE_READER__ANTENNAS asks for antenna(s) {','.join(map(str, missing))} but the "
+                f"reader at {self.where} has {caps.max_antennas} (1..{caps.max_antennas})"
             )
         deleted = await self._request(lambda i: p.rospec_id_message(p.DELETE_ROSPEC, i, 0), check=False)
         status_of_delete = p.decode_status(deleted.body)
         if not status_of_delete.ok:
-            log.debug("%s: DELETE_ROSPEC 0 answered %s (normal when none exists)", self.where, status_of_delete)
+            log.debug(
+                "%s: DELETE_ROSPEC 0 answered %s (normal when none exists)", self.where, status_of_delete
+            )
         period_ms = max(1, round(self.settings.keepalive_s * 1000))
         await self._request(lambda i: p.set_reader_config_keepalive(i, period_ms))
         spec = p.ROSpec(ROSPEC_ID, tuple(self.settings.antennas), report_every=1)
@@ -232,7 +237,9 @@ class LlrpReader(Reader):
             async with asyncio.timeout(self.settings.reply_timeout_s):
                 answer = await waiter
         except TimeoutError:
-            raise ReaderTimeout(f"{self.where}: no answer to {name} within {self.settings.reply_timeout_s:g} s") from None
+            raise ReaderTimeout(
+                f"{self.where}: no answer to {name} within {self.settings.reply_timeout_s:g} s"
+            ) from None
         finally:
             self._pending.pop(p.RESPONSE_OF[msg_type], None)
         if check:
@@ -331,7 +338,9 @@ class LlrpReader(Reader):
                 if self._pending:
                     for waiter in self._pending.values():
                         if not waiter.done():
-                            waiter.set_exception(ReaderSetupRejected(f"{self.where} answered ERROR_MESSAGE: {status}"))
+                            waiter.set_exception(
+                                ReaderSetupRejected(f"{self.where} answered ERROR_MESSAGE: {status}")
+                            )
                 else:
                     self._count("error_reply")
                     log.warning("LLRP reader %s: ERROR_MESSAGE %s", self.where, status)
@@ -379,8 +388,8 @@ class LlrpReader(Reader):
             caps = self.capabilities
             has = f"; the reader has {caps.max_antennas}" if caps else ""
             log.warning(
-                "LLRP reader %s: report for antenna %d, which is not configured (RFID_POSE_READER__ANTENNAS=%s%s); "
-                "its reads are dropped and counted as unknown_antenna",
+                "LLRP reader %s: report for antenna %d, which is not configured "
+                "(RFID_POSE_READER__ANTENNAS=%s%s); its reads are dropped and counted as unknown_antenna",
                 self.where,
                 antenna,
                 ",".join(map(str, self.settings.antennas)),
@@ -432,4 +441,3 @@ class LlrpReader(Reader):
                 waiter.cancel()
         self._pending.clear()
         self._lost = None
-

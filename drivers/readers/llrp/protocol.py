@@ -312,7 +312,9 @@ class ROSpec:
         )
         report = tlv(
             P_RO_REPORT_SPEC,
-            b"\x02" + _U16.pack(self.report_every) + tlv(P_TAG_REPORT_CONTENT_SELECTOR, _U16.pack(self.content)),
+            b"\x02"
+            + _U16.pack(self.report_every)
+            + tlv(P_TAG_REPORT_CONTENT_SELECTOR, _U16.pack(self.content)),
         )
         return tlv(P_ROSPEC, _U32.pack(self.rospec_id) + b"\x00\x00" + boundary + aispec + report)
 
@@ -372,7 +374,9 @@ def connection_close_event() -> bytes:
     return tlv(P_CONNECTION_CLOSE_EVENT)
 
 
-def response(msg_type: int, msg_id: int, code: int = M_SUCCESS, description: str = "", extra: bytes = b"") -> bytes:
+def response(
+    msg_type: int, msg_id: int, code: int = M_SUCCESS, description: str = "", extra: bytes = b""
+) -> bytes:
     """A response carrying an LLRPStatus (and `extra` parameters after it)."""
     return message(msg_type, msg_id, llrp_status(code, description) + extra)
 

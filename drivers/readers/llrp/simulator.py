@@ -105,7 +105,9 @@ class _Session:
                 self.send(self._add(msg))
             elif t == p.ENABLE_ROSPEC:
                 rid = p.decode_rospec_id(msg.body)
-                code, why = (p.M_SUCCESS, "") if rid in sim.rospecs or rid == 0 else (p.A_INVALID, f"no ROSpec {rid}")
+                code, why = (
+                    (p.M_SUCCESS, "") if rid in sim.rospecs or rid == 0 else (p.A_INVALID, f"no ROSpec {rid}")
+                )
                 self.send(p.response(p.ENABLE_ROSPEC_RESPONSE, msg.id, code, why))
             elif t == p.START_ROSPEC:
                 rid = p.decode_rospec_id(msg.body)
@@ -123,7 +125,9 @@ class _Session:
                 self.closing = True
             else:
                 sim.stats["unsupported"] += 1
-                self.send(p.message(p.ERROR_MESSAGE, msg.id, p.llrp_status(p.M_UNSUPPORTED_MESSAGE, msg.name)))
+                self.send(
+                    p.message(p.ERROR_MESSAGE, msg.id, p.llrp_status(p.M_UNSUPPORTED_MESSAGE, msg.name))
+                )
         except p.LlrpDecodeError as exc:
             sim.stats["bad_requests"] += 1
             self.send(p.message(p.ERROR_MESSAGE, msg.id, p.llrp_status(p.M_PARAMETER_ERROR, str(exc))))
@@ -136,6 +140,7 @@ class _Session:
         elif rid != 0 and rid in sim.rospecs:
             del sim.rospecs[rid]
         else:
+            sim.stats["delete_errors"] += 1
             return p.response(p.DELETE_ROSPEC_RESPONSE, msg.id, p.A_INVALID, f"no ROSpec {rid} to delete")
         return p.response(p.DELETE_ROSPEC_RESPONSE, msg.id)
 
@@ -180,7 +185,9 @@ class _Session:
             if sim._take("unknown_antenna"):
                 reports.append(p.TagReport(bytes(range(12)), max(sim.antennas) + 1, -60, stamp, 1))
             if sim._take("garbage"):
-                self.send(p.message(p.RO_ACCESS_REPORT, self.next_id(), p.tlv(p.P_TAG_REPORT_DATA, b"\xff\x00")))
+                self.send(
+                    p.message(p.RO_ACCESS_REPORT, self.next_id(), p.tlv(p.P_TAG_REPORT_DATA, b"\xff\x00"))
+                )
             if not reports:
                 continue
             n = spec.report_every or len(reports)
