@@ -10,6 +10,7 @@ import asyncio
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -69,7 +70,7 @@ def _rotation_error_deg(r1: np.ndarray, r2: np.ndarray) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
 
 
-@pytest.mark.parametrize("protocol", ["r2000", "bri"])
+@pytest.mark.parametrize("protocol", ["r2000", "bri", "llrp"])
 async def test_pose_over_rest_and_websocket_matches_the_simulated_truth(tmp_path: Path, protocol: str):
     box = WorldBox(THESIS_EPC, Dims.sorted(254.0, 127.0, 50.8), side_up=2, phi_deg=37.5, x=205.0, y=148.0)
     scene = tmp_path / "scene.json"
@@ -81,7 +82,8 @@ async def test_pose_over_rest_and_websocket_matches_the_simulated_truth(tmp_path
         store = Proc("pml-store", "--dir", str(PML_STORE), "--port", "0")
         procs.append(store)
         store_url = store.first_line()
-        sim = Proc("reader-sim", "--protocol", protocol, "--pty", "--seed", "1", stdin=True)
+        where = ["--tcp", "0"] if protocol == "llrp" else ["--pty"]  # LLRP readers are on the network
+        sim = Proc("reader-sim", "--protocol", protocol, *where, "--seed", "1", stdin=True)
         procs.append(sim)
         pty = sim.first_line()
         service = Proc(
@@ -96,6 +98,7 @@ async def test_pose_over_rest_and_websocket_matches_the_simulated_truth(tmp_path
                 "RFID_POSE_CAMERA__SOURCE": f"synthetic:{scene}",
                 "RFID_POSE_API_TOKEN": "e2e-token-123456",
                 "RFID_POSE_POSE__REPOSE_INTERVAL_S": "0",  # one pose per arrival: REST and ws agree
+                "RFID_POSE_READER__KEEPALIVE_S": "0.5",
             },
         )
         procs.append(service)
@@ -141,6 +144,20 @@ async def test_pose_over_rest_and_websocket_matches_the_simulated_truth(tmp_path
                         break
                 gone = (await client.get(f"/pose/{THESIS_EPC}")).json()
                 assert gone["present"] is False and gone["P"] == rest["P"]  # the last pose is kept
+
+            if protocol == "llrp":
+                # A dead link (the reader freezes, TCP stays open) shows in /readyz and /metrics.
+                assert sim.send("fault half_open") == "ok"
+                for _ in range(300):
+                    info = (await client.get("/readyz")).json()["components"]["reader"]["info"]
+                    if info["reconnects"] >= 1:
+                        break
+                    await asyncio.sleep(0.1)
+                assert info["protocol"] == "llrp" and info["reconnects"] >= 1, info
+                assert info["errors"].get("timeout", 0) >= 1, info
+                metrics = (await client.get("/metrics")).text
+                assert re.search(r'^rfid_pose_reader_errors_total\{kind="timeout"\} [1-9]', metrics, re.M)
+                assert re.search(r"^rfid_pose_reader_reconnects_total [1-9]", metrics, re.M)
     finally:
         results = [(p.popen.args[3], *p.stop()) for p in reversed(procs)]
     for name, code, err in results:

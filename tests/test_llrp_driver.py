@@ -42,8 +42,8 @@ def reader_for(sim: LlrpSimulator, *, antennas: str = "1,2,3", keepalive_s: floa
     return r
 
 
-async def until(cond: Callable[[], bool], timeout: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout
+async def until(cond: Callable[[], bool], within_s: float = 10.0) -> None:
+    deadline = time.monotonic() + within_s
     while not cond():
         if time.monotonic() > deadline:
             raise AssertionError("condition not met in time")
@@ -222,7 +222,9 @@ async def test_a_report_for_an_antenna_that_does_not_exist_is_counted(
 
 async def test_antennas_the_reader_lacks_are_one_clear_error(sim: LlrpSimulator) -> None:
     reader = reader_for(sim, antennas="1,6")
-    with pytest.raises(ReaderConfigMismatch, match=r"RFID_POSE_READER__ANTENNAS asks for antenna\(s\) 6 .* has 4"):
+    with pytest.raises(
+        ReaderConfigMismatch, match=r"RFID_POSE_READER__ANTENNAS asks for antenna\(s\) 6 .* has 4"
+    ):
         await reader.connect()
     assert not reader.connected and reader.status().errors == {"config": 1}
     await until(lambda: sim.session is None)  # the link was released for other clients
@@ -233,7 +235,7 @@ async def test_nothing_listening_is_open_failed(sim: LlrpSimulator) -> None:
     port = sim.port
     await sim.stop()
     reader = create_reader("llrp", f"127.0.0.1:{port}", reply_timeout_s=1.0)
-    with pytest.raises(Exception, match="cannot connect to 127.0.0.1"):
+    with pytest.raises(Exception, match=r"cannot connect to 127\.0\.0\.1"):
         await reader.connect()
     assert reader.status().errors == {"open_failed": 1}
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -158,10 +160,8 @@ def test_every_decoder_raises_only_decode_errors_on_garbage(body: bytes) -> None
         p.decode_keepalive_period_ms,
         p.decode_rospec_id,
     ):
-        try:
+        with contextlib.suppress(p.LlrpDecodeError):
             decode(body)
-        except p.LlrpDecodeError:
-            pass
 
 
 def test_an_unknown_tv_parameter_cannot_be_skipped() -> None:
@@ -205,7 +205,9 @@ def test_status_round_trip(code: int, text: str) -> None:
     st.lists(st.tuples(st.integers(0, 65535), st.booleans()), max_size=3),
     st.booleans(),
 )
-def test_reader_event_round_trip(utc: int, attempt: int | None, ants: list[tuple[int, bool]], closed: bool) -> None:
+def test_reader_event_round_trip(
+    utc: int, attempt: int | None, ants: list[tuple[int, bool]], closed: bool
+) -> None:
     events = [p.antenna_event(a, c) for a, c in ants] + [p.custom(1, 2)]
     if attempt is not None:
         events.append(p.connection_attempt_event(attempt))
@@ -237,7 +239,9 @@ def test_reader_urls(url: str, want: tuple[str, int]) -> None:
     assert parse_llrp_url(url) == want
 
 
-@pytest.mark.parametrize("url", ["http://x:5084", "socket://x:5084", "x:0", "x:99999", "", "a b:1", "/dev/ttyUSB0"])
+@pytest.mark.parametrize(
+    "url", ["http://x:5084", "socket://x:5084", "x:0", "x:99999", "", "a b:1", "/dev/ttyUSB0"]
+)
 def test_bad_reader_urls_say_which_forms_work(url: str) -> None:
     with pytest.raises(ValueError, match=r"tcp://HOST:PORT or HOST:PORT"):
         parse_llrp_url(url)

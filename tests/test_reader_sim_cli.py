@@ -98,3 +98,50 @@ async def test_bad_arguments_are_one_line_errors():
     _, err = await asyncio.wait_for(proc.communicate(), 30)
     assert proc.returncode == 2
     assert err.decode().strip().splitlines()[-1].startswith("rfid-pose reader-sim: error: bad --tag")
+
+
+async def test_llrp_subprocess_streams_reads_and_takes_faults_on_the_control_port():
+    from drivers.readers.poller import ReaderPoller
+
+    proc = await spawn(
+        "--protocol", "llrp", "--tcp", "0", "--control-port", "0", "--no-stdin", "--tag", f"{EPC}:3:-52",
+        "--round", "0.02",
+    )  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        url = await line(proc.stdout)
+        assert url.startswith("tcp://127.0.0.1:")
+        host, port = (await line(proc.stdout)).removeprefix("control socket://").rsplit(":", 1)
+        creader, cwriter = await asyncio.open_connection(host, int(port))
+        reader = create_reader("llrp", url, antennas="1,3", keepalive_s=0.5, reply_timeout_s=5.0)
+        seen: list[tuple[str, int, float | None]] = []
+        async with ReaderPoller(reader, backoff_initial_s=0.05, backoff_max_s=0.3) as poller:
+            async for reads in poller:
+                seen += [(r.epc, r.antenna, r.rssi_dbm) for r in reads]
+                if seen:
+                    break
+            assert seen[0] == (EPC, 3, -52.0)
+            cwriter.write(b"fault drop\n")
+            await cwriter.drain()
+            assert (await line(creader)) == "ok"
+            async for _ in poller:
+                if reader.status().reconnects >= 1:
+                    break
+            cwriter.write(b"status\n")
+            await cwriter.drain()
+            status = await line(creader)
+            assert "rospecs_added=2" in status and "connections=2" in status, status
+        cwriter.close()
+        await cwriter.wait_closed()
+    finally:
+        rc = await stop(proc)
+    assert rc == 0
+
+
+async def test_llrp_on_a_pty_is_a_one_line_error():
+    proc = await spawn("--protocol", "llrp", "--pty")
+    _, err = await asyncio.wait_for(proc.communicate(), 30)
+    assert proc.returncode == 2
+    assert err.decode().strip().splitlines()[-1] == (
+        "rfid-pose reader-sim: error: LLRP runs over TCP only: use --tcp PORT (5084 is LLRP's port) instead of --pty"
+    )

@@ -1,7 +1,8 @@
 """`rfid-pose demo`: the whole system on simulated hardware, in one command.
 
 - a reader simulator speaking a real protocol (R2000, or `--protocol bri`) on a pseudo-terminal,
-  read by the real driver through the pty, exactly as a USB reader would be;
+  read by the real driver through the pty, exactly as a USB reader would be; `--protocol llrp`
+  runs the simulated LLRP network reader on a loopback TCP port instead;
 - the PML store (`rfid-pose pml-store`) serving `pml_store/` over real HTTP on loopback, as a child
   process;
 - the synthetic camera rendering the simulated shelf (`app.sim.world`), whose boxes arrive, move,
@@ -34,7 +35,9 @@ def _default_store() -> Path:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--protocol", choices=("r2000", "bri"), default="r2000", help="simulated protocol")
+    parser.add_argument(
+        "--protocol", choices=("r2000", "bri", "llrp"), default="r2000", help="simulated protocol"
+    )
     parser.add_argument("--host", default="127.0.0.1", help="address of the service (default %(default)s)")
     parser.add_argument("--port", type=int, default=8000, help="port of the service (default %(default)s)")
     parser.add_argument("--pml-dir", type=Path, help="PML documents and boxes.json (default pml_store/)")
@@ -83,6 +86,7 @@ async def _demo(args: argparse.Namespace) -> int:
     from app.service.app import Parts, create_app
     from app.settings import SettingsError, load_settings
     from app.sim.world import DemoScript, World, catalogue_from_boxes_json
+    from drivers.readers.llrp.simulator import LlrpSimulator
     from drivers.readers.simserver import ReaderSimulator
 
     directory = args.pml_dir or _default_store()
@@ -92,10 +96,16 @@ async def _demo(args: argparse.Namespace) -> int:
     catalogue = catalogue_from_boxes_json(boxes_json)
     sock = bind(args.host, args.port)
 
-    sim = ReaderSimulator(args.protocol, seed=args.seed)
-    pty = await sim.start_pty()
-    log.info("reader simulator: %s protocol on pseudo-terminal %s (-> %s)", args.protocol.upper(), pty,
-             sim.pty_slave_path)
+    sim: ReaderSimulator
+    if args.protocol == "llrp":
+        sim = LlrpSimulator(seed=args.seed)
+        reader_url = await sim.start_tcp()
+        log.info("reader simulator: LLRP network reader on %s", reader_url)
+    else:
+        sim = ReaderSimulator(args.protocol, seed=args.seed)
+        reader_url = await sim.start_pty()
+        log.info("reader simulator: %s protocol on pseudo-terminal %s (-> %s)", args.protocol.upper(),
+                 reader_url, sim.pty_slave_path)
     store, store_url = await _start_store(directory)
     log.info("PML store: %s serving %s over HTTP (pid %d)", store_url, directory, store.pid)
     world = World(sim.field)
@@ -103,7 +113,7 @@ async def _demo(args: argparse.Namespace) -> int:
     try:
         try:
             settings = load_settings(
-                reader={"protocol": args.protocol, "url": pty},
+                reader={"protocol": args.protocol, "url": reader_url},
                 pml={"url_template": store_url + "/{epc}.xml"},
                 camera={"source": "synthetic"},
                 http={"host": args.host, "port": sock.getsockname()[1]},

@@ -1,11 +1,12 @@
 """`rfid-pose reader-sim`: a simulated RFID reader on a pseudo-terminal or a TCP port.
 
 The first stdout line is where to connect: the pty path (a stable symlink that survives simulated
-unplugs) or ``socket://HOST:PORT``. With ``--control-port`` the second line is
-``control socket://HOST:PORT``. Control commands come one per line on stdin (unless --no-stdin)
-and/or on the control port; each gets one answer line (``ok …`` / ``err why``) on the same channel.
-See `drivers.readers.simserver` for the commands and faults. Stops on SIGINT/SIGTERM; the end of
-stdin only ends the stdin channel, so the simulator can run with stdin at /dev/null.
+unplugs), ``socket://HOST:PORT``, or for ``--protocol llrp`` (TCP only) ``tcp://HOST:PORT``.
+With ``--control-port`` the second line is ``control socket://HOST:PORT``. Control commands come
+one per line on stdin (unless --no-stdin) and/or on the control port; each gets one answer line
+(``ok …`` / ``err why``) on the same channel. See `drivers.readers.simserver` (and
+`drivers.readers.llrp.simulator` for LLRP) for the commands and faults. Stops on SIGINT/SIGTERM;
+the end of stdin only ends the stdin channel, so the simulator can run with stdin at /dev/null.
 """
 
 from __future__ import annotations
@@ -18,15 +19,22 @@ import sys
 import threading
 
 from app.cli import CliError
+from drivers.readers.llrp.simulator import LLRP_FAULTS, LlrpSimulator
 from drivers.readers.simserver import FAULTS, ReaderSimulator
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.epilog = (
         "control commands: put EPC [ANT] [RSSI] [MISS] | remove EPC [ANT] | clear | fault KIND [COUNT] | "
-        f"fault unplug [SECONDS] | list | status | help.  Faults: {', '.join(FAULTS)}."
+        f"fault unplug [SECONDS] | list | status | help.  Faults: {', '.join(FAULTS)}; "
+        f"llrp: {', '.join(LLRP_FAULTS)}."
     )
-    parser.add_argument("--protocol", choices=("r2000", "bri"), required=True, help="wire protocol to speak")
+    parser.add_argument(
+        "--protocol",
+        choices=("r2000", "bri", "llrp"),
+        required=True,
+        help="wire protocol to speak (llrp: TCP only)",
+    )
     where = parser.add_mutually_exclusive_group(required=True)
     where.add_argument("--pty", action="store_true", help="serve on a pseudo-terminal (prints its path)")
     where.add_argument("--tcp", type=int, metavar="PORT", help="serve on TCP PORT (0: any free port)")
@@ -60,6 +68,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--reply-delay", type=float, default=0.0, metavar="S", help="seconds before each reply starts"
     )
+    parser.add_argument(
+        "--round",
+        type=float,
+        default=0.05,
+        metavar="S",
+        help="llrp: seconds between the inventory rounds a started ROSpec reports (default %(default)s)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -69,14 +84,24 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(
             f"--antennas must be a comma-separated list of numbers, got {args.antennas!r}"
         ) from None
-    sim = ReaderSimulator(
-        args.protocol,
-        address=args.address,
-        antennas=antennas,
-        seed=args.seed,
-        unplug_downtime_s=args.unplug_downtime,
-        reply_delay_s=args.reply_delay,
-    )
+    sim: ReaderSimulator
+    if args.protocol == "llrp":
+        if args.pty:
+            raise CliError("LLRP runs over TCP only: use --tcp PORT (5084 is LLRP's port) instead of --pty")
+        if args.round <= 0:
+            raise CliError(f"--round must be > 0 seconds, got {args.round}")
+        sim = LlrpSimulator(
+            antennas=antennas, seed=args.seed, unplug_downtime_s=args.unplug_downtime, round_s=args.round
+        )
+    else:
+        sim = ReaderSimulator(
+            args.protocol,
+            address=args.address,
+            antennas=antennas,
+            seed=args.seed,
+            unplug_downtime_s=args.unplug_downtime,
+            reply_delay_s=args.reply_delay,
+        )
     for spec in args.tag:
         parts = spec.split(":")
         try:
