@@ -143,5 +143,6 @@ async def test_llrp_on_a_pty_is_a_one_line_error():
     _, err = await asyncio.wait_for(proc.communicate(), 30)
     assert proc.returncode == 2
     assert err.decode().strip().splitlines()[-1] == (
-        "rfid-pose reader-sim: error: LLRP runs over TCP only: use --tcp PORT (5084 is LLRP's port) instead of --pty"
+        "rfid-pose reader-sim: error: LLRP runs over TCP only: "
+        "use --tcp PORT (5084 is LLRP's port) instead of --pty"
     )
