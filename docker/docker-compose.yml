@@ -1,9 +1,10 @@
 # rfid-pose with docker compose (docs/deployment.md). Run from the repository root or from docker/:
 #
 #   docker compose -f docker/docker-compose.yml --profile sim up        # no hardware: simulated reader
+#   docker compose -f docker/docker-compose.yml --profile sim-llrp up   # the same with an LLRP network reader
 #   docker compose -f docker/docker-compose.yml --profile hardware up -d  # reader and camera passed through
 #
-# Both modes publish the service on port 8000 (RFID_POSE_PORT to change it): start one at a time.
+# All modes publish the service on port 8000 (RFID_POSE_PORT to change it): start one at a time.
 # pml-store (nginx) runs in both. Needs Docker Compose 2.24 or later (optional env_file).
 # tests/test_docker_compose.py cross-checks every command, path, port, env key and volume below.
 
@@ -110,4 +111,58 @@ services:
       pml-store:
         condition: service_healthy
       reader-sim:
+        condition: service_healthy
+
+  # Simulation mode with a network reader: the LLRP reader simulator on LLRP's port 5084, the same
+  # boxes and scene as the sim profile.
+  reader-sim-llrp:
+    <<: *rfid-pose-image
+    profiles: ["sim-llrp"]
+    command:
+      - rfid-pose
+      - reader-sim
+      - --protocol
+      - llrp
+      - --tcp
+      - "5084"
+      - --host
+      - 0.0.0.0
+      - --control-port
+      - "4002"
+      - --no-stdin
+      - --tag
+      - "3034257BF7194E4000003039:1"
+    expose:
+      - "5084"
+      - "4002"
+    healthcheck:
+      # As for reader-sim: ask the control channel, never the reader port (one LLRP client at a time).
+      test:
+        - CMD
+        - python
+        - -c
+        - "import socket; s = socket.create_connection(('127.0.0.1', 4002), 3); s.sendall(b'status\\n'); assert s.recv(256).startswith(b'ok')"
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 10s
+
+  rfid-pose-sim-llrp:
+    <<: *rfid-pose-image
+    profiles: ["sim-llrp"]
+    environment:
+      RFID_POSE_READER__PROTOCOL: llrp
+      RFID_POSE_READER__URL: "tcp://reader-sim-llrp:5084"
+      RFID_POSE_READER__KEEPALIVE_S: "5"
+      RFID_POSE_PML__URL_TEMPLATE: "http://pml-store:8081/{epc}.xml"
+      RFID_POSE_CAMERA__SOURCE: "synthetic:/etc/rfid-pose/sim-scene.json"
+      RFID_POSE_API_TOKEN: "${RFID_POSE_API_TOKEN:-}"
+    volumes:
+      - ./sim-scene.json:/etc/rfid-pose/sim-scene.json:ro
+    ports:
+      - "${RFID_POSE_PORT:-8000}:8000"
+    depends_on:
+      pml-store:
+        condition: service_healthy
+      reader-sim-llrp:
         condition: service_healthy

@@ -30,7 +30,10 @@ REPO = Path(__file__).resolve().parent.parent
 DOCKER = REPO / "docker"
 COMPOSE = DOCKER / "docker-compose.yml"
 ENV_EXAMPLE = DOCKER / "rfid-pose.env.example"
-IMAGE_SERVICES = ("rfid-pose", "reader-sim", "rfid-pose-sim")
+IMAGE_SERVICES = ("rfid-pose", "reader-sim", "rfid-pose-sim", "reader-sim-llrp", "rfid-pose-sim-llrp")
+# Each simulation profile: its reader simulator and the service reading it.
+SIM_PAIRS = {"sim": ("reader-sim", "rfid-pose-sim"), "sim-llrp": ("reader-sim-llrp", "rfid-pose-sim-llrp")}
+SERVICES_OF_THE_APP = ("rfid-pose", "rfid-pose-sim", "rfid-pose-sim-llrp")
 # Host paths the operator provides (docs/deployment.md says how); everything else must be in the repo.
 OPERATOR_PATHS = {"./config"}
 
@@ -160,7 +163,8 @@ def test_services_and_profiles() -> None:
     assert set(services) == {"pml-store", *IMAGE_SERVICES}
     assert "profiles" not in services["pml-store"]  # the store runs in both modes
     assert services["rfid-pose"]["profiles"] == ["hardware"]
-    assert services["reader-sim"]["profiles"] == services["rfid-pose-sim"]["profiles"] == ["sim"]
+    for profile, (sim, app) in SIM_PAIRS.items():
+        assert services[sim]["profiles"] == services[app]["profiles"] == [profile]
 
 
 def test_image_services_build_the_dockerfile_from_the_repository_root() -> None:
@@ -172,7 +176,7 @@ def test_image_services_build_the_dockerfile_from_the_repository_root() -> None:
         assert context == REPO, name
         assert (context / build["dockerfile"]).resolve() == DOCKER / "Dockerfile"
         images.add(services[name]["image"])
-    assert len(images) == 1  # one image, built once, for all three
+    assert len(images) == 1  # one image, built once, for all of them
 
 
 def test_every_command_is_an_rfid_pose_command_its_parser_accepts() -> None:
@@ -180,7 +184,7 @@ def test_every_command_is_an_rfid_pose_command_its_parser_accepts() -> None:
     for name in IMAGE_SERVICES:
         argv = command_of(name, services[name])
         args = parse_command(argv)
-        if name == "reader-sim":
+        if name.startswith("reader-sim"):
             assert args.tcp and args.host == "0.0.0.0" and args.no_stdin and args.control_port
     # pml-store is nginx with its default command (nginx -g 'daemon off;'): the config is ours.
     assert services["pml-store"]["image"].startswith("nginx:") and "command" not in services["pml-store"]
@@ -190,30 +194,35 @@ def test_ports_agree_with_the_dockerfile_nginx_and_the_simulator() -> None:
     services = compose()["services"]
     final = dockerfile()
     http_port = final.env()["RFID_POSE_HTTP__PORT"]
-    for name in ("rfid-pose", "rfid-pose-sim"):
+    for name in SERVICES_OF_THE_APP:
         (mapping,) = services[name]["ports"]
         host, container = mapping.rsplit(":", 1)
         assert container == http_port and host == "8000", mapping  # 8000 unless RFID_POSE_PORT says
     assert services["pml-store"]["expose"] == [str(nginx_listen_port())]
-    sim = parse_command(command_of("reader-sim", services["reader-sim"]))
-    assert set(services["reader-sim"]["expose"]) == {str(sim.tcp), str(sim.control_port)}
+    for sim_name, _ in SIM_PAIRS.values():
+        sim = parse_command(command_of(sim_name, services[sim_name]))
+        assert set(services[sim_name]["expose"]) == {str(sim.tcp), str(sim.control_port)}
+    llrp = parse_command(command_of("reader-sim-llrp", services["reader-sim-llrp"]))
+    assert llrp.protocol == "llrp" and llrp.tcp == 5084  # LLRP's own port, as a real reader has
 
 
 def test_urls_in_the_settings_point_at_the_services() -> None:
     services = compose()["services"]
-    sim = parse_command(command_of("reader-sim", services["reader-sim"]))
     location = re.search(r'location ~ "([^"]+)"', (DOCKER / "nginx.conf").read_text())
     assert location
-    for name in ("rfid-pose", "rfid-pose-sim"):
+    for name in SERVICES_OF_THE_APP:
         env = environment_of(services[name])
         pml = urlsplit(env["RFID_POSE_PML__URL_TEMPLATE"])
         assert pml.hostname == "pml-store" and pml.port == nginx_listen_port(), name
         assert re.fullmatch(location.group(1), pml.path.replace("{epc}", "3034257BF7194E4000003039"))
         assert "pml-store" in services[name]["depends_on"]
-    env = environment_of(services["rfid-pose-sim"])
-    reader = urlsplit(env["RFID_POSE_READER__URL"])
-    assert reader.scheme == "socket" and reader.hostname == "reader-sim" and reader.port == sim.tcp
-    assert env["RFID_POSE_READER__PROTOCOL"] == sim.protocol
+    for sim_name, app_name in SIM_PAIRS.values():
+        sim = parse_command(command_of(sim_name, services[sim_name]))
+        env = environment_of(services[app_name])
+        reader = urlsplit(env["RFID_POSE_READER__URL"])
+        scheme = "tcp" if sim.protocol == "llrp" else "socket"  # LLRP URLs are tcp://, serial ones pyserial's
+        assert reader.scheme == scheme and reader.hostname == sim_name and reader.port == sim.tcp, app_name
+        assert env["RFID_POSE_READER__PROTOCOL"] == sim.protocol
 
 
 def test_every_env_key_is_a_setting() -> None:
@@ -245,7 +254,7 @@ def _host_env(name: str, service: dict[str, Any], env: dict[str, str]) -> dict[s
     return out
 
 
-@pytest.mark.parametrize("name", ["rfid-pose", "rfid-pose-sim"])
+@pytest.mark.parametrize("name", SERVICES_OF_THE_APP)
 def test_the_settings_of_each_mode_validate_and_build(name: str, monkeypatch: pytest.MonkeyPatch) -> None:
     from app.service.app import build_parts
     from app.settings import load_settings
@@ -296,14 +305,16 @@ def test_volumes_exist_and_the_store_is_read_only() -> None:
         assert path.removeprefix("./") in guide, f"docs/deployment.md must say what goes into {path}"
 
 
-def test_the_sim_reader_and_camera_show_the_same_boxes_and_their_pml_exists() -> None:
+@pytest.mark.parametrize("profile", sorted(SIM_PAIRS))
+def test_the_sim_reader_and_camera_show_the_same_boxes_and_their_pml_exists(profile: str) -> None:
     from app.sim.world import load_scene
 
     services = compose()["services"]
-    sim = parse_command(command_of("reader-sim", services["reader-sim"]))
+    sim_name, app_name = SIM_PAIRS[profile]
+    sim = parse_command(command_of(sim_name, services[sim_name]))
     tags = {t.split(":")[0]: int(t.split(":")[1]) if ":" in t else 1 for t in sim.tag}
-    source = environment_of(services["rfid-pose-sim"])["RFID_POSE_CAMERA__SOURCE"].removeprefix("synthetic:")
-    scene_file = host_path_of(services["rfid-pose-sim"], source)
+    source = environment_of(services[app_name])["RFID_POSE_CAMERA__SOURCE"].removeprefix("synthetic:")
+    scene_file = host_path_of(services[app_name], source)
     assert scene_file is not None
     scene = {b.epc: b.antenna for b in load_scene(scene_file)}
     assert scene == tags and scene
@@ -322,9 +333,11 @@ def test_healthchecks_wherever_depends_on_waits_for_them() -> None:
     store_check = " ".join(services["pml-store"]["healthcheck"]["test"])
     assert f"127.0.0.1:{nginx_listen_port()}/healthz" in store_check
     assert "location = /healthz" in (DOCKER / "nginx.conf").read_text()
-    sim = parse_command(command_of("reader-sim", services["reader-sim"]))
-    sim_check = services["reader-sim"]["healthcheck"]["test"]
-    assert f"('127.0.0.1', {sim.control_port})" in sim_check[-1]
+    for sim_name, _ in SIM_PAIRS.values():
+        sim = parse_command(command_of(sim_name, services[sim_name]))
+        sim_check = services[sim_name]["healthcheck"]["test"]
+        assert f"('127.0.0.1', {sim.control_port})" in sim_check[-1]
+        assert f"{sim.tcp})" not in sim_check[-1]  # the reader port is left to the service
 
 
 def test_interpolation_helper() -> None:

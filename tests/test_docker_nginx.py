@@ -24,7 +24,7 @@ from typing import Any
 
 import httpx
 import pytest
-from test_docker_compose import command_of, compose, environment_of, host_path_of
+from test_docker_compose import SIM_PAIRS, command_of, compose, environment_of, host_path_of
 from test_docker_files import parse_dockerfile
 
 REPO = Path(__file__).resolve().parent.parent
@@ -133,12 +133,14 @@ def test_only_pml_names_are_served(nginx: dict[str, Any]) -> None:
         assert "nginx/" not in r.text
 
 
+@pytest.mark.parametrize("profile", sorted(SIM_PAIRS))
 def test_the_sim_profile_on_loopback_fetches_its_pml_through_nginx(
-    nginx: dict[str, Any], tmp_path: Path
+    nginx: dict[str, Any], tmp_path: Path, profile: str
 ) -> None:
     services = compose()["services"]
+    sim_name, app_name = SIM_PAIRS[profile]
     # The reader simulator, as compose runs it, on free ports of 127.0.0.1.
-    argv = command_of("reader-sim", services["reader-sim"])
+    argv = command_of(sim_name, services[sim_name])
     swaps = {"--tcp": "0", "--control-port": "0", "--host": "127.0.0.1"}
     for flag, value in swaps.items():
         argv[argv.index(flag) + 1] = value
@@ -154,14 +156,15 @@ def test_the_sim_profile_on_loopback_fetches_its_pml_through_nginx(
         assert sim.stdout is not None
         reader_url = sim.stdout.readline().strip()
         control = sim.stdout.readline().strip()
-        assert reader_url.startswith("socket://127.0.0.1:") and control.startswith("control socket://"), (
+        scheme = "tcp" if profile == "sim-llrp" else "socket"
+        assert reader_url.startswith(f"{scheme}://127.0.0.1:") and control.startswith("control socket://"), (
             reader_url, control, (tmp_path / "sim.log").read_text())
-        # The service, with the compose environment of rfid-pose-sim and the image's ENV.
-        service = services["rfid-pose-sim"]
+        # The service, with the compose environment of rfid-pose-sim(-llrp) and the image's ENV.
+        service = services[app_name]
         env = {k: v for k, v in os.environ.items() if not k.startswith("RFID_POSE_")}
         env.update({k: v for k, v in parse_dockerfile()[1][-1].env().items() if k.startswith("RFID_POSE_")})
         env.update(environment_of(service))
-        assert env["RFID_POSE_READER__URL"].startswith("socket://reader-sim:")
+        assert env["RFID_POSE_READER__URL"].startswith(f"{scheme}://{sim_name}:")
         env["RFID_POSE_READER__URL"] = reader_url
         env["RFID_POSE_PML__URL_TEMPLATE"] = _rewrite(
             env["RFID_POSE_PML__URL_TEMPLATE"], "//pml-store:8081/", f"//127.0.0.1:{nginx['port']}/", 1)
