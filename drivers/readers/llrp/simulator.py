@@ -39,7 +39,7 @@ LLRP_FAULTS = ("drop", "unplug", "stop_keepalives", "half_open", "busy", "garbag
 _AT_ONCE = frozenset({"drop", "stop_keepalives", "half_open"})
 VENDOR_PEN = 25882  # Impinj's IANA number: real reports carry its Custom parameters
 _VENDOR_PARAM = p.custom(VENDOR_PEN, 56, b"\x00\x01")  # an Impinj-like custom field to skip
-WRITE_BUFFER_LIMIT = 4 << 20  # bytes queued to a client that does not read; beyond it rounds are skipped
+WRITE_BUFFER_LIMIT = 256 << 10  # bytes queued to a client that lags; beyond it rounds are skipped
 
 
 def _utc_us() -> int:
@@ -59,6 +59,7 @@ class _Session:
         self.tasks: list[asyncio.Task[None]] = []
         self._msg_id = 0
         self.closing = False
+        self._params: dict[tuple[str, int, int], tuple[bytes, bytes]] = {}
 
     def next_id(self) -> int:
         self._msg_id = (self._msg_id + 1) & 0xFFFFFFFF
@@ -156,6 +157,19 @@ class _Session:
         sim.stats["rospecs_added"] += 1
         return p.response(p.ADD_ROSPEC_RESPONSE, msg.id)
 
+    def _tag_param(self, epc: str, antenna: int, rssi: int, stamp: bytes) -> bytes:
+        """The TagReportData of one read; all but the timestamp is made once per tag (the simulator
+        must outrun the driver it measures)."""
+        key = (epc, antenna, rssi)
+        parts = self._params.get(key)
+        if parts is None:
+            if len(self._params) > 100_000:
+                self._params.clear()
+            full = p.TagReport(bytes.fromhex(epc), antenna, rssi, 0, 1).to_param()
+            cut = full.index(bytes((0x80 | p.TV_FIRST_SEEN_UTC,)) + bytes(8)) + 1  # after EPC, antenna, RSSI
+            parts = self._params[key] = (full[:cut], full[cut + 8 :])
+        return parts[0] + stamp + parts[1]
+
     async def _keepalives(self) -> None:
         while True:
             await asyncio.sleep(self.keepalive_ms / 1000)
@@ -177,26 +191,28 @@ class _Session:
             if transport.get_write_buffer_size() > WRITE_BUFFER_LIMIT:
                 sim.stats["rounds_skipped"] += 1  # the client is not reading: a reader's buffer is full
                 continue
-            stamp = _utc_us()
-            reports = [
-                p.TagReport(bytes.fromhex(tag.epc), tag.antenna, round(tag.rssi_dbm), stamp, 1)
-                for tag in sim.field.sample(antennas)
+            stamp = _utc_us().to_bytes(8, "big")
+            params = [
+                self._tag_param(t.epc, t.antenna, round(t.rssi_dbm), stamp)
+                for t in sim.field.sample(antennas)
             ]
             if sim._take("unknown_antenna"):
-                reports.append(p.TagReport(bytes(range(12)), max(sim.antennas) + 1, -60, stamp, 1))
+                params.append(
+                    p.TagReport(bytes(range(12)), max(sim.antennas) + 1, -60, _utc_us(), 1).to_param()
+                )
             if sim._take("garbage"):
                 self.send(
                     p.message(p.RO_ACCESS_REPORT, self.next_id(), p.tlv(p.P_TAG_REPORT_DATA, b"\xff\x00"))
                 )
-            if not reports:
+            if not params:
                 continue
-            n = spec.report_every or len(reports)
-            out = []
-            for i in range(0, len(reports), n):
-                chunk: list[p.TagReport | bytes] = [*reports[i : i + n], _VENDOR_PARAM]
-                out.append(p.ro_access_report(self.next_id(), chunk))
+            n = spec.report_every or len(params)
+            out = [
+                p.message(p.RO_ACCESS_REPORT, self.next_id(), b"".join(params[i : i + n]) + _VENDOR_PARAM)
+                for i in range(0, len(params), n)
+            ]
             sim.stats["reports"] += len(out)
-            sim.stats["tag_reports"] += len(reports)
+            sim.stats["tag_reports"] += len(params)
             self.send(b"".join(out))
 
 
