@@ -24,7 +24,8 @@ and `PresenceTracker`, as `rfid-pose serve` does. Per offered rate it prints:
 The peer in the same run is the codec alone: framing + decoding of the same reports from memory,
 per CPU second (the ceiling no driver on this codec can pass); the driver's reads per CPU second are
 printed as a fraction of it. A round's reads reach presence together, after the whole round's
-bytes are decoded, so with many tags per round the latency is mostly that decoding. Prints tables; asserts nothing.
+bytes are decoded, so with many tags per round the latency is mostly that decoding.
+Prints tables; asserts nothing.
 """
 
 from __future__ import annotations
@@ -35,7 +36,6 @@ import os
 import platform
 import random
 import resource
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -178,8 +178,9 @@ async def main(args: argparse.Namespace) -> None:
     for rate in rates:
         r = await run_rate(rate, args.tags, args.seconds)
         per_core = r["reads_per_s"] / r["cores"] if r["cores"] else float("nan")
+        offered = "max" if rate is None else f"{rate:,.0f}"
         print(
-            f"| {'max' if rate is None else f'{rate:,.0f}'} | {r['sent_per_s']:,.0f} | {r['reads_per_s']:,.0f} "
+            f"| {offered} | {r['sent_per_s']:,.0f} | {r['reads_per_s']:,.0f} "
             f"| {r['cores']:.2f} | {per_core:,.0f} | {r['sock_p50']:.2f} / {r['sock_p99']:.2f} "
             f"| {r['wall_p50']:.2f} / {r['wall_p99']:.2f} | {r['errors']:.0f} | {r['reconnects']:.0f} "
             f"| {per_core / ceiling:.2f} |",
