@@ -269,3 +269,37 @@ async def test_vendor_messages_and_unsolicited_errors_do_not_break_the_stream(si
         got.reads.clear()
         await until(lambda: got.seen(EPC_A))
     assert reader.status().reconnects == 0
+
+
+async def test_the_poller_calls_a_streaming_reader_back_to_back() -> None:
+    """A streaming reader paces itself (inventory() waits for reads), so the poller does not wait
+    its poll interval between rounds: each read reaches the consumer as soon as it is returned."""
+    from drivers.readers.base import Reader, ReaderSettings
+
+    class Pushing(Reader):
+        protocol = "test"
+        streaming = True
+        calls = 0
+
+        async def connect(self) -> None:
+            self._connects += 1
+
+        async def inventory(self) -> list[TagRead]:
+            Pushing.calls += 1
+            await asyncio.sleep(0.001)  # "a report arrived"
+            read = TagRead(EPC_A, 1, None, time.monotonic())
+            self._round_done([read])
+            return [read]
+
+        @property
+        def connected(self) -> bool:
+            return True
+
+        async def close(self) -> None:
+            pass
+
+    got = Collector()
+    reader = Pushing(ReaderSettings("test", "x", poll_interval_s=30.0))
+    async with ReaderPoller(reader, on_round=got):
+        await until(lambda: got.rounds >= 20)  # with a 30 s poll interval, 20 rounds = no pacing
+    assert len(got.reads) >= 20

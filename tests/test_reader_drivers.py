@@ -330,9 +330,11 @@ async def test_miss_probability_skips_some_rounds(sim_factory):
 
 
 def test_registry_and_settings_validation():
-    assert set(READERS) == {"r2000", "bri"}
-    with pytest.raises(ValueError, match="unknown reader protocol 'llrp'"):
-        create_reader("llrp", "socket://127.0.0.1:5084")
+    assert set(READERS) == {"r2000", "bri", "llrp"}
+    with pytest.raises(ValueError, match="unknown reader protocol 'mqtt'"):
+        create_reader("mqtt", "socket://127.0.0.1:5084")
+    with pytest.raises(ValueError, match=r"tcp://HOST:PORT or HOST:PORT"):
+        create_reader("llrp", "socket://127.0.0.1:5084")  # a pyserial URL is not an LLRP one
     with pytest.raises(ValueError, match="unknown reader option"):
         create_reader("bri", "/dev/null", speed=9600)
     with pytest.raises(ValueError, match="1-based"):

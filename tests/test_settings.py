@@ -123,8 +123,8 @@ def test_building_the_parts_checks_what_the_settings_cannot(tmp_path):
 
     with pytest.raises(SettingsError, match="RFID_POSE_READER__URL is not set"):
         build_parts(load_settings())
-    with pytest.raises(SettingsError, match="unknown reader protocol 'llrp'"):
-        build_parts(load_settings(reader={"protocol": "llrp", "url": "/dev/null"}))
+    with pytest.raises(SettingsError, match="unknown reader protocol 'mqtt'"):
+        build_parts(load_settings(reader={"protocol": "mqtt", "url": "/dev/null"}))
     with pytest.raises(SettingsError, match="RFID_POSE_CAMERA__CALIBRATION is not set: a opencv camera"):
         build_parts(load_settings(reader={"url": "/dev/null"}, camera={"source": "opencv:0"}))
     bad = tmp_path / "cal.json"
@@ -133,3 +133,25 @@ def test_building_the_parts_checks_what_the_settings_cannot(tmp_path):
         build_parts(load_settings(reader={"url": "/dev/null"}, camera={"calibration": str(bad)}))
     parts = build_parts(load_settings(reader={"url": "/dev/null"}))
     assert parts.calibration.units == "mm" and tuple(parts.calibration.image_size) == (640, 480)
+
+
+def test_an_llrp_reader_url_is_checked_at_start_in_one_line(monkeypatch):
+    from app.service.app import build_parts
+
+    monkeypatch.setenv("RFID_POSE_READER__PROTOCOL", "llrp")
+    monkeypatch.setenv("RFID_POSE_READER__URL", "/dev/ttyUSB0")
+    with pytest.raises(SettingsError) as err:
+        load_settings()
+    (line,) = str(err.value).splitlines()[1:]
+    assert line.strip().startswith("RFID_POSE_READER__URL: ") and "tcp://HOST:PORT or HOST:PORT" in line
+    monkeypatch.setenv("RFID_POSE_READER__URL", "tcp://192.0.2.7:5084")
+    monkeypatch.setenv("RFID_POSE_READER__KEEPALIVE_S", "2.5")
+    settings = load_settings()
+    assert settings.reader.keepalive_s == 2.5
+    parts = build_parts(settings)  # opens nothing
+    reader = parts.poller.reader
+    assert (reader.protocol, reader.host, reader.port) == ("llrp", "192.0.2.7", 5084)
+    assert reader.settings.keepalive_s == 2.5
+    monkeypatch.setenv("RFID_POSE_READER__KEEPALIVE_S", "0")
+    with pytest.raises(SettingsError, match="RFID_POSE_READER__KEEPALIVE_S"):
+        load_settings()
