@@ -13,6 +13,9 @@ buffer that `inventory()` drains; each KEEPALIVE is answered with KEEPALIVE_ACK.
 two periods (plus a tenth of one for scheduling jitter) is a dead link — the half-open TCP
 connection of a frozen reader or a pulled cable looks exactly like an idle one otherwise — and
 `inventory()` raises `ReaderTimeout`, so the poller reconnects, which re-installs the ROSpec.
+While the socket holds a backlog (the last read filled the whole buffer: reports arrive faster
+than this process decodes them), the KEEPALIVE may be queued behind them, so the verdict waits
+until the backlog is read: the bytes themselves show the reader is alive.
 `close()` sends CLOSE_CONNECTION and waits briefly for its response.
 
 Counted in `status().errors`: open_failed, refused, config, rejected (a setup step answered with
@@ -107,6 +110,7 @@ class LlrpReader(Reader):
         self._attempt: asyncio.Future[int] | None = None
         self._lost: ReaderError | None = None  # the link failed; raised by the next inventory()
         self._last_keepalive = 0.0
+        self._backlog = False
         self._msg_id = 0
         self._antennas = frozenset(settings.antennas)
         self._reported_bad_antennas: set[int] = set()
@@ -140,6 +144,7 @@ class LlrpReader(Reader):
         loop = asyncio.get_running_loop()
         self._writer = writer
         self._lost = None
+        self._backlog = False
         self._framer = p.LlrpFramer()
         self._synced = {"garbage": 0, "oversized": 0}
         self._reads.clear()
@@ -274,7 +279,7 @@ class LlrpReader(Reader):
                 raise exc
         self._sync_counters()
         silent = now() - self._last_keepalive
-        if silent > self.dead_after_s:
+        if silent > self.dead_after_s and not self._backlog:
             await self._drop()
             raise self._fail(
                 ReaderTimeout(
@@ -296,6 +301,7 @@ class LlrpReader(Reader):
                     self._link_lost(ReaderDisconnected(f"{self.where} closed the connection"))
                     return
                 t = now()
+                self._backlog = len(data) == READ_CHUNK  # a full read: more is probably waiting
                 for msg in self._framer.feed(data):
                     self._dispatch(msg, t)
         except OSError as exc:

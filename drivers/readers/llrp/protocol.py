@@ -526,39 +526,84 @@ def decode_reader_event(body: bytes) -> ReaderEvent:
 
 def decode_ro_access_report(body: bytes) -> tuple[list[TagReport], int]:
     """The TagReportData of an RO_ACCESS_REPORT and the number of parameters skipped (vendor and
-    unknown TLVs, survey data). Raises LlrpDecodeError when the report is malformed; reports
-    decoded before the fault are then lost with it (the frame is counted as bad, not half-used)."""
+    unknown TLVs, survey data, TVs not asked for). Raises LlrpDecodeError when the report is
+    malformed; reports decoded before the fault are then lost with it (the frame is counted as
+    bad, not half-used).
+
+    This is the driver's hot path (one call per tag read with N = 1), so it walks the parameters
+    inline instead of through `iter_params`; the checks are the same."""
     out: list[TagReport] = []
     skipped = 0
-    u16, u64 = _U16.unpack_from, _U64.unpack_from
-    for ptype, start, end in iter_params(body):
-        if ptype != P_TAG_REPORT_DATA:
+    n = len(body)
+    pos = 0
+    tlv_at, u64_at, sizes = _TLV.unpack_from, _U64.unpack_from, TV_SIZES
+    while pos < n:
+        if body[pos] & 0x80:
+            size = sizes.get(body[pos] & 0x7F)
+            if size is None:
+                raise LlrpDecodeError(
+                    f"unknown TV parameter type {body[pos] & 0x7F} at byte {pos}: cannot skip it"
+                )
+            pos += 1 + size
+            if pos > n:
+                raise LlrpDecodeError("TV parameter overruns the report")
             skipped += 1
+            continue
+        if n - pos < 4:
+            raise LlrpDecodeError(f"truncated parameter header at byte {pos}")
+        word, length = tlv_at(body, pos)
+        end = pos + length
+        if length < 4 or end > n:
+            raise LlrpDecodeError(f"parameter {word & 0x3FF} length {length} overruns the report")
+        if word & 0x3FF != P_TAG_REPORT_DATA:
+            skipped += 1
+            pos = end
             continue
         epc: bytes | None = None
         antenna = rssi = first = count = None
-        for t, s, e in iter_params(body, start, end):
-            if t == TV_EPC96:
-                epc = body[s:e]
-            elif t == TV_ANTENNA_ID:
-                antenna = u16(body, s)[0]
-            elif t == TV_PEAK_RSSI:
-                rssi = body[s] - 256 if body[s] > 127 else body[s]
-            elif t == TV_FIRST_SEEN_UTC:
-                first = u64(body, s)[0]
-            elif t == TV_TAG_SEEN_COUNT:
-                count = u16(body, s)[0]
-            elif t == P_EPC_DATA:
-                bits = _u16(body, s, e)
-                nbytes = (bits + 7) // 8
-                if s + 2 + nbytes > e:
-                    raise LlrpDecodeError("EPCData shorter than its bit count")
-                epc = body[s + 2 : s + 2 + nbytes]
+        i = pos + 4
+        while i < end:
+            b = body[i]
+            if b & 0x80:
+                t = b & 0x7F
+                size = sizes.get(t)
+                if size is None:
+                    raise LlrpDecodeError(f"unknown TV parameter type {t} at byte {i}: cannot skip it")
+                nxt = i + 1 + size
+                if nxt > end:
+                    raise LlrpDecodeError(f"TV parameter {t} overruns its TagReportData")
+                if t == TV_EPC96:
+                    epc = body[i + 1 : nxt]
+                elif t == TV_ANTENNA_ID:
+                    antenna = (body[i + 1] << 8) | body[i + 2]
+                elif t == TV_PEAK_RSSI:
+                    rssi = body[i + 1] - 256 if body[i + 1] > 127 else body[i + 1]
+                elif t == TV_FIRST_SEEN_UTC:
+                    first = u64_at(body, i + 1)[0]
+                elif t == TV_TAG_SEEN_COUNT:
+                    count = (body[i + 1] << 8) | body[i + 2]
+                else:
+                    skipped += 1
             else:
-                skipped += 1
+                if end - i < 4:
+                    raise LlrpDecodeError(f"truncated parameter header at byte {i}")
+                w, ln = tlv_at(body, i)
+                nxt = i + ln
+                if ln < 4 or nxt > end:
+                    raise LlrpDecodeError(f"parameter {w & 0x3FF} length {ln} overruns its TagReportData")
+                if w & 0x3FF == P_EPC_DATA:
+                    bits = _u16(body, i + 4, nxt)
+                    nbytes = (bits + 7) // 8
+                    if i + 6 + nbytes > nxt:
+                        raise LlrpDecodeError("EPCData shorter than its bit count")
+                    epc = body[i + 6 : i + 6 + nbytes]
+                else:
+                    skipped += 1
+            i = nxt
         if epc is None:
             raise LlrpDecodeError("TagReportData without an EPC")
         out.append(TagReport(epc, antenna, rssi, first, count))
+        pos = end
     return out, skipped
 
 
