@@ -8,7 +8,8 @@ The simulated LLRP reader runs as a separate process (`rfid-pose reader-sim --pr
 a network reader is, with `--tags` tags spread over 4 antennas and one inventory round every
 tags/rate seconds; each tag read is one RO_ACCESS_REPORT (the ROSpec's N = 1, what the driver asks
 for), with an Impinj-like vendor parameter to skip. This process runs the real driver, the poller
-and `PresenceTracker`, as `rfid-pose serve` does. Per offered rate it prints:
+and `PresenceTracker`, as `rfid-pose serve` does (on uvloop, as serve runs, unless
+--asyncio-loop). Per offered rate it prints:
 
 - reads/s reaching presence, and how many the simulator sent (nothing may be lost); "max" lets the
   simulator go as fast as it can: beyond what the driver's process gets of the CPU, reports queue
@@ -197,4 +198,13 @@ if __name__ == "__main__":
     )
     ap.add_argument("--tags", type=int, default=100, help="tags in the field (spread over 4 antennas)")
     ap.add_argument("--seconds", type=float, default=5.0, help="measured time per rate")
-    asyncio.run(main(ap.parse_args()))
+    ap.add_argument("--asyncio-loop", action="store_true", help="the default asyncio loop, not uvloop")
+    ns = ap.parse_args()
+    try:
+        import uvloop  # what `rfid-pose serve` runs on (uvicorn[standard])
+    except ImportError:
+        uvloop = None
+    factory = None if ns.asyncio_loop or uvloop is None else uvloop.new_event_loop
+    print(f"# event loop: {'uvloop' if factory else 'asyncio'}")
+    with asyncio.Runner(loop_factory=factory) as runner:
+        runner.run(main(ns))
