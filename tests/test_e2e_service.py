@@ -162,3 +162,28 @@ async def test_pose_over_rest_and_websocket_matches_the_simulated_truth(tmp_path
         results = [(p.popen.args[3], *p.stop()) for p in reversed(procs)]
     for name, code, err in results:
         assert code == 0, f"{name} exited {code}: {err[-2000:]}"
+
+
+async def test_the_demo_runs_on_the_simulated_llrp_reader() -> None:
+    demo = Proc("demo", "--protocol", "llrp", "--port", "0", "--still", "--seed", "3")
+    try:
+        url = demo.first_line()
+        async with httpx.AsyncClient(base_url=url, timeout=30) as client:
+            for _ in range(600):
+                try:
+                    poses = (await client.get("/poses")).json()
+                    if any(p["status"] == "ok" for p in poses):
+                        break
+                except httpx.TransportError:
+                    pass
+                await asyncio.sleep(0.1)
+            else:
+                raise AssertionError("the LLRP demo posed nothing")
+            ready = (await client.get("/readyz")).json()
+            reader = ready["components"]["reader"]["info"]
+            assert reader["protocol"] == "llrp" and reader["url"].startswith("tcp://127.0.0.1:")
+            assert reader["errors"] == {} and reader["reconnects"] == 0
+    finally:
+        code, err = demo.stop()
+    assert code == 0, err[-2000:]
+    assert "LLRP reader 127.0.0.1:" in err and "connected (4 antennas" in err
