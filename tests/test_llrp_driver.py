@@ -151,6 +151,25 @@ async def test_keepalive_silence_is_a_dead_link_within_two_periods(
     assert sim.stats["rospecs_added"] == 2
 
 
+async def test_a_client_behind_its_reader_waits_longer_for_the_keepalive(sim: LlrpSimulator) -> None:
+    """Reports that arrive late (their reader timestamps are old: a queue in between) mean the
+    KEEPALIVE may be queued too, so the dead-link verdict is put off by that lag, at most by one
+    more `dead_after_s`."""
+    period = 0.4
+    sim.field.put(EPC_A, 1)
+    got = Collector()
+    reader = reader_for(sim, keepalive_s=period)
+    async with poller_for(reader, got):
+        await until(lambda: reader.keepalives >= 1 and len(got.reads) > 5)  # the clocks' offset is known
+        sim.report_delay_s = 5.0  # far behind: the cap applies
+        sim.inject("stop_keepalives")
+        await until(lambda: reader.status().reconnects == 1)
+    st = reader.status()
+    assert st.last_error is not None and "no KEEPALIVE" in st.last_error
+    silent = float(st.last_error.split(" for ")[1].split(" s ")[0])
+    assert 2 * reader.dead_after_s - 0.1 <= silent <= 2 * reader.dead_after_s + 1.5, st.last_error
+
+
 async def test_a_second_client_is_refused_with_a_clear_message_and_retried(sim: LlrpSimulator) -> None:
     first = reader_for(sim)
     await first.connect()

@@ -13,9 +13,11 @@ buffer that `inventory()` drains; each KEEPALIVE is answered with KEEPALIVE_ACK.
 two periods (plus a tenth of one for scheduling jitter) is a dead link — the half-open TCP
 connection of a frozen reader or a pulled cable looks exactly like an idle one otherwise — and
 `inventory()` raises `ReaderTimeout`, so the poller reconnects, which re-installs the ROSpec.
-While the socket holds a backlog (the last read filled the whole buffer: reports arrive faster
-than this process decodes them), the KEEPALIVE may be queued behind them, so the verdict waits
-until the backlog is read: the bytes themselves show the reader is alive.
+When this process falls behind the reader (reports arrive faster than it gets CPU to decode
+them), the KEEPALIVE waits in the socket behind them; so the verdict is put off by how far behind
+the newest report is: its FirstSeenTimestampUTC against the wall clock, relative to the smallest
+such offset seen on this connection (which absorbs the clocks' skew), at most by one more
+`dead_after_s` (a clock step on the reader cannot blind the watchdog).
 `close()` sends CLOSE_CONNECTION and waits briefly for its response.
 
 Counted in `status().errors`: open_failed, refused, config, rejected (a setup step answered with
@@ -31,6 +33,7 @@ import asyncio
 import contextlib
 import logging
 import re
+import time
 from collections import deque
 from collections.abc import Callable
 from urllib.parse import urlsplit
@@ -85,9 +88,7 @@ def parse_llrp_url(url: str) -> tuple[str, int]:
     m = _HOST_PORT.fullmatch(url.strip())
     port = int(m.group(2)) if m and m.group(2) else p.PORT
     if m is None or not 1 <= port <= 65535:
-        raise ValueError(
-            f"an LLRP reader URL is tcp://HOST:PORT or HOST:PORT (LLRP's port is {p.PORT})"
-        )
+        raise ValueError(f"an LLRP reader URL is tcp://HOST:PORT or HOST:PORT (LLRP's port is {p.PORT})")
     host = urlsplit(f"tcp://{m.group(1)}").hostname or m.group(1)
     return host, port
 
@@ -110,7 +111,8 @@ class LlrpReader(Reader):
         self._attempt: asyncio.Future[int] | None = None
         self._lost: ReaderError | None = None  # the link failed; raised by the next inventory()
         self._last_keepalive = 0.0
-        self._backlog = False
+        self._offset_min: float | None = None  # smallest wall clock - reader clock seen (skew + latency)
+        self._lag = 0.0  # how far the newest report is behind, beyond that smallest offset
         self._msg_id = 0
         self._antennas = frozenset(settings.antennas)
         self._reported_bad_antennas: set[int] = set()
@@ -125,6 +127,11 @@ class LlrpReader(Reader):
     def dead_after_s(self) -> float:
         """Silence (no KEEPALIVE) after which the link counts as dead."""
         return self.settings.keepalive_s * (2 + KEEPALIVE_GRACE)
+
+    def _patience(self) -> float:
+        """Silence tolerated now: `dead_after_s`, plus how far behind the reader this process is."""
+        dead = self.dead_after_s
+        return dead + min(self._lag, dead)
 
     @property
     def connected(self) -> bool:
@@ -144,7 +151,8 @@ class LlrpReader(Reader):
         loop = asyncio.get_running_loop()
         self._writer = writer
         self._lost = None
-        self._backlog = False
+        self._offset_min = None
+        self._lag = 0.0
         self._framer = p.LlrpFramer()
         self._synced = {"garbage": 0, "oversized": 0}
         self._reads.clear()
@@ -267,7 +275,7 @@ class LlrpReader(Reader):
             raise self._fail(ReaderNotConnected("connect() first"))
         assert self._wake is not None
         if not self._reads:
-            wait = min(self.settings.poll_interval_s, self._last_keepalive + self.dead_after_s - now())
+            wait = min(self.settings.poll_interval_s, self._last_keepalive + self._patience() - now())
             if wait > 0:
                 self._wake.clear()
                 with contextlib.suppress(TimeoutError):  # a quiet field: an empty round
@@ -279,7 +287,7 @@ class LlrpReader(Reader):
                 raise exc
         self._sync_counters()
         silent = now() - self._last_keepalive
-        if silent > self.dead_after_s and not self._backlog:
+        if silent > self._patience():
             await self._drop()
             raise self._fail(
                 ReaderTimeout(
@@ -301,7 +309,6 @@ class LlrpReader(Reader):
                     self._link_lost(ReaderDisconnected(f"{self.where} closed the connection"))
                     return
                 t = now()
-                self._backlog = len(data) == READ_CHUNK  # a full read: more is probably waiting
                 for msg in self._framer.feed(data):
                     self._dispatch(msg, t)
         except OSError as exc:
@@ -384,6 +391,12 @@ class LlrpReader(Reader):
                     r.first_seen_us / 1e6 if r.first_seen_us is not None else None,
                 )
             )
+        stamp = reports[-1].first_seen_us if reports else None
+        if stamp is not None:
+            offset = time.time() - stamp / 1e6
+            if self._offset_min is None or offset < self._offset_min:
+                self._offset_min = offset
+            self._lag = offset - self._offset_min
         if self._wake is not None:
             self._wake.set()
 

@@ -191,7 +191,7 @@ class _Session:
             if transport.get_write_buffer_size() > WRITE_BUFFER_LIMIT:
                 sim.stats["rounds_skipped"] += 1  # the client is not reading: a reader's buffer is full
                 continue
-            stamp = _utc_us().to_bytes(8, "big")
+            stamp = (_utc_us() - round(sim.report_delay_s * 1e6)).to_bytes(8, "big")
             params = [
                 self._tag_param(t.epc, t.antenna, round(t.rssi_dbm), stamp)
                 for t in sim.field.sample(antennas)
@@ -235,6 +235,9 @@ class LlrpSimulator(ReaderSimulator):
             raise ValueError("round_s must be > 0")
         super().__init__("llrp", field, antennas=antennas, seed=seed, unplug_downtime_s=unplug_downtime_s)
         self.round_s = round_s
+        # Reports leave this long after their tags were seen (their FirstSeenTimestampUTC is this
+        # old): what a client sees of a queue between reader and itself.
+        self.report_delay_s = 0.0
         self.rospecs: dict[int, p.ROSpecInfo] = {}
         self.session: _Session | None = None
         self._server: asyncio.Server | None = None
