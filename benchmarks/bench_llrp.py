@@ -13,8 +13,8 @@ and `PresenceTracker`, as `rfid-pose serve` does (on uvloop, as serve runs, unle
 
 - reads/s reaching presence, and how many the simulator sent (nothing may be lost); "max" lets the
   simulator go as fast as it can: beyond what the driver's process gets of the CPU, reports queue
-  up, so does the reader's KEEPALIVE behind them, and after two periods the driver takes the link
-  for dead and reconnects (SPEC §13: it cannot tell a frozen reader from one it is behind on);
+  up, and so does the reader's KEEPALIVE behind them (the driver waits longer for it by how far
+  behind the reports' timestamps are, at most twice as long, then reconnects);
 - CPU of this process over the same wall time, in cores (getrusage user + system): the target is
   >= 5,000 tag reports/s with one core spare on a 2-core machine, i.e. this process under 1.0;
 - latency per read: "socket->presence" from `TagRead.seen_at` (stamped when the bytes came off the
