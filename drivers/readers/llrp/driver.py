@@ -111,6 +111,7 @@ class LlrpReader(Reader):
         self._attempt: asyncio.Future[int] | None = None
         self._lost: ReaderError | None = None  # the link failed; raised by the next inventory()
         self._last_keepalive = 0.0
+        self._ready = False  # setup done: a loss from now on is counted when it happens
         self._offset_min: float | None = None  # smallest wall clock - reader clock seen (skew + latency)
         self._lag = 0.0  # how far the newest report is behind, beyond that smallest offset
         self._msg_id = 0
@@ -151,6 +152,7 @@ class LlrpReader(Reader):
         loop = asyncio.get_running_loop()
         self._writer = writer
         self._lost = None
+        self._ready = False
         self._offset_min = None
         self._lag = 0.0
         self._framer = p.LlrpFramer()
@@ -165,15 +167,15 @@ class LlrpReader(Reader):
             except p.LlrpDecodeError as exc:
                 raise ReaderSetupRejected(f"{self.where}: undecodable answer during setup: {exc}") from None
         except ReaderError as exc:
-            lost = self._lost
+            # Counted here, once: a refusal is followed by the reader closing the socket, and that
+            # loss must not count as a second error.
             if isinstance(exc, ReaderConfigMismatch | ReaderSetupRejected):
                 await self.close()  # the link works: leave it politely, with CLOSE_CONNECTION
             else:
                 await self._drop()
-            if lost is exc:
-                raise  # the pump counted it when the link went
             raise self._fail(exc) from exc
         self._connects += 1
+        self._ready = True
         self._last_keepalive = now()
 
     async def _setup(self) -> None:
@@ -321,7 +323,7 @@ class LlrpReader(Reader):
     def _link_lost(self, exc: ReaderError) -> None:
         if self._lost is not None or self._writer is None:
             return
-        self._lost = self._fail(exc)
+        self._lost = self._fail(exc) if self._ready else exc  # during setup, connect() counts it
         for waiter in self._pending.values():
             if not waiter.done():
                 waiter.set_exception(exc)
@@ -460,3 +462,4 @@ class LlrpReader(Reader):
                 waiter.cancel()
         self._pending.clear()
         self._lost = None
+        self._ready = False
