@@ -107,9 +107,13 @@ class ReaderSettings(BaseModel):
 
     @field_validator("antennas")
     @classmethod
-    def _one_based(cls, v: list[int]) -> list[int]:
+    def _one_based(cls, v: list[int], info: ValidationInfo) -> list[int]:
+        if v == [0]:
+            if info.data.get("protocol") != "llrp":
+                raise ValueError("must be one or more 1-based antenna numbers (0, all antennas, is for llrp)")
+            return v
         if not v or any(not 1 <= a <= 255 for a in v):
-            raise ValueError("must be one or more 1-based antenna numbers")
+            raise ValueError("must be one or more 1-based antenna numbers (llrp: or 0 for all)")
         return v
 
     def reader_options(self) -> dict[str, Any]:

@@ -322,3 +322,16 @@ async def test_the_poller_calls_a_streaming_reader_back_to_back() -> None:
     async with ReaderPoller(reader, on_round=got):
         await until(lambda: got.rounds >= 20)  # with a 30 s poll interval, 20 rounds = no pacing
     assert len(got.reads) >= 20
+
+
+async def test_antenna_zero_reads_every_antenna_the_reader_has(sim: LlrpSimulator) -> None:
+    sim.field.put(EPC_A, 1)
+    sim.field.put(EPC_B, 4)
+    got = Collector()
+    reader = reader_for(sim, antennas="0")
+    async with poller_for(reader, got) as poller:
+        await until(lambda: got.seen(EPC_A, 1) and got.seen(EPC_B, 4))
+        assert sim.rospecs[1].antennas == (0,)  # the AISpec says "all"
+        sim.handle_control("fault unknown_antenna")  # antenna 5: beyond the reader's 4
+        await until(lambda: poller.status().errors.get("unknown_antenna", 0) == 1)
+    assert {r.antenna for r in got.reads} == {1, 4}

@@ -155,3 +155,15 @@ def test_an_llrp_reader_url_is_checked_at_start_in_one_line(monkeypatch):
     monkeypatch.setenv("RFID_POSE_READER__KEEPALIVE_S", "0")
     with pytest.raises(SettingsError, match="RFID_POSE_READER__KEEPALIVE_S"):
         load_settings()
+
+
+def test_antenna_zero_means_all_for_llrp_only():
+    from drivers.readers.registry import create_reader
+
+    assert load_settings(reader={"protocol": "llrp", "url": "h:5084", "antennas": "0"}).reader.antennas == [0]
+    with pytest.raises(SettingsError, match=r"ANTENNAS: .*\(0, all antennas, is for llrp\)"):
+        load_settings(reader={"protocol": "r2000", "url": "/dev/null", "antennas": "0"})
+    with pytest.raises(SettingsError, match="RFID_POSE_READER__ANTENNAS"):
+        load_settings(reader={"protocol": "llrp", "url": "h:5084", "antennas": "0,1"})
+    with pytest.raises(ValueError, match=r"antenna 0 .* is for LLRP readers"):
+        create_reader("bri", "/dev/null", antennas="0")

@@ -55,14 +55,16 @@ class ReaderSettings:
     url: str
     baudrate: int = 115200
     address: int = 1  # R2000 reader address (0xFF broadcast); unused by BRI
-    antennas: tuple[int, ...] = (1,)  # 1-based
+    antennas: tuple[int, ...] = (1,)  # 1-based; (0,) alone = all the reader has (LLRP only)
     poll_interval_s: float = 0.1  # start-to-start period of inventory rounds (used by ReaderPoller)
     reply_timeout_s: float = 1.0  # longest silence allowed while a reply is due
     keepalive_s: float = 5.0  # LLRP: KEEPALIVE period asked of the reader; two missed = dead link
 
     def __post_init__(self) -> None:
-        if not self.antennas or any(not 1 <= a <= 255 for a in self.antennas):
-            raise ValueError(f"antennas must be 1-based antenna numbers, got {self.antennas!r}")
+        if self.antennas != (0,) and (not self.antennas or any(not 1 <= a <= 255 for a in self.antennas)):
+            raise ValueError(
+                f"antennas must be 1-based antenna numbers (or 0 alone: all antennas), got {self.antennas!r}"
+            )
         if self.reply_timeout_s <= 0 or self.poll_interval_s < 0:
             raise ValueError("reply_timeout_s must be > 0 and poll_interval_s >= 0")
         if self.keepalive_s <= 0:

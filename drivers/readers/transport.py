@@ -322,6 +322,10 @@ class SerialReader(Reader, Generic[T]):
     """
 
     def __init__(self, settings: ReaderSettings) -> None:
+        if 0 in settings.antennas:
+            raise ValueError(
+                "antenna 0 (all antennas) is for LLRP readers; serial readers need 1-based numbers"
+            )
         super().__init__(settings)
         self._link: SerialLink[T] | None = None
         self._synced: dict[str, int] = {}

@@ -115,6 +115,7 @@ class LlrpReader(Reader):
         self._offset_min: float | None = None  # smallest wall clock - reader clock seen (skew + latency)
         self._lag = 0.0  # how far the newest report is behind, beyond that smallest offset
         self._msg_id = 0
+        self._all_antennas = settings.antennas == (0,)  # AntennaID 0: every antenna of the reader
         self._antennas = frozenset(settings.antennas)
         self._reported_bad_antennas: set[int] = set()
         self.keepalives = 0
@@ -198,6 +199,8 @@ class LlrpReader(Reader):
             )
         caps = p.decode_capabilities((await self._request(lambda i: p.get_reader_capabilities(i, 1))).body)
         self.capabilities = caps
+        if self._all_antennas:
+            self._antennas = frozenset(range(1, caps.max_antennas + 1))
         missing = sorted(a for a in self.settings.antennas if a > caps.max_antennas)
         if missing:
             raise ReaderConfigMismatch(
@@ -226,7 +229,7 @@ class LlrpReader(Reader):
             caps.model,
             caps.firmware,
             ROSPEC_ID,
-            ",".join(map(str, self.settings.antennas)),
+            ",".join(map(str, sorted(self._antennas))) + (" (all)" if self._all_antennas else ""),
             self.settings.keepalive_s,
         )
 
@@ -377,7 +380,7 @@ class LlrpReader(Reader):
             if len(epc) != EPC_HEX_DIGITS:
                 self._count("unsupported_epc")
                 continue
-            antenna = r.antenna if r.antenna is not None else self.settings.antennas[0]
+            antenna = r.antenna if r.antenna is not None else max(1, self.settings.antennas[0])
             if antenna not in allowed:
                 self._unknown_antenna(antenna)
                 continue
