@@ -335,3 +335,22 @@ async def test_antenna_zero_reads_every_antenna_the_reader_has(sim: LlrpSimulato
         sim.handle_control("fault unknown_antenna")  # antenna 5: beyond the reader's 4
         await until(lambda: poller.status().errors.get("unknown_antenna", 0) == 1)
     assert {r.antenna for r in got.reads} == {1, 4}
+
+
+async def test_a_four_gigabyte_length_is_refused_and_the_watchdog_restores_the_stream(
+    sim: LlrpSimulator,
+) -> None:
+    """The refused message's bytes are skipped as they come (nothing is allocated), which swallows
+    the stream after it too; the missing keepalives then reconnect, and reads come back."""
+    sim.field.put(EPC_A, 1)
+    got = Collector()
+    reader = reader_for(sim, keepalive_s=0.3)
+    async with poller_for(reader, got) as poller:
+        await until(lambda: got.seen(EPC_A))
+        assert sim.session is not None
+        sim.session.send(bytes.fromhex("043D") + b"\xff\xff\xff\xff" + b"\x00\x00\x00\x09")
+        await until(lambda: reader.status().reconnects == 1)
+        got.reads.clear()
+        await until(lambda: got.seen(EPC_A))
+        st = poller.status()
+    assert st.errors.get("oversized") == 1 and st.errors.get("timeout") == 1, st.errors
