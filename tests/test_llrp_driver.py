@@ -354,3 +354,15 @@ async def test_a_four_gigabyte_length_is_refused_and_the_watchdog_restores_the_s
         await until(lambda: got.seen(EPC_A))
         st = poller.status()
     assert st.errors.get("oversized") == 1 and st.errors.get("timeout") == 1, st.errors
+
+
+async def test_a_reader_that_accepts_but_never_answers_is_a_clear_timeout(sim: LlrpSimulator) -> None:
+    assert sim.handle_control("fault half_open") == "ok"  # nobody connected: the next connection
+    sim.field.put(EPC_A, 1)
+    got = Collector()
+    reader = create_reader("llrp", f"127.0.0.1:{sim.port}", reply_timeout_s=0.3, keepalive_s=0.5)
+    async with poller_for(reader, got) as poller:
+        await until(lambda: got.seen(EPC_A))  # the second attempt gets a working session
+        st = poller.status()
+    assert st.errors.get("timeout") == 1, st.errors
+    assert sim.stats["applied_half_open"] == 1

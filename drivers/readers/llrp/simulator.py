@@ -14,8 +14,9 @@ client must skip.
 Faults (`inject(kind, count)`, or ``fault KIND [COUNT]`` on the control channel). At once, on the
 connected client: ``drop`` (the TCP connection is reset; the reader keeps listening), ``unplug``
 (connections reset and the port closed for `unplug_downtime_s`), ``stop_keepalives`` (reports go
-on, KEEPALIVEs stop), ``half_open`` (the reader freezes: it neither reads nor sends, the
-connection stays open). Queued for the next `count` occasions: ``busy`` (a connection is refused as
+on, KEEPALIVEs stop), ``half_open`` (the reader freezes: it answers nothing any more, the
+connection stays open; with nobody connected, the next connection is accepted and never
+answered). Queued for the next `count` occasions: ``busy`` (a connection is refused as
 if another client were connected), ``garbage`` (a well-framed RO_ACCESS_REPORT whose body does
 not decode, sent before the next report), ``unknown_antenna`` (the next round also reports a tag
 on an antenna the reader does not have).
@@ -275,6 +276,7 @@ class LlrpSimulator(ReaderSimulator):
                     await writer.drain()
                 return
             session = self.session = _Session(self, writer)
+            session.frozen = self._take("half_open")  # queued while nobody was connected
             try:
                 session.send(p.reader_event(session.next_id(), _utc_us(), [p.connection_attempt_event(0)]))
                 while not session.closing:
@@ -306,6 +308,8 @@ class LlrpSimulator(ReaderSimulator):
             self.stats[f"injected_{fault}"] += 1
             session = self.session
             if session is None:
+                if fault == "half_open":  # the next connection is accepted and never answered
+                    self._pending[fault] += count
                 return
             self.stats[f"applied_{fault}"] += 1
             if fault == "drop":
