@@ -67,6 +67,9 @@ class Pose(BaseModel):
     quality: PoseQuality | None = None
     antenna: int | None = None
     urn: str | None = Field(default=None, description="GS1 pure-identity URN of the EPC, where it decodes")
+    station: str | None = Field(
+        default=None, description="station that posed it (MQTT and the fleet view, SPEC §14); null on a station"
+    )
 
 
 class Problem(BaseModel):

@@ -10,11 +10,20 @@ names the variable the user would set (`RFID_POSE_READER__POLL_INTERVAL_S: ...`)
 
 from __future__ import annotations
 
+import re
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SecretStr,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 from pydantic_settings import (
     BaseSettings,
     NoDecode,
@@ -216,6 +225,81 @@ class WsSettings(BaseModel):
     )
 
 
+def default_station() -> str:
+    """The host name, every character outside [A-Za-z0-9_-] made `-` (SPEC §14)."""
+    import socket
+
+    return station_id_from(socket.gethostname())
+
+
+def station_id_from(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_-]", "-", name) or "station"
+
+
+class MqttSettings(BaseModel):
+    """Publishing poses to an MQTT broker (SPEC §14); off while `url` is unset."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    url: str | None = Field(
+        default=None, description="broker URL, mqtt://host:1883 or mqtts://host:8883; unset = no MQTT"
+    )
+    topic_prefix: str = Field(default="rfid-pose", description="first topic level(s): {prefix}/{station}/...")
+    username: str | None = Field(default=None, description="user name for the broker")
+    password: SecretStr | None = Field(default=None, description="password for the broker")
+    qos: int = Field(default=1, ge=0, le=2, description="QoS of every message (0, 1, 2)")
+    ca_file: Path | None = Field(
+        default=None, description="CA bundle (PEM) that signs the broker's certificate (mqtts://)"
+    )
+    keepalive_s: int = Field(default=30, ge=5, le=3600, description="MQTT keepalive; the will fires after 1.5x")
+    outbox_max: int = Field(
+        default=10_000, ge=1, le=1_000_000, description="distinct messages waiting for the broker at most"
+    )
+
+    @field_validator("url")
+    @classmethod
+    def _url(cls, v: str | None) -> str | None:
+        if v is None or not v.strip():
+            return None
+        from urllib.parse import urlsplit
+
+        v = v.strip()
+        parts = urlsplit(v)
+        if parts.scheme not in ("mqtt", "mqtts"):
+            raise ValueError("must be mqtt://host[:port] or mqtts://host[:port]")
+        try:
+            parts.port  # noqa: B018 (raises ValueError for a bad port)
+        except ValueError:
+            raise ValueError("has a bad port number") from None
+        if not parts.hostname:
+            raise ValueError("has no host name")
+        if parts.path not in ("", "/") or parts.query or parts.fragment:
+            raise ValueError("must be only scheme://host[:port] (give the topic prefix separately)")
+        if parts.username is not None or parts.password is not None:
+            raise ValueError("must not carry credentials: use RFID_POSE_MQTT__USERNAME / __PASSWORD")
+        return v
+
+    @field_validator("topic_prefix")
+    @classmethod
+    def _prefix(cls, v: str) -> str:
+        if not v or v.startswith("/") or v.endswith("/") or "//" in v or any(c in v for c in "+#\x00"):
+            raise ValueError("must be topic levels like rfid-pose or site/hall-2, without + # or empty levels")
+        return v
+
+    @model_validator(mode="after")
+    def _credentials(self) -> MqttSettings:
+        if self.password is not None and not self.username:
+            raise ValueError("RFID_POSE_MQTT__PASSWORD is set without RFID_POSE_MQTT__USERNAME")
+        return self
+
+    @field_validator("ca_file")
+    @classmethod
+    def _ca_exists(cls, v: Path | None) -> Path | None:
+        if v is not None and not v.is_file():
+            raise ValueError(f"CA file {str(v)!r} does not exist")
+        return v
+
+
 class Settings(BaseSettings):
     """All settings of `rfid-pose serve`; build with `load_settings`, which also reads `--config`."""
 
@@ -233,6 +317,11 @@ class Settings(BaseSettings):
     pose: PoseSettings = Field(default_factory=PoseSettings)
     http: HttpSettings = Field(default_factory=HttpSettings)
     ws: WsSettings = Field(default_factory=WsSettings)
+    mqtt: MqttSettings = Field(default_factory=MqttSettings)
+    station: str = Field(
+        default_factory=default_station,
+        description="station id in MQTT topics and poses, [A-Za-z0-9_-]+; default the host name",
+    )
     api_token: SecretStr | None = Field(
         default=None, description="when set, every route but /healthz needs Authorization: Bearer <token>"
     )
@@ -245,6 +334,13 @@ class Settings(BaseSettings):
             return None  # an empty variable means "no token", not "the empty token"
         if len(v.get_secret_value()) < 8:
             raise ValueError("must be at least 8 characters (or unset for no authentication)")
+        return v
+
+    @field_validator("station")
+    @classmethod
+    def _station(cls, v: str) -> str:
+        if not re.fullmatch(r"[A-Za-z0-9_-]+", v):
+            raise ValueError("must be letters, digits, '_' and '-' only (it is an MQTT topic level)")
         return v
 
     @classmethod
@@ -281,7 +377,10 @@ def format_validation_error(exc: ValidationError, *, from_file: bool = False) ->
         # Never echo a token back into a log.
         shown = (
             ""
-            if "api_token" in loc or "input" not in err or isinstance(err["input"], dict)
+            if "api_token" in loc
+            or "password" in loc
+            or "input" not in err
+            or ("mqtt" in loc and "@" in str(err["input"]))  # a URL with credentials in it or isinstance(err["input"], dict)
             else f" (got {err['input']!r})"
         )
         lines.append(f"{_where(loc, from_file) if loc else 'settings'}: {msg}{shown}")

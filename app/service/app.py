@@ -217,13 +217,23 @@ def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
     metrics_ = ServiceMetrics()
     hub = Hub(max_lag_s=settings.ws.max_lag_s, max_pending=settings.ws.max_pending)
 
+    pose_sinks: list[Any] = []  # adapters fed with every change, like the hub (the MQTT publisher)
+
     def on_change(stored: StoredPose) -> None:
         if stored.pose.epc is not None:
             hub.publish(stored.pose.epc, stored.json.decode())
+            for sink in pose_sinks:
+                sink(stored)
 
     store = PoseStore(on_change=on_change)
     svc = Service(settings=settings, store=store, hub=hub, metrics=metrics_)
     metrics_.add_collector(lambda: _collect(svc))
+    from app.mqtt.publisher import publisher_from_settings
+
+    mqtt = publisher_from_settings(settings, snapshot=store.all)  # None while RFID_POSE_MQTT__URL is unset
+    if mqtt is not None:
+        pose_sinks.append(mqtt.offer)
+        metrics_.add_collector(mqtt.collect)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -249,6 +259,8 @@ def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
             workers=settings.pose.workers,
         )
         hub.start()
+        if mqtt is not None:
+            await mqtt.start()
         lag = asyncio.create_task(metrics_.watch_loop_lag(), name="loop lag")
         await orch.start()
         svc.orchestrator = orch
@@ -270,6 +282,8 @@ def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
             with contextlib.suppress(asyncio.CancelledError):
                 await lag
             await orch.stop()
+            if mqtt is not None:
+                await mqtt.stop()  # after the orchestrator: its last changes go out before `offline`
             log.info("service stopped")
 
     app = FastAPI(
@@ -282,6 +296,7 @@ def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.service = svc
+    app.state.mqtt = mqtt
     install_problem_handlers(app)
     for module in (poses, tags, detect, health, metrics, ws, frame, dashboard):
         app.include_router(module.router)
