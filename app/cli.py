@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "reader-sim": ("app.commands.reader_sim", "simulate an RFID reader on a pseudo-terminal or TCP port"),
     "pml-store": ("app.commands.pml_store", "serve a directory of PML files over HTTP (ONS stand-in)"),
     "calibrate": ("app.commands.calibrate", "make and check camera calibration files"),
+    "fleet": ("app.commands.fleet", "the view of every station on an MQTT broker (warehouse controller)"),
 }
 
 

@@ -1,0 +1,125 @@
+"""`create_fleet_app(settings)`: the fleet view as a FastAPI app; its lifespan owns the broker
+subscription. The pose store, hub, middleware (token, metrics, the fast `GET /pose/<hex>` path) and
+the websocket route are the station's own, so a client cannot tell a fleet answer from a station's
+but by `station`."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import time
+from collections.abc import AsyncIterator, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+
+from app import __version__
+from app.fleet.routes import router as fleet_router
+from app.fleet.subscriber import FleetSubscriber
+from app.fleet.view import FleetView
+from app.mqtt.broker import broker_from_settings
+from app.service.hub import Hub
+from app.service.metrics import ServiceMetrics, counter, gauge, labelled_counter
+from app.service.middleware import ServiceMiddleware
+from app.service.pose_store import StoredPose
+from app.service.problems import install_problem_handlers
+from app.service.routes import metrics, ws
+from app.service.service import Service
+from app.settings import Settings, SettingsError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Fleet:
+    view: FleetView
+    subscriber: FleetSubscriber
+    started: float = field(default_factory=time.monotonic)
+
+
+def _collect(fleet: Fleet, hub: Hub) -> Iterator[Any]:
+    view, sub = fleet.view, fleet.subscriber
+    yield gauge("mqtt_connected", "1 while connected to the MQTT broker", int(sub.connected))
+    yield counter("mqtt_connects", "connections to the MQTT broker", sub.connects)
+    yield counter("fleet_messages_received", "MQTT messages received", view.received)
+    yield counter("fleet_messages_unchanged", "messages repeating what the view holds", view.unchanged)
+    yield counter("fleet_messages_superseded", "poses older than another station's", view.superseded)
+    yield labelled_counter("fleet_messages_rejected", "bad messages by kind", "kind", dict(view.rejected))
+    yield gauge("fleet_stations", "stations seen", len(view.stations))
+    yield gauge("fleet_stations_online", "stations online", sum(s.state == "online" for s in view.stations.values()))
+    yield gauge("poses_stored", "EPCs in the pose store", len(view.store))
+    st = hub.stats
+    yield gauge("ws_clients", "websocket clients connected", st.clients)
+    yield counter("ws_messages_delivered", "pose messages written to websockets", st.delivered)
+    yield counter("ws_messages_conflated", "undelivered poses replaced by a newer one", st.conflated)
+    yield counter("ws_closed_slow", "websocket clients closed for lagging (1013)", st.closed_slow)
+
+
+def create_fleet_app(settings: Settings) -> FastAPI:
+    """A new fleet view over the broker of `settings.mqtt.url` (SettingsError when it is unset)."""
+    if settings.mqtt.url is None:
+        raise SettingsError("the fleet view needs a broker: give --mqtt mqtt://host:1883 (or RFID_POSE_MQTT__URL)")
+    metrics_ = ServiceMetrics()
+    hub = Hub(max_lag_s=settings.ws.max_lag_s, max_pending=settings.ws.max_pending)
+
+    def on_change(stored: StoredPose) -> None:
+        assert stored.pose.epc is not None
+        hub.publish(stored.pose.epc, stored.json.decode())
+
+    view = FleetView(settings.mqtt.topic_prefix, on_change=on_change)
+    subscriber = FleetSubscriber(broker_from_settings(settings.mqtt), view, qos=settings.mqtt.qos)
+    fleet = Fleet(view, subscriber)
+    svc = Service(settings=settings, store=view.store, hub=hub, metrics=metrics_)
+    metrics_.add_collector(lambda: _collect(fleet, hub))
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        hub.start()
+        await subscriber.start()
+        log.info("fleet view: stations under %s/ on %s", settings.mqtt.topic_prefix, subscriber.broker.where)
+        try:
+            yield
+        finally:
+            await subscriber.stop()
+            await hub.close()
+            log.info("fleet view stopped")
+
+    app = FastAPI(
+        title="rfid-pose fleet",
+        version=__version__,
+        description=(
+            "Every station's poses, read from an MQTT broker (SPEC §14): the newest pose of each EPC from "
+            "any station, with `station`. Same Pose JSON and RFC 9457 problem bodies as a station."
+        ),
+        lifespan=lifespan,
+    )
+    app.state.service = svc
+    app.state.fleet = fleet
+    install_problem_handlers(app)
+    app.include_router(fleet_router)
+    for module in (metrics, ws):
+        app.include_router(module.router)
+    from app.service.app import STATIC_DIR
+
+    if STATIC_DIR.is_dir():
+        from fastapi.staticfiles import StaticFiles
+
+        app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+    token = settings.api_token.get_secret_value() if settings.api_token is not None else None
+    app.add_middleware(
+        ServiceMiddleware,
+        token=token,
+        max_body_bytes=64_000,
+        metrics=metrics_,
+        lookup=lambda epc: found.json if (found := view.store.get(epc)) is not None else None,
+    )
+    if settings.http.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.http.cors_origins,
+            allow_methods=["GET"],
+            allow_headers=["Authorization", "Content-Type"],
+        )
+    return app
