@@ -4,7 +4,8 @@ It subscribes `{prefix}/+/pose/+` and `{prefix}/+/status` and serves `GET /pose/
 pose of that EPC from any station, with `station`), `GET /poses`, `GET /stations`, `/ws/poses`
 (fleet-wide), `/healthz`, `/readyz` (broker connected), `/metrics` and the fleet dashboard at `/`.
 Settings as for `serve` (`RFID_POSE_MQTT__*`, `RFID_POSE_HTTP__*`, `RFID_POSE_WS__*`,
-`RFID_POSE_API_TOKEN`); `--mqtt` overrides `RFID_POSE_MQTT__URL`. The first line on stdout is the
+`RFID_POSE_API_TOKEN`); `--mqtt` overrides `RFID_POSE_MQTT__URL`; `--qos` is the subscriptions'
+QoS (default 0: see app.fleet.app). The first line on stdout is the
 base URL bound (`--port 0` picks a free port).
 """
 
@@ -22,6 +23,13 @@ log = logging.getLogger("app.fleet")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mqtt", metavar="URL", help="broker, mqtt://host:1883 or mqtts://host:8883")
+    parser.add_argument(
+        "--qos",
+        type=int,
+        choices=(0, 1, 2),
+        default=0,
+        help="QoS of the subscriptions (default 0: the retained replay after a reconnect is the state)",
+    )
     parser.add_argument("--config", type=Path, metavar="FILE", help="TOML settings (env vars override it)")
     parser.add_argument("--host", help="address to listen on (default: RFID_POSE_HTTP__HOST or 127.0.0.1)")
     parser.add_argument("--port", type=int, help="port (default: RFID_POSE_HTTP__PORT or 8000; 0 = any free)")
@@ -57,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     sock = bind(settings.http.host, settings.http.port)
     print(base_url(sock), flush=True)
     log.info("rfid-pose fleet on %s (docs at %s/docs), broker %s", base_url(sock), base_url(sock), settings.mqtt.url)
-    server = make_server(create_fleet_app(settings), settings)
+    server = make_server(create_fleet_app(settings, subscribe_qos=args.qos), settings)
     server.run(sockets=[sock])
     if not server.started:
         raise CliError("the fleet view did not start; see the log above")

@@ -65,8 +65,8 @@ class StationState:
 
 class FleetPoses(PoseStore):
     """The fleet's pose store: entries are the stations' own JSON bytes, stored as received (no
-    re-serialisation on the hot path); the routes, the websocket and the middleware read it like a
-    station's store."""
+    re-serialisation on the hot path), beside a slim Pose (`_slim`); the routes, the websocket and the
+    middleware read it like a station's store."""
 
     def adopt(self, stored: StoredPose) -> None:
         assert stored.pose.epc is not None
@@ -75,6 +75,14 @@ class FleetPoses(PoseStore):
         self._evict()
         if self._on_change is not None:
             self._on_change(stored)
+
+
+def _slim(pose: Pose) -> Pose:
+    """The fields the fleet's readers look at (routes, websocket, eviction), of a validated pose:
+    the stored JSON bytes are the answer, and a full Pose model costs about 6 KB per EPC."""
+    return Pose.model_construct(
+        epc=pose.epc, station=pose.station, present=pose.present, status=pose.status, captured_at=pose.captured_at
+    )
 
 
 class FleetView:
@@ -144,7 +152,7 @@ class FleetView:
                 self.superseded += 1
                 return False
         self._rank_time[epc] = at
-        self.store.adopt(StoredPose(pose, body, time.monotonic(), None))
+        self.store.adopt(StoredPose(_slim(pose), body, time.monotonic(), None))
         if len(self._rank_time) > len(self.store) + 1024:  # the store evicted some: forget their times
             self._rank_time = {k: v for k, v in self._rank_time.items() if self.store.get(k) is not None}
         return True
