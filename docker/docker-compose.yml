@@ -2,8 +2,10 @@
 #
 #   docker compose -f docker/docker-compose.yml --profile sim up        # no hardware: simulated reader
 #   docker compose -f docker/docker-compose.yml --profile hardware up -d  # reader and camera passed through
+#   docker compose -f docker/docker-compose.yml --profile fleet up      # Mosquitto, two simulated stations, the fleet view
 #
 # Both modes publish the service on port 8000 (RFID_POSE_PORT to change it): start one at a time.
+# The fleet profile publishes the fleet view on 8090 (RFID_POSE_FLEET_PORT) and the stations on 8001, 8002.
 # pml-store (nginx) runs in both. Needs Docker Compose 2.24 or later (optional env_file).
 # tests/test_docker_compose.py cross-checks every command, path, port, env key and volume below.
 
@@ -110,4 +112,63 @@ services:
       pml-store:
         condition: service_healthy
       reader-sim:
+        condition: service_healthy
+
+  # Fleet mode (SPEC §14): Mosquitto, two simulated stations publishing their poses to it, and the
+  # warehouse controller's view of both (`rfid-pose fleet`) on port 8090.
+  mosquitto:
+    image: eclipse-mosquitto:2
+    profiles: ["fleet"]
+    restart: unless-stopped
+    volumes:
+      - ./mosquitto.conf:/mosquitto/config/mosquitto.conf:ro
+    expose:
+      - "1883"
+    healthcheck:
+      test: ["CMD", "mosquitto_sub", "-h", "127.0.0.1", "-p", "1883", "-t", "$$SYS/broker/uptime", "-C", "1", "-W", "3"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 5s
+
+  station-a:
+    <<: *rfid-pose-image
+    profiles: ["fleet"]
+    command: ["rfid-pose", "demo", "--host", "0.0.0.0", "--port", "8000", "--pml-dir", "/srv/pml_store", "--seed", "1"]
+    environment:
+      RFID_POSE_MQTT__URL: "mqtt://mosquitto:1883"
+      RFID_POSE_STATION: station-a
+    volumes:
+      - ../pml_store:/srv/pml_store:ro
+    ports:
+      - "${RFID_POSE_STATION_A_PORT:-8001}:8000"
+    depends_on:
+      mosquitto:
+        condition: service_healthy
+
+  station-b:
+    <<: *rfid-pose-image
+    profiles: ["fleet"]
+    command: ["rfid-pose", "demo", "--host", "0.0.0.0", "--port", "8000", "--pml-dir", "/srv/pml_store", "--seed", "2"]
+    environment:
+      RFID_POSE_MQTT__URL: "mqtt://mosquitto:1883"
+      RFID_POSE_STATION: station-b
+    volumes:
+      - ../pml_store:/srv/pml_store:ro
+    ports:
+      - "${RFID_POSE_STATION_B_PORT:-8002}:8000"
+    depends_on:
+      mosquitto:
+        condition: service_healthy
+
+  fleet:
+    <<: *rfid-pose-image
+    profiles: ["fleet"]
+    command: ["rfid-pose", "fleet", "--mqtt", "mqtt://mosquitto:1883", "--host", "0.0.0.0", "--port", "8000"]
+    environment:
+      RFID_POSE_API_TOKEN: "${RFID_POSE_API_TOKEN:-}"
+    ports:
+      - "${RFID_POSE_FLEET_PORT:-8090}:8000"
+    depends_on:
+      mosquitto:
         condition: service_healthy

@@ -30,7 +30,8 @@ REPO = Path(__file__).resolve().parent.parent
 DOCKER = REPO / "docker"
 COMPOSE = DOCKER / "docker-compose.yml"
 ENV_EXAMPLE = DOCKER / "rfid-pose.env.example"
-IMAGE_SERVICES = ("rfid-pose", "reader-sim", "rfid-pose-sim")
+IMAGE_SERVICES = ("rfid-pose", "reader-sim", "rfid-pose-sim", "station-a", "station-b", "fleet")
+FLEET_STATIONS = ("station-a", "station-b")
 # Host paths the operator provides (docs/deployment.md says how); everything else must be in the repo.
 OPERATOR_PATHS = {"./config"}
 
@@ -157,10 +158,12 @@ def command_of(name: str, service: dict[str, Any]) -> list[str]:
 
 def test_services_and_profiles() -> None:
     services = compose()["services"]
-    assert set(services) == {"pml-store", *IMAGE_SERVICES}
+    assert set(services) == {"pml-store", "mosquitto", *IMAGE_SERVICES}
     assert "profiles" not in services["pml-store"]  # the store runs in both modes
     assert services["rfid-pose"]["profiles"] == ["hardware"]
     assert services["reader-sim"]["profiles"] == services["rfid-pose-sim"]["profiles"] == ["sim"]
+    for name in ("mosquitto", *FLEET_STATIONS, "fleet"):
+        assert services[name]["profiles"] == ["fleet"], name
 
 
 def test_image_services_build_the_dockerfile_from_the_repository_root() -> None:
@@ -330,3 +333,110 @@ def test_healthchecks_wherever_depends_on_waits_for_them() -> None:
 def test_interpolation_helper() -> None:
     assert interpolate("${A:-x}-${B}-$$", {"B": "b"}) == "x-b-$"
     assert interpolate({"k": ["${A:-/dev/ttyUSB0}:/dev/ttyUSB0"]}) == {"k": ["/dev/ttyUSB0:/dev/ttyUSB0"]}
+
+
+# -- the fleet profile (SPEC §14) -----------------------------------------------------------------------
+
+
+def mosquitto_listener_port() -> int:
+    m = re.search(r"^listener\s+(\d+)\s*$", (DOCKER / "mosquitto.conf").read_text(), re.MULTILINE)
+    assert m, "mosquitto.conf: no `listener PORT`"
+    return int(m.group(1))
+
+
+def test_the_fleet_profile_points_every_station_and_the_fleet_view_at_the_mosquitto_service(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from app.settings import load_settings
+
+    services = compose()["services"]
+    broker = services["mosquitto"]
+    assert broker["image"].startswith("eclipse-mosquitto:")
+    assert ("./mosquitto.conf", "/mosquitto/config/mosquitto.conf", True) in volumes_of(broker)
+    port = mosquitto_listener_port()
+    assert broker["expose"] == [str(port)]
+    assert f"-p {port}" in " ".join(broker["healthcheck"]["test"]) and "$SYS/broker/uptime" in broker["healthcheck"]["test"]
+    names = set()
+    for name in FLEET_STATIONS:
+        service = services[name]
+        args = parse_command(command_of(name, service))
+        assert command_of(name, service)[1] == "demo" and args.host == "0.0.0.0" and args.port == 8000
+        pml_dir = host_path_of(service, str(args.pml_dir))
+        assert pml_dir is not None and (pml_dir / "boxes.json").is_file(), name
+        env = environment_of(service)
+        url = urlsplit(env["RFID_POSE_MQTT__URL"])
+        assert (url.scheme, url.hostname, url.port) == ("mqtt", "mosquitto", port), name
+        assert service["depends_on"] == {"mosquitto": {"condition": "service_healthy"}}
+        for key in [k for k in __import__("os").environ if k.startswith("RFID_POSE_")]:
+            monkeypatch.delenv(key)
+        for key, value in env.items():
+            monkeypatch.setenv(key, value)
+        settings = load_settings()  # the station's MQTT settings validate
+        assert settings.mqtt.url == env["RFID_POSE_MQTT__URL"]
+        names.add(settings.station)
+    assert names == set(FLEET_STATIONS)  # each station its own id: its own topics
+    fleet = services["fleet"]
+    args = parse_command(command_of("fleet", fleet))
+    url = urlsplit(args.mqtt)
+    assert (url.scheme, url.hostname, url.port) == ("mqtt", "mosquitto", port)
+    assert args.host == "0.0.0.0" and args.port == 8000
+    published = [services[n]["ports"][0].rsplit(":", 1)[0] for n in (*FLEET_STATIONS, "fleet")]
+    assert published == ["8001", "8002", "8090"]  # none collides with the sim / hardware modes' 8000
+
+
+def test_the_mosquitto_config_runs_in_a_real_mosquitto_and_keeps_retained_messages(tmp_path: Path) -> None:
+    """Debian's mosquitto with docker/mosquitto.conf, only the listener moved to a free loopback port
+    and the data directory to tmp: it starts, and a retained message survives a broker restart."""
+    import os
+    import shutil
+    import socket
+    import subprocess
+    import time
+
+    exe = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
+    if not Path(exe).exists():
+        pytest.skip("Debian's mosquitto is not installed (.ci/run installs it)")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    conf = (DOCKER / "mosquitto.conf").read_text()
+    conf = re.sub(r"^listener\s+\d+\s*$", f"listener {port} 127.0.0.1", conf, flags=re.MULTILINE)
+    conf = conf.replace("/mosquitto/data/", f"{tmp_path}/")
+    # Started as root, Debian's mosquitto drops to its own user, which cannot write to tmp_path; the
+    # image runs it as its `mosquitto` user over its own /mosquitto/data.
+    conf += "\nuser root\n" if os.geteuid() == 0 else ""
+    (tmp_path / "m.conf").write_text(conf)
+
+    def start() -> subprocess.Popen[bytes]:
+        proc = subprocess.Popen([exe, "-c", str(tmp_path / "m.conf")], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        deadline = time.monotonic() + 10
+        while True:
+            assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
+            try:
+                socket.create_connection(("127.0.0.1", port), 0.5).close()
+                return proc
+            except OSError:
+                assert time.monotonic() < deadline, "mosquitto did not listen"
+                time.sleep(0.05)
+
+    import paho.mqtt.publish as publish
+    import paho.mqtt.subscribe as subscribe
+
+    proc = start()
+    try:
+        publish.single("rfid-pose/s/status", b'{"state": "online"}', qos=1, retain=True, hostname="127.0.0.1", port=port)
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    proc = start()  # persistence on: the retained status is still there
+    try:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(1) as pool:  # paho's simple() has no timeout of its own
+            msg = pool.submit(
+                subscribe.simple, "rfid-pose/+/status", hostname="127.0.0.1", port=port, retained=True
+            ).result(timeout=15)
+        assert msg.payload == b'{"state": "online"}' and msg.retain  # type: ignore[union-attr]
+    finally:
+        proc.terminate()
+        proc.wait(10)
