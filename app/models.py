@@ -68,7 +68,8 @@ class Pose(BaseModel):
     antenna: int | None = None
     urn: str | None = Field(default=None, description="GS1 pure-identity URN of the EPC, where it decodes")
     station: str | None = Field(
-        default=None, description="station that posed it (MQTT and the fleet view, SPEC §14); null on a station"
+        default=None,
+        description="station that posed it (MQTT and the fleet view, SPEC §14); null on a station's own API",
     )
 
 

@@ -251,7 +251,9 @@ class MqttSettings(BaseModel):
     ca_file: Path | None = Field(
         default=None, description="CA bundle (PEM) that signs the broker's certificate (mqtts://)"
     )
-    keepalive_s: int = Field(default=30, ge=5, le=3600, description="MQTT keepalive; the will fires after 1.5x")
+    keepalive_s: int = Field(
+        default=30, ge=5, le=3600, description="MQTT keepalive; the will fires after 1.5x this"
+    )
     outbox_max: int = Field(
         default=10_000, ge=1, le=1_000_000, description="distinct messages waiting for the broker at most"
     )
@@ -283,7 +285,9 @@ class MqttSettings(BaseModel):
     @classmethod
     def _prefix(cls, v: str) -> str:
         if not v or v.startswith("/") or v.endswith("/") or "//" in v or any(c in v for c in "+#\x00"):
-            raise ValueError("must be topic levels like rfid-pose or site/hall-2, without + # or empty levels")
+            raise ValueError(
+                "must be topic levels like rfid-pose or site/hall-2, without + # or empty levels"
+            )
         return v
 
     @model_validator(mode="after")
@@ -380,7 +384,8 @@ def format_validation_error(exc: ValidationError, *, from_file: bool = False) ->
             if "api_token" in loc
             or "password" in loc
             or "input" not in err
-            or ("mqtt" in loc and "@" in str(err["input"]))  # a URL with credentials in it or isinstance(err["input"], dict)
+            or isinstance(err["input"], dict)
+            or ("mqtt" in loc and "@" in str(err["input"]))  # a broker URL with credentials in it
             else f" (got {err['input']!r})"
         )
         lines.append(f"{_where(loc, from_file) if loc else 'settings'}: {msg}{shown}")

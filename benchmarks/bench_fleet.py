@@ -113,10 +113,15 @@ async def publish(args: argparse.Namespace) -> None:
         c = Client(f"bench-station-{args.first + s}-{os.getpid()}")
         clients.append(c)
     for i in range(0, len(clients), 25):
-        await asyncio.gather(*(c.connect(host, int(port), keepalive=60, version=MQTTv311) for c in clients[i : i + 25]))
+        await asyncio.gather(
+            *(c.connect(host, int(port), keepalive=60, version=MQTTv311) for c in clients[i : i + 25])
+        )
     print("ready", flush=True)
     names = [f"bench-{args.first + s:04d}" for s in range(args.stations)]
-    topics = [[f"{PREFIX}/{names[s]}/pose/{epc_of(args.first + s, b)}" for b in range(args.boxes)] for s in range(args.stations)]
+    topics = [
+        [f"{PREFIX}/{names[s]}/pose/{epc_of(args.first + s, b)}" for b in range(args.boxes)]
+        for s in range(args.stations)
+    ]
     epcs = [[epc_of(args.first + s, b) for b in range(args.boxes)] for s in range(args.stations)]
     if args.distinct:
         # Memory phase: `distinct` EPCs never seen before, once each, from the first client.
@@ -124,7 +129,12 @@ async def publish(args: argparse.Namespace) -> None:
         now = datetime.now(UTC).isoformat().replace("+00:00", "Z")
         for k in range(args.distinct):
             epc = f"3034257BF8{k:014X}"
-            c.publish(f"{PREFIX}/{names[0]}/pose/{epc}", (POSE_TEMPLATE % (epc, 1.0, now, 1, names[0])).encode(), qos=args.qos, retain=True)
+            c.publish(
+                f"{PREFIX}/{names[0]}/pose/{epc}",
+                (POSE_TEMPLATE % (epc, 1.0, now, 1, names[0])).encode(),
+                qos=args.qos,
+                retain=True,
+            )
             if k % 500 == 0:
                 await asyncio.sleep(0.01)
         await asyncio.sleep(2)
@@ -154,7 +164,10 @@ async def publish(args: argparse.Namespace) -> None:
             await asyncio.sleep(0.002)
         elapsed = time.perf_counter() - start
         await asyncio.sleep(1.0)
-        print(json.dumps({"sent": sent, "seconds": round(elapsed, 2), "rate": round(sent / elapsed)}), flush=True)
+        print(
+            json.dumps({"sent": sent, "seconds": round(elapsed, 2), "rate": round(sent / elapsed)}),
+            flush=True,
+        )
     await asyncio.gather(*(c.disconnect() for c in clients), return_exceptions=True)
 
 
@@ -199,7 +212,9 @@ async def get_latency(url: str, epc: str, seconds: float) -> tuple[list[float], 
             if head.startswith(b"HTTP/1.1 200"):
                 pose = json.loads(body)
                 if last_frame is not None and pose["frame"] != last_frame:
-                    change.append((time.time() - datetime.fromisoformat(pose["captured_at"]).timestamp()) * 1000)
+                    change.append(
+                        (time.time() - datetime.fromisoformat(pose["captured_at"]).timestamp()) * 1000
+                    )
                 last_frame = pose["frame"]
             await asyncio.sleep(0.002)
     finally:
@@ -210,8 +225,12 @@ async def get_latency(url: str, epc: str, seconds: float) -> tuple[list[float], 
 def summary(values: list[float]) -> dict[str, float]:
     if not values:
         return {"n": 0}
-    return {"n": len(values), "p50_ms": round(quantile(values, 0.5), 2), "p99_ms": round(quantile(values, 0.99), 2),
-            "max_ms": round(max(values), 2)}
+    return {
+        "n": len(values),
+        "p50_ms": round(quantile(values, 0.5), 2),
+        "p99_ms": round(quantile(values, 0.99), 2),
+        "max_ms": round(max(values), 2),
+    }
 
 
 def bench_fleet(args: argparse.Namespace, broker: Broker) -> dict[str, object]:
@@ -223,16 +242,44 @@ def bench_fleet(args: argparse.Namespace, broker: Broker) -> dict[str, object]:
         per = -(-args.stations // args.publishers)
         for i in range(args.publishers):
             n = min(per, args.stations - i * per)
-            pubs.append(Child([sys.executable, __file__, "--publish", "--mqtt", broker.url, "--first", str(i * per),
-                               "--stations", str(n), "--boxes", str(args.boxes), "--rate", str(args.rate),
-                               "--seconds", str(args.seconds + 4), "--qos", str(args.qos)]))
+            pubs.append(
+                Child(
+                    [
+                        sys.executable,
+                        __file__,
+                        "--publish",
+                        "--mqtt",
+                        broker.url,
+                        "--first",
+                        str(i * per),
+                        "--stations",
+                        str(n),
+                        "--boxes",
+                        str(args.boxes),
+                        "--rate",
+                        str(args.rate),
+                        "--seconds",
+                        str(args.seconds + 4),
+                        "--qos",
+                        str(args.qos),
+                    ]
+                )
+            )
         time.sleep(3.0)  # warm-up: every EPC known, caches hot
-        probes = [epc_of(s, 0) for s in range(0, args.stations, max(1, args.stations // args.probes))][: args.probes]
+        probes = [epc_of(s, 0) for s in range(0, args.stations, max(1, args.stations // args.probes))][
+            : args.probes
+        ]
         m0 = wait_http(fleet.first + "/metrics").text
-        cpu0 = {"fleet": cpu_s(fleet.pid), "broker": cpu_s(broker.popen.pid), "publishers": sum(cpu_s(p.pid) for p in pubs)}
+        cpu0 = {
+            "fleet": cpu_s(fleet.pid),
+            "broker": cpu_s(broker.popen.pid),
+            "publishers": sum(cpu_s(p.pid) for p in pubs),
+        }
         t0 = time.monotonic()
 
-        async def measure() -> tuple[list[float], tuple[list[float], list[float]], tuple[list[float], list[float]]]:
+        async def measure() -> tuple[
+            list[float], tuple[list[float], list[float]], tuple[list[float], list[float]]
+        ]:
             return await asyncio.gather(
                 ws_latency(fleet.first, probes, args.seconds - 1),
                 get_latency(fleet.first, probes[0], args.seconds - 1),
@@ -242,8 +289,14 @@ def bench_fleet(args: argparse.Namespace, broker: Broker) -> dict[str, object]:
         ws_lat, (g1, rtt1), (g2, rtt2) = asyncio.run(measure())
         dt = time.monotonic() - t0
         m1 = wait_http(fleet.first + "/metrics").text
-        cpu1 = {"fleet": cpu_s(fleet.pid), "broker": cpu_s(broker.popen.pid), "publishers": sum(cpu_s(p.pid) for p in pubs)}
-        received = counter(m1, "rfid_pose_fleet_messages_received_total") - counter(m0, "rfid_pose_fleet_messages_received_total")
+        cpu1 = {
+            "fleet": cpu_s(fleet.pid),
+            "broker": cpu_s(broker.popen.pid),
+            "publishers": sum(cpu_s(p.pid) for p in pubs),
+        }
+        received = counter(m1, "rfid_pose_fleet_messages_received_total") - counter(
+            m0, "rfid_pose_fleet_messages_received_total"
+        )
         sent = [json.loads(p.popen.stdout.readline()) for p in pubs]  # type: ignore[union-attr]
         for p in pubs:
             p.stop()
@@ -251,8 +304,25 @@ def bench_fleet(args: argparse.Namespace, broker: Broker) -> dict[str, object]:
         rss_known = rss_mb(fleet.pid)
         # Memory per known EPC: many new EPCs, once each.
         before = rss_mb(fleet.pid)
-        dist = Child([sys.executable, __file__, "--publish", "--mqtt", broker.url, "--first", "0", "--stations", "1",
-                      "--boxes", "1", "--distinct", str(args.distinct), "--qos", str(args.qos)])
+        dist = Child(
+            [
+                sys.executable,
+                __file__,
+                "--publish",
+                "--mqtt",
+                broker.url,
+                "--first",
+                "0",
+                "--stations",
+                "1",
+                "--boxes",
+                "1",
+                "--distinct",
+                str(args.distinct),
+                "--qos",
+                str(args.qos),
+            ]
+        )
         json.loads(dist.popen.stdout.readline())  # type: ignore[union-attr]
         target = known + args.distinct
         deadline = time.monotonic() + 120
@@ -265,7 +335,11 @@ def bench_fleet(args: argparse.Namespace, broker: Broker) -> dict[str, object]:
         dist.stop()
         after = rss_mb(fleet.pid)
         return {
-            "stations": args.stations, "boxes": args.boxes, "rate_hz": args.rate, "qos": args.qos, "fleet_qos": args.fleet_qos,
+            "stations": args.stations,
+            "boxes": args.boxes,
+            "rate_hz": args.rate,
+            "qos": args.qos,
+            "fleet_qos": args.fleet_qos,
             "publishers": sent,
             "window_s": round(dt, 2),
             "fleet_received_per_s": round(received / dt),
@@ -290,23 +364,41 @@ def bench_station(args: argparse.Namespace, broker: Broker) -> dict[str, object]
 
     out: dict[str, list[dict[str, object]]] = {"off": [], "on": []}
     for mode in ("off", "on", "off", "on"):
-        env = {"RFID_POSE_MQTT__URL": broker.url, "RFID_POSE_STATION": "bench-station"} if mode == "on" else {}
-        server = Child([sys.executable, str(Path(__file__).with_name("bench_ws.py")), "--serve", "--rate", "30"], env=env)
+        env = (
+            {"RFID_POSE_MQTT__URL": broker.url, "RFID_POSE_STATION": "bench-station"} if mode == "on" else {}
+        )
+        server = Child(
+            [sys.executable, str(Path(__file__).with_name("bench_ws.py")), "--serve", "--rate", "30"], env=env
+        )
         try:
             wait_http(server.first + f"/pose/{THESIS_EPC}")
             host, port = server.first.removeprefix("http://").split(":")
-            rest = asyncio.run(open_loop(host, int(port), f"/pose/{THESIS_EPC}", rate=1000, seconds=args.station_seconds))
-            ws = asyncio.run(run_clients(server.first.replace("http", "ws") + "/ws/poses", 50, args.station_seconds))
-            published = counter(wait_http(server.first + "/metrics").text, "rfid_pose_mqtt_messages_published_total")
-            out[mode].append({
-                "rest_1000rps_p50_ms": round(quantile(rest, 0.5), 2), "rest_1000rps_p99_ms": round(quantile(rest, 0.99), 2),
-                "ws_p50_ms": ws["p50_ms"], "ws_p99_ms": ws["p99_ms"], "mqtt_published": int(published),
-            })
+            rest = asyncio.run(
+                open_loop(host, int(port), f"/pose/{THESIS_EPC}", rate=1000, seconds=args.station_seconds)
+            )
+            ws = asyncio.run(
+                run_clients(server.first.replace("http", "ws") + "/ws/poses", 50, args.station_seconds)
+            )
+            published = counter(
+                wait_http(server.first + "/metrics").text, "rfid_pose_mqtt_messages_published_total"
+            )
+            out[mode].append(
+                {
+                    "rest_1000rps_p50_ms": round(quantile(rest, 0.5), 2),
+                    "rest_1000rps_p99_ms": round(quantile(rest, 0.99), 2),
+                    "ws_p50_ms": ws["p50_ms"],
+                    "ws_p99_ms": ws["p99_ms"],
+                    "mqtt_published": int(published),
+                }
+            )
             print(json.dumps({f"station_mqtt_{mode}": out[mode][-1]}), flush=True)
         finally:
             server.stop()
     mean = lambda mode, key: sum(float(r[key]) for r in out[mode]) / len(out[mode])  # noqa: E731
-    ratios = {k: round(mean("on", k) / mean("off", k), 2) for k in ("rest_1000rps_p50_ms", "rest_1000rps_p99_ms", "ws_p50_ms", "ws_p99_ms")}
+    ratios = {
+        k: round(mean("on", k) / mean("off", k), 2)
+        for k in ("rest_1000rps_p50_ms", "rest_1000rps_p99_ms", "ws_p50_ms", "ws_p99_ms")
+    }
     return {"runs": out, "on_over_off": ratios}
 
 
@@ -320,7 +412,9 @@ def main() -> None:
     parser.add_argument("--boxes", type=int, default=5)
     parser.add_argument("--rate", type=float, default=10.0)
     parser.add_argument("--qos", type=int, default=1)
-    parser.add_argument("--fleet-qos", dest="fleet_qos", type=int, default=0, help="QoS of the fleet's subscriptions")
+    parser.add_argument(
+        "--fleet-qos", dest="fleet_qos", type=int, default=0, help="QoS of the fleet's subscriptions"
+    )
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--publishers", type=int, default=1, help="publisher processes")
     parser.add_argument("--probes", type=int, default=20, help="EPCs the websocket client subscribes to")

@@ -355,7 +355,8 @@ def test_the_fleet_profile_points_every_station_and_the_fleet_view_at_the_mosqui
     assert ("./mosquitto.conf", "/mosquitto/config/mosquitto.conf", True) in volumes_of(broker)
     port = mosquitto_listener_port()
     assert broker["expose"] == [str(port)]
-    assert f"-p {port}" in " ".join(broker["healthcheck"]["test"]) and "$SYS/broker/uptime" in broker["healthcheck"]["test"]
+    check = broker["healthcheck"]["test"]
+    assert f"-p {port}" in " ".join(check) and "$SYS/broker/uptime" in check
     names = set()
     for name in FLEET_STATIONS:
         service = services[name]
@@ -408,7 +409,9 @@ def test_the_mosquitto_config_runs_in_a_real_mosquitto_and_keeps_retained_messag
     (tmp_path / "m.conf").write_text(conf)
 
     def start() -> subprocess.Popen[bytes]:
-        proc = subprocess.Popen([exe, "-c", str(tmp_path / "m.conf")], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        proc = subprocess.Popen(
+            [exe, "-c", str(tmp_path / "m.conf")], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+        )
         deadline = time.monotonic() + 10
         while True:
             assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
@@ -424,7 +427,9 @@ def test_the_mosquitto_config_runs_in_a_real_mosquitto_and_keeps_retained_messag
 
     proc = start()
     try:
-        publish.single("rfid-pose/s/status", b'{"state": "online"}', qos=1, retain=True, hostname="127.0.0.1", port=port)
+        publish.single(
+            "rfid-pose/s/status", b'{"state": "online"}', qos=1, retain=True, hostname="127.0.0.1", port=port
+        )
     finally:
         proc.terminate()
         proc.wait(10)

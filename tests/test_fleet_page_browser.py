@@ -25,7 +25,11 @@ pytestmark = [
 
 
 def pose(epc: str, station: str, *, present: bool = True) -> bytes:
-    return Pose.model_validate({**EXAMPLE_POSE, "epc": epc, "station": station, "present": present}).model_dump_json().encode()
+    return (
+        Pose.model_validate({**EXAMPLE_POSE, "epc": epc, "station": station, "present": present})
+        .model_dump_json()
+        .encode()
+    )
 
 
 def test_the_fleet_page_lists_every_station_with_its_boxes_and_follows_a_departure(tmp_path):
@@ -35,10 +39,30 @@ def test_the_fleet_page_lists_every_station_with_its_boxes_and_follows_a_departu
         port = broker.port
         publish.multiple(
             [
-                {"topic": "rfid-pose/shelf-a/status", "payload": b'{"state": "online", "since": "2026-01-01T00:00:00Z"}', "qos": 1, "retain": True},
-                {"topic": "rfid-pose/shelf-b/status", "payload": b'{"state": "offline"}', "qos": 1, "retain": True},
-                {"topic": f"rfid-pose/shelf-a/pose/{THESIS_EPC}", "payload": pose(THESIS_EPC, "shelf-a"), "qos": 1, "retain": True},
-                {"topic": f"rfid-pose/shelf-b/pose/{CARTON_EPC}", "payload": pose(CARTON_EPC, "shelf-b"), "qos": 1, "retain": True},
+                {
+                    "topic": "rfid-pose/shelf-a/status",
+                    "payload": b'{"state": "online", "since": "2026-01-01T00:00:00Z"}',
+                    "qos": 1,
+                    "retain": True,
+                },
+                {
+                    "topic": "rfid-pose/shelf-b/status",
+                    "payload": b'{"state": "offline"}',
+                    "qos": 1,
+                    "retain": True,
+                },
+                {
+                    "topic": f"rfid-pose/shelf-a/pose/{THESIS_EPC}",
+                    "payload": pose(THESIS_EPC, "shelf-a"),
+                    "qos": 1,
+                    "retain": True,
+                },
+                {
+                    "topic": f"rfid-pose/shelf-b/pose/{CARTON_EPC}",
+                    "payload": pose(CARTON_EPC, "shelf-b"),
+                    "qos": 1,
+                    "retain": True,
+                },
             ],
             hostname="127.0.0.1",
             port=port,
@@ -55,22 +79,32 @@ def test_the_fleet_page_lists_every_station_with_its_boxes_and_follows_a_departu
                 b_row = f'.station[data-station="shelf-b"] tr[data-epc="{CARTON_EPC}"]'
                 page.wait_for_selector(a_row, timeout=30_000)
                 page.wait_for_selector(b_row, timeout=30_000)
-                page.wait_for_selector('.station[data-station="shelf-b"][data-state="offline"]', timeout=30_000)
+                page.wait_for_selector(
+                    '.station[data-station="shelf-b"][data-state="offline"]', timeout=30_000
+                )
                 assert page.get_attribute('.station[data-station="shelf-a"]', "data-state") == "online"
                 assert "yes" in page.inner_text(a_row)
                 # The box leaves shelf-a: the page follows over the websocket.
                 publish.single(
-                    f"rfid-pose/shelf-a/pose/{THESIS_EPC}", pose(THESIS_EPC, "shelf-a", present=False),
-                    qos=1, retain=True, hostname="127.0.0.1", port=port,
+                    f"rfid-pose/shelf-a/pose/{THESIS_EPC}",
+                    pose(THESIS_EPC, "shelf-a", present=False),
+                    qos=1,
+                    retain=True,
+                    hostname="127.0.0.1",
+                    port=port,
                 )
                 page.wait_for_function(
-                    "sel => { const r = document.querySelector(sel); return r && r.innerText.includes('gone'); }",
-                    arg=a_row, timeout=30_000,
+                    "s => { const r = document.querySelector(s); return r && r.innerText.includes('gone'); }",
+                    arg=a_row,
+                    timeout=30_000,
                 )
                 assert page.get_attribute("body", "data-ws") == "open"
                 assert not errors, errors
                 state = json.loads(page.evaluate("JSON.stringify(window.rfidFleet.state.stations)"))
-                assert {s["station"]: s["state"] for s in state} == {"shelf-a": "online", "shelf-b": "offline"}
+                assert {s["station"]: s["state"] for s in state} == {
+                    "shelf-a": "online",
+                    "shelf-b": "offline",
+                }
             finally:
                 browser.close()
     finally:

@@ -55,7 +55,9 @@ def fake_pose(i: int) -> Pose:
 
 
 @pytest.mark.parametrize("broker", ["refused", "silent"])
-async def test_a_broker_that_is_down_or_silent_stalls_neither_posing_nor_rest_and_the_outbox_stays_bounded(broker):
+async def test_a_broker_that_is_down_or_silent_stalls_neither_posing_nor_rest_and_the_outbox_stays_bounded(
+    broker,
+):
     async with black_hole() as silent_port:
         port = free_port() if broker == "refused" else silent_port
         settings = service_settings(mqtt={"url": f"mqtt://127.0.0.1:{port}", "outbox_max": 3})
@@ -72,7 +74,9 @@ async def test_a_broker_that_is_down_or_silent_stalls_neither_posing_nor_rest_an
             store = app.state.service.store
             for i in range(1, 11):
                 store.put(fake_pose(i))
-            store.put(fake_pose(10).model_copy(update={"P": [1.0, 2.0, 3.0]}))  # a newer pose of a waiting EPC
+            store.put(
+                fake_pose(10).model_copy(update={"P": [1.0, 2.0, 3.0]})
+            )  # a newer pose of a waiting EPC
             text = (await client.get("/metrics")).text
             assert metric(text, "mqtt_connected") == 0
             assert metric(text, "mqtt_outbox") == 3 and metric(text, "mqtt_outbox_max") == 3
@@ -115,7 +119,11 @@ async def test_a_broker_that_comes_up_late_gets_every_pose_held_retained(tmp_pat
     ("command", "env", "says"),
     [
         (["serve", "--port", "0"], {"RFID_POSE_MQTT__URL": "tcp://broker:1883"}, "RFID_POSE_MQTT__URL: "),
-        (["serve", "--port", "0"], {"RFID_POSE_MQTT__URL": "mqtt://b", "RFID_POSE_MQTT__QOS": "7"}, "RFID_POSE_MQTT__QOS: "),
+        (
+            ["serve", "--port", "0"],
+            {"RFID_POSE_MQTT__URL": "mqtt://b", "RFID_POSE_MQTT__QOS": "7"},
+            "RFID_POSE_MQTT__QOS: ",
+        ),
         (["serve", "--port", "0"], {"RFID_POSE_STATION": "shelf 1"}, "RFID_POSE_STATION: "),
         (["fleet", "--port", "0", "--mqtt", "mqtt://broker:port"], {}, "RFID_POSE_MQTT__URL: "),
         (["fleet", "--port", "0"], {}, "needs a broker"),

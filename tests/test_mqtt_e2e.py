@@ -32,13 +32,19 @@ from app.sim.world import WorldBox, save_scene
 pytestmark = [
     pytest.mark.timeout(300),
     pytest.mark.slow,
-    pytest.mark.skipif(not Path(MOSQUITTO).exists(), reason="Debian's mosquitto is not installed (.ci/run does)"),
+    pytest.mark.skipif(
+        not Path(MOSQUITTO).exists(), reason="Debian's mosquitto is not installed (.ci/run does)"
+    ),
 ]
 
 PREFIX = "rfid-pose"
 BOXES = {
-    "shelf-a": WorldBox(THESIS_EPC, Dims.sorted(254.0, 127.0, 50.8), side_up=1, phi_deg=20.0, x=200.0, y=150.0),
-    "shelf-b": WorldBox(CARTON_EPC, Dims.sorted(152.0, 102.0, 76.0), side_up=1, phi_deg=30.0, x=203.0, y=152.0),
+    "shelf-a": WorldBox(
+        THESIS_EPC, Dims.sorted(254.0, 127.0, 50.8), side_up=1, phi_deg=20.0, x=200.0, y=150.0
+    ),
+    "shelf-b": WorldBox(
+        CARTON_EPC, Dims.sorted(152.0, 102.0, 76.0), side_up=1, phi_deg=30.0, x=203.0, y=152.0
+    ),
 }
 
 
@@ -84,7 +90,9 @@ class Station:
         self.epc = box.epc
         scene = tmp / f"{name}.json"
         save_scene(scene, [box])
-        self.sim = Proc("reader-sim", "--protocol", "r2000", "--pty", "--seed", "1", "--tag", f"{box.epc}:1", stdin=True)
+        self.sim = Proc(
+            "reader-sim", "--protocol", "r2000", "--pty", "--seed", "1", "--tag", f"{box.epc}:1", stdin=True
+        )
         pty = self.sim.first_line()
         self.service = Proc(
             "serve",
@@ -153,7 +161,11 @@ def fleet_world(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, 
         yield {"broker": broker, "stations": stations, "tmp": tmp}
     finally:
         for p in reversed(procs):
-            p.stop(signal.SIGKILL if p.popen.poll() is None and "reader-sim" not in p.popen.args else signal.SIGINT)
+            p.stop(
+                signal.SIGKILL
+                if p.popen.poll() is None and "reader-sim" not in p.popen.args
+                else signal.SIGINT
+            )
         broker.stop()
 
 
@@ -165,13 +177,19 @@ async def station_pose_ok(st: Station) -> Any:
 
 async def test_retained_poses_and_status_reach_a_late_subscriber_and_the_fleet_view_answers(fleet_world):
     broker, stations = fleet_world["broker"], fleet_world["stations"]
-    posed = {name: await until(lambda st=st: station_pose_ok(st), 120, f"{name} posed") for name, st in stations.items()}
+    posed = {
+        name: await until(lambda st=st: station_pose_ok(st), 120, f"{name} posed")
+        for name, st in stations.items()
+    }
 
     # A subscriber that comes after the fact gets each station's pose and status, retained.
     async def all_retained() -> Any:
         got = await retained(broker, f"{PREFIX}/#")
-        want = {f"{PREFIX}/{n}/pose/{st.epc}" for n, st in stations.items()} | {f"{PREFIX}/{n}/status" for n in stations}
+        want = {f"{PREFIX}/{n}/pose/{st.epc}" for n, st in stations.items()} | {
+            f"{PREFIX}/{n}/status" for n in stations
+        }
         return want <= set(got) and got
+
     got = await until(all_retained, 60, "retained poses and statuses")
     for name, st in stations.items():
         pose = got[f"{PREFIX}/{name}/pose/{st.epc}"]
@@ -185,9 +203,11 @@ async def test_retained_poses_and_status_reach_a_late_subscriber_and_the_fleet_v
     try:
         url = fleet.first_line()
         async with httpx.AsyncClient(base_url=url, timeout=10) as c:
+
             async def fleet_has_all() -> Any:
                 codes = [(await c.get(f"/pose/{st.epc}")).status_code for st in stations.values()]
                 return codes == [200] * len(stations)
+
             await until(fleet_has_all, 60, "fleet view has every box")
             for name, st in stations.items():
                 body = (await c.get(f"/pose/{st.epc}")).json()
@@ -198,7 +218,9 @@ async def test_retained_poses_and_status_reach_a_late_subscriber_and_the_fleet_v
                 n: ("online", 1, 1) for n in stations
             }
             assert sorted(p["station"] for p in (await c.get("/poses")).json()) == sorted(stations)
-            assert [p["epc"] for p in (await c.get("/poses", params={"station": "shelf-b"})).json()] == [CARTON_EPC]
+            assert [p["epc"] for p in (await c.get("/poses", params={"station": "shelf-b"})).json()] == [
+                CARTON_EPC
+            ]
             # Same problem bodies as a station.
             r = await c.get("/pose/not-an-epc")
             assert r.status_code == 422 and r.headers["content-type"].startswith("application/problem+json")
@@ -210,7 +232,9 @@ async def test_retained_poses_and_status_reach_a_late_subscriber_and_the_fleet_v
             ws_url = url.replace("http", "ws") + "/ws/poses"
             async with websockets.connect(ws_url) as ws:
                 snapshot = json.loads(await asyncio.wait_for(ws.recv(), 30))
-                assert {(p["epc"], p["station"]) for p in snapshot} == {(st.epc, n) for n, st in stations.items()}
+                assert {(p["epc"], p["station"]) for p in snapshot} == {
+                    (st.epc, n) for n, st in stations.items()
+                }
                 # A departure at shelf-a: its last pose with present false, on the fleet's websocket ...
                 a = stations["shelf-a"]
                 assert a.sim.send(f"remove {a.epc}").startswith("ok")
@@ -228,17 +252,24 @@ async def test_retained_poses_and_status_reach_a_late_subscriber_and_the_fleet_v
             # The broker restarts without persistence: every retained message is gone, and the
             # stations (and the fleet) reconnect and make the broker's state true again.
             broker.restart()
+
             async def republished() -> Any:
                 got = await retained(broker, f"{PREFIX}/#", settle_s=1.0)
-                return all(
-                    got.get(f"{PREFIX}/{n}/pose/{st.epc}", {}).get("present") is True
-                    and got.get(f"{PREFIX}/{n}/status", {}).get("state") == "online"
-                    for n, st in stations.items()
-                ) and got
+                return (
+                    all(
+                        got.get(f"{PREFIX}/{n}/pose/{st.epc}", {}).get("present") is True
+                        and got.get(f"{PREFIX}/{n}/status", {}).get("state") == "online"
+                        for n, st in stations.items()
+                    )
+                    and got
+                )
+
             await until(republished, 90, "stations republished after the broker restart")
+
             async def fleet_reconnected() -> Any:
                 r = await c.get("/readyz")
                 return r.status_code == 200 and r.json()["components"]["broker"]["info"]["connects"] >= 2
+
             await until(fleet_reconnected, 90, "fleet view reconnected")
             assert (await c.get(f"/pose/{a.epc}")).json()["present"] is True
     finally:
@@ -252,15 +283,17 @@ async def test_a_clean_stop_says_offline_and_a_killed_station_is_marked_offline_
     try:
         url = fleet.first_line()
         async with httpx.AsyncClient(base_url=url, timeout=10) as c:
+
             async def states() -> dict[str, str]:
                 return {s["station"]: s["state"] for s in (await c.get("/stations")).json()}
+
             await until(lambda: _eq(states, {"shelf-a": "online", "shelf-b": "online"}), 60, "both online")
 
             code, err = stations["shelf-b"].service.stop(signal.SIGINT)
             assert code == 0, err[-2000:]
             assert "offline (clean shutdown)" in err
             await until(lambda: _eq(states, {"shelf-a": "online", "shelf-b": "offline"}), 30, "b offline")
-            b = (await retained(broker, f"{PREFIX}/shelf-b/#"))
+            b = await retained(broker, f"{PREFIX}/shelf-b/#")
             assert b[f"{PREFIX}/shelf-b/status"]["state"] == "offline"
             assert b[f"{PREFIX}/shelf-b/pose/{CARTON_EPC}"]["present"] is True  # its final state stays
 

@@ -75,14 +75,22 @@ def test_topics_are_built_and_parsed_back():
     assert ref is not None and (ref.station, ref.epc) == ("shelf_1", EPC)
     ref = parse_topic("rfid-pose", status_topic("rfid-pose", "s"))
     assert ref is not None and (ref.station, ref.epc) == ("s", None)
-    for bad in ("other/s/status", "rfid-pose/s", "rfid-pose/s/pose", "rfid-pose/s t/status", "rfid-pose/s/x/y"):
+    for bad in (
+        "other/s/status",
+        "rfid-pose/s",
+        "rfid-pose/s/pose",
+        "rfid-pose/s t/status",
+        "rfid-pose/s/x/y",
+    ):
         assert parse_topic("rfid-pose", bad) is None, bad
 
 
 # -- the fleet view's merge -----------------------------------------------------------------------------
 
 
-def pose_json(station: str | None, *, present: bool = True, at: datetime | None = T0, x: float = 100.0) -> bytes:
+def pose_json(
+    station: str | None, *, present: bool = True, at: datetime | None = T0, x: float = 100.0
+) -> bytes:
     body = {**EXAMPLE_POSE, "epc": EPC, "present": present, "P": [x, 50.0, 25.0]}
     body["captured_at"] = at.isoformat() if at is not None else None
     if station is not None:
@@ -92,7 +100,9 @@ def pose_json(station: str | None, *, present: bool = True, at: datetime | None 
 
 def online(view: FleetView, *stations: str) -> None:
     for s in stations:
-        view.ingest(f"rfid-pose/{s}/status", json.dumps({"state": "online", "since": T0.isoformat()}).encode())
+        view.ingest(
+            f"rfid-pose/{s}/status", json.dumps({"state": "online", "since": T0.isoformat()}).encode()
+        )
 
 
 def fleet_view() -> tuple[FleetView, list[str]]:

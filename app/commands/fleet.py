@@ -50,7 +50,9 @@ def load(args: argparse.Namespace) -> Any:
                 mqtt["password"] = settings.mqtt.password.get_secret_value()
             settings = load_settings(args.config, **overrides, mqtt=mqtt)
         if settings.mqtt.url is None:
-            raise SettingsError("the fleet view needs a broker: give --mqtt mqtt://host:1883 (or RFID_POSE_MQTT__URL)")
+            raise SettingsError(
+                "the fleet view needs a broker: give --mqtt mqtt://host:1883 (or RFID_POSE_MQTT__URL)"
+            )
     except SettingsError as exc:
         raise CliError(str(exc)) from None
     return settings
@@ -64,7 +66,12 @@ def run(args: argparse.Namespace) -> int:
     logging.getLogger().setLevel(settings.log_level.upper())
     sock = bind(settings.http.host, settings.http.port)
     print(base_url(sock), flush=True)
-    log.info("rfid-pose fleet on %s (docs at %s/docs), broker %s", base_url(sock), base_url(sock), settings.mqtt.url)
+    log.info(
+        "rfid-pose fleet on %s (docs at %s/docs), broker %s",
+        base_url(sock),
+        base_url(sock),
+        settings.mqtt.url,
+    )
     server = make_server(create_fleet_app(settings, subscribe_qos=args.qos), settings)
     server.run(sockets=[sock])
     if not server.started:

@@ -48,7 +48,9 @@ def _collect(fleet: Fleet, hub: Hub) -> Iterator[Any]:
     yield counter("fleet_messages_superseded", "poses older than another station's", view.superseded)
     yield labelled_counter("fleet_messages_rejected", "bad messages by kind", "kind", dict(view.rejected))
     yield gauge("fleet_stations", "stations seen", len(view.stations))
-    yield gauge("fleet_stations_online", "stations online", sum(s.state == "online" for s in view.stations.values()))
+    yield gauge(
+        "fleet_stations_online", "stations online", sum(s.state == "online" for s in view.stations.values())
+    )
     yield gauge("poses_stored", "EPCs in the pose store", len(view.store))
     st = hub.stats
     yield gauge("ws_clients", "websocket clients connected", st.clients)
@@ -65,7 +67,9 @@ def create_fleet_app(settings: Settings, *, subscribe_qos: int = 0) -> FastAPI:
     state; QoS 1 would add one PUBACK (a send() system call) per received message, about half of
     the fleet view's CPU per message in benchmarks/bench_fleet.py."""
     if settings.mqtt.url is None:
-        raise SettingsError("the fleet view needs a broker: give --mqtt mqtt://host:1883 (or RFID_POSE_MQTT__URL)")
+        raise SettingsError(
+            "the fleet view needs a broker: give --mqtt mqtt://host:1883 (or RFID_POSE_MQTT__URL)"
+        )
     metrics_ = ServiceMetrics()
     hub = Hub(max_lag_s=settings.ws.max_lag_s, max_pending=settings.ws.max_pending)
 

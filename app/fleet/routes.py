@@ -117,7 +117,11 @@ async def readyz(request: Request) -> Any:
     if sub.connected:
         return Readiness(ready=True, components={"broker": comp})
     body = problem_body(
-        503, "Not ready", f"broker: {detail}", kind="not-ready", ready=False,
+        503,
+        "Not ready",
+        f"broker: {detail}",
+        kind="not-ready",
+        ready=False,
         components={"broker": comp.model_dump()},
     )
     return JSONResponse(body, status_code=503, media_type=PROBLEM_MEDIA_TYPE)

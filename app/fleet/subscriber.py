@@ -58,14 +58,20 @@ class FleetSubscriber:
         client.subscribe(status_filter(self.view.prefix), qos=self.qos)
         log.info(
             "fleet: connected to %s, subscribed to %s and %s (QoS %d)",
-            self.broker.where, pose_filter(self.view.prefix), status_filter(self.view.prefix), self.qos,
+            self.broker.where,
+            pose_filter(self.view.prefix),
+            status_filter(self.view.prefix),
+            self.qos,
         )
 
     def _on_disconnect(self, client: Any, packet: Any, exc: Any = None) -> None:
         if self.connected:
             self.disconnects += 1
-            log.warning("fleet: lost the broker %s; reconnecting every %.0f s", self.broker.where,
-                        self.reconnect_delay_s)
+            log.warning(
+                "fleet: lost the broker %s; reconnecting every %.0f s",
+                self.broker.where,
+                self.reconnect_delay_s,
+            )
         self.connected = False
 
     def _on_message(self, client: Any, topic: str, payload: bytes, qos: int, properties: Any) -> int:
@@ -97,10 +103,14 @@ class FleetSubscriber:
                     )
                 self._client = client
                 return
-            except (OSError, TimeoutError, Exception) as exc:  # gmqtt raises its own MQTTConnectError too
+            except Exception as exc:  # OSError, TimeoutError, gmqtt's MQTTConnectError...: logged, retried
                 self.last_error = str(exc) or type(exc).__name__
-                log.warning("fleet: cannot connect to %s: %s; retrying in %.1f s", self.broker.where,
-                            self.last_error, delay)
+                log.warning(
+                    "fleet: cannot connect to %s: %s; retrying in %.1f s",
+                    self.broker.where,
+                    self.last_error,
+                    delay,
+                )
                 with contextlib.suppress(Exception):
                     client.stop_reconnect()
                     await client.disconnect()

@@ -81,7 +81,11 @@ def _slim(pose: Pose) -> Pose:
     """The fields the fleet's readers look at (routes, websocket, eviction), of a validated pose:
     the stored JSON bytes are the answer, and a full Pose model costs about 6 KB per EPC."""
     return Pose.model_construct(
-        epc=pose.epc, station=pose.station, present=pose.present, status=pose.status, captured_at=pose.captured_at
+        epc=pose.epc,
+        station=pose.station,
+        present=pose.present,
+        status=pose.status,
+        captured_at=pose.captured_at,
     )
 
 
@@ -158,7 +162,9 @@ class FleetView:
         return True
 
     def _rank(self, present: bool, station: str | None, at: float) -> tuple[bool, float]:
-        online = station is not None and station in self.stations and self.stations[station].state != "offline"
+        online = (
+            station is not None and station in self.stations and self.stations[station].state != "offline"
+        )
         return (present and online, at)
 
     def _status(self, station: str, payload: bytes) -> bool:
@@ -172,7 +178,11 @@ class FleetView:
         st = self._known(station)
         if st is None:
             return False
-        since = rfc3339(msg.since) if msg.since is not None else rfc3339(datetime.fromtimestamp(self.clock(), UTC))
+        since = (
+            rfc3339(msg.since)
+            if msg.since is not None
+            else rfc3339(datetime.fromtimestamp(self.clock(), UTC))
+        )
         changed = st.state != msg.state or st.since != since
         if st.state != msg.state:
             log.info("fleet: station %r is %s (since %s)", station, msg.state, since)
@@ -206,6 +216,8 @@ class FleetView:
             counts[s] += 1
             present[s] += entry.pose.present
         return [
-            StationView(station=name, state=st.state, since=st.since, poses=counts[name], present=present[name])
+            StationView(
+                station=name, state=st.state, since=st.since, poses=counts[name], present=present[name]
+            )
             for name, st in sorted(self.stations.items())
         ]
