@@ -64,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
 
     settings = load(args)
     logging.getLogger().setLevel(settings.log_level.upper())
+    logging.getLogger("gmqtt").setLevel(logging.WARNING)  # it logs every CONNACK and SUBACK at INFO
     sock = bind(settings.http.host, settings.http.port)
     print(base_url(sock), flush=True)
     log.info(

@@ -113,7 +113,7 @@ async def readyz(request: Request) -> Any:
     }
     detail = "connected" if sub.connected else f"not connected ({sub.last_error or 'connecting'})"
     now = time.monotonic()
-    comp = ComponentHealth(ok=sub.connected, detail=detail, since_s=round(now - fleet.started, 3), info=info)
+    comp = ComponentHealth(ok=sub.connected, detail=detail, since_s=round(now - sub.since, 3), info=info)
     if sub.connected:
         return Readiness(ready=True, components={"broker": comp})
     body = problem_body(

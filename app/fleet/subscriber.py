@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import time
 import uuid
 from typing import Any
 
@@ -47,6 +48,7 @@ class FleetSubscriber:
         self.connects = 0
         self.disconnects = 0
         self.last_error: str | None = None
+        self.since = time.monotonic()  # when `connected` last changed
         self.client_id = f"rfid-pose-fleet-{uuid.uuid4().hex[:12]}"
         self._client: GmqttClient | None = None
         self._task: asyncio.Task[None] | None = None
@@ -54,6 +56,7 @@ class FleetSubscriber:
     def _on_connect(self, client: Any, flags: Any, rc: Any, properties: Any) -> None:
         self.connected = True
         self.connects += 1
+        self.since = time.monotonic()
         client.subscribe(pose_filter(self.view.prefix), qos=self.qos)
         client.subscribe(status_filter(self.view.prefix), qos=self.qos)
         log.info(
@@ -67,6 +70,7 @@ class FleetSubscriber:
     def _on_disconnect(self, client: Any, packet: Any, exc: Any = None) -> None:
         if self.connected:
             self.disconnects += 1
+            self.since = time.monotonic()
             log.warning(
                 "fleet: lost the broker %s; reconnecting every %.0f s",
                 self.broker.where,
