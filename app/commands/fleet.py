@@ -30,6 +30,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=0,
         help="QoS of the subscriptions (default 0: the retained replay after a reconnect is the state)",
     )
+    parser.add_argument(
+        "--max-epcs",
+        type=int,
+        default=250_000,
+        metavar="N",
+        help="EPCs kept at most (about 2.2 KB each; the longest-departed go first; default %(default)s)",
+    )
     parser.add_argument("--config", type=Path, metavar="FILE", help="TOML settings (env vars override it)")
     parser.add_argument("--host", help="address to listen on (default: RFID_POSE_HTTP__HOST or 127.0.0.1)")
     parser.add_argument("--port", type=int, help="port (default: RFID_POSE_HTTP__PORT or 8000; 0 = any free)")
@@ -62,6 +69,8 @@ def run(args: argparse.Namespace) -> int:
     from app.commands.serve import base_url, bind, make_server
     from app.fleet.app import create_fleet_app
 
+    if args.max_epcs < 1:
+        raise CliError("--max-epcs must be at least 1")
     settings = load(args)
     logging.getLogger().setLevel(settings.log_level.upper())
     logging.getLogger("gmqtt").setLevel(logging.WARNING)  # it logs every CONNACK and SUBACK at INFO
@@ -73,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
         base_url(sock),
         settings.mqtt.url,
     )
-    server = make_server(create_fleet_app(settings, subscribe_qos=args.qos), settings)
+    server = make_server(create_fleet_app(settings, subscribe_qos=args.qos, max_epcs=args.max_epcs), settings)
     server.run(sockets=[sock])
     if not server.started:
         raise CliError("the fleet view did not start; see the log above")

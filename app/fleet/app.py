@@ -59,13 +59,14 @@ def _collect(fleet: Fleet, hub: Hub) -> Iterator[Any]:
     yield counter("ws_closed_slow", "websocket clients closed for lagging (1013)", st.closed_slow)
 
 
-def create_fleet_app(settings: Settings, *, subscribe_qos: int = 0) -> FastAPI:
+def create_fleet_app(settings: Settings, *, subscribe_qos: int = 0, max_epcs: int = 250_000) -> FastAPI:
     """A new fleet view over the broker of `settings.mqtt.url` (SettingsError when it is unset).
 
     `subscribe_qos` 0 by default: while connected, TCP delivers every message in order anyway, and
     after a broken connection the retained messages replayed on resubscribing are the stations' final
     state; QoS 1 would add one PUBACK (a send() system call) per received message, about half of
-    the fleet view's CPU per message in benchmarks/bench_fleet.py."""
+    the fleet view's CPU per message in benchmarks/bench_fleet.py. `max_epcs` bounds the pose store
+    (about 2.2 KB per EPC; past it the longest-departed EPCs are forgotten first)."""
     if settings.mqtt.url is None:
         raise SettingsError(
             "the fleet view needs a broker: give --mqtt mqtt://host:1883 (or RFID_POSE_MQTT__URL)"
@@ -77,7 +78,7 @@ def create_fleet_app(settings: Settings, *, subscribe_qos: int = 0) -> FastAPI:
         assert stored.pose.epc is not None
         hub.publish(stored.pose.epc, stored.json.decode())
 
-    view = FleetView(settings.mqtt.topic_prefix, on_change=on_change)
+    view = FleetView(settings.mqtt.topic_prefix, max_epcs=max_epcs, on_change=on_change)
     subscriber = FleetSubscriber(broker_from_settings(settings.mqtt), view, qos=subscribe_qos)
     fleet = Fleet(view, subscriber)
     svc = Service(settings=settings, store=view.store, hub=hub, metrics=metrics_)

@@ -94,7 +94,7 @@ class FleetView:
         self,
         prefix: str,
         *,
-        max_epcs: int = 1_000_000,
+        max_epcs: int = 250_000,
         max_stations: int = 100_000,
         on_change: Callable[[StoredPose], None] | None = None,
         clock: Callable[[], float] = time.time,
