@@ -126,6 +126,10 @@ class FleetView:
             epc = normalize_epc(ref.epc)
         except InvalidEpc:
             return self._reject("epc", f"{topic}: the last level is not an EPC")
+        current = self.store.get(epc)
+        if current is not None and current.pose.station == ref.station and current.json == payload:
+            self.unchanged += 1  # a retained message replayed after a reconnect: validated already
+            return False
         try:
             pose = Pose.model_validate_json(payload)
         except ValidationError as exc:
