@@ -190,6 +190,21 @@ class HttpSettings(BaseModel):
         default=20_000_000, gt=0, description="largest image accepted by POST /detect"
     )
     access_log: bool = Field(default=False, description="uvicorn access log (off: it costs req/s)")
+    max_upload_pixels: int = Field(
+        default=24_000_000, gt=0, description="largest image (width x height) POST /detect decodes"
+    )
+    detect_workers: int = Field(
+        default=1, ge=1, le=16, description="threads of POST /detect's own pool (never the live pipeline's)"
+    )
+    detect_timeout_s: float = Field(
+        default=30.0, gt=0, le=3600, description="deadline of one POST /detect, queueing included (504)"
+    )
+    shutdown_grace_s: float = Field(
+        default=5.0, gt=0, le=600, description="longest wait for open requests at shutdown"
+    )
+    insecure: bool = Field(
+        default=False, description="let `serve` listen on a non-loopback address without an API token"
+    )
 
     @field_validator("cors_origins", mode="before")
     @classmethod
@@ -213,6 +228,12 @@ class WsSettings(BaseModel):
     )
     send_timeout_s: float = Field(
         default=2.0, gt=0, le=60, description="bound of the close handshake of a slow client"
+    )
+    max_clients: int = Field(
+        default=100, ge=1, description="websocket clients at once; more are refused (close 1013)"
+    )
+    snapshot_interval_s: float = Field(
+        default=1.0, ge=0, le=600, description="shortest time between two re-subscribe snapshots of a client"
     )
 
 

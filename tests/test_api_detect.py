@@ -158,10 +158,10 @@ async def test_too_many_waiting_detects_are_503_busy():
     png, _ = _scene()
     app, _, _ = build_test_app()
     async with running(app) as client:
-        svc = app.state.service
-        svc.detect_waiting = svc.max_detect_waiting  # as if that many uploads were queued already
+        pool = app.state.service.uploads
+        pool.waiting = pool.workers + pool.max_waiting  # as if that many uploads were queued already
         r = await client.post("/detect", files={"image": ("s.png", png)}, data=_form())
         assert r.status_code == 503 and r.json()["type"].endswith("busy") and r.headers["retry-after"] == "1"
-        svc.detect_waiting = 0
+        pool.waiting = 0
         r = await client.post("/detect", files={"image": ("s.png", png)}, data=_form())
-        assert r.status_code == 200 and svc.detect_waiting == 0
+        assert r.status_code == 200 and pool.waiting == 0 and pool.taken == 0

@@ -105,7 +105,7 @@ async def test_healthz_and_readyz():
 
         r = await wait_for(ready)
         body = r.json()
-        assert body["ready"] is True and set(body["components"]) == {"reader", "camera", "pml"}
+        assert body["ready"] is True and set(body["components"]) == {"reader", "camera", "pml", "tasks"}
         assert body["components"]["camera"]["info"]["source"] == "synthetic"
 
 

@@ -34,6 +34,8 @@ from app.service.pose_store import PoseStore, StoredPose
 from app.service.problems import install_problem_handlers
 from app.service.routes import dashboard, detect, frame, health, metrics, poses, tags, ws
 from app.service.service import Service
+from app.service.supervisor import close_all
+from app.service.uploads import UploadPool
 from app.settings import Settings, SettingsError
 from drivers.cameras.base import Camera
 
@@ -170,6 +172,9 @@ def _collect(svc: Service) -> Any:
     yield counter("ws_closed_slow", "websocket clients closed for lagging (1013)", hub.closed_slow)
     yield counter("pose_changes_published", "pose changes handed to the hub", hub.published)
     yield gauge("poses_stored", "EPCs in the pose store", len(svc.store))
+    if svc.uploads is not None:
+        yield labelled_counter("detect_uploads", "POST /detect uploads by outcome", "outcome", svc.uploads.counts)
+        yield gauge("detect_slots_taken", "POST /detect pool slots in use", svc.uploads.taken)
     orch = svc.orchestrator
     if orch is None:
         return
@@ -177,6 +182,12 @@ def _collect(svc: Service) -> Any:
     yield gauge("pose_queue", "EPCs waiting for a pose", orch.stats()["queued"])
     for name, h in orch.health.items():
         yield gauge("component_up", "1 when the component answers", 1 if h.ok else 0, {"component": name})
+    yield labelled_counter(
+        "task_failures",
+        "background loops that raised (each was restarted)",
+        "loop",
+        {name: st.failures for name, st in orch.supervisor.loops.items()},
+    )
     if orch.poller is not None:
         st = orch.poller.status()
         yield counter("reader_rounds", "inventory rounds completed by the reader", st.rounds)
@@ -248,9 +259,16 @@ def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
             lost_timeout_s=settings.reader.lost_timeout_s,
             workers=settings.pose.workers,
         )
-        hub.start()
-        lag = asyncio.create_task(metrics_.watch_loop_lag(), name="loop lag")
-        await orch.start()
+        try:
+            await orch.start()
+        except BaseException:
+            await orch.stop()  # whatever started is closed again
+            raise
+        hub.start(orch.supervisor.spawn)
+        orch.supervisor.spawn("loop lag", metrics_.watch_loop_lag)
+        svc.uploads = UploadPool(
+            workers=settings.http.detect_workers, deadline_s=settings.http.detect_timeout_s
+        )
         svc.orchestrator = orch
         log.info(
             "service up: reader %s at %s, camera %s, PML %s, calibration %s %sx%s",
@@ -265,10 +283,10 @@ def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
             yield
         finally:
             svc.orchestrator = None
-            await hub.close()
-            lag.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await lag
+            uploads, svc.uploads = svc.uploads, None
+            if uploads is not None:
+                await uploads.close()  # waiting uploads get 503, running ones are abandoned
+            await close_all([("websocket hub", hub.close)])
             await orch.stop()
             log.info("service stopped")
 

@@ -15,7 +15,7 @@ import asyncio
 import contextlib
 import logging
 import time
-from collections.abc import Iterable
+from collections.abc import Awaitable, Callable, Iterable
 from dataclasses import dataclass, field
 
 log = logging.getLogger(__name__)
@@ -165,8 +165,12 @@ class Hub:
             await asyncio.sleep(self.check_interval_s)
             self.check_lag()
 
-    def start(self) -> None:
-        if self._watchdog is None:
+    def start(self, spawn: Callable[[str, Callable[[], Awaitable[None]]], object] | None = None) -> None:
+        """Start the lag watchdog; `spawn(name, loop)` runs it under a supervisor instead (it then
+        owns the task and stops it)."""
+        if spawn is not None:
+            spawn("ws lag watchdog", self._watch)
+        elif self._watchdog is None:
             self._watchdog = asyncio.create_task(self._watch(), name="ws lag watchdog")
 
     async def close(self) -> None:

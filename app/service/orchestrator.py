@@ -23,8 +23,7 @@ import contextlib
 import logging
 import time
 from collections import OrderedDict
-from collections.abc import AsyncIterator, Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -35,6 +34,8 @@ from app.pose.dims import Dims
 from app.service.hub import Hub
 from app.service.metrics import ServiceMetrics
 from app.service.pose_store import PoseStore, StoredPose
+from app.service.supervisor import Supervisor, SupervisorHealth, close_all
+from app.service.threads import DaemonExecutor
 from drivers.cameras.base import Camera, CameraError, Frame
 
 log = logging.getLogger(__name__)
@@ -218,10 +219,12 @@ class Orchestrator:
         self._antennas: dict[str, set[int]] = {}  # EPC -> antennas it is present on
         self.health = {"reader": Health(), "camera": Health(), "pml": Health()}
         self.rounds = 0
-        self.executor = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="pose")
+        # Daemon threads: a pose-core call that runs long must not hold up the process's exit.
+        self.executor = DaemonExecutor(max_workers=workers, thread_name_prefix="pose")
+        self.supervisor = Supervisor()
+        self.health["tasks"] = SupervisorHealth(self.supervisor)
         self._queue: OrderedDict[str, str] = OrderedDict()  # EPC -> reason, each EPC at most once
         self._wake = asyncio.Event()
-        self._tasks: list[asyncio.Task[None]] = []
         self._in_flight: set[str] = set()
         self._reader_error_marked = False
         self._failing: dict[tuple[str, str], bool] = {}  # (stage, epc) -> already logged
@@ -231,26 +234,22 @@ class Orchestrator:
 
     async def start(self) -> None:
         await self.camera.start()
-        spawn = asyncio.create_task
+        spawn = self.supervisor.spawn  # every loop restarts with back-off when it raises
         if self.poller is not None:
-            self._tasks.append(spawn(self._consume_rounds(), name="reader rounds"))
+            spawn("reader rounds", self._consume_rounds)
         for i in range(self.workers):
-            self._tasks.append(spawn(self._pose_worker(), name=f"pose worker {i}"))
-        self._tasks.append(spawn(self._health_loop(), name="health"))
+            spawn(f"pose worker {i}", self._pose_worker)
+        spawn("health", self._health_loop)
         if self.repose_interval_s > 0:
-            self._tasks.append(spawn(self._repose_loop(), name="re-pose"))
+            spawn("re-pose", self._repose_loop)
 
     async def stop(self) -> None:
-        for task in self._tasks:
-            task.cancel()
-        for task in self._tasks:
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
-        self._tasks.clear()
+        """Stop the loops and close every part, whatever failed before (each close is bounded)."""
+        await self.supervisor.stop()
+        closers = [("camera", self.camera.close), ("PML client", self.pml.aclose)]
         if self.poller is not None:
-            await self.poller.stop()
-        await self.camera.close()
-        await self.pml.aclose()
+            closers.insert(0, ("reader poller", self.poller.stop))
+        await close_all(closers)
         # Running pose-core calls finish on their own; don't wait for them on shutdown.
         self.executor.shutdown(wait=False, cancel_futures=True)
 
@@ -602,15 +601,14 @@ class Orchestrator:
         epc: str | None,
         calibration: Any | None = None,
         method: str | None = None,
+        run: Callable[..., Awaitable[Any]] | None = None,
     ) -> list[Pose]:
-        """Pose an uploaded image (no reader, no store); raises ValueError when it does not fit."""
+        """Pose an uploaded image (no reader, no store); raises ValueError when it does not fit.
+        `run(fn, *args)` runs the pose core (POST /detect's own pool; never the live pose worker)."""
         from datetime import UTC, datetime
 
         calib = calibration or self.calibration
-        loop = asyncio.get_running_loop()
-        analysis = await loop.run_in_executor(
-            self.executor, self._analyse, image, calib, dims, method or self.method
-        )
+        analysis = await (run or asyncio.to_thread)(self._analyse, image, calib, dims, method or self.method)
         now = datetime.now(UTC)
         return [
             self._to_pose(

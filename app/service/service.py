@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import asyncio
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from app.service.hub import Hub
@@ -13,6 +12,7 @@ from app.settings import Settings
 
 if TYPE_CHECKING:
     from app.service.orchestrator import Orchestrator
+    from app.service.uploads import UploadPool
 
 
 @dataclass
@@ -22,10 +22,8 @@ class Service:
     hub: Hub
     metrics: ServiceMetrics
     orchestrator: Orchestrator | None = None  # set by the lifespan once the parts are up
-    # POST /detect decodes and poses whole images: at most this many at once, and few waiting.
-    detect_slots: asyncio.Semaphore = field(default_factory=lambda: asyncio.Semaphore(2))
-    detect_waiting: int = 0
-    max_detect_waiting: int = 4
+    # POST /detect decodes and poses whole images in its own bounded pool (see app.service.uploads).
+    uploads: UploadPool | None = None  # set by the lifespan, like the orchestrator
 
     def require_orchestrator(self) -> Orchestrator:
         from app.service.problems import ProblemError

@@ -2,13 +2,15 @@
 
 Uploads are bounded three ways before OpenCV sees them: the request body (`http.max_upload_bytes`,
 enforced by the service middleware even without Content-Length), the format (PNG, JPEG or BMP by
-their magic bytes; TIFF and friends are refused), and the pixel count read from the PNG/JPEG
-header (`MAX_PIXELS`), so a small compressed file cannot expand into gigabytes (a decompression bomb).
+their magic bytes; TIFF and friends are refused), and the pixel count read from the PNG/JPEG/BMP
+header (`http.max_upload_pixels`), so a small compressed file cannot expand into gigabytes (a
+decompression bomb). The header check is bounded (at most `MAX_JPEG_SEGMENTS` JPEG segments are
+walked, microseconds on the event loop) and runs only after the request is admitted to the upload
+pool (`app.service.uploads`), where decoding and posing run, each within the request's deadline.
 """
 
 from __future__ import annotations
 
-import asyncio
 import json
 import struct
 import time
@@ -16,17 +18,21 @@ from typing import Annotated, Literal
 
 import cv2
 import numpy as np
-from fastapi import APIRouter, File, Form, Request, UploadFile
+from fastapi import APIRouter, File, Form, Request, Response, UploadFile
 
 from app.pose.calibration import CalibrationError, calibration_from_dict
 from app.pose.dims import Dims
 from app.service.problems import ProblemError, problem_responses
 from app.service.routes.common import parse_epc, service_of
 from app.service.schemas import EXAMPLE_POSE, DetectResult
+from app.service.uploads import ClientGone
 
 router = APIRouter(tags=["detect"])
 
-MAX_PIXELS = 40_000_000
+MAX_PIXELS = 24_000_000  # the default of RFID_POSE_HTTP__MAX_UPLOAD_PIXELS
+# Real JPEGs have a handful of segments before the frame header (APPn, DQT, DHT); a crafted one of
+# millions of tiny segments took seconds to walk on the event loop.
+MAX_JPEG_SEGMENTS = 256
 MAX_CALIBRATION_BYTES = 64_000
 
 
@@ -41,7 +47,9 @@ def _jpeg_size(data: bytes) -> tuple[int, int] | None:
     """Width and height from the first SOF marker; None when the stream ends before one."""
     i = 2
     n = len(data)
-    while i + 4 <= n:
+    for _ in range(MAX_JPEG_SEGMENTS):
+        if i + 4 > n:
+            return None
         if data[i] != 0xFF:
             return None
         marker = data[i + 1]
@@ -65,7 +73,7 @@ def _bmp_size(data: bytes) -> tuple[int, int] | None:
     return None
 
 
-def check_image_bytes(data: bytes) -> None:
+def check_image_bytes(data: bytes, max_pixels: int = MAX_PIXELS) -> None:
     """Refuse formats we do not take and images too large to decode; ProblemError (415/413/422)."""
     if not data:
         raise ProblemError(422, "Empty image", "the image part is empty", kind="bad-image")
@@ -81,11 +89,11 @@ def check_image_bytes(data: bytes) -> None:
         )
     if size is None:
         raise ProblemError(422, "Bad image", "the image header is truncated or corrupt", kind="bad-image")
-    if size[0] * size[1] > MAX_PIXELS or size[0] <= 0 or size[1] <= 0:
+    if size[0] * size[1] > max_pixels or size[0] <= 0 or size[1] <= 0:
         raise ProblemError(
             413,
             "Image too large",
-            f"{size[0]}x{size[1]} pixels; the limit is {MAX_PIXELS} pixels",
+            f"{size[0]}x{size[1]} pixels; the limit is {max_pixels} pixels (RFID_POSE_HTTP__MAX_UPLOAD_PIXELS)",
             kind="too-large",
         )
 
@@ -118,7 +126,7 @@ def _decode(data: bytes) -> np.ndarray | None:
                 }
             }
         },
-        **problem_responses(413, 415, 422, 503),
+        **problem_responses(413, 415, 422, 503, 504),
     },
 )
 async def detect(
@@ -138,7 +146,7 @@ async def detect(
     calibration: Annotated[
         UploadFile | None, File(description="calibration JSON (SPEC §6) to use instead")
     ] = None,
-) -> DetectResult:
+) -> DetectResult | Response:
     svc = service_of(request)
     orch = svc.require_orchestrator()
     key = parse_epc(epc) if epc else None
@@ -161,29 +169,29 @@ async def detect(
             dims = dims.converted(unit, calib.units)
     except ValueError as exc:
         raise ProblemError(422, "Bad dimensions", str(exc), kind="bad-dimensions") from None
-    data = await image.read()
-    check_image_bytes(data)
-    if svc.detect_waiting >= svc.max_detect_waiting:
-        raise ProblemError(
-            503, "Busy", "too many images are being posed; try again shortly", kind="busy",
-            headers={"Retry-After": "1"},
-        )
-    svc.detect_waiting += 1
+    uploads = svc.uploads
+    if uploads is None:
+        raise ProblemError(503, "Service starting", "the service is not running yet", kind="not-ready")
+    # Admission (503 busy) comes first; only then is the image read and its header looked at.
     try:
-        async with svc.detect_slots:
-            decoded = await asyncio.to_thread(_decode, data)
+        async with uploads.job(request.is_disconnected) as job:
+            data = await image.read()
+            check_image_bytes(data, svc.settings.http.max_upload_pixels)
+            decoded = await job.run(_decode, data)
             if decoded is None:
                 raise ProblemError(422, "Bad image", "OpenCV could not decode the image", kind="bad-image")
             started = time.perf_counter()
             try:
-                poses = await orch.detect(decoded, dims, epc=key, calibration=calib, method=method)
+                poses = await orch.detect(
+                    decoded, dims, epc=key, calibration=calib, method=method, run=job.run
+                )
             except ValueError as exc:  # CalibrationError: the image does not fit the calibration
                 raise ProblemError(
                     422, "Image does not fit the calibration", str(exc), kind="calibration-mismatch"
                 ) from None
             elapsed_ms = (time.perf_counter() - started) * 1000
-    finally:
-        svc.detect_waiting -= 1
+    except ClientGone:
+        return Response(status_code=499)  # nginx's "client closed request": nobody reads it
     error = (
         None
         if poses

@@ -24,9 +24,10 @@ async def healthz() -> Liveness:
 @router.get(
     "/readyz",
     response_model=Readiness,
-    summary="Readiness: reader, camera and PML store all answer",
+    summary="Readiness: reader, camera and PML store answer, no background loop failing",
     description=(
-        "200 when all three answer; otherwise 503 with a problem body whose `components` say which does not."
+        "200 when reader, camera and PML store answer and no background loop (`tasks`) is failing; "
+        "otherwise 503 with a problem body whose `components` say which is not ready."
     ),
     responses=problem_responses(503),
 )
@@ -36,7 +37,7 @@ async def readyz(request: Request) -> Any:
     now = time.monotonic()
     if orch is None:
         comps = {
-            n: ComponentHealth(ok=False, detail="starting", since_s=0.0) for n in ("reader", "camera", "pml")
+            n: ComponentHealth(ok=False, detail="starting", since_s=0.0) for n in ("reader", "camera", "pml", "tasks")
         }
     else:
         info: dict[str, dict[str, Any]] = {"reader": {}, "camera": {}, "pml": {}}
@@ -60,8 +61,9 @@ async def readyz(request: Request) -> Any:
             "last_error": cam.last_error,
         }
         info["pml"] = dict(orch.pml.stats())
+        info["tasks"] = orch.supervisor.info()
         comps = {
-            name: ComponentHealth(ok=h.ok, detail=h.detail, since_s=round(now - h.since, 3), info=info[name])
+            name: ComponentHealth(ok=h.ok, detail=h.detail, since_s=round(now - h.since, 3), info=info.get(name, {}))
             for name, h in orch.health.items()
         }
     ready = all(c.ok for c in comps.values())
