@@ -143,6 +143,14 @@ class UploadPool:
                     async with asyncio.timeout(POLL_S):
                         await self._freed.wait()
                 await self._check(job)
+        except ClientGone:
+            self.counts["abandoned"] += 1
+            log.info("upload abandoned before it started: its client disconnected")
+            raise
+        except ProblemError as exc:
+            if exc.status == 504:
+                self.counts["timed_out"] += 1
+            raise
         finally:
             self.waiting -= 1
         self.taken += 1
