@@ -311,6 +311,13 @@ def format_validation_error(exc: ValidationError, *, from_file: bool = False) ->
 
 def load_settings(config_file: str | Path | None = None, **overrides: Any) -> Settings:
     """Settings from overrides > environment > `config_file` (TOML) > defaults; raises SettingsError."""
+    import os
+
+    from app.env_names import describe_unknown, unknown_variables
+
+    unknown = unknown_variables(os.environ, Settings, ENV_PREFIX, ENV_NESTED)
+    if unknown:  # a misspelt name must not run with defaults (pydantic ignores unknown groups)
+        raise SettingsError(describe_unknown(unknown))
     cls: type[Settings] = Settings
     if config_file is not None:
         path = Path(config_file)

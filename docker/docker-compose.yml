@@ -101,7 +101,9 @@ services:
       RFID_POSE_READER__URL: "socket://reader-sim:4001"
       RFID_POSE_PML__URL_TEMPLATE: "http://pml-store:8081/{epc}.xml"
       RFID_POSE_CAMERA__SOURCE: "synthetic:/etc/rfid-pose/sim-scene.json"
-      RFID_POSE_API_TOKEN: "${RFID_POSE_API_TOKEN:-}"
+      # Required: the service listens on 0.0.0.0 and refuses to without a token. Generate one with
+      # `python3 -c "import secrets; print(secrets.token_urlsafe(24))"` into docker/.env.
+      RFID_POSE_API_TOKEN: "${RFID_POSE_API_TOKEN:?set RFID_POSE_API_TOKEN (8+ characters) in docker/.env or the shell}"
     volumes:
       - ./sim-scene.json:/etc/rfid-pose/sim-scene.json:ro
     ports:

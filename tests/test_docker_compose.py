@@ -53,10 +53,12 @@ def interpolate(value: Any, env: dict[str, str] | None = None) -> Any:
     def sub(m: re.Match[str]) -> str:
         if m.group(0) == "$$":
             return "$"
-        name, default = m.group(1), m.group(3)
+        name, op, default = m.group(1), m.group(2), m.group(3)
+        if op == ":?":  # required: compose stops with the message when unset; "" here
+            return env.get(name) or ""
         return env.get(name) or (default if default is not None else "")
 
-    return re.sub(r"\$\$|\$\{(\w+)(:-([^}]*))?\}", sub, value)
+    return re.sub(r"\$\$|\$\{(\w+)(?:(:[-?])([^}]*))?\}", sub, value)
 
 
 def compose() -> dict[str, Any]:
@@ -267,6 +269,16 @@ def test_the_settings_of_each_mode_validate_and_build(name: str, monkeypatch: py
         monkeypatch.setenv(key, value)
     settings = load_settings()
     assert settings.http.host == "0.0.0.0" and settings.http.port == 8000
+    # No token, no start: serve refuses 0.0.0.0 without one (the example leaves it to the operator).
+    from app.cli import CliError
+    from app.commands.serve import refuse_open_bind
+
+    assert settings.api_token is None
+    with pytest.raises(CliError, match="without RFID_POSE_API_TOKEN"):
+        refuse_open_bind(settings)
+    monkeypatch.setenv("RFID_POSE_API_TOKEN", "a-generated-token")
+    settings = load_settings()
+    refuse_open_bind(settings)
     parts = build_parts(settings)  # builds, opens nothing: the reader, camera and PML client as configured
     asyncio.run(parts.pml.aclose())
     if name == "rfid-pose":
@@ -330,3 +342,13 @@ def test_healthchecks_wherever_depends_on_waits_for_them() -> None:
 def test_interpolation_helper() -> None:
     assert interpolate("${A:-x}-${B}-$$", {"B": "b"}) == "x-b-$"
     assert interpolate({"k": ["${A:-/dev/ttyUSB0}:/dev/ttyUSB0"]}) == {"k": ["/dev/ttyUSB0:/dev/ttyUSB0"]}
+
+
+def test_the_token_is_required_not_defaulted() -> None:
+    raw = yaml.safe_load(COMPOSE.read_text())["services"]
+    token = raw["rfid-pose-sim"]["environment"]["RFID_POSE_API_TOKEN"]
+    assert token.startswith("${RFID_POSE_API_TOKEN:?")  # compose stops with the message when unset
+    assert "RFID_POSE_API_TOKEN" not in (raw["rfid-pose"].get("environment") or {})  # from the env file
+    example = env_file_values(ENV_EXAMPLE)
+    assert example["RFID_POSE_API_TOKEN"] == ""  # no shared default token; the comment says how to make one
+    assert "secrets.token_urlsafe" in ENV_EXAMPLE.read_text()

@@ -31,6 +31,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, metavar="FILE", help="TOML settings (env vars override it)")
     parser.add_argument("--host", help="address to listen on (default: RFID_POSE_HTTP__HOST or 127.0.0.1)")
     parser.add_argument("--port", type=int, help="port (default: RFID_POSE_HTTP__PORT or 8000; 0 = any free)")
+    parser.add_argument(
+        "--insecure",
+        action="store_true",
+        help="listen on a non-loopback address without RFID_POSE_API_TOKEN (RFID_POSE_HTTP__INSECURE=true)",
+    )
 
 
 class QuietServer(uvicorn.Server):
@@ -67,6 +72,28 @@ def base_url(sock: socket.socket) -> str:
     return f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
 
 
+def is_loopback(host: str) -> bool:
+    """True for addresses only this machine can reach (127.0.0.0/8, ::1, localhost)."""
+    import ipaddress
+
+    if host.strip().lower() in ("localhost", "localhost."):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False  # a host name: it may resolve to anything
+
+
+def refuse_open_bind(settings: Any) -> None:
+    """CliError when `serve` would listen beyond this machine with no token and nobody said so."""
+    host = settings.http.host
+    if settings.api_token is None and not settings.http.insecure and not is_loopback(host):
+        raise CliError(
+            f"refusing to listen on {host} without RFID_POSE_API_TOKEN: set a token (8+ characters), "
+            "listen on 127.0.0.1, or pass --insecure (RFID_POSE_HTTP__INSECURE=true) to serve it open"
+        )
+
+
 def make_server(app: Any, settings: Any) -> QuietServer:
     config = uvicorn.Config(
         app,
@@ -74,7 +101,9 @@ def make_server(app: Any, settings: Any) -> QuietServer:
         access_log=settings.http.access_log,
         ws_max_size=WS_MAX_MESSAGE,
         lifespan="on",
-        timeout_graceful_shutdown=5,
+        # Open requests get this long at shutdown; uvicorn then cancels them, the lifespan abandons
+        # running uploads (daemon threads), so SIGTERM always ends the process.
+        timeout_graceful_shutdown=settings.http.shutdown_grace_s,
     )
     return QuietServer(config)
 
@@ -84,11 +113,14 @@ def load(args: argparse.Namespace) -> Any:
     from app.settings import SettingsError, load_settings
 
     overrides: dict[str, Any] = {}
-    http = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
+    http: dict[str, Any] = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
+    if getattr(args, "insecure", False):
+        http["insecure"] = True
     if http:
         overrides["http"] = http
     try:
         settings = load_settings(args.config, **overrides)
+        refuse_open_bind(settings)
         preflight(settings, build_parts)
     except SettingsError as exc:
         raise CliError(str(exc)) from None
