@@ -4,7 +4,9 @@ bounds and slow-client handling on their own."""
 from __future__ import annotations
 
 import asyncio
+import base64
 import json
+import time
 
 import pytest
 from service_doubles import CARTON_EPC, THESIS_EPC, build_test_app, catalogue, service_settings
@@ -73,8 +75,49 @@ def test_websocket_needs_the_token_when_one_is_set():
             assert err.value.code == 1008
         with client.websocket_connect("/ws/poses", headers={"Authorization": f"Bearer {TOKEN}"}) as ws:
             assert json.loads(ws.receive_text()) == []
-        with client.websocket_connect(f"/ws/poses?token={TOKEN}") as ws:  # browsers cannot set headers
+        # Browsers cannot set headers: the token comes as a subprotocol, never in the URL.
+        encoded = base64.urlsafe_b64encode(TOKEN.encode()).decode().rstrip("=")
+        with client.websocket_connect("/ws/poses", subprotocols=["rfid-pose", f"base64url.bearer.{encoded}"]) as ws:
+            assert ws.accepted_subprotocol == "rfid-pose"  # the token is not echoed back
             assert json.loads(ws.receive_text()) == []
+        with client.websocket_connect("/ws/poses", subprotocols=[f"bearer.{TOKEN}"]) as ws:
+            assert ws.accepted_subprotocol == f"bearer.{TOKEN}"  # alone, it must be answered
+            assert json.loads(ws.receive_text()) == []
+        for bad in (["base64url.bearer.!!!"], ["bearer.wrong-wrong"], ["rfid-pose"]):
+            with (
+                pytest.raises(WebSocketDisconnect) as err,
+                client.websocket_connect("/ws/poses", subprotocols=bad) as ws,
+            ):
+                ws.receive_text()
+            assert err.value.code == 1008
+        with (  # the URL is no place for a token: not accepted there
+            pytest.raises(WebSocketDisconnect) as err,
+            client.websocket_connect(f"/ws/poses?token={TOKEN}") as ws,
+        ):
+            ws.receive_text()
+        assert err.value.code == 1008
+
+
+def test_websocket_clients_are_capped_with_1013_and_resubscribe_snapshots_are_rate_limited():
+    app, _, _ = build_test_app(service_settings(ws={"max_clients": 2, "snapshot_interval_s": 0.3}))
+    with TestClient(app) as client:
+        with client.websocket_connect("/ws/poses") as a, client.websocket_connect("/ws/poses") as b:
+            assert json.loads(a.receive_text()) == [] and json.loads(b.receive_text()) == []
+            with (
+                pytest.raises(WebSocketDisconnect) as err,
+                client.websocket_connect("/ws/poses") as c,
+            ):
+                c.receive_text()
+            assert err.value.code == 1013 and "too many websocket clients (limit 2)" in err.value.reason
+            assert app.state.service.hub.stats.refused == 1
+            started = time.monotonic()
+            for _ in range(3):
+                a.send_text(json.dumps({"subscribe": None}))
+            for _ in range(3):
+                assert json.loads(a.receive_text()) == []
+            assert time.monotonic() - started >= 0.85  # three snapshots, one per 0.3 s at most
+        with client.websocket_connect("/ws/poses") as d:  # a place is free again
+            assert json.loads(d.receive_text()) == []
 
 
 # -- the hub on its own ----------------------------------------------------------------------------

@@ -170,6 +170,7 @@ def _collect(svc: Service) -> Any:
     yield counter("ws_messages_delivered", "pose messages written to websockets", hub.delivered)
     yield counter("ws_messages_conflated", "undelivered poses replaced by a newer one", hub.conflated)
     yield counter("ws_closed_slow", "websocket clients closed for lagging (1013)", hub.closed_slow)
+    yield counter("ws_refused", "websocket clients refused over the client limit (1013)", hub.refused)
     yield counter("pose_changes_published", "pose changes handed to the hub", hub.published)
     yield gauge("poses_stored", "EPCs in the pose store", len(svc.store))
     if svc.uploads is not None:

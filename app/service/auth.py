@@ -2,17 +2,26 @@
 dashboard page (`/`, `/static/*`: code, no data) needs it.
 
 HTTP requests carry `Authorization: Bearer <token>`. Websockets may carry the same header; browsers
-cannot set headers on a websocket, so `?token=<token>` is accepted there too (and only there).
-Tokens are compared in constant time. The check runs in the service middleware, before routing, so
-that unauthenticated clients cannot even learn which paths exist.
+cannot set headers on a websocket, so the token may come as a subprotocol instead (the
+`Sec-WebSocket-Protocol` header, never the URL, which servers and proxies log):
+`base64url.bearer.<the token, base64url without padding>` (any token; the dashboard's form) or
+`bearer.<token>` (tokens made of header-safe characters). The route answers with the subprotocol
+`rfid-pose` when the client offered it, so the token is not even echoed back. Tokens are compared
+in constant time. The check runs in the service middleware, before routing, so that
+unauthenticated clients cannot even learn which paths exist.
 """
 
 from __future__ import annotations
 
+import base64
+import binascii
 import secrets
 from collections.abc import Mapping
 from typing import Any
-from urllib.parse import parse_qs
+
+APP_SUBPROTOCOL = "rfid-pose"
+_B64_PREFIX = "base64url.bearer."
+_RAW_PREFIX = "bearer."
 
 OPEN_PATHS = frozenset({"/healthz", "/"})
 # The dashboard's page and its scripts hold no data; every call they make carries the token.
@@ -29,9 +38,33 @@ def bearer_from_headers(headers: list[tuple[bytes, bytes]]) -> str | None:
     return None
 
 
-def token_from_query(query_string: bytes) -> str | None:
-    values = parse_qs(query_string.decode("latin-1")).get("token")
-    return values[0] if values else None
+def offered_subprotocols(headers: list[tuple[bytes, bytes]]) -> list[str]:
+    out: list[str] = []
+    for name, value in headers:
+        if name == b"sec-websocket-protocol":
+            out += [p.strip() for p in value.decode("latin-1").split(",") if p.strip()]
+    return out
+
+
+def token_from_subprotocols(offered: list[str]) -> str | None:
+    for proto in offered:
+        if proto.startswith(_B64_PREFIX):
+            encoded = proto[len(_B64_PREFIX) :]
+            try:
+                return base64.urlsafe_b64decode(encoded + "=" * (-len(encoded) % 4)).decode()
+            except (binascii.Error, UnicodeDecodeError, ValueError):
+                return None
+        if proto.startswith(_RAW_PREFIX):
+            return proto[len(_RAW_PREFIX) :]
+    return None
+
+
+def chosen_subprotocol(offered: list[str]) -> str | None:
+    """The subprotocol to accept with: ours when offered; else the bearer one (a browser fails a
+    handshake whose offered subprotocols get no answer); None when none was offered."""
+    if APP_SUBPROTOCOL in offered:
+        return APP_SUBPROTOCOL
+    return next((p for p in offered if p.startswith((_B64_PREFIX, _RAW_PREFIX))), None)
 
 
 def token_matches(given: str | None, expected: str) -> bool:
@@ -47,5 +80,5 @@ def scope_is_authorised(scope: Mapping[str, Any], expected: str | None) -> bool:
         return True
     given = bearer_from_headers(scope.get("headers", []))
     if given is None and scope["type"] == "websocket":
-        given = token_from_query(scope.get("query_string", b""))
+        given = token_from_subprotocols(offered_subprotocols(scope.get("headers", [])))
     return token_matches(given, expected)

@@ -32,6 +32,7 @@ class HubStats:
     delivered: int = 0
     conflated: int = 0
     closed_slow: int = 0
+    refused: int = 0  # connections refused over RFID_POSE_WS__MAX_CLIENTS
 
 
 @dataclass(eq=False)

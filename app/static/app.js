@@ -4,8 +4,8 @@
 // source of the poses; REST fills in what changes without a pose: /dashboard/scene (field of view,
 // antenna zones; once), /readyz (reader, camera, PML status; polled), /tags (polled) and /frame.jpg
 // (the annotated camera frame; polled with If-None-Match). With RFID_POSE_API_TOKEN set, REST calls
-// carry `Authorization: Bearer` and the websocket `?token=` (browsers cannot put headers on a
-// websocket). The token comes from `#token=` in the URL or from the dialog, and stays in
+// carry `Authorization: Bearer` and the websocket a `base64url.bearer.<token>` subprotocol (browsers
+// cannot put headers on a websocket; a URL would be logged). The token comes from `#token=` in the URL or from the dialog, and stays in
 // sessionStorage (this tab only). Every failure is shown in the error banner, never swallowed.
 
 const TOKEN_KEY = "rfid-pose-token";
@@ -431,8 +431,18 @@ function setConn(kind, text) {
 
 function wsUrl() {
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
-  const q = state.token ? `?token=${encodeURIComponent(state.token)}` : "";
-  return `${proto}//${location.host}/ws/poses${q}`;
+  return `${proto}//${location.host}/ws/poses`;
+}
+
+// The token goes in Sec-WebSocket-Protocol, never in the URL (which servers and proxies log):
+// "base64url.bearer.<token>" next to "rfid-pose", which the service picks, so it is not echoed.
+function wsProtocols() {
+  if (!state.token) return ["rfid-pose"];
+  const bytes = new TextEncoder().encode(state.token);
+  let bin = "";
+  bytes.forEach((b) => { bin += String.fromCharCode(b); });
+  const b64url = btoa(bin).replace(/\+/g, "-").replace(/\//g, "_").replace(/=+$/, "");
+  return ["rfid-pose", `base64url.bearer.${b64url}`];
 }
 
 function connect() {
@@ -441,7 +451,7 @@ function connect() {
   state.reconnectTimer = null;
   setConn("connecting", state.wsAttempt ? `reconnecting (attempt ${state.wsAttempt + 1})…` : "connecting…");
   let opened = false;
-  const ws = new WebSocket(wsUrl());
+  const ws = new WebSocket(wsUrl(), wsProtocols());
   state.ws = ws;
   ws.onopen = () => {
     opened = true;

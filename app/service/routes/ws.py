@@ -25,7 +25,8 @@ from fastapi import APIRouter, WebSocket
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from app.epc import InvalidEpc, normalize_epc
-from app.service.hub import Client, Hub
+from app.service.auth import chosen_subprotocol, offered_subprotocols
+from app.service.hub import CLOSE_TRY_AGAIN_LATER, Client, Hub
 from app.service.problems import problem_body
 from app.service.routes.common import service_of
 from app.service.service import Service
@@ -75,6 +76,8 @@ async def _sender(ws: WebSocket, hub: Hub, client: Client) -> None:
 
 
 async def _receiver(ws: WebSocket, svc: Service, client: Client) -> None:
+    interval = svc.settings.ws.snapshot_interval_s
+    last_snapshot = time.monotonic()  # the one sent on connect
     while True:
         text = await ws.receive_text()
         try:
@@ -84,15 +87,27 @@ async def _receiver(ws: WebSocket, svc: Service, client: Client) -> None:
             client.control("error", json.dumps(body), time.monotonic())
             continue
         client.subscribe(epcs)
-        client.control("snapshot", _snapshot(svc, client), time.monotonic())
+        # At most one snapshot per interval: a client that re-subscribes in a loop is made to wait
+        # (its own messages queue in its own socket), it does not make the service build snapshots.
+        wait = last_snapshot + interval - time.monotonic()
+        if wait > 0:
+            await asyncio.sleep(wait)
+        last_snapshot = time.monotonic()
+        client.control("snapshot", _snapshot(svc, client), last_snapshot)
 
 
 @router.websocket("/ws/poses")
 async def ws_poses(ws: WebSocket) -> None:
     svc = service_of(ws)
     hub = svc.hub
-    await ws.accept()
+    await ws.accept(subprotocol=chosen_subprotocol(offered_subprotocols(ws.scope.get("headers", []))))
     peer = f"{ws.client.host}:{ws.client.port}" if ws.client else "?"
+    limit = svc.settings.ws.max_clients
+    if len(hub.clients) >= limit:
+        hub.stats.refused += 1
+        log.warning("websocket %s refused: %d clients already (RFID_POSE_WS__MAX_CLIENTS)", peer, limit)
+        await ws.close(CLOSE_TRY_AGAIN_LATER, f"too many websocket clients (limit {limit})")
+        return
     client = hub.register(name=peer)
     client.control("snapshot", _snapshot(svc, client), time.monotonic())
     tasks = [
