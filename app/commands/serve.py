@@ -14,7 +14,8 @@ import logging
 import signal
 import socket
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from types import FrameType
 from pathlib import Path
 from typing import Any
 
@@ -39,7 +40,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 class QuietServer(uvicorn.Server):
-    """uvicorn's Server, minus re-raising the stop signal after a clean shutdown (so exit status is 0)."""
+    """uvicorn's Server, minus re-raising the stop signal after a clean shutdown (so exit status is 0);
+    `on_exit()` is called as the stop signal arrives, before uvicorn waits for open requests."""
+
+    on_exit: Callable[[], None] | None = None
+
+    def handle_exit(self, sig: int, frame: FrameType | None) -> None:
+        if self.on_exit is not None:
+            try:
+                self.on_exit()
+            except Exception:  # the shutdown itself must go on
+                log.exception("shutdown hook failed")
+        super().handle_exit(sig, frame)
 
     @contextlib.contextmanager
     def capture_signals(self) -> Iterator[None]:
@@ -95,6 +107,9 @@ def refuse_open_bind(settings: Any) -> None:
 
 
 def make_server(app: Any, settings: Any) -> QuietServer:
+    from app.service import redact
+
+    redact.install()  # no token in uvicorn's access or websocket log lines, whatever clients send
     config = uvicorn.Config(
         app,
         log_config=None,  # keep the CLI's logging setup
@@ -105,7 +120,10 @@ def make_server(app: Any, settings: Any) -> QuietServer:
         # running uploads (daemon threads), so SIGTERM always ends the process.
         timeout_graceful_shutdown=settings.http.shutdown_grace_s,
     )
-    return QuietServer(config)
+    server = QuietServer(config)
+    service = getattr(getattr(app, "state", None), "service", None)
+    server.on_exit = getattr(service, "shutting_down", None)
+    return server
 
 
 def load(args: argparse.Namespace) -> Any:

@@ -25,6 +25,12 @@ class Service:
     # POST /detect decodes and poses whole images in its own bounded pool (see app.service.uploads).
     uploads: UploadPool | None = None  # set by the lifespan, like the orchestrator
 
+    def shutting_down(self) -> None:
+        """The stop signal came (called from the signal handler): uploads answer 503 now, so open
+        requests end before the grace period instead of being cancelled at its end (a 500)."""
+        if self.uploads is not None:
+            self.uploads.close_soon()
+
     def require_orchestrator(self) -> Orchestrator:
         from app.service.problems import ProblemError
 

@@ -116,6 +116,7 @@ class UploadPool:
         self.deadline_s = deadline_s
         self.max_waiting = max_waiting
         self.executor = DaemonExecutor(workers, thread_name_prefix="upload")
+        self._loop = asyncio.get_running_loop()  # made in the lifespan; close_soon hands over to it
         self.waiting = 0  # admitted, waiting for a slot
         self.taken = 0  # slots held (a slot whose request timed out stays held until its call returns)
         self.closed = False
@@ -186,8 +187,18 @@ class UploadPool:
         self.taken -= 1
         self._freed.set()
 
-    async def close(self) -> None:
+    def close_now(self) -> None:
         """Refuse new uploads, wake the waiting ones (they get 503), abandon running calls."""
+        if self.closed:
+            return
         self.closed = True
         self._freed.set()
         self.executor.shutdown(wait=False, cancel_futures=True)
+
+    def close_soon(self) -> None:
+        """`close_now` from anywhere (a signal handler, another thread): on the pool's loop."""
+        with contextlib.suppress(RuntimeError):  # the loop is closed already: nothing left to close
+            self._loop.call_soon_threadsafe(self.close_now)
+
+    async def close(self) -> None:
+        self.close_now()
