@@ -291,3 +291,63 @@ async def test_a_pose_from_a_stale_pml_copy_says_so():
         assert r.status_code == 200, r.text
         body = r.json()
         assert body["status"] == "ok" and "cached PML copy" in body["detail"]
+
+
+async def test_failure_flags_of_epcs_that_never_get_a_pml_are_forgotten_with_the_tag():
+    app, poller, _ = build_test_app()
+    unknown = "E2801160600002084E3F1A2B"
+    async with running(app) as client:
+        orch = app.state.service.orchestrator
+        poller.push([unknown])
+        await _pose(client, unknown, "pml_error")
+        assert ("pml", unknown) in orch._failing
+
+        async def gone():
+            poller.push([])
+            return (await client.get(f"/pose/{unknown}")).json()["present"] is False
+
+        await wait_for(gone)
+        # Long after it left, the tag is forgotten and its failure flag with it.
+        orch.tags[unknown].last_seen -= 3600
+        await orch.check_health()
+        assert unknown not in orch.tags and not any(k[1] == unknown for k in orch._failing)
+
+
+async def test_the_failure_flags_are_bounded(monkeypatch):
+    import app.service.orchestrator as orchestrator
+
+    monkeypatch.setattr(orchestrator, "MAX_FAILING", 3)
+    app, _, _ = build_test_app()
+    async with running(app):
+        orch = app.state.service.orchestrator
+        for i in range(10):
+            orch._once("pml", f"{i:024X}", "failure %s", i)
+        assert list(orch._failing) == [("pml", f"{i:024X}") for i in (7, 8, 9)]
+
+
+async def test_poses_are_paginated_and_without_limit_all_come_back():
+    app, _, _ = build_test_app()
+    async with running(app) as client:
+        orch = app.state.service.orchestrator
+        epcs = [f"{i:024X}" for i in range(5)]
+        for epc in epcs:
+            orch._put_status(epc, "pending", "test")
+        r = await client.get("/poses")
+        assert [p["epc"] for p in r.json()] == epcs and r.headers["x-total-count"] == "5"
+        assert "link" not in r.headers
+        r = await client.get("/poses", params={"limit": 2})
+        assert [p["epc"] for p in r.json()] == epcs[:2]
+        assert r.headers["link"] == '</poses?offset=2&limit=2>; rel="next"'
+        seen = []
+        url: str | None = "/poses?limit=2"
+        while url:
+            r = await client.get(url)
+            seen += [p["epc"] for p in r.json()]
+            link = r.headers.get("link")
+            url = link.split(">")[0].lstrip("<") if link else None
+        assert seen == epcs
+        r = await client.get("/poses", params={"limit": 2, "offset": 4, "present": "false"})
+        assert [p["epc"] for p in r.json()] == epcs[4:] and r.headers["x-total-count"] == "5"
+        for bad in ({"limit": 0}, {"offset": -1}, {"limit": 10_001}):
+            r = await client.get("/poses", params=bad)
+            assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json"

@@ -40,6 +40,8 @@ from drivers.cameras.base import Camera, CameraError, Frame
 
 log = logging.getLogger(__name__)
 
+MAX_FAILING = 10_000  # (stage, EPC) failure flags kept for log-once; aged out with the tags too
+
 
 # -- the parts it drives (structural types, so tests can hand in small doubles) --------------------
 
@@ -333,6 +335,10 @@ class Orchestrator:
         horizon = max(self.lost_timeout_s * 5, 30.0)
         for epc in [e for e, t in self.tags.items() if not t.present and now - t.last_seen > horizon]:
             del self.tags[epc]
+        # An EPC that never got a PML is never posed, so its "already logged" flags would stay
+        # forever: they go with the tag (a later failure of it is logged again, once).
+        for key in [k for k in self._failing if k[1] not in self.tags and k[1] not in self.present]:
+            del self._failing[key]
 
     def _reader_down(self, detail: str) -> None:
         if self.health["reader"].set(False, detail):
@@ -439,6 +445,8 @@ class Orchestrator:
     def _once(self, stage: str, epc: str, message: str, *args: Any) -> None:
         """Log a failure the first time it happens for this EPC and stage, until it succeeds again."""
         if not self._failing.get((stage, epc)):
+            if len(self._failing) >= MAX_FAILING:  # bounded whatever the field does; oldest first
+                del self._failing[next(iter(self._failing))]
             self._failing[(stage, epc)] = True
             log.warning(message, *args)
 

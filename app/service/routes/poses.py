@@ -19,6 +19,8 @@ from app.service.schemas import EXAMPLE_AMBIGUOUS, EXAMPLE_POSE
 
 router = APIRouter(tags=["poses"])
 
+MAX_PAGE = 10_000
+
 EPC_DOC = (
     "24 hexadecimal digits (either case) or an EPC URN such as urn:epc:id:sgtin:0614141.812345.12345; "
     "the answer names it in canonical upper-case hex"
@@ -93,16 +95,42 @@ async def get_pose(
     "/poses",
     response_model=list[Pose],
     summary="Latest pose of every EPC seen",
-    description="Every EPC the service has seen, present or not (filter with `present`), oldest change first",
-    responses={200: {"content": {"application/json": {"example": [EXAMPLE_POSE]}}}},
+    description=(
+        "Every EPC the service has seen, present or not (filter with `present`), oldest change first. "
+        "Paginated with `limit` and `offset` (without `limit`: all of them, as before); the answer's "
+        "`X-Total-Count` header gives the number of matching EPCs and, when more follow, a "
+        '`Link: <...>; rel="next"` header the next page. The order is by last change, so an EPC posed '
+        "again while a client pages moves to the end (it may be seen twice, never lost: the last page "
+        "has it)."
+    ),
+    responses={
+        200: {
+            "content": {"application/json": {"example": [EXAMPLE_POSE]}},
+            "headers": {
+                "X-Total-Count": {"description": "matching EPCs, all pages", "schema": {"type": "integer"}},
+                "Link": {"description": 'the next page (rel="next"), when there is one', "schema": {"type": "string"}},
+            },
+        },
+        **problem_responses(422),
+    },
 )
 async def get_poses(
     request: Request,
     present: Annotated[
         bool | None, Query(description="only boxes in the field (true) or gone (false)")
     ] = None,
+    limit: Annotated[
+        int | None, Query(ge=1, le=MAX_PAGE, description=f"at most this many (1..{MAX_PAGE}); default: all")
+    ] = None,
+    offset: Annotated[int, Query(ge=0, description="skip this many first")] = 0,
 ) -> Response:
     entries = service_of(request).store.all()
     if present is not None:
         entries = [e for e in entries if e.pose.present is present]
-    return Response(b"[" + b",".join(e.json for e in entries) + b"]", media_type="application/json")
+    total = len(entries)
+    page = entries[offset : offset + limit] if limit is not None else entries[offset:]
+    headers = {"X-Total-Count": str(total)}
+    if limit is not None and offset + limit < total:
+        nxt = request.url.include_query_params(offset=offset + limit, limit=limit)
+        headers["Link"] = f'<{nxt.path}?{nxt.query}>; rel="next"'
+    return Response(b"[" + b",".join(e.json for e in page) + b"]", media_type="application/json", headers=headers)
