@@ -29,10 +29,11 @@ from app import __version__
 from app.service.hub import Hub
 from app.service.metrics import ServiceMetrics, counter, gauge, labelled_counter
 from app.service.middleware import ServiceMiddleware
+from app.service.openapi import tidy_openapi
 from app.service.orchestrator import Orchestrator
 from app.service.pose_store import PoseStore, StoredPose
 from app.service.problems import install_problem_handlers
-from app.service.routes import dashboard, detect, frame, health, metrics, poses, tags, ws
+from app.service.routes import dashboard, detect, docs, frame, health, metrics, poses, tags, ws
 from app.service.service import Service
 from app.service.supervisor import close_all
 from app.service.uploads import UploadPool
@@ -209,10 +210,14 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
     if app.openapi_schema:
         return app.openapi_schema
     schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+    schema = tidy_openapi(schema)
     schema.setdefault("components", {}).setdefault("securitySchemes", {})["bearer"] = {
         "type": "http",
         "scheme": "bearer",
-        "description": "needed on every route but /healthz when RFID_POSE_API_TOKEN is set",
+        "description": (
+            "needed on every route but /healthz, / (the dashboard page) and its /static/* and "
+            "/docs-static/* files when RFID_POSE_API_TOKEN is set"
+        ),
     }
     for path, ops in schema.get("paths", {}).items():
         if path == "/healthz":
@@ -220,6 +225,13 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
         for op in ops.values():
             if isinstance(op, dict):
                 op["security"] = [{"bearer": []}, {}]
+                op.setdefault("responses", {}).setdefault(
+                    "401",
+                    {
+                        "description": "a token is set and the request did not carry it",
+                        "content": {"application/problem+json": {"schema": {"$ref": "#/components/schemas/Problem"}}},
+                    },
+                )
     app.openapi_schema = schema
     return schema
 
@@ -299,11 +311,18 @@ def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
             "2002). Errors are RFC 9457 problem bodies (application/problem+json)."
         ),
         lifespan=lifespan,
+        docs_url=None,  # served from local files by app.service.routes.docs (no CDN)
+        redoc_url=None,
     )
     app.state.service = svc
     install_problem_handlers(app)
     for module in (poses, tags, detect, health, metrics, ws, frame, dashboard):
         app.include_router(module.router)
+    app.include_router(docs.router)
+    if (assets := docs.assets_dir()) is not None:
+        from fastapi.staticfiles import StaticFiles
+
+        app.mount(docs.ASSETS_PREFIX, StaticFiles(directory=assets), name="docs-static")
     if STATIC_DIR.is_dir():
         from fastapi.staticfiles import StaticFiles
 

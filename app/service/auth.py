@@ -1,5 +1,5 @@
 """Bearer-token authentication: when `RFID_POSE_API_TOKEN` is set, every route but /healthz and the
-dashboard page (`/`, `/static/*`: code, no data) needs it.
+dashboard page and the API docs' assets (`/`, `/static/*`, `/docs-static/*`: code, no data) needs it.
 
 HTTP requests carry `Authorization: Bearer <token>`. Websockets may carry the same header; browsers
 cannot set headers on a websocket, so the token may come as a subprotocol instead (the
@@ -24,8 +24,9 @@ _B64_PREFIX = "base64url.bearer."
 _RAW_PREFIX = "bearer."
 
 OPEN_PATHS = frozenset({"/healthz", "/"})
-# The dashboard's page and its scripts hold no data; every call they make carries the token.
-OPEN_PREFIXES = ("/static/",)
+# The dashboard's page and its scripts, and the API docs' scripts, hold no data; every call they
+# make carries the token.
+OPEN_PREFIXES = ("/static/", "/docs-static/")
 
 
 def bearer_from_headers(headers: list[tuple[bytes, bytes]]) -> str | None:

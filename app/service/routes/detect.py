@@ -126,7 +126,7 @@ def _decode(data: bytes) -> np.ndarray | None:
                 }
             }
         },
-        **problem_responses(413, 415, 422, 503, 504),
+        **problem_responses(400, 413, 415, 422, 503, 504),
     },
 )
 async def detect(
