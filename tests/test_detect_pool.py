@@ -205,3 +205,33 @@ async def test_busy_is_refused_before_the_image_is_read():
         assert r.status_code == 415
 
 
+
+
+def test_an_idle_pool_thread_keeps_nothing_of_its_last_job():
+    import gc
+    import weakref
+
+    from app.service.threads import DaemonExecutor
+
+    class Big:
+        pass
+
+    refs: list[weakref.ref[Big]] = []
+
+    def make() -> Big:
+        big = Big()
+        refs.append(weakref.ref(big))
+        return big
+
+    pool = DaemonExecutor(1, "test")
+    try:
+        fut = pool.submit(make)
+        fut.result(10)
+        del fut
+        deadline = time.monotonic() + 10
+        while refs[0]() is not None:  # the thread drops its locals as soon as the call returned
+            assert time.monotonic() < deadline, "the idle thread still holds the last result"
+            gc.collect()
+            time.sleep(0.01)
+    finally:
+        pool.shutdown()

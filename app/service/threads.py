@@ -47,20 +47,25 @@ class DaemonExecutor(Executor):
             job = self._jobs.get()
             if job is None:
                 return
-            fut, fn, args, kwargs = job
-            if not fut.set_running_or_notify_cancel():
-                continue
+            self._run(*job)
+            # One call per job, so that an idle thread keeps nothing of its last job alive (its
+            # arguments and result: a decoded 40 Mpx image is 120 MB).
+            del job
+
+    def _run(self, fut: Future[Any], fn: Callable[..., Any], args: tuple[Any, ...], kwargs: dict[str, Any]) -> None:
+        if not fut.set_running_or_notify_cancel():
+            return
+        with self._lock:
+            self.busy += 1
+        try:
+            result = fn(*args, **kwargs)
+        except BaseException as exc:  # handed to the awaiting side, which decides what it means
+            fut.set_exception(exc)
+        else:
+            fut.set_result(result)
+        finally:
             with self._lock:
-                self.busy += 1
-            try:
-                result = fn(*args, **kwargs)
-            except BaseException as exc:  # handed to the awaiting side, which decides what it means
-                fut.set_exception(exc)
-            else:
-                fut.set_result(result)
-            finally:
-                with self._lock:
-                    self.busy -= 1
+                self.busy -= 1
 
     def shutdown(self, wait: bool = False, *, cancel_futures: bool = True) -> None:
         """Stop taking jobs and cancel the queued ones; running jobs are never waited for."""
