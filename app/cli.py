@@ -17,7 +17,10 @@ from app import __version__
 
 # name -> (module, one-line help). Order is the order shown by --help.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("app.commands.demo", "run the whole system on simulated hardware (service on 127.0.0.1, port 8000 or --port)"),
+    "demo": (
+        "app.commands.demo",
+        "run the whole system on simulated hardware (service on 127.0.0.1, port 8000 or --port)",
+    ),
     "serve": ("app.commands.serve", "run the service as configured by environment / config file"),
     "detect": ("app.commands.detect", "find patterns in image files and print one JSON pose line each"),
     "pattern": ("app.commands.pattern", "write printable patterns (SVG and PNG) for the six faces of a box"),

@@ -79,4 +79,5 @@ def describe_unknown(found: Iterable[tuple[str, str | None]]) -> str:
     """One line: `unknown environment variable RFID_POSE_X (did you mean RFID_POSE_Y?), ...`."""
     items = [f"{var} (did you mean {close}?)" if close else var for var, close in found]
     noun = "variable" if len(items) == 1 else "variables"
-    return f"unknown environment {noun} {', '.join(items)}: not settings of rfid-pose (docs/service.md lists them)"
+    listed = ", ".join(items)
+    return f"unknown environment {noun} {listed}: not settings of rfid-pose (docs/service.md lists them)"

@@ -164,7 +164,9 @@ def bench_loop_freeze(tree: Path, env: dict[str, str]) -> None:
             status: list[int] = []
             sender = threading.Thread(
                 target=lambda: status.append(
-                    httpx.post(url + "/detect", files={"image": ("c.jpg", crafted)}, data=FORM, timeout=120).status_code
+                    httpx.post(
+                        url + "/detect", files={"image": ("c.jpg", crafted)}, data=FORM, timeout=120
+                    ).status_code
                 )
             )
             sender.start()
@@ -175,7 +177,8 @@ def bench_loop_freeze(tree: Path, env: dict[str, str]) -> None:
             sender.join()
         print(
             f"  /healthz latency: plain median {statistics.median(plain) * 1000:.1f} ms, max "
-            f"{max(plain) * 1000:.1f} ms; during the crafted 20 MB JPEG upload max {max(during) * 1000:.1f} ms "
+            f"{max(plain) * 1000:.1f} ms; during the crafted 20 MB JPEG upload "
+            f"max {max(during) * 1000:.1f} ms "
             f"over {len(during)} requests (upload answered {status})"
         )
     finally:
@@ -188,7 +191,9 @@ def bench_shutdown(tree: Path, env: dict[str, str]) -> None:
     calib = calibration(2000, 2000)
     proc, url = start(tree, env)
     statuses: list[int] = []
-    threads = [threading.Thread(target=lambda: statuses.append(post(url, noise, calib, 120))) for _ in range(3)]
+    threads = [
+        threading.Thread(target=lambda: statuses.append(post(url, noise, calib, 120))) for _ in range(3)
+    ]
     for t in threads:
         t.start()
     time.sleep(3.0)  # uploaded and in the pose core (or waiting for it)

@@ -69,7 +69,9 @@ async def test_live_posing_goes_on_while_an_upload_is_stuck_and_the_upload_gets_
     world.put(catalogue()[THESIS_EPC])
     try:
         async with running(app) as client:
-            upload = asyncio.create_task(client.post("/detect", files={"image": ("u.png", UPLOAD)}, data=FORM))
+            upload = asyncio.create_task(
+                client.post("/detect", files={"image": ("u.png", UPLOAD)}, data=FORM)
+            )
             await asyncio.to_thread(analyse.entered.wait, 30)
             poller.push([THESIS_EPC])
 
@@ -95,7 +97,9 @@ def _raw_upload(port: int, body: bytes, boundary: str = "b0undary") -> socket.so
     """Send a complete multipart POST /detect and return the socket without reading the answer."""
     parts = []
     for name, value in FORM.items():
-        parts.append(f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"\r\n\r\n{value}\r\n'.encode())
+        parts.append(
+            f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"\r\n\r\n{value}\r\n'.encode()
+        )
     parts.append(
         f'--{boundary}\r\nContent-Disposition: form-data; name="image"; filename="u.png"\r\n'
         "Content-Type: image/png\r\n\r\n".encode()
@@ -160,10 +164,13 @@ def test_the_jpeg_header_walk_is_bounded_by_segments_not_bytes():
         check_image_bytes(crafted)
     assert took < 1.0  # a safety net: the walk is MAX_JPEG_SEGMENTS steps, microseconds
     # A real JPEG (a few segments) still gives its size.
-    ok, jpg = cv2.imencode(".jpg", np.zeros((48, 64, 3), np.uint8))
+    _, jpg = cv2.imencode(".jpg", np.zeros((48, 64, 3), np.uint8))
     assert _jpeg_size(jpg.tobytes()) == (64, 48)
-    many = b"\xff\xd8" + b"\xff\xe0\x00\x02" * (MAX_JPEG_SEGMENTS - 2) + b"\xff\xc0\x00\x11\x08" + struct.pack(
-        ">HH", 48, 64
+    many = (
+        b"\xff\xd8"
+        + b"\xff\xe0\x00\x02" * (MAX_JPEG_SEGMENTS - 2)
+        + b"\xff\xc0\x00\x11\x08"
+        + struct.pack(">HH", 48, 64)
     )
     assert _jpeg_size(many) == (64, 48)
 
@@ -203,8 +210,6 @@ async def test_busy_is_refused_before_the_image_is_read():
         pool.waiting = 0
         r = await client.post("/detect", files={"image": ("x.txt", b"not an image")}, data=FORM)
         assert r.status_code == 415
-
-
 
 
 def test_an_idle_pool_thread_keeps_nothing_of_its_last_job():

@@ -153,7 +153,9 @@ async def test_a_raising_presence_is_logged_counted_unready_restarted_and_teardo
             await wait_for(posed)
             await wait_for(lambda: orch.supervisor.healthy)
             assert (await client.get("/readyz")).json()["components"]["tasks"]["ok"] is True
-    tracebacks = [r for r in caplog.records if r.exc_info is not None and "presence exploded" in str(r.exc_info[1])]
+    tracebacks = [
+        r for r in caplog.records if r.exc_info is not None and "presence exploded" in str(r.exc_info[1])
+    ]
     assert len(tracebacks) == 1
     assert "camera close failed" in caplog.text
     assert poller.stopped and closes == ["camera"] and pml.closed

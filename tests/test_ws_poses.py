@@ -77,7 +77,8 @@ def test_websocket_needs_the_token_when_one_is_set():
             assert json.loads(ws.receive_text()) == []
         # Browsers cannot set headers: the token comes as a subprotocol, never in the URL.
         encoded = base64.urlsafe_b64encode(TOKEN.encode()).decode().rstrip("=")
-        with client.websocket_connect("/ws/poses", subprotocols=["rfid-pose", f"base64url.bearer.{encoded}"]) as ws:
+        offered = ["rfid-pose", f"base64url.bearer.{encoded}"]
+        with client.websocket_connect("/ws/poses", subprotocols=offered) as ws:
             assert ws.accepted_subprotocol == "rfid-pose"  # the token is not echoed back
             assert json.loads(ws.receive_text()) == []
         with client.websocket_connect("/ws/poses", subprotocols=[f"bearer.{TOKEN}"]) as ws:

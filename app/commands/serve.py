@@ -15,8 +15,8 @@ import signal
 import socket
 import threading
 from collections.abc import Callable, Iterator
-from types import FrameType
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 import uvicorn

@@ -13,7 +13,6 @@ calibration file or an unknown reader protocol stops the program with one clear 
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import logging
 from collections.abc import AsyncIterator
@@ -175,7 +174,8 @@ def _collect(svc: Service) -> Any:
     yield counter("pose_changes_published", "pose changes handed to the hub", hub.published)
     yield gauge("poses_stored", "EPCs in the pose store", len(svc.store))
     if svc.uploads is not None:
-        yield labelled_counter("detect_uploads", "POST /detect uploads by outcome", "outcome", svc.uploads.counts)
+        counts = svc.uploads.counts
+        yield labelled_counter("detect_uploads", "POST /detect uploads by outcome", "outcome", counts)
         yield gauge("detect_slots_taken", "POST /detect pool slots in use", svc.uploads.taken)
     orch = svc.orchestrator
     if orch is None:
@@ -229,7 +229,9 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
                     "401",
                     {
                         "description": "a token is set and the request did not carry it",
-                        "content": {"application/problem+json": {"schema": {"$ref": "#/components/schemas/Problem"}}},
+                        "content": {
+                            "application/problem+json": {"schema": {"$ref": "#/components/schemas/Problem"}}
+                        },
                     },
                 )
     app.openapi_schema = schema

@@ -19,7 +19,6 @@ episode, and the loop goes on.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import time
 from collections import OrderedDict
@@ -219,7 +218,11 @@ class Orchestrator:
         self.tags: dict[str, TagState] = {}
         self.present: dict[str, int | None] = {}  # present EPC -> antenna, in order of arrival
         self._antennas: dict[str, set[int]] = {}  # EPC -> antennas it is present on
-        self.health = {"reader": Health(), "camera": Health(), "pml": Health()}
+        self.health: dict[str, Health | SupervisorHealth] = {
+            "reader": Health(),
+            "camera": Health(),
+            "pml": Health(),
+        }
         self.rounds = 0
         # Daemon threads: a pose-core call that runs long must not hold up the process's exit.
         self.executor = DaemonExecutor(max_workers=workers, thread_name_prefix="pose")

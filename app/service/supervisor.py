@@ -22,7 +22,7 @@ import asyncio
 import contextlib
 import logging
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -81,7 +81,12 @@ class Supervisor:
 
     def info(self) -> dict[str, Any]:
         return {
-            s.name: {"state": s.state, "failures": s.failures, "restarts": s.restarts, "last_error": s.last_error}
+            s.name: {
+                "state": s.state,
+                "failures": s.failures,
+                "restarts": s.restarts,
+                "last_error": s.last_error,
+            }
             for s in self.loops.values()
         }
 
@@ -114,7 +119,9 @@ class Supervisor:
                     log.error("loop %r failed; restarting in %.2g s", name, backoff, exc_info=exc)
                     last_logged = st.last_error
                 else:
-                    log.warning("loop %r failed again (%s); restarting in %.2g s", name, st.last_error, backoff)
+                    log.warning(
+                        "loop %r failed again (%s); restarting in %.2g s", name, st.last_error, backoff
+                    )
                 if self.on_failure is not None:
                     self.on_failure(name, exc)
                 st.state = "failing"
@@ -168,7 +175,9 @@ async def _run(factory: LoopFactory) -> None:
     await factory()
 
 
-async def close_all(closers: list[tuple[str, Callable[[], Awaitable[Any]]]], *, timeout_s: float = 5.0) -> None:
+async def close_all(
+    closers: Sequence[tuple[str, Callable[[], Awaitable[Any]]]], *, timeout_s: float = 5.0
+) -> None:
     """Await each closer in turn, bounded; one that raises or hangs is logged and the rest still run."""
     for name, close in closers:
         try:

@@ -22,7 +22,9 @@ class DaemonExecutor(Executor):
     def __init__(self, max_workers: int, thread_name_prefix: str = "worker") -> None:
         if max_workers < 1:
             raise ValueError("max_workers must be at least 1")
-        self._jobs: queue.SimpleQueue[tuple[Future[Any], Callable[..., Any], tuple[Any, ...], dict[str, Any]] | None]
+        self._jobs: queue.SimpleQueue[
+            tuple[Future[Any], Callable[..., Any], tuple[Any, ...], dict[str, Any]] | None
+        ]
         self._jobs = queue.SimpleQueue()
         self._closed = False
         self._lock = threading.Lock()
@@ -52,7 +54,9 @@ class DaemonExecutor(Executor):
             # arguments and result: a decoded 40 Mpx image is 120 MB).
             del job
 
-    def _run(self, fut: Future[Any], fn: Callable[..., Any], args: tuple[Any, ...], kwargs: dict[str, Any]) -> None:
+    def _run(
+        self, fut: Future[Any], fn: Callable[..., Any], args: tuple[Any, ...], kwargs: dict[str, Any]
+    ) -> None:
         if not fut.set_running_or_notify_cancel():
             return
         with self._lock:

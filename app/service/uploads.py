@@ -131,7 +131,10 @@ class UploadPool:
         if self.waiting + self.taken >= self.workers + self.max_waiting:
             self.counts["busy"] += 1
             raise ProblemError(
-                503, "Busy", "too many images are being posed; try again shortly", kind="busy",
+                503,
+                "Busy",
+                "too many images are being posed; try again shortly",
+                kind="busy",
                 headers={"Retry-After": "1"},
             )
         loop = asyncio.get_running_loop()

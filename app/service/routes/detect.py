@@ -93,7 +93,8 @@ def check_image_bytes(data: bytes, max_pixels: int = MAX_PIXELS) -> None:
         raise ProblemError(
             413,
             "Image too large",
-            f"{size[0]}x{size[1]} pixels; the limit is {max_pixels} pixels (RFID_POSE_HTTP__MAX_UPLOAD_PIXELS)",
+            f"{size[0]}x{size[1]} pixels; the limit is {max_pixels} pixels "
+            "(RFID_POSE_HTTP__MAX_UPLOAD_PIXELS)",
             kind="too-large",
         )
 

@@ -37,7 +37,8 @@ async def readyz(request: Request) -> Any:
     now = time.monotonic()
     if orch is None:
         comps = {
-            n: ComponentHealth(ok=False, detail="starting", since_s=0.0) for n in ("reader", "camera", "pml", "tasks")
+            n: ComponentHealth(ok=False, detail="starting", since_s=0.0)
+            for n in ("reader", "camera", "pml", "tasks")
         }
     else:
         info: dict[str, dict[str, Any]] = {"reader": {}, "camera": {}, "pml": {}}
@@ -63,7 +64,9 @@ async def readyz(request: Request) -> Any:
         info["pml"] = dict(orch.pml.stats())
         info["tasks"] = orch.supervisor.info()
         comps = {
-            name: ComponentHealth(ok=h.ok, detail=h.detail, since_s=round(now - h.since, 3), info=info.get(name, {}))
+            name: ComponentHealth(
+                ok=h.ok, detail=h.detail, since_s=round(now - h.since, 3), info=info.get(name, {})
+            )
             for name, h in orch.health.items()
         }
     ready = all(c.ok for c in comps.values())

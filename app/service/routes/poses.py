@@ -108,7 +108,10 @@ async def get_pose(
             "content": {"application/json": {"example": [EXAMPLE_POSE]}},
             "headers": {
                 "X-Total-Count": {"description": "matching EPCs, all pages", "schema": {"type": "integer"}},
-                "Link": {"description": 'the next page (rel="next"), when there is one', "schema": {"type": "string"}},
+                "Link": {
+                    "description": 'the next page (rel="next"), when there is one',
+                    "schema": {"type": "string"},
+                },
             },
         },
         **problem_responses(422),
@@ -133,4 +136,5 @@ async def get_poses(
     if limit is not None and offset + limit < total:
         nxt = request.url.include_query_params(offset=offset + limit, limit=limit)
         headers["Link"] = f'<{nxt.path}?{nxt.query}>; rel="next"'
-    return Response(b"[" + b",".join(e.json for e in page) + b"]", media_type="application/json", headers=headers)
+    body = b"[" + b",".join(e.json for e in page) + b"]"
+    return Response(body, media_type="application/json", headers=headers)
