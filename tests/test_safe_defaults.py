@@ -109,3 +109,15 @@ def test_loopback_addresses_need_no_token():
 
     assert all(is_loopback(h) for h in ("127.0.0.1", "127.1.2.3", "::1", "[::1]", "localhost"))
     assert not any(is_loopback(h) for h in ("0.0.0.0", "::", "192.0.2.1", "example.com"))
+
+
+def test_demo_has_the_same_safe_default():
+    r = subprocess.run(
+        [sys.executable, "-m", "app", "demo", "--host", "0.0.0.0", "--port", "0"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=_clean_env(),
+    )
+    assert r.returncode == 2
+    assert "rfid-pose demo: error: refusing to listen on 0.0.0.0 without RFID_POSE_API_TOKEN" in r.stderr

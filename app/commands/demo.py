@@ -37,6 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--protocol", choices=("r2000", "bri"), default="r2000", help="simulated protocol")
     parser.add_argument("--host", default="127.0.0.1", help="address of the service (default %(default)s)")
     parser.add_argument("--port", type=int, default=8000, help="port of the service (default %(default)s)")
+    parser.add_argument(
+        "--insecure", action="store_true", help="listen on a non-loopback --host without RFID_POSE_API_TOKEN"
+    )
     parser.add_argument("--pml-dir", type=Path, help="PML documents and boxes.json (default pml_store/)")
     parser.add_argument("--seed", type=int, default=None, help="seed of the world's choreography")
     parser.add_argument("--step", type=float, default=3.0, metavar="S", help="seconds between world events")
@@ -79,7 +82,7 @@ def quiet_libraries() -> None:
 
 
 async def _demo(args: argparse.Namespace) -> int:
-    from app.commands.serve import bind, make_server
+    from app.commands.serve import bind, make_server, refuse_open_bind
     from app.service.app import Parts, create_app
     from app.settings import SettingsError, load_settings
     from app.sim.world import DemoScript, World, catalogue_from_boxes_json
@@ -90,6 +93,10 @@ async def _demo(args: argparse.Namespace) -> int:
     if not boxes_json.is_file():
         raise CliError(f"{boxes_json} not found: give --pml-dir with PML files and a boxes.json")
     catalogue = catalogue_from_boxes_json(boxes_json)
+    try:  # the same safe default as `serve`, checked before anything listens
+        refuse_open_bind(load_settings(http={"host": args.host, "insecure": bool(args.insecure)}))
+    except SettingsError as exc:
+        raise CliError(str(exc)) from None
     sock = bind(args.host, args.port)
 
     sim = ReaderSimulator(args.protocol, seed=args.seed)
@@ -106,7 +113,7 @@ async def _demo(args: argparse.Namespace) -> int:
                 reader={"protocol": args.protocol, "url": pty},
                 pml={"url_template": store_url + "/{epc}.xml"},
                 camera={"source": "synthetic"},
-                http={"host": args.host, "port": sock.getsockname()[1]},
+                http={"host": args.host, "port": sock.getsockname()[1], "insecure": bool(args.insecure)},
             )
         except SettingsError as exc:
             raise CliError(str(exc)) from None
