@@ -221,6 +221,21 @@ class HttpSettings(BaseModel):
         default=20_000_000, gt=0, description="largest image accepted by POST /detect"
     )
     access_log: bool = Field(default=False, description="uvicorn access log (off: it costs req/s)")
+    max_upload_pixels: int = Field(
+        default=24_000_000, gt=0, description="largest image (width x height) POST /detect decodes"
+    )
+    detect_workers: int = Field(
+        default=1, ge=1, le=16, description="threads of POST /detect's own pool (never the live pipeline's)"
+    )
+    detect_timeout_s: float = Field(
+        default=30.0, gt=0, le=3600, description="deadline of one POST /detect, queueing included (504)"
+    )
+    shutdown_grace_s: float = Field(
+        default=5.0, gt=0, le=600, description="longest wait for open requests at shutdown"
+    )
+    insecure: bool = Field(
+        default=False, description="let `serve` listen on a non-loopback address without an API token"
+    )
 
     @field_validator("cors_origins", mode="before")
     @classmethod
@@ -244,6 +259,12 @@ class WsSettings(BaseModel):
     )
     send_timeout_s: float = Field(
         default=2.0, gt=0, le=60, description="bound of the close handshake of a slow client"
+    )
+    max_clients: int = Field(
+        default=100, ge=1, description="websocket clients at once; more are refused (close 1013)"
+    )
+    snapshot_interval_s: float = Field(
+        default=1.0, ge=0, le=600, description="shortest time between two re-subscribe snapshots of a client"
     )
 
 
@@ -416,6 +437,13 @@ def format_validation_error(exc: ValidationError, *, from_file: bool = False) ->
 
 def load_settings(config_file: str | Path | None = None, **overrides: Any) -> Settings:
     """Settings from overrides > environment > `config_file` (TOML) > defaults; raises SettingsError."""
+    import os
+
+    from app.env_names import describe_unknown, unknown_variables
+
+    unknown = unknown_variables(os.environ, Settings, ENV_PREFIX, ENV_NESTED)
+    if unknown:  # a misspelt name must not run with defaults (pydantic ignores unknown groups)
+        raise SettingsError(describe_unknown(unknown))
     cls: type[Settings] = Settings
     if config_file is not None:
         path = Path(config_file)

@@ -105,7 +105,9 @@ services:
       RFID_POSE_READER__URL: "socket://reader-sim:4001"
       RFID_POSE_PML__URL_TEMPLATE: "http://pml-store:8081/{epc}.xml"
       RFID_POSE_CAMERA__SOURCE: "synthetic:/etc/rfid-pose/sim-scene.json"
-      RFID_POSE_API_TOKEN: "${RFID_POSE_API_TOKEN:-}"
+      # Required: the service listens on 0.0.0.0 and refuses to without a token. Generate one with
+      # `python3 -c "import secrets; print(secrets.token_urlsafe(24))"` into docker/.env.
+      RFID_POSE_API_TOKEN: "${RFID_POSE_API_TOKEN:?set RFID_POSE_API_TOKEN (8+ characters) in docker/.env or the shell}"
     volumes:
       - ./sim-scene.json:/etc/rfid-pose/sim-scene.json:ro
     ports:
@@ -159,7 +161,7 @@ services:
       RFID_POSE_READER__KEEPALIVE_S: "5"
       RFID_POSE_PML__URL_TEMPLATE: "http://pml-store:8081/{epc}.xml"
       RFID_POSE_CAMERA__SOURCE: "synthetic:/etc/rfid-pose/sim-scene.json"
-      RFID_POSE_API_TOKEN: "${RFID_POSE_API_TOKEN:-}"
+      RFID_POSE_API_TOKEN: "${RFID_POSE_API_TOKEN:?set RFID_POSE_API_TOKEN (8+ characters) in docker/.env or the shell}"
     volumes:
       - ./sim-scene.json:/etc/rfid-pose/sim-scene.json:ro
     ports:
@@ -194,6 +196,7 @@ services:
     environment:
       RFID_POSE_MQTT__URL: "mqtt://mosquitto:1883"
       RFID_POSE_STATION: station-a
+      RFID_POSE_API_TOKEN: "${RFID_POSE_API_TOKEN:?set RFID_POSE_API_TOKEN (8+ characters) in docker/.env or the shell}"
     volumes:
       - ../pml_store:/srv/pml_store:ro
     ports:
@@ -209,6 +212,7 @@ services:
     environment:
       RFID_POSE_MQTT__URL: "mqtt://mosquitto:1883"
       RFID_POSE_STATION: station-b
+      RFID_POSE_API_TOKEN: "${RFID_POSE_API_TOKEN:?set RFID_POSE_API_TOKEN (8+ characters) in docker/.env or the shell}"
     volumes:
       - ../pml_store:/srv/pml_store:ro
     ports:
@@ -222,7 +226,7 @@ services:
     profiles: ["fleet"]
     command: ["rfid-pose", "fleet", "--mqtt", "mqtt://mosquitto:1883", "--host", "0.0.0.0", "--port", "8000"]
     environment:
-      RFID_POSE_API_TOKEN: "${RFID_POSE_API_TOKEN:-}"
+      RFID_POSE_API_TOKEN: "${RFID_POSE_API_TOKEN:?set RFID_POSE_API_TOKEN (8+ characters) in docker/.env or the shell}"
     ports:
       - "${RFID_POSE_FLEET_PORT:-8090}:8000"
     depends_on:

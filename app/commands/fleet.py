@@ -40,13 +40,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, metavar="FILE", help="TOML settings (env vars override it)")
     parser.add_argument("--host", help="address to listen on (default: RFID_POSE_HTTP__HOST or 127.0.0.1)")
     parser.add_argument("--port", type=int, help="port (default: RFID_POSE_HTTP__PORT or 8000; 0 = any free)")
+    parser.add_argument(
+        "--insecure", action="store_true", help="listen on a non-loopback --host without RFID_POSE_API_TOKEN"
+    )
 
 
 def load(args: argparse.Namespace) -> Any:
     from app.settings import SettingsError, load_settings
 
     overrides: dict[str, Any] = {}
-    http = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
+    http: dict[str, Any] = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
+    if getattr(args, "insecure", False):
+        http["insecure"] = True
     if http:
         overrides["http"] = http
     try:
@@ -66,12 +71,13 @@ def load(args: argparse.Namespace) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.commands.serve import base_url, bind, make_server
+    from app.commands.serve import base_url, bind, make_server, refuse_open_bind
     from app.fleet.app import create_fleet_app
 
     if args.max_epcs < 1:
         raise CliError("--max-epcs must be at least 1")
     settings = load(args)
+    refuse_open_bind(settings)  # the same safe default as `serve`: no open port beyond loopback unasked
     logging.getLogger().setLevel(settings.log_level.upper())
     logging.getLogger("gmqtt").setLevel(logging.WARNING)  # it logs every CONNACK and SUBACK at INFO
     sock = bind(settings.http.host, settings.http.port)
