@@ -112,6 +112,10 @@ class Pose(BaseModel):
         default=None,
         description="status ambiguous: every pattern that may be this box's (SPEC §12), never a guess",
     )
+    station: str | None = Field(
+        default=None,
+        description="station that posed it (MQTT and the fleet view, SPEC §14); null on a station's own API",
+    )
 
 
 class Problem(BaseModel):
