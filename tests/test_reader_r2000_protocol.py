@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import itertools
 
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from drivers.readers.r2000 import protocol as p
@@ -192,21 +192,72 @@ def test_roundtrip_with_garbage_between_frames(items, cuts):
     assert parser.garbage_bytes == sum(len(g) for g, _ in items)
 
 
+def _corrupt_check(frame: bytes, delta: int) -> bytes:
+    return frame[:-1] + bytes(((frame[-1] + delta) & 0xFF,))
+
+
+def _head_free(frame: bytes) -> bytes:
+    """`frame` with 0xA0 kept out of Addr..Data (check byte recomputed)."""
+    body = frame[:2] + frame[2:-1].replace(b"\xa0", b"\x55")
+    return body + bytes((p.checksum(body),))
+
+
+# The flaky example from issue 15: a check byte of 0x9F corrupted by +1 reads 0xA0, a head byte
+# whose Len is the next frame's head (0xA0: a 162-byte frame). The parser used to count that
+# probe as a second bad frame (and, when its 162 bytes happened to sum to 0, returned it as a
+# frame that swallowed the eight real ones after it).
+_F1 = bytes.fromhex("a01301891c30000000000000000000000000894f9f")
+_FOLLOWING = [p.tag_frame(1, f"{k:024X}", 0, -50) for k in range(1, 9)]
+
+
+def test_corrupted_check_byte_equal_to_head_is_one_bad_frame():
+    stream = _corrupt_check(_F1, 1) + b"".join(_FOLLOWING)
+    assert stream[20] == p.HEAD and sum(stream[20:182]) % 256  # the probe fails its checksum
+    parser = p.R2000Parser()
+    assert [f.to_bytes() for f in parser.feed(stream)] == _FOLLOWING
+    assert parser.checksum_errors == 1 and parser.garbage_bytes == 0 and parser.pending == 0
+
+
+def test_corrupted_check_byte_equal_to_head_does_not_invent_a_frame():
+    following = [*_FOLLOWING[:7], p.tag_frame(1, "D7" + "0" * 22, 0, -50)]
+    stream = _corrupt_check(_F1, 1) + b"".join(following)
+    assert sum(stream[20:182]) % 256 == 0  # the probe would pass the 8-bit checksum
+    parser = p.R2000Parser()
+    out = []
+    for b in stream:  # byte at a time: the probe is judged before the frame after it is complete
+        out += parser.feed(bytes([b]))
+    assert [f.to_bytes() for f in out] == following
+    assert parser.checksum_errors == 1
+
+
+def test_two_corrupted_frames_in_a_row_are_two_bad_frames():
+    second = _corrupt_check(_FOLLOWING[0], 5)
+    parser = p.R2000Parser()
+    frames = parser.feed(_corrupt_check(_F1, 1) + second + b"".join(_FOLLOWING[1:]))
+    assert [f.to_bytes() for f in frames] == _FOLLOWING[1:]
+    assert parser.checksum_errors == 2
+
+
 @settings(max_examples=200, deadline=None)
 @given(
-    items=st.lists(st.tuples(tag_frames, st.booleans()), max_size=10),
+    items=st.lists(st.tuples(tag_frames, st.sampled_from([0, 0, 1, 0x55, "head"])), max_size=10),
     cuts=st.lists(st.integers(0, 10_000), max_size=20),
 )
+@example(items=[(_F1, 1), *((f, 0) for f in _FOLLOWING)], cuts=[])
+@example(items=[(_F1, 1), (_FOLLOWING[0], 5), *((f, 0) for f in _FOLLOWING[1:])], cuts=[7, 30])
 def test_corrupted_frames_are_dropped_the_rest_recovered(items, cuts):
-    # Corrupt the check byte of some frames; keep head bytes out of payloads so that resync inside
-    # a dropped frame cannot assemble a false frame (see plain_garbage).
+    # Corrupt the check byte of some frames (0: intact; "head": the check byte becomes 0xA0, the
+    # case of issue 15). Head bytes stay out of Addr..Data: a head byte inside a dropped frame's
+    # payload can, one time in 256, assemble a false frame that passes the 8-bit checksum; that is
+    # the protocol's limit and is tested for safety only (plain_garbage).
     stream = b""
     good = []
-    for frame, corrupt in items:
-        body = frame[:2] + frame[2:-1].replace(b"\xa0", b"\x55")
-        frame = body + bytes((p.checksum(body),))
-        if corrupt:
-            stream += frame[:-1] + bytes(((frame[-1] + 1) & 0xFF,))
+    for frame, corruption in items:
+        frame = _head_free(frame)
+        if corruption == "head":
+            stream += frame[:-1] + b"\xa0" if frame[-1] != p.HEAD else _corrupt_check(frame, 1)
+        elif corruption:
+            stream += _corrupt_check(frame, corruption)
         else:
             stream += frame
             good.append(frame)
@@ -214,15 +265,12 @@ def test_corrupted_frames_are_dropped_the_rest_recovered(items, cuts):
     out = []
     for chunk in _chunks(stream, cuts):
         out += parser.feed(chunk)
-    # A dropped frame's check byte can be 0xA0 and pose as a head announcing a long frame; the
-    # driver calls resync() when the line goes quiet, which releases the frames held behind it.
-    out += parser.resync()
+    # The driver calls resync() when the line goes quiet; here nothing is held behind a false head.
+    assert parser.resync() == []
     assert [f.to_bytes() for f in out] == good
-    # Each bad frame is counted once at most: one skipped by resync, or still held behind a false
-    # head, is not judged as a frame (resync counts it as garbage).
-    corrupted = sum(c for _, c in items)
-    assert parser.checksum_errors <= corrupted
-    assert parser.checksum_errors >= 1 or not corrupted
+    # Each bad frame is counted exactly once: a head byte met inside it is a probe, not a frame.
+    assert parser.checksum_errors == sum(1 for _, c in items if c)
+    assert parser.garbage_bytes == 0
 
 
 @settings(max_examples=200, deadline=None)

@@ -139,14 +139,37 @@ def decode(frame: Frame) -> TagFrame | RoundEnd | ErrorCode | Frame:
     return frame
 
 
+def _valid_frame_at(buf: bytearray, k: int) -> bool:
+    """Whether a complete, checksum-valid frame starts at buf[k]."""
+    if not (k + 1 < len(buf) and buf[k] == HEAD and buf[k + 1] >= MIN_LEN):
+        return False
+    end = k + buf[k + 1] + 2
+    return end <= len(buf) and not sum(memoryview(buf)[k:end]) & 0xFF
+
+
+def _head_at(buf: bytearray, k: int) -> bool | None:
+    """Whether buf[k] starts a frame head (0xA0 and a possible Len); None before both bytes came."""
+    if k < len(buf) and buf[k] != HEAD:
+        return False
+    if k + 1 >= len(buf):
+        return None
+    return buf[k + 1] >= MIN_LEN
+
+
 class R2000Parser:
     """Bytes in, `Frame`s out; a partial frame is kept for the next `feed`.
 
     Resynchronisation: bytes before a head byte are garbage; a frame whose checksum fails is
     dropped and scanning restarts one byte after its head, so a frame that started inside the
-    bad one is still found. Counters: `checksum_errors` (bad frames), `garbage_runs` (stretches of
-    skipped bytes not explained by a bad frame), `garbage_bytes`. The buffer never holds more than
-    one incomplete frame (≤ 256 bytes), so it is bounded whatever comes in.
+    bad one is still found. The head bytes met while scanning inside a failed frame are probes,
+    not new frames: a probe that fails too is not counted again, and a probe that runs past the
+    failed frame's end loses to a frame head (0xA0, Len ≥ 3) standing exactly there. That is what
+    a real stream gives after one corrupted byte (the length was right, the next frame follows),
+    and it keeps a corrupted check byte that happens to be 0xA0 from posing as a second bad frame,
+    or (one time in 256) as a valid frame that swallows the real ones after it.
+    Counters: `checksum_errors` (bad frames), `garbage_runs` (stretches of skipped bytes not
+    explained by a bad frame), `garbage_bytes`. The buffer never holds more than one incomplete
+    frame (≤ 257 bytes), so it is bounded whatever comes in.
     """
 
     __slots__ = (
@@ -198,14 +221,25 @@ class R2000Parser:
                 i += 1
                 continue
             end = i + length + 2
-            if end > n:
-                break
-            if sum(memoryview(buf)[i:end]) & 0xFF:
-                self.checksum_errors += 1
-                self._bad_end = max(self._bad_end, self._pos + end)
+            bad_end = self._bad_end - self._pos
+            # A probe that runs past the failed frame's end loses to a frame head standing at
+            # that end: after a corrupted byte the next frame starts there. None: not known yet.
+            follows = _head_at(buf, bad_end) if i < bad_end < end else False
+            if follows:
                 self._skip(i, i + 1)
                 i += 1
                 continue
+            if end > n:
+                break
+            if sum(memoryview(buf)[i:end]) & 0xFF:
+                if self._pos + i >= self._bad_end:  # a probe inside a failed frame is not another one
+                    self.checksum_errors += 1
+                    self._bad_end = self._pos + end
+                self._skip(i, i + 1)
+                i += 1
+                continue
+            if follows is None:  # a valid probe: wait for the byte at the failed frame's end
+                break
             out.append(Frame(buf[i + 2], buf[i + 3], bytes(buf[i + 4 : end - 1])))
             i = end
         if i:
@@ -218,19 +252,21 @@ class R2000Parser:
         """Give up on the pending partial frame if a complete valid frame starts later in the
         buffer. For a caller that has seen the line go quiet: a garbage head byte with a large
         Len would otherwise hold back the real frames behind it until more bytes arrive.
-        A genuinely delayed partial frame is kept, since nothing valid follows it yet."""
+        A genuinely delayed partial frame is kept, since nothing valid follows it yet. Repeats
+        until nothing more comes out: the frames released can end in another false head."""
+        out: list[Frame] = []
         buf = self._buf
         k = buf.find(HEAD, 1)
         while k >= 0:
-            if k + 1 < len(buf) and buf[k + 1] >= MIN_LEN:
-                end = k + buf[k + 1] + 2
-                if end <= len(buf) and not sum(memoryview(buf)[k:end]) & 0xFF:
-                    self._skip(0, k)
-                    del buf[:k]
-                    self._pos += k
-                    return self.feed(b"")
-            k = buf.find(HEAD, k + 1)
-        return []
+            if _valid_frame_at(buf, k):
+                self._skip(0, k)
+                del buf[:k]
+                self._pos += k
+                out += self.feed(b"")
+                k = buf.find(HEAD, 1)
+            else:
+                k = buf.find(HEAD, k + 1)
+        return out
 
     def _skip(self, a: int, b: int) -> None:
         """Account for dropping buf[a:b]: garbage unless it lies inside a frame that failed."""
