@@ -15,10 +15,11 @@ ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
 RUN python -m venv /opt/rfid-pose
 ENV PATH=/opt/rfid-pose/bin:$PATH
 WORKDIR /src
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md constraints.txt ./
 COPY app ./app
 COPY drivers ./drivers
-RUN pip install --no-cache-dir .
+# constraints.txt pins every dependency to the set CI tests (docs/deployment.md, "Dependencies").
+RUN pip install --no-cache-dir -c constraints.txt .
 
 FROM ${PYTHON_IMAGE}
 # dialout: serial readers (/dev/ttyUSB*, /dev/ttyACM*); video: V4L2 cameras (/dev/video*). The group

@@ -32,6 +32,7 @@ from app.service.middleware import ServiceMiddleware
 from app.service.orchestrator import Orchestrator
 from app.service.pose_store import PoseStore, StoredPose
 from app.service.problems import install_problem_handlers
+from app.service.process_metrics import process_gauges
 from app.service.routes import dashboard, detect, frame, health, metrics, poses, tags, ws
 from app.service.service import Service
 from app.settings import Settings, SettingsError
@@ -170,6 +171,7 @@ def _collect(svc: Service) -> Any:
     yield counter("ws_closed_slow", "websocket clients closed for lagging (1013)", hub.closed_slow)
     yield counter("pose_changes_published", "pose changes handed to the hub", hub.published)
     yield gauge("poses_stored", "EPCs in the pose store", len(svc.store))
+    yield from process_gauges()
     orch = svc.orchestrator
     if orch is None:
         return
