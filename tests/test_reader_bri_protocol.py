@@ -63,11 +63,21 @@ def test_tag_without_antenna_and_odd_hex():
     assert p.classify("H123 1") == p.OtherLine("H123 1")
 
 
-def test_noise_bytes_are_dropped_and_counted():
+def test_noise_between_lines_is_dropped_and_counted():
     parser = p.BriParser()
-    events = parser.feed(b"\x00\xffH3034257BF7194E40\x8000003039 1\r\n\x1bOK>\r\n")
+    events = parser.feed(b"\x00\xffH3034257BF7194E4000003039 1\r\n\x1bOK>\x07\r\n")
     assert events == [p.TagLine(EPC, 1), p.Prompt()]
     assert parser.garbage_runs == 3 and parser.garbage_bytes == 4
+    assert parser.noisy_lines == 0
+
+
+def test_a_line_with_noise_inside_is_dropped_not_spliced():
+    # Noise may have replaced characters: "…4E40\x80\x8000003039" spliced would be a 22-digit EPC
+    # the reader never sent. Found by fuzz/fuzz_bri.py; the line used to come out as a tag.
+    parser = p.BriParser()
+    events = parser.feed(b"H3034257BF7194E40\x80\x8000003039 1\r\nH3034257BF7194E4000003039 1\r\nO\x00K>\r\nOK>")
+    assert events == [p.TagLine(EPC, 1), p.Prompt()]
+    assert parser.noisy_lines == 2 and parser.garbage_runs == 2 and parser.garbage_bytes == 3
 
 
 def test_over_long_line_is_dropped_and_buffer_bounded():
@@ -138,10 +148,13 @@ def test_roundtrip_with_random_splits_and_noise(replies, ends, noises, cuts):
     for reply in replies:
         for ev in [*reply, p.Prompt()]:
             raw = render(ev) if not isinstance(ev, p.Prompt) else b"OK>"
-            # noise may fall anywhere, even inside a line: it is stripped before lines are cut
+            # noise may fall anywhere: between lines it is dropped, inside one it drops the line
+            # (after a complete prompt it is between lines)
             cut = k % (len(raw) + 1)
-            stream += raw[:cut] + noises[k % len(noises)] + raw[cut:] + ends[k % len(ends)]
-            expected.append(ev)
+            junk = noises[k % len(noises)]
+            stream += raw[:cut] + junk + raw[cut:] + ends[k % len(ends)]
+            if not junk or cut == 0 or (isinstance(ev, p.Prompt) and cut == len(raw)):
+                expected.append(ev)
             k += 1
     parser = p.BriParser()
     out: list[p.BriEvent] = []

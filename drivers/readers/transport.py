@@ -317,8 +317,8 @@ class SerialReader(Reader, Generic[T]):
 
     Subclasses give `_new_parser()`, `_setup()` (after the port opens) and `_round()`; they raise
     ReaderError subclasses and leave counting to this class. Line-noise counters of the parser
-    (`checksum_errors`, `garbage_runs`) are folded into `status().errors` as "checksum" and
-    "garbage" after every round and at close.
+    (`checksum_errors`, `garbage_runs`, BRI's `noisy_lines`) are folded into `status().errors` as
+    "checksum", "garbage" and "noisy_line" after every round and at close.
     """
 
     def __init__(self, settings: ReaderSettings) -> None:
@@ -389,6 +389,7 @@ class SerialReader(Reader, Generic[T]):
         now_values = {
             "checksum": getattr(parser, "checksum_errors", 0),
             "garbage": getattr(parser, "garbage_runs", 0),
+            "noisy_line": getattr(parser, "noisy_lines", 0),
             "overflow": link.overflow,
         }
         for kind, value in now_values.items():

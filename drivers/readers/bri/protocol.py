@@ -6,8 +6,9 @@ ASCII lines; every reply ends with the prompt ``OK>``. ``READ TAGID ANTENNA`` an
 ``EVT:ANTENNA FAULT 2``.
 
 `BriParser` turns reply bytes into events; `BriCommandParser` turns command bytes into command
-lines (for the simulator). Both accept CR, LF or CRLF, drop non-printable bytes as garbage, and cap
-a line's length so that a stream without line ends cannot grow the buffer.
+lines (for the simulator). Both accept CR, LF or CRLF, drop non-printable bytes as garbage (and a
+line with such bytes inside it), and cap a line's length so that a stream without line ends cannot
+grow the buffer.
 """
 
 from __future__ import annotations
@@ -99,15 +100,27 @@ def _tag(m: re.Match[str], *, event: bool) -> TagLine | None:
 
 
 class _LineSplitter:
-    """Shared line assembly: noise removal, CR/LF/CRLF, length cap."""
+    """Shared line assembly: noise removal, CR/LF/CRLF, length cap.
+
+    Noise (non-printable bytes) between lines is dropped and the lines kept. Noise inside a line,
+    once its first character has come, makes the whole line suspect: the noise may have replaced
+    characters, and splicing the rest together could make up an EPC the reader never sent (BRI
+    lines carry no checksum). Such a line is dropped and counted in `noisy_lines`; a tag line is
+    repeated at the next round anyway.
+    """
+
+    # A token that ends a line without a line end (BriParser: the prompt), or None.
+    prompt: bytes | None = None
 
     def __init__(self, max_line: int = MAX_LINE) -> None:
         self._buf = bytearray()
         self._max = max_line
         self._dropping = False  # inside an over-long line: drop until its end
+        self._noisy = False  # noise came inside the current partial line: drop it at its end
         self.garbage_runs = 0
         self.garbage_bytes = 0
         self.long_lines = 0
+        self.noisy_lines = 0
 
     @property
     def pending(self) -> int:
@@ -115,14 +128,22 @@ class _LineSplitter:
 
     def _lines(self, data: bytes | bytearray | memoryview) -> list[str]:
         data = bytes(data)
-        if _NOISE_RE.search(data):
-            cleaned = _NOISE_RE.sub(b"", data)
-            self.garbage_bytes += len(data) - len(cleaned)
-            self.garbage_runs += len(_NOISE_RE.findall(data))
-            data = cleaned
+        out: list[str] = []
+        pos = 0
+        for m in _NOISE_RE.finditer(data):
+            self._take(data[pos : m.start()], out)
+            self.garbage_bytes += m.end() - m.start()
+            self.garbage_runs += 1
+            if self._buf:  # the line has begun: some of it may be lost
+                self._noisy = True
+            pos = m.end()
+        self._take(data[pos:], out)
+        return out
+
+    def _take(self, data: bytes, out: list[str]) -> None:
+        """Printable bytes (and line ends) in; the lines they complete appended to `out`."""
         buf = self._buf
         buf += data
-        out: list[str] = []
         start = 0
         while True:
             cr = buf.find(b"\r", start)
@@ -134,33 +155,37 @@ class _LineSplitter:
             line = bytes(buf[start:end])
             start = end + 1
             if self._dropping:
-                self._dropping = False
+                self._dropping = self._noisy = False
+                continue
+            if self._noisy:
+                self._noisy = False
+                self.noisy_lines += 1
                 continue
             if line:
                 out.append(line.decode("ascii"))
         del buf[:start]
+        if self.prompt and not self._dropping and not self._noisy and buf.startswith(self.prompt):
+            del buf[: len(self.prompt)]
+            out.append(self.prompt.decode("ascii"))
         if len(buf) > self._max:
             self.long_lines += 1
             self.garbage_bytes += len(buf)
             buf.clear()
             self._dropping = True
-        return out
 
 
 class BriParser(_LineSplitter):
     """Reply bytes in, `BriEvent`s out; a partial line is kept for the next `feed`.
 
     The prompt is recognised as soon as its three characters arrive at the start of a line, with
-    or without a line end after it, because some firmware leaves the cursor after ``OK>``.
+    or without a line end after it, because some firmware leaves the cursor after ``OK>``; noise
+    after a complete prompt is noise between lines.
     """
 
+    prompt = PROMPT.encode("ascii")
+
     def feed(self, data: bytes | bytearray | memoryview) -> list[BriEvent]:
-        events: list[BriEvent] = [classify(line) for line in self._lines(data)]
-        buf = self._buf
-        if not self._dropping and buf.startswith(b"OK>"):
-            del buf[:3]
-            events.append(Prompt())
-        return events
+        return [classify(line) for line in self._lines(data)]
 
 
 class BriCommandParser(_LineSplitter):
