@@ -34,7 +34,8 @@ def test_one_input(data: bytes) -> None:
         return
     h, w = image.shape[:2]
     claimed = _claimed(data)
-    assert claimed == (w, h), (claimed, (w, h))
+    # sorted: OpenCV turns a JPEG as its EXIF orientation says
+    assert claimed is not None and sorted(claimed) == sorted((w, h)), (claimed, (w, h))
 
 
 def _claimed(data: bytes) -> tuple[int, int] | None:

@@ -38,11 +38,19 @@ def _png_size(data: bytes) -> tuple[int, int] | None:
 
 
 def _jpeg_size(data: bytes) -> tuple[int, int] | None:
-    """Width and height from the first SOF marker; None when the stream ends before one."""
+    """Width and height from the first SOF marker; None when the stream ends before one.
+
+    0xFF fill bytes before a marker are skipped as libjpeg skips them (ITU T.81 B.1.1.2): read as a
+    marker, the next two bytes would be taken for a length and the walk would jump over the real
+    SOF to a fake one (a decompression bomb's way past MAX_PIXELS; found while fuzzing the header check)."""
     i = 2
     n = len(data)
     while i + 4 <= n:
         if data[i] != 0xFF:
+            return None
+        while i + 1 < n and data[i + 1] == 0xFF:
+            i += 1
+        if i + 4 > n:
             return None
         marker = data[i + 1]
         if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
