@@ -3,16 +3,17 @@
 A harness module defines `test_one_input(data: bytes)`, which returns normally for any input and
 raises (AssertionError or anything unexpected) only for a bug. `main(test_one_input, targets)` is its
 command line: with atheris installed it is libFuzzer's (`-runs=N`, `-max_total_time=S`, corpus
-directories, `-dict=`...), with the target modules instrumented for coverage; the files given as
-arguments without atheris are simply replayed.
+directories, `-dict=`...), with the target modules instrumented for coverage (imported under
+`instrumented()`); the files given as arguments without atheris are simply replayed.
 """
 
 from __future__ import annotations
 
-import importlib
+import contextlib
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
@@ -38,7 +39,21 @@ def chunks(payload: bytes, sizes: list[int]) -> list[bytes]:
     return out
 
 
-def main(test_one_input: Callable[[bytes], None], targets: list[str]) -> None:
+def instrumented(as_script: bool) -> Any:
+    """Around the harness's imports of its targets: atheris instruments the project's modules
+    imported inside it for coverage (modules imported before are not, so the targets must be
+    imported here first). A no-op when the harness is imported (the CI replay) or atheris is
+    missing."""
+    if not as_script:
+        return contextlib.nullcontext()
+    try:
+        import atheris
+    except ImportError:
+        return contextlib.nullcontext()
+    return atheris.instrument_imports(include=["app", "drivers"])
+
+
+def main(test_one_input: Callable[[bytes], None]) -> None:
     try:
         import atheris
     except ImportError:
@@ -49,8 +64,5 @@ def main(test_one_input: Callable[[bytes], None], targets: list[str]) -> None:
                     test_one_input(f.read_bytes())
         print(f"atheris is not installed: replayed {len(files)} path(s) only", file=sys.stderr)
         return
-    with atheris.instrument_imports():
-        for name in targets:
-            importlib.import_module(name)
     atheris.Setup(sys.argv, test_one_input)
     atheris.Fuzz()

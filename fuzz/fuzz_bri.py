@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import sys
 
-from _common import chunks, main, split_points
+from _common import chunks, instrumented, main, split_points
 
-from drivers.readers.bri import protocol as p
+with instrumented(__name__ == "__main__"):
+    from drivers.readers.bri import protocol as p
 
 
 def test_one_input(data: bytes) -> None:
@@ -36,5 +37,5 @@ def test_one_input(data: bytes) -> None:
 
 
 if __name__ == "__main__":
-    main(test_one_input, ["drivers.readers.bri.protocol"])
+    main(test_one_input)
     sys.exit(0)

@@ -13,10 +13,11 @@ import sys
 
 import cv2
 import numpy as np
-from _common import main
+from _common import instrumented, main
 
-from app.service.problems import ProblemError
-from app.service.routes import detect
+with instrumented(__name__ == "__main__"):
+    from app.service.problems import ProblemError
+    from app.service.routes import detect
 
 DECODE = os.environ.get("FUZZ_DECODE", "1") != "0"
 
@@ -47,5 +48,5 @@ def _claimed(data: bytes) -> tuple[int, int] | None:
 
 
 if __name__ == "__main__":
-    main(test_one_input, ["app.service.routes.detect"])
+    main(test_one_input)
     sys.exit(0)

@@ -10,10 +10,11 @@ from __future__ import annotations
 import math
 import sys
 
-from _common import main
+from _common import instrumented, main
 
-from app.pml.errors import PmlError
-from app.pml.parser import format_pml, parse_pml
+with instrumented(__name__ == "__main__"):
+    from app.pml.errors import PmlError
+    from app.pml.parser import format_pml, parse_pml
 
 
 def test_one_input(data: bytes) -> None:
@@ -31,5 +32,5 @@ def test_one_input(data: bytes) -> None:
 
 
 if __name__ == "__main__":
-    main(test_one_input, ["app.pml.parser", "app.epc", "app.units"])
+    main(test_one_input)
     sys.exit(0)

@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import sys
 
-from _common import chunks, main, split_points
+from _common import chunks, instrumented, main, split_points
 
-from drivers.readers.r2000 import protocol as p
+with instrumented(__name__ == "__main__"):
+    from drivers.readers.r2000 import protocol as p
 
 MAX_PENDING = 257
 
@@ -95,5 +96,5 @@ def described_stream(data: bytes) -> None:
 
 
 if __name__ == "__main__":
-    main(test_one_input, ["drivers.readers.r2000.protocol"])
+    main(test_one_input)
     sys.exit(0)

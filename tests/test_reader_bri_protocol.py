@@ -75,7 +75,9 @@ def test_a_line_with_noise_inside_is_dropped_not_spliced():
     # Noise may have replaced characters: "…4E40\x80\x8000003039" spliced would be a 22-digit EPC
     # the reader never sent. Found by fuzz/fuzz_bri.py; the line used to come out as a tag.
     parser = p.BriParser()
-    events = parser.feed(b"H3034257BF7194E40\x80\x8000003039 1\r\nH3034257BF7194E4000003039 1\r\nO\x00K>\r\nOK>")
+    events = parser.feed(
+        b"H3034257BF7194E40\x80\x8000003039 1\r\nH3034257BF7194E4000003039 1\r\nO\x00K>\r\nOK>"
+    )
     assert events == [p.TagLine(EPC, 1), p.Prompt()]
     assert parser.noisy_lines == 2 and parser.garbage_runs == 2 and parser.garbage_bytes == 3
 
