@@ -30,7 +30,14 @@ REPO = Path(__file__).resolve().parent.parent
 DOCKER = REPO / "docker"
 COMPOSE = DOCKER / "docker-compose.yml"
 ENV_EXAMPLE = DOCKER / "rfid-pose.env.example"
-IMAGE_SERVICES = ("rfid-pose", "reader-sim", "rfid-pose-sim")
+IMAGE_SERVICES = (
+    "rfid-pose", "reader-sim", "rfid-pose-sim", "reader-sim-llrp", "rfid-pose-sim-llrp",
+    "station-a", "station-b", "fleet",
+)
+# Each simulation profile: its reader simulator and the service reading it.
+SIM_PAIRS = {"sim": ("reader-sim", "rfid-pose-sim"), "sim-llrp": ("reader-sim-llrp", "rfid-pose-sim-llrp")}
+SERVICES_OF_THE_APP = ("rfid-pose", "rfid-pose-sim", "rfid-pose-sim-llrp")
+FLEET_STATIONS = ("station-a", "station-b")
 # Host paths the operator provides (docs/deployment.md says how); everything else must be in the repo.
 OPERATOR_PATHS = {"./config"}
 
@@ -53,10 +60,12 @@ def interpolate(value: Any, env: dict[str, str] | None = None) -> Any:
     def sub(m: re.Match[str]) -> str:
         if m.group(0) == "$$":
             return "$"
-        name, default = m.group(1), m.group(3)
+        name, op, default = m.group(1), m.group(2), m.group(3)
+        if op == ":?":  # required: compose stops with the message when unset; "" here
+            return env.get(name) or ""
         return env.get(name) or (default if default is not None else "")
 
-    return re.sub(r"\$\$|\$\{(\w+)(:-([^}]*))?\}", sub, value)
+    return re.sub(r"\$\$|\$\{(\w+)(?:(:[-?])([^}]*))?\}", sub, value)
 
 
 def compose() -> dict[str, Any]:
@@ -157,10 +166,13 @@ def command_of(name: str, service: dict[str, Any]) -> list[str]:
 
 def test_services_and_profiles() -> None:
     services = compose()["services"]
-    assert set(services) == {"pml-store", *IMAGE_SERVICES}
+    assert set(services) == {"pml-store", "mosquitto", *IMAGE_SERVICES}
     assert "profiles" not in services["pml-store"]  # the store runs in both modes
     assert services["rfid-pose"]["profiles"] == ["hardware"]
-    assert services["reader-sim"]["profiles"] == services["rfid-pose-sim"]["profiles"] == ["sim"]
+    for profile, (sim, app) in SIM_PAIRS.items():
+        assert services[sim]["profiles"] == services[app]["profiles"] == [profile]
+    for name in ("mosquitto", *FLEET_STATIONS, "fleet"):
+        assert services[name]["profiles"] == ["fleet"], name
 
 
 def test_image_services_build_the_dockerfile_from_the_repository_root() -> None:
@@ -172,7 +184,7 @@ def test_image_services_build_the_dockerfile_from_the_repository_root() -> None:
         assert context == REPO, name
         assert (context / build["dockerfile"]).resolve() == DOCKER / "Dockerfile"
         images.add(services[name]["image"])
-    assert len(images) == 1  # one image, built once, for all three
+    assert len(images) == 1  # one image, built once, for all of them
 
 
 def test_every_command_is_an_rfid_pose_command_its_parser_accepts() -> None:
@@ -180,7 +192,7 @@ def test_every_command_is_an_rfid_pose_command_its_parser_accepts() -> None:
     for name in IMAGE_SERVICES:
         argv = command_of(name, services[name])
         args = parse_command(argv)
-        if name == "reader-sim":
+        if name.startswith("reader-sim"):
             assert args.tcp and args.host == "0.0.0.0" and args.no_stdin and args.control_port
     # pml-store is nginx with its default command (nginx -g 'daemon off;'): the config is ours.
     assert services["pml-store"]["image"].startswith("nginx:") and "command" not in services["pml-store"]
@@ -190,30 +202,35 @@ def test_ports_agree_with_the_dockerfile_nginx_and_the_simulator() -> None:
     services = compose()["services"]
     final = dockerfile()
     http_port = final.env()["RFID_POSE_HTTP__PORT"]
-    for name in ("rfid-pose", "rfid-pose-sim"):
+    for name in SERVICES_OF_THE_APP:
         (mapping,) = services[name]["ports"]
         host, container = mapping.rsplit(":", 1)
         assert container == http_port and host == "8000", mapping  # 8000 unless RFID_POSE_PORT says
     assert services["pml-store"]["expose"] == [str(nginx_listen_port())]
-    sim = parse_command(command_of("reader-sim", services["reader-sim"]))
-    assert set(services["reader-sim"]["expose"]) == {str(sim.tcp), str(sim.control_port)}
+    for sim_name, _ in SIM_PAIRS.values():
+        sim = parse_command(command_of(sim_name, services[sim_name]))
+        assert set(services[sim_name]["expose"]) == {str(sim.tcp), str(sim.control_port)}
+    llrp = parse_command(command_of("reader-sim-llrp", services["reader-sim-llrp"]))
+    assert llrp.protocol == "llrp" and llrp.tcp == 5084  # LLRP's own port, as a real reader has
 
 
 def test_urls_in_the_settings_point_at_the_services() -> None:
     services = compose()["services"]
-    sim = parse_command(command_of("reader-sim", services["reader-sim"]))
     location = re.search(r'location ~ "([^"]+)"', (DOCKER / "nginx.conf").read_text())
     assert location
-    for name in ("rfid-pose", "rfid-pose-sim"):
+    for name in SERVICES_OF_THE_APP:
         env = environment_of(services[name])
         pml = urlsplit(env["RFID_POSE_PML__URL_TEMPLATE"])
         assert pml.hostname == "pml-store" and pml.port == nginx_listen_port(), name
         assert re.fullmatch(location.group(1), pml.path.replace("{epc}", "3034257BF7194E4000003039"))
         assert "pml-store" in services[name]["depends_on"]
-    env = environment_of(services["rfid-pose-sim"])
-    reader = urlsplit(env["RFID_POSE_READER__URL"])
-    assert reader.scheme == "socket" and reader.hostname == "reader-sim" and reader.port == sim.tcp
-    assert env["RFID_POSE_READER__PROTOCOL"] == sim.protocol
+    for sim_name, app_name in SIM_PAIRS.values():
+        sim = parse_command(command_of(sim_name, services[sim_name]))
+        env = environment_of(services[app_name])
+        reader = urlsplit(env["RFID_POSE_READER__URL"])
+        scheme = "tcp" if sim.protocol == "llrp" else "socket"  # LLRP URLs are tcp://, serial ones pyserial's
+        assert reader.scheme == scheme and reader.hostname == sim_name and reader.port == sim.tcp, app_name
+        assert env["RFID_POSE_READER__PROTOCOL"] == sim.protocol
 
 
 def test_every_env_key_is_a_setting() -> None:
@@ -245,7 +262,7 @@ def _host_env(name: str, service: dict[str, Any], env: dict[str, str]) -> dict[s
     return out
 
 
-@pytest.mark.parametrize("name", ["rfid-pose", "rfid-pose-sim"])
+@pytest.mark.parametrize("name", SERVICES_OF_THE_APP)
 def test_the_settings_of_each_mode_validate_and_build(name: str, monkeypatch: pytest.MonkeyPatch) -> None:
     from app.service.app import build_parts
     from app.settings import load_settings
@@ -267,6 +284,16 @@ def test_the_settings_of_each_mode_validate_and_build(name: str, monkeypatch: py
         monkeypatch.setenv(key, value)
     settings = load_settings()
     assert settings.http.host == "0.0.0.0" and settings.http.port == 8000
+    # No token, no start: serve refuses 0.0.0.0 without one (the example leaves it to the operator).
+    from app.cli import CliError
+    from app.commands.serve import refuse_open_bind
+
+    assert settings.api_token is None
+    with pytest.raises(CliError, match="without RFID_POSE_API_TOKEN"):
+        refuse_open_bind(settings)
+    monkeypatch.setenv("RFID_POSE_API_TOKEN", "a-generated-token")
+    settings = load_settings()
+    refuse_open_bind(settings)
     parts = build_parts(settings)  # builds, opens nothing: the reader, camera and PML client as configured
     asyncio.run(parts.pml.aclose())
     if name == "rfid-pose":
@@ -296,14 +323,16 @@ def test_volumes_exist_and_the_store_is_read_only() -> None:
         assert path.removeprefix("./") in guide, f"docs/deployment.md must say what goes into {path}"
 
 
-def test_the_sim_reader_and_camera_show_the_same_boxes_and_their_pml_exists() -> None:
+@pytest.mark.parametrize("profile", sorted(SIM_PAIRS))
+def test_the_sim_reader_and_camera_show_the_same_boxes_and_their_pml_exists(profile: str) -> None:
     from app.sim.world import load_scene
 
     services = compose()["services"]
-    sim = parse_command(command_of("reader-sim", services["reader-sim"]))
+    sim_name, app_name = SIM_PAIRS[profile]
+    sim = parse_command(command_of(sim_name, services[sim_name]))
     tags = {t.split(":")[0]: int(t.split(":")[1]) if ":" in t else 1 for t in sim.tag}
-    source = environment_of(services["rfid-pose-sim"])["RFID_POSE_CAMERA__SOURCE"].removeprefix("synthetic:")
-    scene_file = host_path_of(services["rfid-pose-sim"], source)
+    source = environment_of(services[app_name])["RFID_POSE_CAMERA__SOURCE"].removeprefix("synthetic:")
+    scene_file = host_path_of(services[app_name], source)
     assert scene_file is not None
     scene = {b.epc: b.antenna for b in load_scene(scene_file)}
     assert scene == tags and scene
@@ -322,11 +351,135 @@ def test_healthchecks_wherever_depends_on_waits_for_them() -> None:
     store_check = " ".join(services["pml-store"]["healthcheck"]["test"])
     assert f"127.0.0.1:{nginx_listen_port()}/healthz" in store_check
     assert "location = /healthz" in (DOCKER / "nginx.conf").read_text()
-    sim = parse_command(command_of("reader-sim", services["reader-sim"]))
-    sim_check = services["reader-sim"]["healthcheck"]["test"]
-    assert f"('127.0.0.1', {sim.control_port})" in sim_check[-1]
+    for sim_name, _ in SIM_PAIRS.values():
+        sim = parse_command(command_of(sim_name, services[sim_name]))
+        sim_check = services[sim_name]["healthcheck"]["test"]
+        assert f"('127.0.0.1', {sim.control_port})" in sim_check[-1]
+        assert f"{sim.tcp})" not in sim_check[-1]  # the reader port is left to the service
 
 
 def test_interpolation_helper() -> None:
     assert interpolate("${A:-x}-${B}-$$", {"B": "b"}) == "x-b-$"
     assert interpolate({"k": ["${A:-/dev/ttyUSB0}:/dev/ttyUSB0"]}) == {"k": ["/dev/ttyUSB0:/dev/ttyUSB0"]}
+
+
+# -- the fleet profile (SPEC §14) -----------------------------------------------------------------------
+
+
+def mosquitto_listener_port() -> int:
+    m = re.search(r"^listener\s+(\d+)\s*$", (DOCKER / "mosquitto.conf").read_text(), re.MULTILINE)
+    assert m, "mosquitto.conf: no `listener PORT`"
+    return int(m.group(1))
+
+
+def test_the_fleet_profile_points_every_station_and_the_fleet_view_at_the_mosquitto_service(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from app.settings import load_settings
+
+    services = compose()["services"]
+    broker = services["mosquitto"]
+    assert broker["image"].startswith("eclipse-mosquitto:")
+    assert ("./mosquitto.conf", "/mosquitto/config/mosquitto.conf", True) in volumes_of(broker)
+    port = mosquitto_listener_port()
+    assert broker["expose"] == [str(port)]
+    check = broker["healthcheck"]["test"]
+    assert f"-p {port}" in " ".join(check) and "$SYS/broker/uptime" in check
+    names = set()
+    for name in FLEET_STATIONS:
+        service = services[name]
+        args = parse_command(command_of(name, service))
+        assert command_of(name, service)[1] == "demo" and args.host == "0.0.0.0" and args.port == 8000
+        pml_dir = host_path_of(service, str(args.pml_dir))
+        assert pml_dir is not None and (pml_dir / "boxes.json").is_file(), name
+        env = environment_of(service)
+        url = urlsplit(env["RFID_POSE_MQTT__URL"])
+        assert (url.scheme, url.hostname, url.port) == ("mqtt", "mosquitto", port), name
+        assert service["depends_on"] == {"mosquitto": {"condition": "service_healthy"}}
+        for key in [k for k in __import__("os").environ if k.startswith("RFID_POSE_")]:
+            monkeypatch.delenv(key)
+        for key, value in env.items():
+            monkeypatch.setenv(key, value)
+        settings = load_settings()  # the station's MQTT settings validate
+        assert settings.mqtt.url == env["RFID_POSE_MQTT__URL"]
+        names.add(settings.station)
+    assert names == set(FLEET_STATIONS)  # each station its own id: its own topics
+    fleet = services["fleet"]
+    args = parse_command(command_of("fleet", fleet))
+    url = urlsplit(args.mqtt)
+    assert (url.scheme, url.hostname, url.port) == ("mqtt", "mosquitto", port)
+    assert args.host == "0.0.0.0" and args.port == 8000
+    published = [services[n]["ports"][0].rsplit(":", 1)[0] for n in (*FLEET_STATIONS, "fleet")]
+    assert published == ["8001", "8002", "8090"]  # none collides with the sim / hardware modes' 8000
+
+
+def test_the_mosquitto_config_runs_in_a_real_mosquitto_and_keeps_retained_messages(tmp_path: Path) -> None:
+    """Debian's mosquitto with docker/mosquitto.conf, only the listener moved to a free loopback port
+    and the data directory to tmp: it starts, and a retained message survives a broker restart."""
+    import os
+    import shutil
+    import socket
+    import subprocess
+    import time
+
+    exe = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
+    if not Path(exe).exists():
+        pytest.skip("Debian's mosquitto is not installed (.ci/run installs it)")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    conf = (DOCKER / "mosquitto.conf").read_text()
+    conf = re.sub(r"^listener\s+\d+\s*$", f"listener {port} 127.0.0.1", conf, flags=re.MULTILINE)
+    conf = conf.replace("/mosquitto/data/", f"{tmp_path}/")
+    # Started as root, Debian's mosquitto drops to its own user, which cannot write to tmp_path; the
+    # image runs it as its `mosquitto` user over its own /mosquitto/data.
+    conf += "\nuser root\n" if os.geteuid() == 0 else ""
+    (tmp_path / "m.conf").write_text(conf)
+
+    def start() -> subprocess.Popen[bytes]:
+        proc = subprocess.Popen(
+            [exe, "-c", str(tmp_path / "m.conf")], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+        )
+        deadline = time.monotonic() + 10
+        while True:
+            assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
+            try:
+                socket.create_connection(("127.0.0.1", port), 0.5).close()
+                return proc
+            except OSError:
+                assert time.monotonic() < deadline, "mosquitto did not listen"
+                time.sleep(0.05)
+
+    import paho.mqtt.publish as publish
+    import paho.mqtt.subscribe as subscribe
+
+    proc = start()
+    try:
+        publish.single(
+            "rfid-pose/s/status", b'{"state": "online"}', qos=1, retain=True, hostname="127.0.0.1", port=port
+        )
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    proc = start()  # persistence on: the retained status is still there
+    try:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(1) as pool:  # paho's simple() has no timeout of its own
+            msg = pool.submit(
+                subscribe.simple, "rfid-pose/+/status", hostname="127.0.0.1", port=port, retained=True
+            ).result(timeout=15)
+        assert msg.payload == b'{"state": "online"}' and msg.retain  # type: ignore[union-attr]
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def test_the_token_is_required_not_defaulted() -> None:
+    raw = yaml.safe_load(COMPOSE.read_text())["services"]
+    token = raw["rfid-pose-sim"]["environment"]["RFID_POSE_API_TOKEN"]
+    assert token.startswith("${RFID_POSE_API_TOKEN:?")  # compose stops with the message when unset
+    assert "RFID_POSE_API_TOKEN" not in (raw["rfid-pose"].get("environment") or {})  # from the env file
+    example = env_file_values(ENV_EXAMPLE)
+    assert example["RFID_POSE_API_TOKEN"] == ""  # no shared default token; the comment says how to make one
+    assert "secrets.token_urlsafe" in ENV_EXAMPLE.read_text()
