@@ -9,6 +9,7 @@ a fake 10x10 SOF, so a 6000x7000 image passed the 40-Mpx limit.
 from __future__ import annotations
 
 import struct
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -55,3 +56,14 @@ def test_fill_bytes_before_every_marker_are_read_through():
     padded = real[:2] + real[2:sos].replace(b"\xff", b"\xff\xff\xff") + real[sos:]
     assert cv2.imdecode(np.frombuffer(padded, np.uint8), cv2.IMREAD_COLOR).shape[:2] == (30, 40)
     assert detect._jpeg_size(padded) == (40, 30)
+
+
+def test_a_side_longer_than_opencv_decodes_is_refused_not_a_500():
+    # Found by fuzz/fuzz_image_header.py: 2,000,000 x 1 is under the pixel limit, but cv2.imdecode
+    # raises cv2.error above 2**20 pixels a side, which nothing in POST /detect caught (a 500).
+    data = (Path(__file__).resolve().parent.parent / "fuzz" / "regressions" / "image"
+            / "bmp-wider-than-opencv-decodes.bmp").read_bytes()
+    with pytest.raises(ProblemError) as caught:
+        detect.check_image_bytes(data)
+    assert caught.value.status == 413
+    assert detect._decode(data) is None

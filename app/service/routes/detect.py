@@ -30,6 +30,7 @@ from app.service.uploads import ClientGone
 router = APIRouter(tags=["detect"])
 
 MAX_PIXELS = 24_000_000  # the default of RFID_POSE_HTTP__MAX_UPLOAD_PIXELS
+MAX_SIDE = 1 << 20  # OpenCV's CV_IO_MAX_IMAGE_WIDTH / _HEIGHT: imdecode raises above it
 # Real JPEGs have a handful of segments before the frame header (APPn, DQT, DHT); a crafted one of
 # millions of tiny segments took seconds to walk on the event loop.
 MAX_JPEG_SEGMENTS = 256
@@ -97,6 +98,13 @@ def check_image_bytes(data: bytes, max_pixels: int = MAX_PIXELS) -> None:
         )
     if size is None:
         raise ProblemError(422, "Bad image", "the image header is truncated or corrupt", kind="bad-image")
+    if max(size) > MAX_SIDE:
+        raise ProblemError(
+            413,
+            "Image too large",
+            f"{size[0]}x{size[1]} pixels; OpenCV decodes at most {MAX_SIDE} pixels a side",
+            kind="too-large",
+        )
     if size[0] * size[1] > max_pixels or size[0] <= 0 or size[1] <= 0:
         raise ProblemError(
             413,
@@ -108,7 +116,11 @@ def check_image_bytes(data: bytes, max_pixels: int = MAX_PIXELS) -> None:
 
 
 def _decode(data: bytes) -> np.ndarray | None:
-    image: np.ndarray | None = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    """The image, or None when OpenCV cannot decode it (it raises for some bad headers)."""
+    try:
+        image: np.ndarray | None = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    except cv2.error:
+        return None
     return image
 
 
