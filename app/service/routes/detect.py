@@ -67,6 +67,7 @@ EXAMPLE_NOT_IN_VIEW = {
 }
 
 MAX_PIXELS = 24_000_000  # the default of RFID_POSE_HTTP__MAX_UPLOAD_PIXELS
+MAX_SIDE = 1 << 20  # OpenCV's CV_IO_MAX_IMAGE_WIDTH / _HEIGHT: imdecode raises above it
 # Real JPEGs have a handful of segments before the frame header (APPn, DQT, DHT); a crafted one of
 # millions of tiny segments took seconds to walk on the event loop.
 MAX_JPEG_SEGMENTS = 256
@@ -81,13 +82,21 @@ def _png_size(data: bytes) -> tuple[int, int] | None:
 
 
 def _jpeg_size(data: bytes) -> tuple[int, int] | None:
-    """Width and height from the first SOF marker; None when the stream ends before one."""
+    """Width and height from the first SOF marker; None when the stream ends before one.
+
+    0xFF fill bytes before a marker are skipped as libjpeg skips them (ITU T.81 B.1.1.2): read as a
+    marker, the next two bytes would be taken for a length and the walk would jump over the real
+    SOF to a fake one (a decompression bomb's way past MAX_PIXELS; found while fuzzing the header check)."""
     i = 2
     n = len(data)
     for _ in range(MAX_JPEG_SEGMENTS):
         if i + 4 > n:
             return None
         if data[i] != 0xFF:
+            return None
+        while i + 1 < n and data[i + 1] == 0xFF:
+            i += 1
+        if i + 4 > n:
             return None
         marker = data[i + 1]
         if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
@@ -126,6 +135,13 @@ def check_image_bytes(data: bytes, max_pixels: int = MAX_PIXELS) -> None:
         )
     if size is None:
         raise ProblemError(422, "Bad image", "the image header is truncated or corrupt", kind="bad-image")
+    if max(size) > MAX_SIDE:
+        raise ProblemError(
+            413,
+            "Image too large",
+            f"{size[0]}x{size[1]} pixels; OpenCV decodes at most {MAX_SIDE} pixels a side",
+            kind="too-large",
+        )
     if size[0] * size[1] > max_pixels or size[0] <= 0 or size[1] <= 0:
         raise ProblemError(
             413,
@@ -172,7 +188,11 @@ def _parse_boxes(
 
 
 def _decode(data: bytes) -> np.ndarray | None:
-    image: np.ndarray | None = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    """The image, or None when OpenCV cannot decode it (it raises for some bad headers)."""
+    try:
+        image: np.ndarray | None = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    except cv2.error:
+        return None
     return image
 
 
