@@ -54,7 +54,7 @@ class PatternLike(Protocol):
     phi_deg: float
 
     @property
-    def P(self) -> Sequence[float]: ...  # noqa: N802 (the contract's name)
+    def P(self) -> Sequence[float]: ...
 
 
 @dataclass(frozen=True)
@@ -235,6 +235,10 @@ class ShelfPolicy:
         x, y = float(pat.P[0]), float(pat.P[1])
         return any(point_in_polygon(x, y, poly) for a in antennas for poly in self.zones[a])
 
+    @staticmethod
+    def _shared(i: int, epc: str, possible: Mapping[str, list[int]]) -> bool:
+        return any(i in cands for other, cands in possible.items() if other != epc)
+
     def _decide_group(
         self,
         size: tuple[float, float, float],
@@ -304,7 +308,7 @@ class ShelfPolicy:
             equal = len(possible) == len(free)
             for epc in list(possible):
                 cands = possible.get(epc, [])
-                if len(cands) == 1 and (equal or not any(cands[0] in possible[o] for o in possible if o != epc)):
+                if len(cands) == 1 and (equal or not self._shared(cands[0], epc, possible)):
                     take(epc, cands[0])
                     changed = True
                     break

@@ -25,7 +25,7 @@ class Pat:
     phi_deg: float = 0.0
 
     @property
-    def P(self) -> tuple[float, float, float]:  # noqa: N802
+    def P(self) -> tuple[float, float, float]:
         return (self.x, self.y, 30.0)
 
 
@@ -256,9 +256,7 @@ def test_never_a_wrong_pose_and_every_epc_gets_a_decision(shelf, order):
                 if visible[k]:
                     assert shown.index(k) in dec.candidates
             else:  # not_in_view: only when every pattern of its size is someone else's
-                assert all(
-                    sizes[j] != sizes[k] or d[f"E{j}"].kind == "pose" for j in shown if f"E{j}" in d
-                )
+                assert all(sizes[j] != sizes[k] or d[f"E{j}"].kind == "pose" for j in shown if f"E{j}" in d)
         # A visible box arriving alone in its round is posed (arrival or dimensions decide) unless a
         # hidden box of its size, never posed, is in the field too (then both are ambiguous).
         if visible[i] and all(visible[j] for j in range(i) if sizes[j] == sizes[i]):
