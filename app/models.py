@@ -7,7 +7,9 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-PoseStatus = Literal["ok", "no_pattern", "ambiguous", "pml_error", "camera_error", "reader_error", "pending"]
+PoseStatus = Literal[
+    "ok", "no_pattern", "ambiguous", "pml_error", "camera_error", "reader_error", "pending", "not_in_view"
+]
 
 
 class DimsModel(BaseModel):
@@ -32,6 +34,19 @@ class PoseQuality(BaseModel):
         default=None, description="relative difference between the measured and the expected pattern size"
     )
     threshold: float | None = Field(default=None, description="grey level that split white from black")
+
+
+class PoseCandidate(BaseModel):
+    """One pattern that may be an `ambiguous` box's (SPEC §12): its pose, were it this box."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    P: list[float]
+    R: list[list[float]]
+    side: int = Field(ge=1, le=6)
+    phi_deg: float
+    quaternion: list[float]
+    image_px: list[float]
 
 
 class Pose(BaseModel):
@@ -67,6 +82,14 @@ class Pose(BaseModel):
     quality: PoseQuality | None = None
     antenna: int | None = None
     urn: str | None = Field(default=None, description="GS1 pure-identity URN of the EPC, where it decodes")
+    candidates: list[PoseCandidate] | None = Field(
+        default=None, description="`ambiguous` (shelf policy): every pattern that may be this box's"
+    )
+    assigned_by: str | None = Field(
+        default=None,
+        description="shelf policy: the rule that matched the pattern to this EPC (dimensions, continuity, "
+        "arrival, moved, zone)",
+    )
 
 
 class Problem(BaseModel):

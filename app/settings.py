@@ -175,6 +175,36 @@ class PoseSettings(BaseModel):
         default=5.0, gt=0, le=120, description="bound of GET /pose/{epc}?fresh=true"
     )
     workers: int = Field(default=1, ge=1, le=16, description="worker threads that run the pose core")
+    policy: Literal["shelf", "thesis"] = Field(
+        default="shelf",
+        description="shelf: every EPC in the field posed (SPEC §12); thesis: only while exactly one is",
+    )
+    continuity_mm: float = Field(
+        default=5.0,
+        gt=0,
+        le=1000,
+        description="shelf policy: a pattern this close to an EPC's last pose keeps it",
+    )
+    continuity_deg: float = Field(
+        default=5.0, gt=0, le=180, description="shelf policy: ... and turned by at most this much"
+    )
+    zones: dict[int, list[list[tuple[float, float]]]] = Field(
+        default_factory=dict,
+        description="shelf policy: per antenna, polygons on the surface (calibration units) its tags lie in; "
+        'JSON, e.g. {"1": [[[0,0],[200,0],[200,305],[0,305]]]}',
+    )
+
+    @field_validator("zones")
+    @classmethod
+    def _zones(
+        cls, v: dict[int, list[list[tuple[float, float]]]]
+    ) -> dict[int, list[list[tuple[float, float]]]]:
+        for antenna, polygons in v.items():
+            if not 1 <= antenna <= 255:
+                raise ValueError(f"antenna {antenna}: antennas are 1-based (1..255)")
+            if any(len(p) < 3 for p in polygons):
+                raise ValueError(f"antenna {antenna}: a zone needs at least 3 corners")
+        return v
 
 
 class HttpSettings(BaseModel):

@@ -175,6 +175,10 @@ class ShelfPolicy:
     def needs_dims(self) -> list[str]:
         return [e for e, s in self._epcs.items() if s.dims is None]
 
+    def dims(self, epc: str) -> Dims | None:
+        state = self._epcs.get(epc)
+        return state.dims if state is not None else None
+
     def antennas(self, epc: str) -> set[int]:
         state = self._epcs.get(epc)
         return set(state.antennas) if state is not None else set()

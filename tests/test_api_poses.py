@@ -154,8 +154,8 @@ async def test_fresh_for_an_absent_epc_is_404_or_409():
         assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json"
 
 
-async def test_two_epcs_are_ambiguous_then_the_remaining_one_is_posed():
-    app, poller, world = build_test_app()
+async def test_thesis_policy_two_epcs_are_ambiguous_then_the_remaining_one_is_posed():
+    app, poller, world = build_test_app(service_settings(pose={"policy": "thesis"}))
     cat = catalogue()
     world.put(cat[THESIS_EPC].__class__(**{**cat[THESIS_EPC].__dict__, "x": 150.0, "y": 150.0}))
     world.put(cat[CARTON_EPC].__class__(**{**cat[CARTON_EPC].__dict__, "x": 330.0, "y": 230.0}))
@@ -177,13 +177,43 @@ async def test_two_epcs_are_ambiguous_then_the_remaining_one_is_posed():
         assert r.json()["present"] is False and r.json()["status"] == "ambiguous"
 
 
-async def test_tag_without_a_visible_box_is_no_pattern():
-    app, poller, _ = build_test_app()  # empty shelf
+async def test_thesis_policy_tag_without_a_visible_box_is_no_pattern():
+    app, poller, _ = build_test_app(service_settings(pose={"policy": "thesis"}))  # empty shelf
     async with running(app) as client:
         poller.push([THESIS_EPC])
         pose = await _pose(client, THESIS_EPC, "no_pattern")
         assert pose["P"] is None and pose["frame"] is not None and "no pattern" in pose["detail"]
         assert pose["dims"]["length"] == 254.0
+
+
+async def test_shelf_policy_tag_without_a_visible_box_is_not_in_view():
+    app, poller, _ = build_test_app()  # empty shelf
+    async with running(app) as client:
+
+        async def not_in_view():
+            poller.push([THESIS_EPC])  # stays in the field however slow the first round is
+            r = await client.get(f"/pose/{THESIS_EPC}")
+            return r.json() if r.status_code == 200 and r.json()["status"] == "not_in_view" else None
+
+        pose = await wait_for(not_in_view)
+        assert pose["P"] is None and pose["frame"] is not None and "no pattern" in pose["detail"]
+        assert pose["dims"]["length"] == 254.0
+
+
+async def test_shelf_policy_poses_two_skus_from_one_frame():
+    app, poller, world = build_test_app()
+    cat = catalogue()
+    world.put(cat[THESIS_EPC].__class__(**{**cat[THESIS_EPC].__dict__, "x": 150.0, "y": 150.0}))
+    world.put(cat[CARTON_EPC].__class__(**{**cat[CARTON_EPC].__dict__, "x": 330.0, "y": 230.0}))
+    async with running(app) as client:
+        poller.push([THESIS_EPC, CARTON_EPC])
+        a = await _pose(client, THESIS_EPC)
+        b = await _pose(client, CARTON_EPC)
+        assert a["frame"] == b["frame"] and a["assigned_by"] == b["assigned_by"] == "dimensions"
+        for pose, epc in ((a, THESIS_EPC), (b, CARTON_EPC)):
+            p_true, r_true = _truth(world, epc)
+            assert np.linalg.norm(np.array(pose["P"]) - p_true) < 1.0
+            assert _rotation_error_deg(np.array(pose["R"]), r_true) < 0.5
 
 
 async def test_epc_without_pml_is_pml_error_and_the_loop_goes_on():

@@ -51,8 +51,7 @@ def _app(path: str, protocol: str, world: World, **settings):
             "reads_to_arrive": 2,
             "lost_timeout_s": 0.6,
         },
-        pose={"repose_interval_s": 0.3},
-        **settings,
+        **{"pose": {"repose_interval_s": 0.3}, **settings},
     )
     return create_app(s, parts=Parts(world=world, pml=store_pml_client()))
 
@@ -101,9 +100,9 @@ async def test_arrive_pose_move_leave_with_the_real_reader(sim_world, protocol):
         assert last["status"] == "ok" and last["P"] is not None
 
 
-async def test_a_second_box_makes_both_ambiguous(sim_world):
+async def test_thesis_policy_a_second_box_makes_both_ambiguous(sim_world):
     _, path, world = await sim_world("r2000")
-    app = _app(path, "r2000", world)
+    app = _app(path, "r2000", world, pose={"repose_interval_s": 0.3, "policy": "thesis"})
     cat = catalogue()
     async with running(app) as client:
         world.put(replace(cat[THESIS_EPC], x=150.0, y=150.0))

@@ -247,6 +247,7 @@ def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
             capture_timeout_s=settings.camera.capture_timeout_s,
             lost_timeout_s=settings.reader.lost_timeout_s,
             workers=settings.pose.workers,
+            shelf_policy=_shelf_policy(settings, built.calibration.units),
         )
         hub.start()
         lag = asyncio.create_task(metrics_.watch_loop_lag(), name="loop lag")
@@ -307,6 +308,20 @@ def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
         )
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     return app
+
+
+def _shelf_policy(settings: Settings, units: str) -> Any | None:
+    """The shelf policy from the settings (None: the thesis policy); tolerances in the calibration's unit."""
+    if settings.pose.policy != "shelf":
+        return None
+    from app.shelf_policy import ShelfPolicy
+    from app.units import convert_length
+
+    return ShelfPolicy(
+        continuity_distance=convert_length(settings.pose.continuity_mm, "mm", units),
+        continuity_deg=settings.pose.continuity_deg,
+        zones=settings.pose.zones,
+    )
 
 
 def _urn(epc: str) -> str | None:

@@ -4,7 +4,12 @@ Everything here runs on the event loop except the pose core and the synthetic re
 a bounded thread pool (`pose.workers` threads): OpenCV releases the GIL in its heavy calls, so the
 loop keeps answering while a frame is posed.
 
-Policy (thesis 10.4): a pose is computed only when exactly one EPC is present in the field. With
+Policy `shelf` (the default, SPEC §12): every present EPC is posed. A decision round takes one frame
+for all of them: the dimensions of every present EPC go to the pose core at once, and the pure
+`app.shelf_policy.ShelfPolicy` (fed with the presence events too) says which pattern is whose, or
+`ambiguous` (with the candidates) or `not_in_view`.
+
+Policy `thesis` (10.4): a pose is computed only when exactly one EPC is present in the field. With
 several, each present EPC gets `status: "ambiguous"` until one is left, which is then posed again.
 A frame in which more than one pattern matches the box's dimensions is ambiguous too: nothing says
 which of them carries the tag.
@@ -30,7 +35,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from app.models import DimsModel, Pose, PoseStatus
+from app.models import DimsModel, Pose, PoseCandidate, PoseStatus
 from app.pose.dims import Dims
 from app.service.hub import Hub
 from app.service.metrics import ServiceMetrics
@@ -193,6 +198,7 @@ class Orchestrator:
         workers: int = 1,
         health_interval_s: float = 1.0,
         reader_down_after_s: float = 1.0,
+        shelf_policy: Any | None = None,
     ) -> None:
         self.poller = poller
         self.presence = presence
@@ -225,7 +231,9 @@ class Orchestrator:
         self._in_flight: set[str] = set()
         self._reader_error_marked = False
         self._failing: dict[tuple[str, str], bool] = {}  # (stage, epc) -> already logged
-        self.last_frame: tuple[Frame, Any, str] | None = None  # for GET /frame.jpg
+        self.last_frame: tuple[Frame, Any, str | None] | None = None  # for GET /frame.jpg
+        self.shelf = shelf_policy  # app.shelf_policy.ShelfPolicy; None = the thesis policy
+        self._stale_dims: set[str] = set()  # EPCs whose dimensions came from a stale PML copy
 
     # -- lifecycle ------------------------------------------------------------------------------------
 
@@ -234,8 +242,11 @@ class Orchestrator:
         spawn = asyncio.create_task
         if self.poller is not None:
             self._tasks.append(spawn(self._consume_rounds(), name="reader rounds"))
-        for i in range(self.workers):
-            self._tasks.append(spawn(self._pose_worker(), name=f"pose worker {i}"))
+        if self.shelf is not None:
+            self._tasks.append(spawn(self._shelf_worker(), name="shelf decision rounds"))
+        else:
+            for i in range(self.workers):
+                self._tasks.append(spawn(self._pose_worker(), name=f"pose worker {i}"))
         self._tasks.append(spawn(self._health_loop(), name="health"))
         if self.repose_interval_s > 0:
             self._tasks.append(spawn(self._repose_loop(), name="re-pose"))
@@ -285,6 +296,8 @@ class Orchestrator:
             antennas = self._antennas.setdefault(ev.epc, set())
             if ev.kind == "arrived":
                 antennas.add(ev.antenna)
+                if self.shelf is not None:
+                    self.shelf.arrived(ev.epc, ev.antenna)
                 if ev.epc in self.present:
                     continue  # already present on another antenna
                 self.present[ev.epc] = ev.antenna
@@ -296,6 +309,8 @@ class Orchestrator:
                 log.info("tag %s arrived (antenna %s)", ev.epc, ev.antenna)
             elif ev.kind == "departed":
                 antennas.discard(ev.antenna)
+                if self.shelf is not None:
+                    self.shelf.departed(ev.epc, ev.antenna)
                 if antennas:
                     self.present[ev.epc] = min(antennas)  # still read on another antenna
                     continue
@@ -311,6 +326,9 @@ class Orchestrator:
                 self.store.update(ev.epc, present=False)  # keeps the last pose and its time
         for epc in arrived:
             self._put_status(epc, "pending", "arrived; pose on its way")
+        if self.shelf is not None:
+            self._shelf_after_events(arrived)
+            return
         if len(self.present) == 1:
             # The only box arrived, or the others left: pose what is there now.
             if arrived or before != 1:
@@ -411,6 +429,10 @@ class Orchestrator:
     async def _repose_loop(self) -> None:
         while True:
             await asyncio.sleep(self.repose_interval_s)
+            if self.shelf is not None:
+                if self.present and not self._reader_error_marked and not self._queue:
+                    self.request_pose(next(iter(self.present)), "re-pose")  # one round poses them all
+                continue
             if len(self.present) == 1 and not self._reader_error_marked:
                 (only,) = self.present
                 if only not in self._in_flight:
@@ -591,6 +613,157 @@ class Orchestrator:
         tag = self.tags.get(epc)
         if reason == "arrived" and tag is not None and tag.arrived_at is not None:
             self.metrics.arrival_to_pose_seconds.observe(time.monotonic() - tag.arrived_at)
+
+    # -- shelf policy: one frame per decision round for every present EPC ----------------------------
+
+    def _shelf_after_events(self, arrived: Sequence[str]) -> None:
+        """Arrivals and departures change what the policy can decide: a round for everyone present."""
+        for epc in list(self._stale_dims):
+            if epc not in self.present:
+                self._stale_dims.discard(epc)
+        if self.present:
+            for epc in arrived:
+                self.request_pose(epc, "arrived")
+            if not arrived:
+                self.request_pose(next(iter(self.present)), "departure")
+
+    async def _shelf_worker(self) -> None:
+        while True:
+            while not self._queue:
+                self._wake.clear()
+                await self._wake.wait()
+            reasons = dict(self._queue)  # everything asked for so far is answered by this one round
+            self._queue.clear()
+            self._in_flight.update(reasons)
+            try:
+                await self._shelf_round(reasons)
+            except Exception:
+                # A bug in a stage must cost one round, not the worker.
+                log.exception("decision round failed unexpectedly")
+                self.metrics.failures.labels("internal").inc()
+            finally:
+                self._in_flight.clear()
+
+    async def _shelf_dims(self) -> set[str]:
+        """The dimensions of every present EPC, fetched concurrently (the PML client's cache answers
+        most of them); returns the EPCs whose fetch failed this round (their status says why)."""
+        assert self.shelf is not None
+        epcs = list(self.present)
+        found = await asyncio.gather(*(self._dims_for(e) for e in epcs))
+        failed = set()
+        for epc, got in zip(epcs, found, strict=True):
+            if got is None:
+                failed.add(epc)
+                continue
+            self.shelf.set_dims(epc, got[0])
+            if got[1]:
+                self._stale_dims.add(epc)
+            else:
+                self._stale_dims.discard(epc)
+        return failed
+
+    async def _shelf_round(self, reasons: dict[str, str]) -> None:
+        assert self.shelf is not None
+        if not self.present or self._reader_error_marked:
+            return
+        failed = await self._shelf_dims()
+        dims_list = self.shelf.dims_list()
+        if not dims_list:
+            return  # every present EPC's PML failed; their status says why
+        asked = time.perf_counter()
+        try:
+            frame = await self.camera.capture(timeout_s=self.capture_timeout_s)
+        except CameraError as exc:
+            self.metrics.failures.labels("camera").inc()
+            self._once("camera", "*", "camera failed in a decision round: %s", exc)
+            for epc in self.present:
+                self._put_status(epc, "camera_error", str(exc))
+            return
+        self.metrics.capture_seconds.observe(time.perf_counter() - asked)
+        loop = asyncio.get_running_loop()
+        started = time.perf_counter()
+        try:
+            analysis = await loop.run_in_executor(
+                self.executor, self._analyse, frame.image, self.calibration, dims_list, self.method
+            )
+        except ValueError as exc:  # the frame does not fit the calibration
+            self.metrics.failures.labels("pose_core").inc()
+            self._once("core", "*", "cannot pose frame %s: %s", frame.index, exc)
+            for epc in self.present:
+                self._put_status(epc, "camera_error", f"frame does not fit the calibration: {exc}")
+            return
+        finally:
+            self.metrics.pose_seconds.observe(time.perf_counter() - started)
+        self.last_frame = (frame, analysis, None)
+        self._failing.pop(("camera", "*"), None)
+        self._failing.pop(("core", "*"), None)
+        decisions = self.shelf.decide(dims_list, analysis.detections)
+        for epc, decision in decisions.items():
+            if epc in self.present and epc not in failed:  # not departed while the frame was analysed
+                self._store_decision(epc, decision, analysis.detections, frame, reasons.get(epc))
+
+    def _store_decision(
+        self, epc: str, decision: Any, detections: Sequence[Any], frame: Frame, reason: str | None
+    ) -> None:
+        if decision.kind != "pose":
+            dims = self.shelf.dims(epc) if self.shelf is not None else None
+            if decision.kind == "not_in_view":
+                self.metrics.failures.labels("not_in_view").inc()
+                stored = self._put_status(epc, "not_in_view", decision.detail, dims=dims, frame=frame)
+            else:
+                stored = self._put_status(epc, "ambiguous", decision.detail, dims=dims, frame=frame)
+                candidates = [self._candidate(detections[i]) for i in decision.candidates]
+                self.store.put(
+                    stored.pose.model_copy(update={"candidates": candidates}),
+                    frame_monotonic=frame.monotonic,
+                )
+            return
+        pose = self._to_pose(
+            detections[decision.pattern],
+            epc=epc,
+            units=self.units,
+            captured_at=frame.captured_at,
+            frame=frame.index,
+            present=True,
+            antenna=self.present.get(epc),
+            urn=self._epc_to_urn(epc),
+        )
+        update: dict[str, Any] = {"assigned_by": decision.rule}
+        if epc in self._stale_dims:
+            update["detail"] = "dimensions from a cached PML copy: the PML store did not answer"
+        pose = pose.model_copy(update=update)
+        previous = self.store.get(epc)
+        self.store.put(pose, frame_monotonic=frame.monotonic)
+        self.metrics.poses.labels("ok").inc()
+        if _moved(previous.pose if previous is not None else None, pose):
+            assert pose.P is not None
+            log.info(
+                "posed %s (%s): side %s up, P = (%.1f, %.1f, %.1f) %s, phi %.1f° (frame %s)",
+                epc,
+                decision.rule,
+                pose.side,
+                *pose.P,
+                pose.units,
+                pose.phi_deg or 0.0,
+                pose.frame,
+            )
+        self._succeeded(epc)
+        tag = self.tags.get(epc)
+        if reason == "arrived" and tag is not None and tag.arrived_at is not None:
+            self.metrics.arrival_to_pose_seconds.observe(time.monotonic() - tag.arrived_at)
+
+    def _candidate(self, detection: Any) -> PoseCandidate:
+        pose = self._to_pose(detection, epc=None, units=self.units, captured_at=None, frame=None)
+        assert pose.P is not None and pose.R is not None and pose.side is not None
+        assert pose.quaternion is not None and pose.image_px is not None
+        return PoseCandidate(
+            P=pose.P,
+            R=pose.R,
+            side=pose.side,
+            phi_deg=pose.phi_deg or 0.0,
+            quaternion=pose.quaternion,
+            image_px=pose.image_px,
+        )
 
     # -- POST /detect ------------------------------------------------------------------------------------
 

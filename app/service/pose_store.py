@@ -20,7 +20,7 @@ from app.models import Pose
 log = logging.getLogger(__name__)
 
 # Fields that change at every re-pose of a box that did not move; ignored when deciding "changed".
-_VOLATILE = {"captured_at", "frame", "quality", "detail"}
+_VOLATILE = {"captured_at", "frame", "quality", "detail", "assigned_by"}
 
 
 @dataclass(frozen=True, slots=True)
