@@ -30,11 +30,11 @@ def create_camera(
     from app.sim.camera import SyntheticCamera
 
     if parsed.target is not None:
-        from app.sim.world import World
+        from app.sim.world import SceneFileWorld
 
         if world is not None:
             raise ValueError("give either a scene file in the source or a world, not both")
-        world = World.from_scene_file(Path(str(parsed.target)))
+        world = SceneFileWorld(Path(str(parsed.target)))  # follows the file as it changes
     return SyntheticCamera(
         world, camera_model=camera_model, width=width, height=height, source=source, **options
     )

@@ -164,7 +164,10 @@ def test_demo_store_documents() -> None:
     demo = {epc: s for epc, s in sizes_mm.items() if epc != "354A57182C246FFFFFFFFFFF"}
     assert len(demo) >= 6
     assert all(40 <= v <= 153 for s in demo.values() for v in s)
-    assert len({tuple(s) for s in demo.values()}) == len(demo)  # tell-apart-able by size
+    # Told apart by size, except one SKU of three equal cartons (the shelf policy's equal boxes).
+    same_sku = {"3034257BF7194E400000303A", "3034257BF7194E400000303B", "3034257BF7194E400000303C"}
+    assert len({tuple(s) for s in demo.values()}) == len(demo) - 2
+    assert len({tuple(demo[e]) for e in same_sku}) == 1
     decodable = [epc for epc in objects if epc_to_urn(epc)]
     assert "3034257BF7194E4000003039" in decodable and len(decodable) >= 4
     for path in PML_STORE.glob("*.xml"):

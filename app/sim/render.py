@@ -124,6 +124,7 @@ class BoxPlacement:
     y: float
     epc: str | None = None
     marker_id: int | None = None  # draw this ArUco DICT_4X4_50 marker on the up face instead of the pattern
+    support: float = 0.0  # Z of the face it rests on: 0 on the shelf, the top of the box below in a stack
 
 
 @dataclass(frozen=True)
@@ -170,9 +171,9 @@ class TexturedQuad:
 
 
 def box_pose(box: BoxPlacement) -> tuple[np.ndarray, np.ndarray]:
-    """P and R of a resting box: P = (x, y, h/2), R from SPEC §5."""
+    """P and R of a resting box: P = (x, y, support + h/2), R from SPEC §5."""
     r = rotation_for(box.side_up, math.radians(box.phi_deg))
-    p = np.array([box.x, box.y, up_height(box.dims, box.side_up) / 2.0])
+    p = np.array([box.x, box.y, box.support + up_height(box.dims, box.side_up) / 2.0])
     return p, r
 
 
@@ -368,7 +369,7 @@ def render(
     truths = []
     for box in boxes:
         p, r = box_pose(box)
-        h = up_height(box.dims, box.side_up)
+        h = box.support + up_height(box.dims, box.side_up)
         centre_px = calib.project(np.array([[p[0], p[1], h]]))[0]
         c = cell_size(box.dims, box.side_up)
         edge_px = calib.project(np.array([[p[0] + c, p[1], h]]))[0]

@@ -52,11 +52,18 @@ class WorldBox:
     rssi_dbm: float = -50.0
     miss_probability: float = 0.0
     name: str = ""
+    support: float = 0.0  # mm: Z of the face it rests on (the top of the box below it in a stack)
 
     def placement(self) -> Any:
         from app.sim.render import BoxPlacement
 
-        return BoxPlacement(self.dims, self.side_up, self.phi_deg, self.x, self.y, self.epc)
+        return BoxPlacement(self.dims, self.side_up, self.phi_deg, self.x, self.y, self.epc, support=self.support)
+
+    def top(self) -> float:
+        """Z of its up face: where a box stacked on it rests."""
+        from app.pose.pattern import up_height
+
+        return self.support + up_height(self.dims, self.side_up)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -73,6 +80,7 @@ class WorldBox:
             "rssi_dbm": self.rssi_dbm,
             "miss_probability": self.miss_probability,
             "name": self.name,
+            "support": self.support,
         }
 
 
@@ -90,6 +98,7 @@ _BOX_KEYS = {
     "rssi_dbm",
     "miss_probability",
     "name",
+    "support",
 }
 
 
@@ -119,6 +128,7 @@ def box_from_json(doc: Any) -> WorldBox:
             rssi_dbm=float(doc.get("rssi_dbm", -50.0)),
             miss_probability=float(doc.get("miss_probability", 0.0)),
             name=str(doc.get("name", "")),
+            support=float(doc.get("support", 0.0)),
         )
     except KeyError as exc:
         raise ValueError(f"box is missing {exc.args[0]!r}") from None
@@ -214,6 +224,47 @@ class World:
         """(version, placements) taken together, for the renderer."""
         with self._lock:
             return self.version, [b.placement() for b in self._boxes.values()]
+
+
+class SceneFileWorld(World):
+    """A World that follows its scene file: when the file changes (another process rewrote it, best
+    with an atomic rename), the next snapshot holds the new boxes. A file that does not parse keeps
+    the boxes it had, with one warning per change, so a half-written file never empties the shelf."""
+
+    def __init__(self, path: Path, field: Any | None = None) -> None:
+        self.path = Path(path)
+        self._stamp = self._stat()
+        super().__init__(field, load_scene(self.path))
+
+    def _stat(self) -> tuple[int, int, int] | None:
+        try:
+            st = self.path.stat()
+        except OSError:
+            return None
+        return (st.st_mtime_ns, st.st_ino, st.st_size)
+
+    def _follow(self) -> None:
+        stamp = self._stat()
+        if stamp == self._stamp or stamp is None:
+            return
+        self._stamp = stamp
+        try:
+            boxes = load_scene(self.path)
+        except ValueError as exc:
+            log.warning("scene file changed but cannot be used (keeping the last scene): %s", exc)
+            return
+        with self._lock:
+            self._boxes = {b.epc: b for b in boxes}
+            self.version += 1
+        log.info("scene %s: %d box(es)", self.path, len(boxes))
+
+    def snapshot(self) -> tuple[int, list[Any]]:
+        self._follow()
+        return super().snapshot()
+
+    def boxes(self) -> list[WorldBox]:
+        self._follow()
+        return super().boxes()
 
 
 def footprint_radius(box: WorldBox) -> float:
