@@ -80,9 +80,17 @@ def quiet_libraries() -> None:
 
 async def _demo(args: argparse.Namespace) -> int:
     from app.commands.serve import bind, make_server
-    from app.service.app import Parts, create_app
+    from app.service.app import create_app
     from app.settings import SettingsError, load_settings
-    from app.sim.world import DemoScript, World, catalogue_from_boxes_json
+    from app.sim.world import (
+        DEMO_ANTENNAS,
+        DEMO_ZONES,
+        SHELF_EPCS,
+        DemoScript,
+        ShelfScript,
+        World,
+        catalogue_from_boxes_json,
+    )
     from drivers.readers.simserver import ReaderSimulator
 
     directory = args.pml_dir or _default_store()
@@ -99,18 +107,20 @@ async def _demo(args: argparse.Namespace) -> int:
     store, store_url = await _start_store(directory)
     log.info("PML store: %s serving %s over HTTP (pid %d)", store_url, directory, store.pid)
     world = World(sim.field)
+    shelf = not args.still and all(e in {b.epc for b in catalogue} for e in SHELF_EPCS)
     script_task: asyncio.Task[None] | None = None
     try:
         try:
             settings = load_settings(
-                reader={"protocol": args.protocol, "url": pty},
+                reader={"protocol": args.protocol, "url": pty, "antennas": list(DEMO_ANTENNAS)},
                 pml={"url_template": store_url + "/{epc}.xml"},
                 camera={"source": "synthetic"},
                 http={"host": args.host, "port": sock.getsockname()[1]},
+                pose={"zones": DEMO_ZONES if shelf else {}},
             )
         except SettingsError as exc:
             raise CliError(str(exc)) from None
-        app = create_app(settings, parts=Parts(world=world))
+        app = create_app(settings, parts=_demo_parts(world))
         server = make_server(app, settings)
         url = f"http://{args.host}:{sock.getsockname()[1]}"
         print(url, flush=True)
@@ -125,6 +135,10 @@ async def _demo(args: argparse.Namespace) -> int:
                 box = replace(catalogue[0], phi_deg=30.0)
                 log.info("world: %s stays on the shelf, side 1 up", box.epc)
                 world.put(box)
+                return
+            if shelf:
+                log.info("shelf: cartons arrive, move, stack, leave every %.1f s (antennas 1-3)", args.step)
+                await ShelfScript(world, catalogue, step_s=args.step).run()
                 return
             log.info("world: boxes from %s arrive, move, flip and leave every %.1f s", boxes_json, args.step)
             await DemoScript(world, catalogue, seed=args.seed, step_s=args.step).run()
@@ -142,6 +156,18 @@ async def _demo(args: argparse.Namespace) -> int:
         await _stop_store(store)
         log.info("PML store stopped; demo over")
     return 0
+
+
+def _demo_parts(world: Any) -> Any:
+    """The synthetic camera over the demo's World, on a shelf lighter than the thesis' black one."""
+    from app.service.app import Parts
+    from app.sim.camera import SyntheticCamera
+    from app.sim.render import CameraModel, Photometry
+    from app.sim.world import DEMO_SHELF_GREY
+
+    model = CameraModel.thesis_bench(640, 480)
+    camera = SyntheticCamera(world, camera_model=model, photometry=Photometry(black=DEMO_SHELF_GREY))
+    return Parts(world=world, camera=camera, camera_model=model)
 
 
 def loop_factory() -> Any:

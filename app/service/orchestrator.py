@@ -707,6 +707,9 @@ class Orchestrator:
     ) -> None:
         if decision.kind != "pose":
             dims = self.shelf.dims(epc) if self.shelf is not None else None
+            before = self.store.get(epc)
+            if before is None or before.pose.status != decision.kind:
+                log.info("%s is %s: %s", epc, decision.kind, decision.detail)
             if decision.kind == "not_in_view":
                 self.metrics.failures.labels("not_in_view").inc()
                 stored = self._put_status(epc, "not_in_view", decision.detail, dims=dims, frame=frame)

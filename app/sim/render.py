@@ -125,6 +125,7 @@ class BoxPlacement:
     epc: str | None = None
     marker_id: int | None = None  # draw this ArUco DICT_4X4_50 marker on the up face instead of the pattern
     support: float = 0.0  # Z of the face it rests on: 0 on the shelf, the top of the box below in a stack
+    cardboard: float | None = None  # kraft faces of this grey (0..1 of black..white) with tape and a label
 
 
 @dataclass(frozen=True)
@@ -193,6 +194,57 @@ def _face_texture(dims: Dims, side: int, texels_per_cell: int) -> np.ndarray:
     return tex
 
 
+def _seed_of(epc: str | None) -> int:
+    return int(epc[-6:], 16) if epc and len(epc) >= 6 else 0
+
+
+@lru_cache(maxsize=256)
+def _cardboard_face_texture(
+    dims: Dims, side: int, texels_per_cell: int, level: float, seed: int
+) -> np.ndarray:
+    """The face in kraft cardboard: `level` grey with fibres, a strip of lighter tape along the long
+    axis on the large faces (the flaps' seam), a shipping label with a barcode and text lines in one
+    corner (the pattern covers at most the middle half of the face, the corners are free), and the
+    pattern printed on white paper in the centre."""
+    tex = _face_texture(dims, side, texels_per_cell).copy()
+    h, w = tex.shape
+    rng = np.random.default_rng(seed * 8 + side)
+    paper = tex > 0.5
+    card = np.full((h, w), level, np.float32)
+    card += rng.normal(0.0, 0.02, (h, w)).astype(np.float32)  # fibres
+    if side in (1, 2):
+        half = max(1, round(h * 0.14))
+        card[h // 2 - half : h // 2 + half, :] = min(level + 0.1, 0.85)  # tape, still darker than paper
+    # The label: white, with a margin around a barcode (black bars, so white gaps read as holes) and text.
+    lw, lh = max(8, round(w * 0.2)), max(6, round(h * 0.22))
+    corner = int(rng.integers(0, 4))
+    x0 = round(w * 0.03) if corner % 2 == 0 else w - lw - round(w * 0.03)
+    y0 = round(h * 0.03) if corner < 2 else h - lh - round(h * 0.03)
+    label = np.ones((lh, lw), np.float32)
+    m = max(1, lw // 10)
+    bar_top, bar_bottom = m, max(m + 2, lh // 2)
+    x = m
+    while x < lw - m:
+        bw = int(rng.integers(1, 3))
+        label[bar_top:bar_bottom, x : min(x + bw, lw - m)] = 0.05
+        x += bw + int(rng.integers(1, 3))
+    for row in range(bar_bottom + 2, lh - m, 3):  # text lines
+        label[row, m : m + int(rng.integers(lw // 3, lw - 2 * m + 1))] = 0.15
+    card[y0 : y0 + lh, x0 : x0 + lw] = label
+    out: np.ndarray = np.where(paper, tex, np.where(tex < 0.5, card, tex)).astype(np.float32)
+    # The pattern's black cells stay black ink on its paper: only the face around the paper changes.
+    inside = _pattern_box(tex)
+    out[inside] = tex[inside]
+    return np.clip(out, 0.0, 1.0)
+
+
+def _pattern_box(tex: np.ndarray) -> tuple[slice, slice]:
+    """Rows and columns of the pattern's paper in a face texture (the bounding box of its white)."""
+    rows = np.flatnonzero(tex.max(axis=1) > 0.5)
+    cols = np.flatnonzero(tex.max(axis=0) > 0.5)
+    return slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1)
+
+
 def marker_side(dims: Dims, side: int) -> float:
     """ArUco marker side (black border included) when a marker replaces the pattern: inside a white
     square of half the face's short side, with one module of white quiet zone (6 + 2 modules)."""
@@ -227,7 +279,11 @@ def face_quads(box: BoxPlacement, texels_per_cell: int = 16) -> list[tuple[int, 
             tex = _marker_face_texture(box.dims, side, box.marker_id)
             texel = marker_side(box.dims, side) / 6.0 / 12
         else:
-            tex = _face_texture(box.dims, side, texels_per_cell)
+            if box.cardboard is None:
+                tex = _face_texture(box.dims, side, texels_per_cell)
+            else:
+                seed = _seed_of(box.epc)
+                tex = _cardboard_face_texture(box.dims, side, texels_per_cell, box.cardboard, seed)
             texel = cell_size(box.dims, side) / texels_per_cell
         half_long = tex.shape[1] * texel / 2
         half_short = tex.shape[0] * texel / 2

@@ -15,9 +15,10 @@ A *scene file* (JSON) holds a static world, so that separate processes — `rfid
 Units are mm on the shelf (x, y; the thesis bench is about 406 x 305 mm); box edges may be in any
 PML unit and are converted.
 
-`DemoScript` is the demo's choreography: one box at a time arrives at a random place and reading
-direction, moves, turns, flips onto another side, leaves; now and then a second box joins it (both
-are then `ambiguous`, thesis 10.4) and leaves again.
+`ShelfScript` is the demo's choreography (`rfid-pose demo`): a shelf of kraft cartons with tape and
+labels on three antennas, whose arrivals, moves, stack and departures exercise every rule of the
+shelf policy (SPEC §12, docs/service.md). `DemoScript` is the older one-box-at-a-time choreography
+(random places, moves, flips), used when the PML directory lacks the shelf's boxes.
 """
 
 from __future__ import annotations
@@ -53,11 +54,21 @@ class WorldBox:
     miss_probability: float = 0.0
     name: str = ""
     support: float = 0.0  # mm: Z of the face it rests on (the top of the box below it in a stack)
+    cardboard: float | None = None  # kraft faces of this grey (0..1), with tape and a label; None: black
 
     def placement(self) -> Any:
         from app.sim.render import BoxPlacement
 
-        return BoxPlacement(self.dims, self.side_up, self.phi_deg, self.x, self.y, self.epc, support=self.support)
+        return BoxPlacement(
+            self.dims,
+            self.side_up,
+            self.phi_deg,
+            self.x,
+            self.y,
+            self.epc,
+            support=self.support,
+            cardboard=self.cardboard,
+        )
 
     def top(self) -> float:
         """Z of its up face: where a box stacked on it rests."""
@@ -81,6 +92,7 @@ class WorldBox:
             "miss_probability": self.miss_probability,
             "name": self.name,
             "support": self.support,
+            "cardboard": self.cardboard,
         }
 
 
@@ -99,6 +111,7 @@ _BOX_KEYS = {
     "miss_probability",
     "name",
     "support",
+    "cardboard",
 }
 
 
@@ -129,6 +142,7 @@ def box_from_json(doc: Any) -> WorldBox:
             miss_probability=float(doc.get("miss_probability", 0.0)),
             name=str(doc.get("name", "")),
             support=float(doc.get("support", 0.0)),
+            cardboard=None if doc.get("cardboard") is None else float(doc["cardboard"]),
         )
     except KeyError as exc:
         raise ValueError(f"box is missing {exc.args[0]!r}") from None
@@ -394,3 +408,123 @@ class DemoScript:
                 await asyncio.sleep(step)
         await self._leave(box)
         await asyncio.sleep(step / 2)
+
+
+# --- the shelf demo ---------------------------------------------------------------------------------
+
+# The demo's boxes (pml_store/): three cartons of one SKU, a large carton, a tray, a small box that is
+# stacked on the large carton.
+SKU_A = ("3034257BF7194E400000303A", "3034257BF7194E400000303B", "3034257BF7194E400000303C")
+CARTON = "3034257BF7194E4000003039"
+TRAY = "3034257BF7194E8000000001"
+STACKED = "350000001000001000000001"
+SHELF_EPCS = (*SKU_A, CARTON, TRAY, STACKED)
+
+# Antenna zones of the demo (mm on the shelf): antenna 1 reads the left half, antenna 2 the right
+# half, antenna 3 (the door) reads the whole shelf and has no zone.
+DEMO_ZONES: dict[int, list[list[tuple[float, float]]]] = {
+    1: [[(0.0, 0.0), (203.0, 0.0), (203.0, SHELF_MM[1]), (0.0, SHELF_MM[1])]],
+    2: [[(203.0, 0.0), (SHELF_MM[0], 0.0), (SHELF_MM[0], SHELF_MM[1]), (203.0, SHELF_MM[1])]],
+}
+DEMO_ANTENNAS = (1, 2, 3)
+
+# Kraft cardboard, lighter than the shelf and darker than the pattern's paper. The current pose core
+# splits white from dark with one threshold for the whole frame (Otsu), so the cardboard is kept
+# close to the shelf's grey (see DEMO_SHELF_GREY); paper, labels and tape stay brighter than both.
+DEMO_SHELF_GREY = 90.0
+CARDBOARD_LEVELS = (0.1, 0.14, 0.18, 0.12, 0.16, 0.2)
+
+
+class ShelfScript:
+    """The shelf demo's choreography, one act per `step_s`, forever (see the module's docstring).
+
+    Each act is logged with the rule of the shelf policy it shows. A leaving box's tag goes silent
+    first and the box stays in view for `linger_s` (longer than the lost timeout), as when it is
+    being picked up: its departed track keeps its pattern from being given to a box of its size."""
+
+    def __init__(
+        self, world: World, catalogue: Sequence[WorldBox], *, step_s: float = 3.0, linger_s: float = 3.0
+    ):
+        by_epc = {b.epc: b for b in catalogue}
+        missing = [e for e in SHELF_EPCS if e not in by_epc]
+        if missing:
+            raise ValueError(f"the shelf demo needs the boxes {', '.join(missing)} in boxes.json")
+        self.world = world
+        self.step_s = step_s
+        self.linger_s = linger_s
+        shade = iter(CARDBOARD_LEVELS * 2)
+
+        def box(epc: str, x: float, y: float, phi: float, antenna: int, side: int = 1, **kw: Any) -> WorldBox:
+            return replace(
+                by_epc[epc], x=x, y=y, phi_deg=phi, side_up=side, antenna=antenna, cardboard=next(shade), **kw
+            )
+
+        a1, a2, a3 = SKU_A
+        carton = box(CARTON, 330.0, 80.0, 90.0, 2)
+        self.boxes = {
+            "A1": box(a1, 75.0, 60.0, 0.0, 1),
+            "A2": box(a2, 75.0, 160.0, 180.0, 1, side=2),
+            "A3": box(a3, 215.0, 90.0, 90.0, 3),
+            "carton": carton,
+            "tray": box(TRAY, 335.0, 240.0, 0.0, 2),
+            "stacked": box(STACKED, 330.0, 80.0, 75.0, 2, support=carton.top()),
+        }
+
+    async def _act(self, what: str) -> None:
+        log.info("shelf: %s", what)
+        await asyncio.sleep(self.step_s)
+
+    def _put(self, name: str, **changes: Any) -> WorldBox:
+        b = replace(self.boxes[name], **changes)
+        self.world.put(b)
+        return b
+
+    async def _leave(self, *names: str) -> None:
+        for n in names:
+            self.world.remove_tag(self.boxes[n].epc)
+        await asyncio.sleep(self.linger_s)
+        for n in names:
+            self.world.remove(self.boxes[n].epc)
+
+    async def run(self) -> None:
+        while True:
+            await self.once()
+
+    async def once(self) -> None:
+        """One pass of the shelf's life; the shelf is empty again at the end."""
+        b = self.boxes
+        self._put("A1")
+        await self._act("A1 (SKU A) arrives on antenna 1: one box, one pattern of its size -> dimensions")
+        self._put("A2")
+        await self._act(
+            "A2 (SKU A too) arrives: A1 keeps its pattern (continuity), A2 takes the new one (arrival)"
+        )
+        self._put("carton")
+        self._put("tray")
+        await self._act("a carton and a tray arrive on antenna 2: other sizes -> dimensions")
+        self.world.move(b["A2"].epc, x=75.0, y=255.0, phi_deg=150.0)
+        await self._act("A2 slides to the back while present: it keeps its EPC (moved)")
+        self._put("stacked")
+        await self._act(
+            "a small box is stacked on the carton: the carton's pattern is covered -> not_in_view"
+        )
+        await self._leave("A1")
+        await self._act("A1 leaves (tag silent, then the box): its track goes with it, A2 stays A2")
+        self._put("A1", antenna=3)
+        self._put("A3")
+        await self._act(
+            "A1 and A3 (SKU A) arrive together on antenna 3 (no zone): both ambiguous, 2 candidates"
+        )
+        await self._leave("A3")
+        await self._act("A3 leaves: A1 is the one left (resolved)")
+        await self._leave("stacked")
+        await self._act("the small box is taken off: the carton's pattern is in view again")
+        await self._leave("A1")
+        self._put("A1", antenna=1, y=160.0, phi_deg=30.0)  # where A2 was: not where A1's track was
+        self._put("A3", antenna=2)
+        await self._act(
+            "A1 (antenna 1, left zone) and A3 (antenna 2, right zone) arrive together: zones decide"
+        )
+        for name in ("A1", "A3", "A2", "tray", "carton"):
+            await self._leave(name)
+        await self._act("the shelf is empty; the departed boxes stay in the table")
