@@ -60,7 +60,6 @@ CHROMIUM_ARGS = [
 ]
 TOKEN = "dashboard-test-token-0123"
 DEMO_BOXES = ("3034257BF7194E4000003039", "3034257BF7194E400000303A")
-SCREENSHOT = REPO / "docs" / "img" / "dashboard.png"
 CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
 
 
@@ -244,10 +243,12 @@ BOX_JS = """(epc) => {
   const poly = g.querySelector('polygon.footprint');
   const r = poly.getBoundingClientRect();
   const pts = poly.getAttribute('points').trim().split(/\\s+/).map((p) => p.split(',').map(Number));
+  const label = [...document.querySelectorAll('#layer-labels g.label')]
+    .find((l) => l.dataset.epc === g.dataset.epc);
   return {epc: g.dataset.epc, cls: g.getAttribute('class'),
           px: Number(g.dataset.px), py: Number(g.dataset.py),
           frame: g.dataset.frame, expected: [at.x, at.y], centre: [r.x + r.width / 2, r.y + r.height / 2],
-          points: pts.map(([x, y]) => [x, -y]), text: g.textContent};
+          points: pts.map(([x, y]) => [x, -y]), text: (label ? label.textContent : '')};
 }"""
 
 TABLE_JS = """() => [...document.querySelectorAll('#poses tbody tr')].map((tr) => ({
@@ -434,13 +435,8 @@ def test_dashboard_in_chromium_follows_the_demo_and_survives_a_dropped_websocket
         assert "ok" in page.inner_text("#status-camera")
         assert "R2000" in page.inner_text("#status-details").upper()
 
-        shot = demo["tmp"] / "dashboard.png"
-        page.screenshot(path=str(shot), full_page=True)
-        # The README's picture: written when asked (RFID_POSE_UPDATE_SCREENSHOT=1) or missing, so that
-        # running the tests does not change a tracked file every time; never in a CI clone.
-        if not CI and (os.environ.get("RFID_POSE_UPDATE_SCREENSHOT") == "1" or not SCREENSHOT.exists()):
-            SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy(shot, SCREENSHOT)
+        # The README's picture is the shelf demo's (tests/test_dashboard_shelf.py); this one stays here.
+        page.screenshot(path=str(demo["tmp"] / "dashboard.png"), full_page=True)
 
         # Drop the network: every connection reset, new ones refused for a few seconds.
         opens = int(page.evaluate("document.body.dataset.wsOpens"))

@@ -694,10 +694,11 @@ class Orchestrator:
             return
         finally:
             self.metrics.pose_seconds.observe(time.perf_counter() - started)
-        self.last_frame = (frame, analysis, None)
         self._failing.pop(("camera", "*"), None)
         self._failing.pop(("core", "*"), None)
         decisions = self.shelf.decide(dims_list, analysis.detections)
+        posed = [e for e, d in decisions.items() if d.kind == "pose"]
+        self.last_frame = (frame, analysis, posed[0] if len(posed) == 1 else None)
         for epc, decision in decisions.items():
             if epc in self.present and epc not in failed:  # not departed while the frame was analysed
                 self._store_decision(epc, decision, analysis.detections, frame, reasons.get(epc))

@@ -14,7 +14,8 @@ const POSES_POLL_MS = 5000;
 const FRAME_POLL_MS = 1000;
 const BACKOFF_MIN_MS = 500;
 const BACKOFF_MAX_MS = 10000;
-const ERROR_STATUSES = new Set(["no_pattern", "pml_error", "camera_error", "reader_error"]);
+const ERROR_STATUSES = new Set(["no_pattern", "pml_error", "camera_error", "reader_error", "not_in_view"]);
+const DEPARTED_VISIBLE_S = 30; // a departed box fades out of the top view over this long (the table keeps it)
 const SVG_NS = "http://www.w3.org/2000/svg";
 
 const $ = (sel) => document.querySelector(sel);
@@ -23,6 +24,8 @@ const state = {
   token: null,
   poses: new Map(), // EPC -> latest pose JSON
   lastGeometry: new Map(), // EPC -> last pose that had P and R: where an erroring box was last seen
+  departedAt: new Map(), // EPC -> when this page learnt it departed (ms, browser clock)
+  candidateNames: new Map(), // candidate key -> "?n", shown in the top view and the table
   scene: null,
   ws: null,
   wsOpens: 0,
@@ -192,8 +195,51 @@ const hasGeometry = (p) => Array.isArray(p.P) && Array.isArray(p.R) && p.dims &&
 
 function acceptPose(pose) {
   if (!pose || typeof pose.epc !== "string") return;
+  const before = state.poses.get(pose.epc);
   state.poses.set(pose.epc, pose);
   if (hasGeometry(pose)) state.lastGeometry.set(pose.epc, pose);
+  if (pose.present) state.departedAt.delete(pose.epc);
+  else if (!state.departedAt.has(pose.epc)) {
+    // Seen leaving now, or already gone when the page came: then its last frame says roughly when.
+    const seen = before && before.present ? Date.now()
+      : (Date.parse(pose.captured_at || "") - state.clockSkewMs) || Date.now();
+    state.departedAt.set(pose.epc, Math.min(seen, Date.now()));
+  }
+}
+
+const departedAge = (epc) => (state.departedAt.has(epc) ? (Date.now() - state.departedAt.get(epc)) / 1000 : 0);
+
+// How high the box's up face is, and what it rests on: support = P.z - h/2, where h is the box's extent
+// along Z (R's third row times the dimensions: x ∥ height, y ∥ width, z ∥ length).
+function heightOf(pose) {
+  const { P, R, dims } = pose;
+  const h = Math.abs(R[2][0]) * dims.height + Math.abs(R[2][1]) * dims.width + Math.abs(R[2][2]) * dims.length;
+  const support = P[2] - h / 2;
+  const stacked = (pose.quality && pose.quality.support === "stack") || support > Math.max(1, 0.02 * h);
+  return { top: P[2] + h / 2, support, stacked };
+}
+
+// The candidates of every ambiguous box, one entry per distinct pattern (two boxes of one SKU share
+// theirs), numbered ?1, ?2, ... in reading order of the top view.
+function candidatesInView() {
+  const byKey = new Map();
+  for (const pose of state.poses.values()) {
+    if (!pose.present || pose.status !== "ambiguous" || !Array.isArray(pose.candidates) || !pose.dims) continue;
+    for (const c of pose.candidates) {
+      const key = `${c.P[0].toFixed(0)},${c.P[1].toFixed(0)},${c.side}`;
+      const entry = byKey.get(key) || { key, cand: c, dims: pose.dims, epcs: [] };
+      entry.epcs.push(pose.epc);
+      byKey.set(key, entry);
+    }
+  }
+  const list = [...byKey.values()].sort((a, b) => b.cand.P[1] - a.cand.P[1] || a.cand.P[0] - b.cand.P[0]);
+  state.candidateNames = new Map(list.map((e, i) => [e.key, `?${i + 1}`]));
+  return list.map((e) => ({ ...e, name: state.candidateNames.get(e.key) }));
+}
+
+function candidateNamesOf(pose) {
+  if (!Array.isArray(pose.candidates)) return [];
+  return pose.candidates.map((c) => state.candidateNames.get(`${c.P[0].toFixed(0)},${c.P[1].toFixed(0)},${c.side}`) || "?");
 }
 
 function ageText(pose) {
@@ -247,6 +293,12 @@ function renderTable() {
       d.className = "detail";
       d.textContent = pose.detail;
       status.append(d);
+    }
+    if (pose.present && pose.status === "ambiguous" && Array.isArray(pose.candidates)) {
+      const c = document.createElement("span");
+      c.className = "candidates";
+      c.textContent = `may be ${candidateNamesOf(pose).join(", ")} (dashed in the top view)`;
+      status.append(c);
     }
     cells.push(status);
     const text = (t, cls) => {
@@ -353,25 +405,68 @@ function renderStatic() {
   fov.append(fg);
 }
 
+// Label placement: each label tries spots around its box, nearest first, and takes the first that
+// overlaps no label placed before it (present boxes first); with none free it drops its detail lines,
+// then, still crowded, it is left out of the view (the box's tooltip and the table still say it all).
+const LABEL_SPOTS = [[1, -1], [1, 1], [-1, -1], [-1, 1], [0, -1.6], [0, 1.6], [2.2, -1], [-2.2, -1], [2.2, 1], [-2.2, 1], [0, -3], [0, 3]];
+
+function placeLabel(placed, cx, cy, lines, fs, unitPx, bounds) {
+  const lh = fs * 1.2;
+  for (const keep of [lines.length, 1]) {
+    const shown = lines.slice(0, keep);
+    const w = Math.max(...shown.map((l) => l.text.length)) * fs * 0.58;
+    const h = shown.length * lh;
+    for (const [dx, dy] of LABEL_SPOTS) {
+      const gap = 8 * unitPx;
+      const x = dx > 0 ? cx + gap * dx : dx < 0 ? cx + gap * dx - w : cx - w / 2;
+      const y = dy < 0 ? cy + gap * dy - h : cy + gap * dy;
+      const r = { x, y, w, h };
+      if (x < bounds.x0 || y < bounds.y0 || x + w > bounds.x1 || y + h > bounds.y1) continue;
+      if (placed.some((o) => r.x < o.x + o.w && o.x < r.x + r.w && r.y < o.y + o.h && o.y < r.y + r.h)) continue;
+      placed.push(r);
+      return { ...r, lines: shown, far: Math.abs(dx) > 1 || Math.abs(dy) > 1 };
+    }
+  }
+  return null;
+}
+
 function renderBoxes() {
   const layer = $("#layer-boxes");
-  const unitPx = Number($("#topview").dataset.unitPx || 1);
+  const labels = $("#layer-labels");
+  const svg = $("#topview");
+  const unitPx = Number(svg.dataset.unitPx || 1);
   const fs = 11 * unitPx;
+  const showDeparted = $("#show-departed") && $("#show-departed").checked;
+  const vb = (svg.getAttribute("viewBox") || "0 0 1 1").split(/\s+/).map(Number);
+  const bounds = { x0: vb[0], y0: vb[1], x1: vb[0] + vb[2], y1: vb[1] + vb[3] };
   const groups = [];
-  // Departed first, so that present boxes are drawn on top of where old ones were.
-  const order = sortedPoses().reverse();
-  for (const pose of order) {
+  const items = [];
+  for (const pose of sortedPoses()) {
     const geom = hasGeometry(pose) ? pose : state.lastGeometry.get(pose.epc);
     if (!geom) continue; // never posed: only the table can show it
     const st = stateOf(pose);
+    let opacity = 1;
+    if (st === "departed") {
+      const age = departedAge(pose.epc);
+      if (!showDeparted && age > DEPARTED_VISIBLE_S) continue;
+      opacity = showDeparted ? Math.max(0.35, 1 - age / DEPARTED_VISIBLE_S) : Math.max(0.15, 1 - age / DEPARTED_VISIBLE_S);
+    }
+    items.push({ pose, geom, st, opacity, height: heightOf(geom) });
+  }
+  // Departed first and lower boxes first, so that present and stacked boxes are drawn on top.
+  const drawOrder = items.slice()
+    .sort((a, b) => ((b.st === "departed") - (a.st === "departed")) || (a.height.top - b.height.top));
+  for (const { pose, geom, st, opacity, height } of drawOrder) {
     const stale = geom !== pose;
     const g = el("g", {
-      class: `box ${st}${stale ? " stale" : ""}`,
+      class: `box ${st}${stale ? " stale" : ""}${height.stacked ? " stacked" : ""}`,
       "data-epc": pose.epc,
       "data-status": pose.status,
       "data-px": geom.P[0],
       "data-py": geom.P[1],
+      "data-pz": geom.P[2],
       "data-frame": geom.frame ?? "",
+      opacity: opacity.toFixed(2),
     });
     const hull = footprint(geom);
     g.append(el("polygon", { points: pointsAttr(hull), class: "footprint" }));
@@ -390,22 +485,58 @@ function renderBoxes() {
         g.append(el("line", { x1: tip[0], y1: tip[1], x2: tip[0] + Math.cos(a) * back, y2: tip[1] + Math.sin(a) * back, class: "head" }));
       }
     }
-    const label = el("text", { x: cx + 6 * unitPx, y: cy - 6 * unitPx, "font-size": fs, class: "epc" }, shortEpc(pose.epc));
-    g.append(label);
-    let line = 1;
-    if (pose.urn) {
-      g.append(el("text", { x: cx + 6 * unitPx, y: cy + (line * 12 - 6) * unitPx, "font-size": fs * 0.9, class: "sub urn" }, pose.urn));
-      line += 1;
-    }
-    const what = st === "present"
-      ? `side ${geom.side} up · ${fmt(((phi % 360) + 360) % 360)}°`
-      : `${pose.present ? pose.status : "departed"} · last: side ${geom.side} · ${fmt(((phi % 360) + 360) % 360)}°`;
-    g.append(el("text", { x: cx + 6 * unitPx, y: cy + (line * 12 - 6) * unitPx, "font-size": fs * 0.9, class: "sub what" }, what));
-    const title = el("title", {}, `${pose.epc}${pose.urn ? `\n${pose.urn}` : ""}\n${pose.status}${pose.detail ? `: ${pose.detail}` : ""}`);
+    const title = el("title", {}, `${pose.epc}${pose.urn ? `\n${pose.urn}` : ""}\n${pose.status}${pose.detail ? `: ${pose.detail}` : ""}` +
+      (height.stacked ? `\non a stack: rests at Z ${fmt(height.support)}, top at Z ${fmt(height.top)} ${geom.units}` : ""));
     g.append(title);
     groups.push(g);
   }
   layer.replaceChildren(...groups);
+
+  // Labels, present boxes first (they matter most), each placed clear of the ones before it.
+  const placed = [];
+  const labelGroups = [];
+  const labelOrder = items.slice().sort((a, b) => (a.st === "departed") - (b.st === "departed"));
+  for (const { pose, geom, st, opacity, height } of labelOrder) {
+    const [cx, cy] = sv(geom.P);
+    const phi = phiOf(geom);
+    const lines = [{ text: shortEpc(pose.epc), cls: "epc", size: 1 }];
+    if (pose.urn) lines.push({ text: pose.urn, cls: "sub urn", size: 0.9 });
+    const what = st === "present"
+      ? `side ${geom.side} up · ${fmt(((phi % 360) + 360) % 360)}°`
+      : `${pose.present ? pose.status : "departed"} · last: side ${geom.side} · ${fmt(((phi % 360) + 360) % 360)}°`;
+    lines.push({ text: what, cls: "sub what", size: 0.9 });
+    if (height.stacked) lines.push({ text: `on a stack · top Z ${fmt(height.top)} ${geom.units}`, cls: "sub stack", size: 0.9 });
+    const spot = placeLabel(placed, cx, cy, lines, fs, unitPx, bounds);
+    const lg = el("g", { class: `label ${st}`, "data-epc": pose.epc, opacity: opacity.toFixed(2) });
+    if (!spot) {
+      lg.dataset.hidden = "true";
+      labelGroups.push(lg);
+      continue;
+    }
+    lg.dataset.x = spot.x; lg.dataset.y = spot.y; lg.dataset.w = spot.w; lg.dataset.h = spot.h;
+    if (spot.far) {
+      const ex = Math.min(Math.max(cx, spot.x), spot.x + spot.w);
+      const ey = Math.min(Math.max(cy, spot.y), spot.y + spot.h);
+      lg.append(el("line", { x1: cx, y1: cy, x2: ex, y2: ey, class: "leader" }));
+    }
+    spot.lines.forEach((l, i) => {
+      lg.append(el("text", { x: spot.x, y: spot.y + (i + 1) * fs * 1.2 - fs * 0.25, "font-size": fs * l.size, class: l.cls }, l.text));
+    });
+    labelGroups.push(lg);
+  }
+  labels.replaceChildren(...labelGroups);
+
+  // Ambiguous boxes: every pattern that may be theirs, dashed and numbered (the table says whose).
+  const cands = $("#layer-candidates");
+  cands.replaceChildren(...candidatesInView().map((c) => {
+    const g = el("g", { class: "candidate", "data-name": c.name, "data-epcs": c.epcs.join(","), "data-px": c.cand.P[0], "data-py": c.cand.P[1] });
+    g.append(el("polygon", { points: pointsAttr(footprint({ P: c.cand.P, R: c.cand.R, dims: c.dims })) }));
+    const [x, y] = sv(c.cand.P);
+    g.append(el("circle", { cx: x, cy: y, r: 9 * unitPx }));
+    g.append(el("text", { x, y, "font-size": fs }, c.name));
+    g.append(el("title", {}, `${c.name}: may be ${c.epcs.join(" or ")} (side ${c.cand.side} up, φ ${fmt(c.cand.phi_deg)}°)`));
+    return g;
+  }));
 }
 
 let renderQueued = false;
@@ -695,15 +826,20 @@ async function start() {
   timers.push(setInterval(pollPoses, POSES_POLL_MS));
   timers.push(setInterval(pollFrame, FRAME_POLL_MS));
   timers.push(setInterval(refreshAges, 1000));
+  // Departed boxes fade with time, not with messages: redraw while any of them is still fading.
+  timers.push(setInterval(() => {
+    if ([...state.departedAt.keys()].some((e) => departedAge(e) < DEPARTED_VISIBLE_S + 3)) render();
+  }, 2000));
 }
 
 window.addEventListener("error", (ev) => setError("page", ev.message));
 window.addEventListener("unhandledrejection", (ev) => setError("page", String(ev.reason && ev.reason.message || ev.reason)));
 window.addEventListener("resize", () => { extentKey = ""; render(); });
+$("#show-departed").addEventListener("change", () => render());
 
 readToken();
 setupTokenDialog();
 start();
 
 // For people and tests poking at the page from the console.
-window.rfidPose = { state, render, reconnect: () => { if (state.ws) state.ws.close(); else connect(); } };
+window.rfidPose = { state, render, accept: acceptPose, reconnect: () => { if (state.ws) state.ws.close(); else connect(); } };

@@ -79,6 +79,24 @@ def field_of_view(calibration: Any, samples: int = BORDER_SAMPLES) -> list[list[
 
 
 def _zones(settings: Any, units: str, fov: list[list[float]]) -> list[AntennaZone]:
+    antennas = list(settings.reader.antennas)
+    configured = getattr(settings.pose, "zones", {}) or {}
+    if configured:
+        # The shelf policy's zones (RFID_POSE_POSE__ZONES), as the policy uses them; antennas without
+        # one read anywhere, drawn as the rest of this function would.
+        out = [
+            AntennaZone(antenna=a, polygon=[[float(x), float(y)] for x, y in poly], source="settings")
+            for a in sorted(configured)
+            for poly in configured[a]
+        ]
+        rest = [a for a in antennas if a not in configured]
+        if not rest:
+            return out
+        return out + [z for z in _zones_without_settings(settings, units, fov) if z.antenna in rest]
+    return _zones_without_settings(settings, units, fov)
+
+
+def _zones_without_settings(settings: Any, units: str, fov: list[list[float]]) -> list[AntennaZone]:
     from drivers.cameras.registry import parse_camera_source
 
     antennas = list(settings.reader.antennas)

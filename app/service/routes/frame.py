@@ -229,8 +229,15 @@ def _marks_of(picked: Picked, store: Any) -> tuple[list[Mark], list[tuple[float,
     rejections: list[tuple[float, float]] = []
     if picked.analysis is not None:
         dets = picked.analysis.detections
+        # The shelf policy names each pattern it assigned: the stored pose from this frame at its pixel.
+        owners = {
+            (round(e.pose.image_px[0], 3), round(e.pose.image_px[1], 3)): e.pose.epc
+            for e in store.all()
+            if e.pose.status == "ok" and e.pose.frame == picked.frame.index and e.pose.image_px
+        }
         for det in dets:
             epc = picked.epc if len(dets) == 1 else None  # several matches: none of them is known to be it
+            epc = epc or owners.get((round(float(det.image_px[0]), 3), round(float(det.image_px[1]), 3)))
             marks.append(
                 Mark(
                     (float(det.P[0]), float(det.P[1]), float(det.P[2])),
