@@ -133,3 +133,32 @@ def test_building_the_parts_checks_what_the_settings_cannot(tmp_path):
         build_parts(load_settings(reader={"url": "/dev/null"}, camera={"calibration": str(bad)}))
     parts = build_parts(load_settings(reader={"url": "/dev/null"}))
     assert parts.calibration.units == "mm" and tuple(parts.calibration.image_size) == (640, 480)
+
+
+def test_shelf_policy_settings_from_env_and_toml(monkeypatch, tmp_path):
+    assert load_settings().pose.policy == "shelf"  # the default (SPEC §12)
+    monkeypatch.setenv("RFID_POSE_POSE__POLICY", "thesis")
+    monkeypatch.setenv("RFID_POSE_POSE__ZONES", '{"1": [[[0, 0], [200, 0], [200, 300]]]}')
+    s = load_settings()
+    assert s.pose.policy == "thesis" and s.pose.zones == {1: [[(0.0, 0.0), (200.0, 0.0), (200.0, 300.0)]]}
+    monkeypatch.delenv("RFID_POSE_POSE__ZONES")
+    cfg = tmp_path / "site.toml"
+    cfg.write_text("[pose]\ncontinuity_mm = 8\n[pose.zones]\n2 = [[[0, 0], [1, 0], [1, 1], [0, 1]]]\n")
+    s = load_settings(cfg)
+    assert s.pose.continuity_mm == 8 and list(s.pose.zones) == [2]
+
+
+@pytest.mark.parametrize(
+    ("env", "message"),
+    [
+        ({"RFID_POSE_POSE__POLICY": "greedy"}, "RFID_POSE_POSE__POLICY"),
+        ({"RFID_POSE_POSE__ZONES": '{"1": [[[0, 0], [1, 1]]]}'}, "at least 3 corners"),
+        ({"RFID_POSE_POSE__ZONES": '{"0": [[[0, 0], [1, 0], [1, 1]]]}'}, "1-based"),
+        ({"RFID_POSE_POSE__CONTINUITY_MM": "0"}, "RFID_POSE_POSE__CONTINUITY_MM"),
+    ],
+)
+def test_bad_shelf_policy_settings_are_one_clear_line(monkeypatch, env, message):
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    with pytest.raises(SettingsError, match=message):
+        load_settings()

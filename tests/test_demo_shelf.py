@@ -1,0 +1,134 @@
+"""The shelf demo's choreography through today's pose core and the shelf policy, in process: every act
+is rendered (kraft cartons with tape and labels on the demo's shelf), analysed with the dimensions of
+the EPCs in the field, and decided; the test checks that the demo shows every rule it claims to, and
+that each pose is the right box's. Also the scene-file world the end-to-end tests use."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import numpy as np
+import pytest
+from service_doubles import PML_STORE
+
+from app.pose.estimate import analyse_frame
+from app.shelf_policy import ShelfPolicy
+from app.sim.render import CameraModel, Photometry, render
+from app.sim.world import (
+    CARTON,
+    DEMO_SHELF_GREY,
+    DEMO_ZONES,
+    STACKED,
+    SceneFileWorld,
+    ShelfScript,
+    World,
+    WorldBox,
+    catalogue_from_boxes_json,
+    save_scene,
+)
+
+pytestmark = pytest.mark.timeout(120)
+
+
+class Rounds:
+    """What the service does per decision round, without the service: presence from the World's
+    tags, one frame, the pose core, the policy."""
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+        self.camera = CameraModel.thesis_bench(640, 480)
+        self.calibration = self.camera.to_calibration()
+        self.policy = ShelfPolicy(zones=DEMO_ZONES)
+        self.present: set[str] = set()
+        self.seen: list[tuple[str, str, str | None, int]] = []  # (act, epc, kind/rule, candidates)
+        self.act = ""
+
+    def run(self) -> None:
+        boxes = {b.epc: b for b in self.world.boxes()}
+        tagged = {e for e in boxes if e in self.world._tagged}
+        for epc in sorted(self.present - tagged):
+            self.policy.departed(epc)
+        for epc in sorted(tagged - self.present):
+            self.policy.arrived(epc, boxes[epc].antenna)
+            self.policy.set_dims(epc, boxes[epc].dims)
+        self.present = tagged
+        dims = self.policy.dims_list()
+        if not dims:
+            return
+        _, placements = self.world.snapshot()
+        image = render(placements, self.camera, photometry=Photometry(black=DEMO_SHELF_GREY), seed=1).image
+        analysis = analyse_frame(image, self.calibration, dims)
+        for epc, d in self.policy.decide(dims, analysis.detections).items():
+            if d.kind == "pose":
+                assert d.pattern is not None
+                p = analysis.detections[d.pattern].P
+                box = boxes[epc]
+                tol = 30.0 if epc == STACKED else 1.0  # today's core assumes pz = h/2 (no support)
+                assert np.hypot(p[0] - box.x, p[1] - box.y) < tol, (self.act, epc, d, p, box)
+                self.seen.append((self.act, epc, d.rule, 0))
+            else:
+                self.seen.append((self.act, epc, d.kind, len(d.candidates)))
+
+
+async def _play(rounds: Rounds, script: ShelfScript) -> None:
+    async def act(what: str) -> None:
+        rounds.act = what
+        rounds.run()
+        rounds.run()  # a re-pose: continuity
+
+    async def leave(*names: str) -> None:
+        for n in names:
+            rounds.world.remove_tag(script.boxes[n].epc)
+        rounds.run()  # tag silent, box still in view
+        for n in names:
+            rounds.world.remove(script.boxes[n].epc)
+        rounds.run()
+
+    script._act = act  # type: ignore[method-assign]
+    script._leave = leave  # type: ignore[method-assign]
+    await script.once()
+
+
+def test_the_shelf_demo_shows_every_rule_on_cardboard():
+    world = World()
+    script = ShelfScript(world, catalogue_from_boxes_json(PML_STORE / "boxes.json"), step_s=0, linger_s=0)
+    rounds = Rounds(world)
+    asyncio.run(_play(rounds, script))
+    outcomes = {what for _, _, what, _ in rounds.seen}
+    assert {"dimensions", "continuity", "arrival", "moved", "zone", "ambiguous", "not_in_view"} <= outcomes
+    a1, a2, a3 = (script.boxes[n].epc for n in ("A1", "A2", "A3"))
+    by_act: dict[str, dict[str, tuple[str | None, int]]] = {}
+    for act, epc, what, n in rounds.seen:  # the first decision of each EPC in each act
+        by_act.setdefault(act, {}).setdefault(epc, (what, n))
+    acts = list(by_act)
+    second = next(a for a in acts if a.startswith("A2 (SKU A too)"))
+    assert by_act[second][a1][0] == "continuity" and by_act[second][a2][0] in ("arrival", "continuity")
+    moved = next(a for a in acts if a.startswith("A2 slides"))
+    assert by_act[moved][a2][0] == "moved"
+    stacked = next(a for a in acts if a.startswith("a small box is stacked"))
+    assert by_act[stacked][CARTON][0] == "not_in_view"
+    together = next(a for a in acts if "arrive together on antenna 3" in a)
+    assert by_act[together][a1] == ("ambiguous", 2) and by_act[together][a3] == ("ambiguous", 2)
+    zones = next(a for a in acts if "zones decide" in a)
+    assert by_act[zones][a1][0] == by_act[zones][a3][0] == "zone"
+
+
+def test_a_scene_file_world_follows_its_file(tmp_path: Path):
+    path = tmp_path / "scene.json"
+    dims = {b.epc: b.dims for b in catalogue_from_boxes_json(PML_STORE / "boxes.json")}
+    one = WorldBox("3034257BF7194E400000303A", dims["3034257BF7194E400000303A"])
+    save_scene(path, [one])
+    world = SceneFileWorld(path)
+    v1, placements = world.snapshot()
+    assert [p.epc for p in placements] == [one.epc]
+    two = WorldBox("3034257BF7194E400000303B", one.dims, x=80.0, support=60.0, cardboard=0.2)
+    tmp = tmp_path / "next.json"
+    save_scene(tmp, [one, two])
+    tmp.replace(path)
+    v2, placements = world.snapshot()
+    assert v2 > v1 and [p.epc for p in placements] == [one.epc, two.epc]
+    assert placements[1].support == 60.0 and placements[1].cardboard == 0.2
+    path.write_text("{not json", encoding="utf-8")  # half-written: the last scene stays
+    v3, placements = world.snapshot()
+    assert v3 == v2 and len(placements) == 2
