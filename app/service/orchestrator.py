@@ -664,7 +664,7 @@ class Orchestrator:
 
     async def _shelf_round(self, reasons: dict[str, str]) -> None:
         assert self.shelf is not None
-        if not self.present or self._reader_error_marked:
+        if not self.present:
             return
         failed = await self._shelf_dims()
         dims_list = self.shelf.dims_list()
