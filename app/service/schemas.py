@@ -97,3 +97,35 @@ EXAMPLE_AMBIGUOUS: dict[str, Any] = {
     "present": True,
     "antenna": 1,
 }
+
+EXAMPLE_AMBIGUOUS_SHELF: dict[str, Any] = {
+    **{k: None for k in EXAMPLE_POSE},
+    "epc": "3034257BF7194E400000303A",
+    "status": "ambiguous",
+    "detail": (
+        "2 EPC(s) of these dimensions and 2 pattern(s) that may be this one's; no cue (continuity, "
+        "arrival, zone) decides"
+    ),
+    "units": "mm",
+    "dims": {"length": 120.0, "width": 80.0, "height": 60.0},
+    "present": True,
+    "antenna": 3,
+    "candidates": [
+        {
+            "P": [80.0, 70.0, 30.0],
+            "R": [[0.0, 0.173648, 0.984808], [0.0, -0.984808, 0.173648], [1.0, 0.0, 0.0]],
+            "side": 1,
+            "phi_deg": 10.0,
+            "quaternion": [0.061628, -0.704416, -0.061628, -0.704416],
+            "image_px": [200.5, 330.1],
+        },
+        {
+            "P": [210.0, 120.0, 30.0],
+            "R": [[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]],
+            "side": 1,
+            "phi_deg": 90.0,
+            "quaternion": [0.5, -0.5, -0.5, -0.5],
+            "image_px": [318.8, 268.4],
+        },
+    ],
+}

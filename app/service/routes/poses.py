@@ -15,7 +15,7 @@ from app.models import Pose
 from app.service.orchestrator import NotPresent
 from app.service.problems import ProblemError, problem_responses
 from app.service.routes.common import parse_epc, service_of
-from app.service.schemas import EXAMPLE_AMBIGUOUS, EXAMPLE_POSE
+from app.service.schemas import EXAMPLE_AMBIGUOUS, EXAMPLE_AMBIGUOUS_SHELF, EXAMPLE_POSE
 
 router = APIRouter(tags=["poses"])
 
@@ -31,8 +31,9 @@ EPC_DOC = (
     summary="Latest pose of one EPC",
     description=(
         "The latest pose of the box carrying `epc`. A pose that could not be determined is still **200**, "
-        "with `status` saying why (`no_pattern`, `ambiguous`, `pml_error`, `camera_error`, `reader_error`, "
-        "`pending`) and `detail` in words; P and R are then null. A box that left the field keeps its last "
+        "with `status` saying why (`no_pattern`, `ambiguous`, `not_in_view`, `pml_error`, `camera_error`, "
+        "`reader_error`, `pending`) and `detail` in words; P and R are then null (an `ambiguous` pose of the "
+        "shelf policy lists its `candidates`). A box that left the field keeps its last "
         "pose with `present: false`. With `fresh=true` the answer waits (up to the configured timeout) for a "
         "pose from a frame taken after the request."
     ),
@@ -43,6 +44,10 @@ EPC_DOC = (
                     "examples": {
                         "ok": {"summary": "a box posed", "value": EXAMPLE_POSE},
                         "ambiguous": {"summary": "two EPCs in the field", "value": EXAMPLE_AMBIGUOUS},
+                        "ambiguous_shelf": {
+                            "summary": "two boxes of one SKU, nothing tells them apart (shelf policy)",
+                            "value": EXAMPLE_AMBIGUOUS_SHELF,
+                        },
                     }
                 }
             }
