@@ -167,7 +167,9 @@ async def test_shelf_sequence_across_real_processes(tmp_path: Path):
 
             # 5. Two boxes of one size arrive together on the door antenna (no zone): both ambiguous,
             #    each with both candidates.
-            shelf.put(box(A1, 80, 70, 10), box(A3, 210, 120, 90))
+            # (A1 comes back elsewhere: where it was, its departed track could claim it back by
+            # continuity if no round ran between its box leaving and its return.)
+            shelf.put(box(A1, 80, 130, 10), box(A3, 210, 120, 90))
 
             def both_ambiguous(p: dict) -> bool:
                 return all(
@@ -193,7 +195,7 @@ async def test_shelf_sequence_across_real_processes(tmp_path: Path):
             assert poses[A1]["candidates"] is None
 
             # 6. A box moves while present: it keeps its EPC.
-            shelf.move(A2, x=160, y=220, phi_deg=120)
+            shelf.move(A2, x=220, y=230, phi_deg=90)
             poses = await _until(
                 client,
                 "A2 moved",
