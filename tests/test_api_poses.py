@@ -321,3 +321,34 @@ async def test_a_pose_from_a_stale_pml_copy_says_so():
         assert r.status_code == 200, r.text
         body = r.json()
         assert body["status"] == "ok" and "cached PML copy" in body["detail"]
+
+
+async def test_shelf_policy_two_of_one_sku_ambiguous_with_candidates_until_one_leaves():
+    """In process (the reader poller is the double): two cartons of one SKU arrive in one round, both
+    are ambiguous with both patterns as candidates; one tag and box go, the other is posed."""
+    a, b = "3034257BF7194E400000303A", "3034257BF7194E400000303B"
+    app, poller, world = build_test_app()
+    cat = catalogue()
+    world.put(cat[a].__class__(**{**cat[a].__dict__, "x": 100.0, "y": 100.0, "phi_deg": 20.0}))
+    world.put(cat[b].__class__(**{**cat[b].__dict__, "epc": b, "x": 300.0, "y": 200.0, "phi_deg": 200.0}))
+    async with running(app) as client:
+
+        async def both_ambiguous():
+            poller.push([a, b])
+            got = [(await client.get(f"/pose/{e}")).json() for e in (a, b)]
+            return got if all(p["status"] == "ambiguous" and p["candidates"] for p in got) else None
+
+        for pose in await wait_for(both_ambiguous):
+            assert pose["P"] is None and pose["present"] is True
+            assert sorted(round(c["P"][0]) for c in pose["candidates"]) == [100, 300]
+        world.remove(b)
+
+        async def a_posed():
+            poller.push([a])  # b is no longer read: it departs after the lost timeout
+            r = (await client.get(f"/pose/{a}")).json()
+            return r if r["status"] == "ok" else None
+
+        pose = await wait_for(a_posed)
+        p_true, _ = _truth(world, a)
+        assert np.linalg.norm(np.array(pose["P"]) - p_true) < 1.0 and pose["candidates"] is None
+        assert (await client.get(f"/pose/{b}")).json()["present"] is False

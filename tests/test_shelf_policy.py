@@ -261,3 +261,47 @@ def test_never_a_wrong_pose_and_every_epc_gets_a_decision(shelf, order):
         # hidden box of its size, never posed, is in the field too (then both are ambiguous).
         if visible[i] and all(visible[j] for j in range(i) if sizes[j] == sizes[i]):
             assert d[f"E{i}"].kind == "pose"
+
+
+@st.composite
+def zoned_shelves(draw):
+    """Boxes of two sizes arriving all in one round, each read on antenna 1 (left zone), 2 (right zone)
+    or 3 (no zone) and standing where its antenna can read it; some hidden."""
+    n = draw(st.integers(1, 7))
+    rng = random.Random(draw(st.integers(0, 10_000)))
+    out = []
+    spots: list[tuple[float, float]] = []
+    for _ in range(n):
+        antenna = draw(st.sampled_from([1, 2, 3]))
+        lo, hi = {1: (5, 195), 2: (210, 400), 3: (5, 400)}[antenna]
+        for _ in range(100):
+            x, y = rng.uniform(lo, hi), rng.uniform(5, 300)
+            if all((x - a) ** 2 + (y - b) ** 2 > 40**2 for a, b in spots):
+                break
+        spots.append((x, y))
+        out.append((antenna, (x, y), draw(st.integers(0, 1)), draw(st.booleans())))
+    return out
+
+
+@given(zoned_shelves(), st.randoms(use_true_random=False))
+@settings(max_examples=200, deadline=None)
+def test_zones_never_give_a_wrong_pose(shelf, rnd):
+    dims = [A, B]
+    p = policy(zones={1: [LEFT], 2: [RIGHT]})
+    for i, (antenna, _, size, _) in enumerate(shelf):
+        arrive(p, f"E{i}", dims[size], antenna=antenna)
+    shown = [i for i, (_, _, _, visible) in enumerate(shelf) if visible]
+    rnd.shuffle(shown)
+    pats = [Pat(*shelf[i][1], dims_index=shelf[i][2]) for i in shown]
+    d = p.decide(dims, pats)
+    assert set(d) == {f"E{i}" for i in range(len(shelf))}
+    for e, dec in d.items():
+        k = int(e[1:])
+        if dec.kind == "pose":
+            assert dec.pattern is not None and shown[dec.pattern] == k, (shelf, e, dec)
+        elif dec.kind == "ambiguous" and shelf[k][3]:
+            assert shown.index(k) in dec.candidates
+    # One box per size in each zone, all in view, none on the unzoned antenna: zones decide them all.
+    keys = [(a, s) for a, _, s, _ in shelf]
+    if all(v for *_, v in shelf) and all(a != 3 for a, *_ in shelf) and len(set(keys)) == len(keys):
+        assert all(dec.kind == "pose" for dec in d.values())
