@@ -268,7 +268,9 @@ def _marks_of(picked: Picked, store: Any) -> tuple[list[Mark], list[tuple[float,
 def _caption(picked: Picked, n_marks: int, age_s: float) -> str:
     f = picked.frame
     when = f.captured_at.strftime("%H:%M:%S")
-    if picked.origin == "pose":
+    if picked.origin == "pose" and picked.epc is None:  # a shelf round: posed for every EPC present
+        found = f"{n_marks} pattern(s)" if n_marks else "no pattern"
+    elif picked.origin == "pose":
         who = short_epc(picked.epc)
         found = f"{n_marks} pattern(s) for {who}" if n_marks else f"no pattern for {who}"
     else:
