@@ -401,7 +401,7 @@ class DemoScript:
             others = [b for b in self.catalogue if b.epc != box.epc]
             if others:
                 second = self._place_apart(self.rng.choice(others), box)
-                self._say("a second box joins (both ambiguous now):", second)
+                self._say("a second box joins:", second)
                 self.world.put(second)
                 await asyncio.sleep(step)
                 await self._leave(second)
