@@ -90,6 +90,10 @@ class Pose(BaseModel):
         description="shelf policy: the rule that matched the pattern to this EPC (dimensions, continuity, "
         "arrival, moved, zone)",
     )
+    station: str | None = Field(
+        default=None,
+        description="station that posed it (MQTT and the fleet view, SPEC §14); null on a station's own API",
+    )
 
 
 class Problem(BaseModel):

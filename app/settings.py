@@ -10,11 +10,21 @@ names the variable the user would set (`RFID_POSE_READER__POLL_INTERVAL_S: ...`)
 
 from __future__ import annotations
 
+import re
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SecretStr,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 from pydantic_settings import (
     BaseSettings,
     NoDecode,
@@ -47,10 +57,11 @@ def _split_list(value: Any) -> Any:
 class ReaderSettings(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    protocol: str = Field(default="r2000", description="reader protocol: r2000, bri, ...")
+    protocol: str = Field(default="r2000", description="reader protocol: r2000, bri, llrp")
     url: str | None = Field(
         default=None,
-        description="device path (/dev/ttyUSB0, /dev/pts/3) or pyserial URL (socket://host:2189)",
+        description="device path (/dev/ttyUSB0, /dev/pts/3) or pyserial URL (socket://host:2189); "
+        "llrp: tcp://host:5084 or host:5084",
     )
     poll_interval_s: float = Field(
         default=0.1, gt=0, le=60, description="time between inventory rounds, start to start"
@@ -67,6 +78,12 @@ class ReaderSettings(BaseModel):
     )
     window_s: float = Field(default=1.0, gt=0, le=600, description="window for reads_to_arrive")
     lost_timeout_s: float = Field(default=2.0, gt=0, le=3600, description="unread this long -> departed")
+    keepalive_s: float = Field(
+        default=5.0,
+        ge=0.05,
+        le=3600,
+        description="llrp: KEEPALIVE period asked of the reader; two missed periods = dead link, reconnect",
+    )
 
     @field_validator("protocol")
     @classmethod
@@ -76,6 +93,15 @@ class ReaderSettings(BaseModel):
             raise ValueError("must not be empty")
         return v
 
+    @field_validator("url")
+    @classmethod
+    def _url_fits_protocol(cls, v: str | None, info: ValidationInfo) -> str | None:
+        if v is not None and info.data.get("protocol") == "llrp":
+            from drivers.readers.llrp.driver import parse_llrp_url
+
+            parse_llrp_url(v)  # raises ValueError with the accepted forms
+        return v
+
     @field_validator("antennas", mode="before")
     @classmethod
     def _split(cls, v: Any) -> Any:
@@ -83,9 +109,13 @@ class ReaderSettings(BaseModel):
 
     @field_validator("antennas")
     @classmethod
-    def _one_based(cls, v: list[int]) -> list[int]:
+    def _one_based(cls, v: list[int], info: ValidationInfo) -> list[int]:
+        if v == [0]:
+            if info.data.get("protocol") != "llrp":
+                raise ValueError("must be one or more 1-based antenna numbers (0, all antennas, is for llrp)")
+            return v
         if not v or any(not 1 <= a <= 255 for a in v):
-            raise ValueError("must be one or more 1-based antenna numbers")
+            raise ValueError("must be one or more 1-based antenna numbers (llrp: or 0 for all)")
         return v
 
     def reader_options(self) -> dict[str, Any]:
@@ -95,6 +125,7 @@ class ReaderSettings(BaseModel):
             "baudrate": self.baudrate,
             "poll_interval_s": self.poll_interval_s,
             "reply_timeout_s": self.reply_timeout_s,
+            "keepalive_s": self.keepalive_s,
         }
 
 
@@ -220,6 +251,21 @@ class HttpSettings(BaseModel):
         default=20_000_000, gt=0, description="largest image accepted by POST /detect"
     )
     access_log: bool = Field(default=False, description="uvicorn access log (off: it costs req/s)")
+    max_upload_pixels: int = Field(
+        default=24_000_000, gt=0, description="largest image (width x height) POST /detect decodes"
+    )
+    detect_workers: int = Field(
+        default=1, ge=1, le=16, description="threads of POST /detect's own pool (never the live pipeline's)"
+    )
+    detect_timeout_s: float = Field(
+        default=30.0, gt=0, le=3600, description="deadline of one POST /detect, queueing included (504)"
+    )
+    shutdown_grace_s: float = Field(
+        default=5.0, gt=0, le=600, description="longest wait for open requests at shutdown"
+    )
+    insecure: bool = Field(
+        default=False, description="let `serve` listen on a non-loopback address without an API token"
+    )
 
     @field_validator("cors_origins", mode="before")
     @classmethod
@@ -244,6 +290,91 @@ class WsSettings(BaseModel):
     send_timeout_s: float = Field(
         default=2.0, gt=0, le=60, description="bound of the close handshake of a slow client"
     )
+    max_clients: int = Field(
+        default=100, ge=1, description="websocket clients at once; more are refused (close 1013)"
+    )
+    snapshot_interval_s: float = Field(
+        default=1.0, ge=0, le=600, description="shortest time between two re-subscribe snapshots of a client"
+    )
+
+
+def default_station() -> str:
+    """The host name, every character outside [A-Za-z0-9_-] made `-` (SPEC §14)."""
+    import socket
+
+    return station_id_from(socket.gethostname())
+
+
+def station_id_from(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_-]", "-", name) or "station"
+
+
+class MqttSettings(BaseModel):
+    """Publishing poses to an MQTT broker (SPEC §14); off while `url` is unset."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    url: str | None = Field(
+        default=None, description="broker URL, mqtt://host:1883 or mqtts://host:8883; unset = no MQTT"
+    )
+    topic_prefix: str = Field(default="rfid-pose", description="first topic level(s): {prefix}/{station}/...")
+    username: str | None = Field(default=None, description="user name for the broker")
+    password: SecretStr | None = Field(default=None, description="password for the broker")
+    qos: int = Field(default=1, ge=0, le=2, description="QoS of every message (0, 1, 2)")
+    ca_file: Path | None = Field(
+        default=None, description="CA bundle (PEM) that signs the broker's certificate (mqtts://)"
+    )
+    keepalive_s: int = Field(
+        default=30, ge=5, le=3600, description="MQTT keepalive; the will fires after 1.5x this"
+    )
+    outbox_max: int = Field(
+        default=10_000, ge=1, le=1_000_000, description="distinct messages waiting for the broker at most"
+    )
+
+    @field_validator("url")
+    @classmethod
+    def _url(cls, v: str | None) -> str | None:
+        if v is None or not v.strip():
+            return None
+        from urllib.parse import urlsplit
+
+        v = v.strip()
+        parts = urlsplit(v)
+        if parts.scheme not in ("mqtt", "mqtts"):
+            raise ValueError("must be mqtt://host[:port] or mqtts://host[:port]")
+        try:
+            parts.port  # noqa: B018 (raises ValueError for a bad port)
+        except ValueError:
+            raise ValueError("has a bad port number") from None
+        if not parts.hostname:
+            raise ValueError("has no host name")
+        if parts.path not in ("", "/") or parts.query or parts.fragment:
+            raise ValueError("must be only scheme://host[:port] (give the topic prefix separately)")
+        if parts.username is not None or parts.password is not None:
+            raise ValueError("must not carry credentials: use RFID_POSE_MQTT__USERNAME / __PASSWORD")
+        return v
+
+    @field_validator("topic_prefix")
+    @classmethod
+    def _prefix(cls, v: str) -> str:
+        if not v or v.startswith("/") or v.endswith("/") or "//" in v or any(c in v for c in "+#\x00"):
+            raise ValueError(
+                "must be topic levels like rfid-pose or site/hall-2, without + # or empty levels"
+            )
+        return v
+
+    @model_validator(mode="after")
+    def _credentials(self) -> MqttSettings:
+        if self.password is not None and not self.username:
+            raise ValueError("RFID_POSE_MQTT__PASSWORD is set without RFID_POSE_MQTT__USERNAME")
+        return self
+
+    @field_validator("ca_file")
+    @classmethod
+    def _ca_exists(cls, v: Path | None) -> Path | None:
+        if v is not None and not v.is_file():
+            raise ValueError(f"CA file {str(v)!r} does not exist")
+        return v
 
 
 class Settings(BaseSettings):
@@ -263,6 +394,11 @@ class Settings(BaseSettings):
     pose: PoseSettings = Field(default_factory=PoseSettings)
     http: HttpSettings = Field(default_factory=HttpSettings)
     ws: WsSettings = Field(default_factory=WsSettings)
+    mqtt: MqttSettings = Field(default_factory=MqttSettings)
+    station: str = Field(
+        default_factory=default_station,
+        description="station id in MQTT topics and poses, [A-Za-z0-9_-]+; default the host name",
+    )
     api_token: SecretStr | None = Field(
         default=None, description="when set, every route but /healthz needs Authorization: Bearer <token>"
     )
@@ -275,6 +411,13 @@ class Settings(BaseSettings):
             return None  # an empty variable means "no token", not "the empty token"
         if len(v.get_secret_value()) < 8:
             raise ValueError("must be at least 8 characters (or unset for no authentication)")
+        return v
+
+    @field_validator("station")
+    @classmethod
+    def _station(cls, v: str) -> str:
+        if not re.fullmatch(r"[A-Za-z0-9_-]+", v):
+            raise ValueError("must be letters, digits, '_' and '-' only (it is an MQTT topic level)")
         return v
 
     @classmethod
@@ -311,7 +454,11 @@ def format_validation_error(exc: ValidationError, *, from_file: bool = False) ->
         # Never echo a token back into a log.
         shown = (
             ""
-            if "api_token" in loc or "input" not in err or isinstance(err["input"], dict)
+            if "api_token" in loc
+            or "password" in loc
+            or "input" not in err
+            or isinstance(err["input"], dict)
+            or ("mqtt" in loc and "@" in str(err["input"]))  # a broker URL with credentials in it
             else f" (got {err['input']!r})"
         )
         lines.append(f"{_where(loc, from_file) if loc else 'settings'}: {msg}{shown}")
@@ -320,6 +467,13 @@ def format_validation_error(exc: ValidationError, *, from_file: bool = False) ->
 
 def load_settings(config_file: str | Path | None = None, **overrides: Any) -> Settings:
     """Settings from overrides > environment > `config_file` (TOML) > defaults; raises SettingsError."""
+    import os
+
+    from app.env_names import describe_unknown, unknown_variables
+
+    unknown = unknown_variables(os.environ, Settings, ENV_PREFIX, ENV_NESTED)
+    if unknown:  # a misspelt name must not run with defaults (pydantic ignores unknown groups)
+        raise SettingsError(describe_unknown(unknown))
     cls: type[Settings] = Settings
     if config_file is not None:
         path = Path(config_file)
