@@ -226,8 +226,10 @@ async def test_shelf_sequence_across_real_processes(tmp_path: Path):
                 "zones decide",
                 lambda p: _at(p.get(A1), shelf.truth(A1)) and _at(p.get(A3), shelf.truth(A3)),
             )
-            assert poses[A1]["assigned_by"] in ("zone", "continuity")
-            assert poses[A3]["assigned_by"] in ("zone", "continuity")
+            # Without zones nothing tells them apart: they would stay ambiguous, whether the two tags
+            # arrive in one round or in two (then the first is decided by its zone, the second by
+            # arrival); later rounds say continuity.
+            assert {poses[A1]["assigned_by"], poses[A3]["assigned_by"]} <= {"zone", "arrival", "continuity"}
             assert poses[A1]["antenna"] == 1 and poses[A3]["antenna"] == 2
     finally:
         results = [(p.popen.args[3], *p.stop()) for p in reversed(procs)]

@@ -242,6 +242,10 @@ class Orchestrator:
         self.last_frame: tuple[Frame, Any, str | None] | None = None  # for GET /frame.jpg
         self.shelf = shelf_policy  # app.shelf_policy.ShelfPolicy; None = the thesis policy
         self._stale_dims: set[str] = set()  # EPCs whose dimensions came from a stale PML copy
+        # Presence events that arrive while a decision round runs reach the policy after it: the
+        # round's frame was taken while those tags were still (or not yet) in the field.
+        self._round_running = False
+        self._deferred_events: list[tuple[str, str, int]] = []
 
     # -- lifecycle ------------------------------------------------------------------------------------
 
@@ -301,7 +305,7 @@ class Orchestrator:
             if ev.kind == "arrived":
                 antennas.add(ev.antenna)
                 if self.shelf is not None:
-                    self.shelf.arrived(ev.epc, ev.antenna)
+                    self._shelf_event("arrived", ev.epc, ev.antenna)
                 if ev.epc in self.present:
                     continue  # already present on another antenna
                 self.present[ev.epc] = ev.antenna
@@ -314,7 +318,7 @@ class Orchestrator:
             elif ev.kind == "departed":
                 antennas.discard(ev.antenna)
                 if self.shelf is not None:
-                    self.shelf.departed(ev.epc, ev.antenna)
+                    self._shelf_event("departed", ev.epc, ev.antenna)
                 if antennas:
                     self.present[ev.epc] = min(antennas)  # still read on another antenna
                     continue
@@ -637,6 +641,21 @@ class Orchestrator:
             if not arrived:
                 self.request_pose(next(iter(self.present)), "departure")
 
+    def _shelf_event(self, kind: str, epc: str, antenna: int) -> None:
+        assert self.shelf is not None
+        if self._round_running:
+            self._deferred_events.append((kind, epc, antenna))
+        elif kind == "arrived":
+            self.shelf.arrived(epc, antenna)
+        else:
+            self.shelf.departed(epc, antenna)
+
+    def _flush_shelf_events(self) -> None:
+        self._round_running = False
+        events, self._deferred_events = self._deferred_events, []
+        for kind, epc, antenna in events:
+            self._shelf_event(kind, epc, antenna)
+
     async def _shelf_worker(self) -> None:
         while True:
             while not self._queue:
@@ -645,6 +664,7 @@ class Orchestrator:
             reasons = dict(self._queue)  # everything asked for so far is answered by this one round
             self._queue.clear()
             self._in_flight.update(reasons)
+            self._round_running = True
             try:
                 await self._shelf_round(reasons)
             except Exception:
@@ -653,6 +673,7 @@ class Orchestrator:
                 self.metrics.failures.labels("internal").inc()
             finally:
                 self._in_flight.clear()
+                self._flush_shelf_events()
 
     async def _shelf_dims(self) -> set[str]:
         """The dimensions of every present EPC, fetched concurrently (the PML client's cache answers
@@ -710,7 +731,9 @@ class Orchestrator:
         posed = [e for e, d in decisions.items() if d.kind == "pose"]
         self.last_frame = (frame, analysis, posed[0] if len(posed) == 1 else None)
         for epc, decision in decisions.items():
-            if epc in self.present and epc not in failed:  # not departed while the frame was analysed
+            # One that departed while the frame was analysed gets this frame's answer with present false
+            # (it was in the field when the frame was taken), as under the thesis policy.
+            if epc not in failed:
                 self._store_decision(epc, decision, analysis.detections, frame, reasons.get(epc))
 
     def _store_decision(
@@ -738,7 +761,7 @@ class Orchestrator:
             units=self.units,
             captured_at=frame.captured_at,
             frame=frame.index,
-            present=True,
+            present=epc in self.present,
             antenna=self.present.get(epc),
             urn=self._epc_to_urn(epc),
         )
