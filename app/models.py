@@ -112,6 +112,11 @@ class Pose(BaseModel):
         default=None,
         description="status ambiguous: every pattern that may be this box's (SPEC §12), never a guess",
     )
+    assigned_by: str | None = Field(
+        default=None,
+        description="shelf policy: the rule that matched the pattern to this EPC (dimensions, continuity, "
+        "arrival, moved, zone)",
+    )
     station: str | None = Field(
         default=None,
         description="station that posed it (MQTT and the fleet view, SPEC §14); null on a station's own API",
