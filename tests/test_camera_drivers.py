@@ -50,6 +50,13 @@ async def test_opencv_file_frames_are_taken_after_the_request_and_loop(tmp_path)
             await asyncio.sleep(0.03)  # let frames go by unasked, to be counted as dropped
         assert indices == sorted(indices) and len(set(indices)) == len(indices)
         st = cam.status()
+        # The 10-frame file ends every 0.2 s and is re-opened: a status read inside that window says
+        # disconnected (seen under load), so "connected" is asked of the next moments, not one instant.
+        for _ in range(100):
+            if st.connected:
+                break
+            await asyncio.sleep(0.02)
+            st = cam.status()
         assert st.connected and st.frames >= 25 and st.dropped > 0
         assert st.reconnects >= 1 and st.errors.get("end_of_file", 0) >= 1
     finally:

@@ -197,8 +197,12 @@ def loop_factory() -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
+    from app.commands.serve import exit_past_abandoned_work
+
     quiet_libraries()
     with asyncio.Runner(loop_factory=loop_factory()) as runner:
-        return runner.run(_demo(args))
+        status = runner.run(_demo(args))
+    exit_past_abandoned_work()
+    return status
 
 

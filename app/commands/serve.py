@@ -11,8 +11,10 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import os
 import signal
 import socket
+import sys
 import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -169,4 +171,22 @@ def run(args: argparse.Namespace) -> int:
     server.run(sockets=[sock])
     if not server.started:
         raise CliError("the service did not start; see the log above")
+    exit_past_abandoned_work()
     return 0
+
+
+def exit_past_abandoned_work() -> None:
+    """Leave at once, status 0, when a pose job abandoned at shutdown is still running.
+
+    An OpenCV call cannot be interrupted, and tearing the C++ runtime down under one aborts the
+    process ("terminate called without an active exception", status -6), so the interpreter's own
+    finalisation is skipped; the service has already closed every part and said "service stopped".
+    """
+    from app.service.threads import running_jobs
+
+    if running_jobs():
+        log.info("leaving %d abandoned pose job(s) to the exit", running_jobs())
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)

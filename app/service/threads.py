@@ -13,15 +13,25 @@ from __future__ import annotations
 
 import queue
 import threading
+import weakref
 from collections.abc import Callable
 from concurrent.futures import Executor, Future
 from typing import Any
+
+# Every pool alive in this process, so that the CLI can tell at exit whether a job is still running.
+_pools: weakref.WeakSet[DaemonExecutor] = weakref.WeakSet()
+
+
+def running_jobs() -> int:
+    """Jobs still running on any DaemonExecutor of this process (abandoned ones included)."""
+    return sum(pool.busy for pool in list(_pools))
 
 
 class DaemonExecutor(Executor):
     def __init__(self, max_workers: int, thread_name_prefix: str = "worker") -> None:
         if max_workers < 1:
             raise ValueError("max_workers must be at least 1")
+        _pools.add(self)
         self._jobs: queue.SimpleQueue[
             tuple[Future[Any], Callable[..., Any], tuple[Any, ...], dict[str, Any]] | None
         ]
