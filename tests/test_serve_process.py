@@ -110,8 +110,15 @@ def _noise_upload(size: int) -> tuple[bytes, bytes]:
 
 
 def test_sigterm_ends_serve_within_its_grace_while_uploads_run():
-    png, calibration = _noise_upload(2000)
-    proc, url = start_serve(RFID_POSE_HTTP__SHUTDOWN_GRACE_S="1", RFID_POSE_HTTP__DETECT_WORKERS="1")
+    # A noise frame large enough that its pose job still runs when the signal comes: the pose core's
+    # cost is linear in pixels even on noise, so 2000x2000 (4 Mpx) finished within a second and
+    # answered 200 before SIGTERM; 4400x4400 (19 Mpx, under the 24 Mpx cap) takes several seconds.
+    png, calibration = _noise_upload(4400)
+    proc, url = start_serve(
+        RFID_POSE_HTTP__SHUTDOWN_GRACE_S="1",
+        RFID_POSE_HTTP__DETECT_WORKERS="1",
+        RFID_POSE_HTTP__MAX_UPLOAD_BYTES=str(100_000_000),
+    )
     results: list[object] = []
 
     def upload() -> None:
