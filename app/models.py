@@ -7,7 +7,9 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-PoseStatus = Literal["ok", "no_pattern", "ambiguous", "pml_error", "camera_error", "reader_error", "pending"]
+PoseStatus = Literal[
+    "ok", "no_pattern", "ambiguous", "pml_error", "camera_error", "reader_error", "pending", "uncertain"
+]
 
 
 class DimsModel(BaseModel):
@@ -32,6 +34,17 @@ class PoseQuality(BaseModel):
         default=None, description="relative difference between the measured and the expected pattern size"
     )
     threshold: float | None = Field(default=None, description="grey level that split white from black")
+
+
+class PoseUncertainty(BaseModel):
+    """95 % bounds of the pose, computed per pose from the measurement (SPEC §11): on honest data 95 %
+    of true errors fall inside them."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    xy_95: float = Field(ge=0, description="radius on the surface plane, in `units`, around P's (x, y)")
+    z_95: float = Field(ge=0, description="bound of P's z, in `units`")
+    angle_95_deg: float = Field(ge=0, description="bound of the yaw phi, degrees")
 
 
 class Pose(BaseModel):
@@ -65,6 +78,9 @@ class Pose(BaseModel):
     present: bool = True
     method: str | None = Field(description="pose method: pinhole (exact) or thesis")
     quality: PoseQuality | None = None
+    uncertainty: PoseUncertainty | None = Field(
+        default=None, description="95 % bounds of P and the yaw, from the measurement itself"
+    )
     antenna: int | None = None
     urn: str | None = Field(default=None, description="GS1 pure-identity URN of the EPC, where it decodes")
 

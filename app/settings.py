@@ -175,6 +175,12 @@ class PoseSettings(BaseModel):
         default=5.0, gt=0, le=120, description="bound of GET /pose/{epc}?fresh=true"
     )
     workers: int = Field(default=1, ge=1, le=16, description="worker threads that run the pose core")
+    max_xy_95: float | None = Field(
+        default=None,
+        gt=0,
+        allow_inf_nan=False,
+        description="a pose whose xy_95 exceeds this (calibration units) is `uncertain`; unset = off",
+    )
 
 
 class HttpSettings(BaseModel):

@@ -36,10 +36,32 @@ A3 = BoardSpec(squares_x=9, squares_y=7, square_mm=40, marker_mm=30)
 TARGETS = {"rms_px": 0.3, "focal_pct": 0.5, "pp_px": 2.0}
 
 
-def calibrate(detector: BoardDetector, intr: Intrinsics, views: int, rng: np.random.Generator, seed: int):
+def calibrate(
+    detector: BoardDetector,
+    intr: Intrinsics,
+    views: int,
+    rng: np.random.Generator,
+    seed: int,
+    peer: bool = False,
+):
+    """`calibrate intrinsics` on rendered views; with `peer`, also the camera matrix of a plain
+    OpenCV pipeline on the same images (CharucoDetector's corners, cv2.calibrateCamera, defaults)."""
     images = render_views(intr, A4, view_poses(intr, A4, views, rng), seed=seed)
     dets = [(f"v{i}", detector.detect(img), None) for i, img in enumerate(images)]
-    return calibrate_views(detector, dets, intr.image_size)
+    res = calibrate_views(detector, dets, intr.image_size)
+    if not peer:
+        return res
+    plain = BoardDetector(A4, refine=False)
+    raw = [plain.detect(img) for img in images]
+    raw = [d for d in raw if d.count >= 4]
+    k = cv2.calibrateCamera(
+        [d.object_points.astype(np.float32).reshape(-1, 1, 3) for d in raw],
+        [d.image_points.astype(np.float32).reshape(-1, 1, 2) for d in raw],
+        intr.image_size,
+        None,
+        None,
+    )[1]
+    return res, k
 
 
 def med_max(values: list[float]) -> str:
@@ -48,17 +70,18 @@ def med_max(values: list[float]) -> str:
 
 def bench_intrinsics(cameras: int, views: int, seed: int, size: tuple[int, int]) -> bool:
     detector = BoardDetector(A4)
-    rms, focal, pp, secs = [], [], [], []
+    rms, focal, pp, secs, peer_focal, peer_pp = [], [], [], [], [], []
     for c in range(cameras):
         rng = np.random.default_rng(seed + c)
         intr = random_intrinsics(rng, size)
         t0 = time.perf_counter()
-        res = calibrate(detector, intr, views, rng, seed + c)
+        res, k_peer = calibrate(detector, intr, views, rng, seed + c, peer=True)
         secs.append(time.perf_counter() - t0)
         k, kt = res.camera_matrix, intr.camera_matrix
         rms.append(res.rms)
-        focal.append(100 * max(abs(k[0, 0] / kt[0, 0] - 1), abs(k[1, 1] / kt[1, 1] - 1)))
-        pp.append(float(np.hypot(k[0, 2] - kt[0, 2], k[1, 2] - kt[1, 2])))
+        for kk, f_list, p_list in ((k, focal, pp), (k_peer, peer_focal, peer_pp)):
+            f_list.append(100 * max(abs(kk[0, 0] / kt[0, 0] - 1), abs(kk[1, 1] / kt[1, 1] - 1)))
+            p_list.append(float(np.hypot(kk[0, 2] - kt[0, 2], kk[1, 2] - kt[1, 2])))
     print(
         f"\n1. intrinsics: {cameras} random cameras, {views} views each, {size[0]}x{size[1]}, board 7x5/30 mm"
     )
@@ -73,7 +96,13 @@ def bench_intrinsics(cameras: int, views: int, seed: int, size: tuple[int, int])
         met = max(values) <= TARGETS[key]
         ok &= met
         print(f"   {name:<26} {med_max(values)}   {TARGETS[key]:>5}   {'yes' if met else 'NO'}")
-    print(f"   time per camera (render + detect + calibrate): median {np.median(secs):.2f} s")
+    print(
+        f"   plain cv2.calibrateCamera, same images (CharucoDetector corners): focal "
+        f"{med_max(peer_focal)} %, principal point {med_max(peer_pp)} px; mean focal "
+        f"{np.mean(focal):.4f} vs {np.mean(peer_focal):.4f} %, "
+        f"mean pp {np.mean(pp):.3f} vs {np.mean(peer_pp):.3f} px"
+    )
+    print(f"   time per camera (render + detect + calibrate x2): median {np.median(secs):.2f} s")
     return ok
 
 

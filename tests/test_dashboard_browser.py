@@ -250,6 +250,16 @@ BOX_JS = """(epc) => {
           points: pts.map(([x, y]) => [x, -y]), text: g.textContent};
 }"""
 
+BOUNDS_JS = """(epc) => {
+  const g = [...document.querySelectorAll('#layer-boxes g.box')].find((b) => b.dataset.epc === epc);
+  const c = g && g.querySelector('circle.xy95');
+  const w = g && g.querySelector('path.angle95');
+  if (!c) return null;
+  return {r: Number(c.getAttribute('r')), cx: Number(c.getAttribute('cx')),
+          cy: Number(c.getAttribute('cy')), xy95: Number(c.dataset.xy95),
+          wedge: w ? Number(w.dataset.angle95) : null};
+}"""
+
 TABLE_JS = """() => [...document.querySelectorAll('#poses tbody tr')].map((tr) => ({
   epc: tr.dataset.epc, status: tr.dataset.status, present: tr.dataset.present === 'true',
   side: tr.querySelector('td.side').textContent, pos: tr.querySelector('td.pos').textContent,
@@ -423,6 +433,13 @@ def test_dashboard_in_chromium_follows_the_demo_and_survives_a_dropped_websocket
         assert found["epc"][:4] in found["text"] and f"side {pose['side']} up" in found["text"]
         if pose.get("urn"):
             assert pose["urn"] in found["text"]
+        # The 95 % bounds: a circle of radius xy_95 about the centre, a wedge of angle_95_deg.
+        bounds = page.evaluate(BOUNDS_JS, found["epc"])
+        assert bounds is not None, "no xy_95 circle around the box's centre"
+        unc = pose["uncertainty"]
+        assert bounds["r"] == pytest.approx(unc["xy_95"]) and bounds["xy95"] == pytest.approx(unc["xy_95"])
+        assert (bounds["cx"], -bounds["cy"]) == pytest.approx((pose["P"][0], pose["P"][1]))
+        assert bounds["wedge"] == pytest.approx(unc["angle_95_deg"])
 
         # The table says what GET /poses says (looked at again while a change is in flight).
         _until(lambda: _table_matches(page, http) is None, 60, "table never matched GET /poses")

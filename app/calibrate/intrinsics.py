@@ -51,6 +51,9 @@ class IntrinsicsResult:
     views: list[ViewResult]
     empty_cells: list[tuple[int, int]]  # (column, row) of the 3x3 cells of the image without a corner
     warnings: list[str] = field(default_factory=list)
+    # OpenCV's stdDeviationsIntrinsics for the fitted parameters: fx, fy, cx, cy, then the distortion
+    # coefficients (as many as `dist_coeffs`), pixels and unitless.
+    std_dev_intrinsics: list[float] = field(default_factory=list)
 
     @property
     def used(self) -> int:
@@ -148,6 +151,7 @@ def calibrate_views(
         report,
         empty,
     )
+    result.std_dev_intrinsics = [float(v) for v in std[: 4 + len(dist)]]
     result.warnings = _warnings(result)
     return result
 

@@ -34,6 +34,9 @@ class IntrinsicsFile(CameraModelFields):
     rms: Annotated[float, Field(ge=0, allow_inf_nan=False)]
     views: Annotated[int, Field(ge=1)]
     board: BoardSpec | None = None
+    # One standard deviation of each intrinsic, OpenCV's stdDeviationsIntrinsics order (fx, fy, cx, cy,
+    # then the distortion coefficients); optional: files written before it was recorded have none.
+    std_dev_intrinsics: list[Annotated[float, Field(ge=0, allow_inf_nan=False)]] | None = None
 
 
 @dataclass(frozen=True)
@@ -45,6 +48,7 @@ class CameraIntrinsics:
     image_size: tuple[int, int]
     rms: float | None
     board: BoardSpec | None
+    std_dev_intrinsics: list[float] | None = None
 
 
 def _errors(exc: ValidationError) -> str:
@@ -58,6 +62,7 @@ def intrinsics_document(
     rms: float,
     views: int,
     board: BoardSpec | None,
+    std_dev_intrinsics: list[float] | None = None,
 ) -> dict[str, Any]:
     """The JSON document, validated by the schema before it is returned."""
     doc: dict[str, Any] = {
@@ -70,6 +75,8 @@ def intrinsics_document(
     }
     if board is not None:
         doc["board"] = board.model_dump()
+    if std_dev_intrinsics is not None:
+        doc["std_dev_intrinsics"] = [float(v) for v in std_dev_intrinsics]
     try:
         IntrinsicsFile.model_validate(doc)
     except ValidationError as exc:
@@ -90,6 +97,7 @@ def intrinsics_from_dict(doc: Any) -> CameraIntrinsics:
                 (int(f.image_size[0]), int(f.image_size[1])),
                 f.rms,
                 f.board,
+                f.std_dev_intrinsics,
             )
         if model == "pinhole":
             p = PinholeFile.model_validate(doc)
@@ -97,8 +105,9 @@ def intrinsics_from_dict(doc: Any) -> CameraIntrinsics:
                 np.array(p.camera_matrix, float),
                 np.array(p.dist_coeffs, float),
                 (int(p.image_size[0]), int(p.image_size[1])),
-                p.rms,
+                p.intrinsics_rms if p.intrinsics_rms is not None else p.rms,
                 None,
+                p.std_dev_intrinsics,
             )
     except ValidationError as exc:
         raise CalibrationError(_errors(exc)) from None

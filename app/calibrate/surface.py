@@ -112,10 +112,13 @@ def surface_calibration(
     origin: tuple[float, float] = (0.0, 0.0),
     rotate_deg: int = 0,
     thickness: float = 0.0,
+    intrinsics_rms: float | None = None,
+    std_dev_intrinsics: list[float] | None = None,
 ) -> SurfaceResult:
     """The pinhole calibration whose environment frame is the board's (see the module docstring), with
-    `origin` and `thickness` in `units`. Raises SurfaceError, or CalibrationError when the resulting
-    camera does not look down at the surface over the whole image."""
+    `origin` and `thickness` in `units`; the lens fit's RMS and standard deviations, where known, go
+    into the file for the pose bounds (app.pose.uncertainty). Raises SurfaceError, or CalibrationError
+    when the resulting camera does not look down at the surface over the whole image."""
     k = np.asarray(camera_matrix, float).reshape(3, 3)
     dist = np.asarray(dist_coeffs, float).ravel()
     rvec_b, tvec_b, _ = board_pose(det, k, dist)
@@ -131,7 +134,9 @@ def surface_calibration(
     # recomputed so that the file's own numbers are what is checked.
     env_pts = ((a @ det.object_points.T).T + b) / to_mm
     rms = _rms(env_pts, det.image_points, rvec, tvec, k, dist)
-    calib = PinholeCalibration(k, dist, rvec, tvec, image_size, units, round(rms, 4))
+    calib = PinholeCalibration(
+        k, dist, rvec, tvec, image_size, units, round(rms, 4), intrinsics_rms, std_dev_intrinsics
+    )
     hull = cv2.convexHull(det.image_points.astype(np.float32))
     fraction = float(cv2.contourArea(hull)) / float(image_size[0] * image_size[1])
     return SurfaceResult(calib, rms, det.count, rvec_b, tvec_b, fraction)

@@ -419,7 +419,7 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
         f"cx {k[0, 2]:.2f} ± {s['cx']:.2f}  cy {k[1, 2]:.2f} ± {s['cy']:.2f}  (px, ± 1 sigma)"
     )
     print("dist " + " ".join(f"{v:.5g}" for v in d))
-    doc = intrinsics_document(k, d, size, round(res.rms, 5), res.used, spec)
+    doc = intrinsics_document(k, d, size, round(res.rms, 5), res.used, spec, res.std_dev_intrinsics)
     out = Path(args.out)
     _write_and_read_back(out, doc, load_intrinsics)
     print(f"wrote {out}")
@@ -477,6 +477,8 @@ def _run_surface(args: argparse.Namespace) -> int:
             origin=tuple(args.origin_offset),
             rotate_deg=args.rotate,
             thickness=args.board_thickness,
+            intrinsics_rms=intr.rms,
+            std_dev_intrinsics=intr.std_dev_intrinsics,
         )
     except (SurfaceError, CalibrationError) as exc:
         raise CliError(f"{path}: {exc}") from None

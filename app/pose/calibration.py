@@ -86,6 +86,10 @@ class PinholeFile(_FileBase, CameraModelFields):
     rvec: tuple[Finite, Finite, Finite]
     tvec: tuple[Finite, Finite, Finite]
     rms: Finite | None = Field(default=None, description="re-projection RMS of the calibration, pixels")
+    # Optional, from `calibrate intrinsics` (OpenCV's calibrateCameraExtended): the lens fit's own RMS and
+    # one standard deviation of each intrinsic (fx, fy, cx, cy, then the distortion coefficients).
+    intrinsics_rms: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
+    std_dev_intrinsics: list[Annotated[float, Field(ge=0, allow_inf_nan=False)]] | None = None
 
 
 class FovFile(_FileBase):
@@ -172,6 +176,8 @@ class PinholeCalibration(Calibration):
         image_size: tuple[int, int],
         units: str = "mm",
         rms: float | None = None,
+        intrinsics_rms: float | None = None,
+        std_dev_intrinsics: list[float] | None = None,
     ) -> None:
         self.camera_matrix = np.asarray(camera_matrix, float).reshape(3, 3)
         if self.camera_matrix[0, 1] != 0:
@@ -182,6 +188,10 @@ class PinholeCalibration(Calibration):
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.units = units
         self.rms = rms
+        self.intrinsics_rms = intrinsics_rms
+        self.std_dev_intrinsics = (
+            None if std_dev_intrinsics is None else [float(v) for v in std_dev_intrinsics]
+        )
         self.rotation = cv2.Rodrigues(self.rvec)[0]
         self._k_inv = invert_3x3(self.camera_matrix)
         self._focal = np.array([self.camera_matrix[0, 0], self.camera_matrix[1, 1]])
@@ -321,6 +331,10 @@ class PinholeCalibration(Calibration):
         }
         if self.rms is not None:
             doc["rms"] = self.rms
+        if self.intrinsics_rms is not None:
+            doc["intrinsics_rms"] = self.intrinsics_rms
+        if self.std_dev_intrinsics is not None:
+            doc["std_dev_intrinsics"] = list(self.std_dev_intrinsics)
         return doc
 
 
@@ -405,6 +419,8 @@ def calibration_from_dict(doc: Any) -> Calibration:
                 f.image_size,
                 f.units,
                 f.rms,
+                f.intrinsics_rms,
+                f.std_dev_intrinsics,
             )
         if model == "fov":
             return FovCalibration(FovFile.model_validate(doc))

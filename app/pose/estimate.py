@@ -20,7 +20,7 @@ from datetime import datetime
 import cv2
 import numpy as np
 
-from app.models import DimsModel, Pose, PoseQuality
+from app.models import DimsModel, Pose, PoseQuality, PoseUncertainty
 from app.pose.calibration import Calibration, CalibrationError
 from app.pose.dims import Dims
 from app.pose.outline import (
@@ -40,6 +40,7 @@ from app.pose.pattern import (
     up_height,
 )
 from app.pose.rotation import euler_xyz, euler_zyz, quaternion, rotation_for
+from app.pose.uncertainty import pinhole_evidence, pinhole_uncertainty, thesis_uncertainty
 from app.pose.vision import (
     Candidate,
     CellRead,
@@ -73,6 +74,8 @@ class Detection:
     dims_index: int
     method: str
     quality: dict[str, object] = field(default_factory=dict)
+    uncertainty: PoseUncertainty | None = None  # 95 % bounds (app.pose.uncertainty)
+    evidence: object | None = None  # what the bounds were computed from, for benchmarks and logs
 
 
 @dataclass
@@ -265,6 +268,17 @@ def _pose_pinhole(
     phi = math.degrees(math.atan2(uy, ux)) % 360.0
     theta, delta = split_direction(phi)
     p, r = _combine(side, phi, at_h.centre, up_height(dims, side))
+    evidence = pinhole_evidence(
+        plane,
+        at_h.kept,
+        at_h.u,
+        roll,
+        e,
+        at_h.length / max(rect.length, 1e-12),
+        edges.spread_px,
+        pattern_px,
+        at_h.length,
+    )
     return Detection(
         side,
         p,
@@ -283,6 +297,8 @@ def _pose_pinhole(
             "size_error": size_err,
             "threshold": threshold,
         },
+        pinhole_uncertainty(evidence, calibration),
+        evidence,
     )
 
 
@@ -337,7 +353,9 @@ def _pose_thesis(
         axis = -axis
     phi = math.degrees(math.atan2(axis[1], axis[0])) % 360.0
     theta, delta = split_direction(phi)
-    p, r = _combine(side, phi, pl[0], up_height(dims, side))
+    h = up_height(dims, side)
+    p, r = _combine(side, phi, pl[0], h)
+    unc, evidence = thesis_uncertainty(pl, cand.long_px, calibration, h)
     return Detection(
         side,
         p,
@@ -356,6 +374,8 @@ def _pose_thesis(
             "size_error": size_err,
             "threshold": threshold,
         },
+        unc,
+        evidence,
     )
 
 
@@ -441,6 +461,7 @@ def detection_to_pose(
         present=present,
         method=det.method,
         quality=PoseQuality.model_validate(det.quality),
+        uncertainty=det.uncertainty,
         antenna=antenna,
         urn=urn,
     )

@@ -90,6 +90,9 @@ class EdgePoints:
     black: float  # grey level of the surface just outside the pattern
     white: float  # grey level of the white frame
     side_px: list[float]  # the quad's side lengths, pixels
+    # Median width (pixels, one standard deviation) of the profiles' falls: the blur across the edge,
+    # which the uncertainty model needs (app.pose.uncertainty); None where it was not measured.
+    spread_px: float | None = None
 
 
 _FEET = np.stack(
@@ -167,9 +170,12 @@ def edge_points(window: Window, quad: np.ndarray, slack: float = 0.5) -> EdgePoi
     total = fall.sum(axis=0)
     valid = total > _MIN_FALL * contrast
     s = (between @ fall) / np.maximum(total, 1e-6)  # invalid profiles get a finite s of no weight
+    second = ((between * between) @ fall) / np.maximum(total, 1e-6)
+    spread = np.sqrt(np.maximum(second - s * s, 0.0))[valid]
     points = (feet + s[:, None] * normals).reshape(4, k, 2)
     points += (window.x0, window.y0)
-    return EdgePoints(points, valid.reshape(4, k), black, white, lengths)
+    spread_px = float(np.median(spread)) if spread.size else None
+    return EdgePoints(points, valid.reshape(4, k), black, white, lengths, spread_px)
 
 
 @dataclass

@@ -247,6 +247,7 @@ def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
             capture_timeout_s=settings.camera.capture_timeout_s,
             lost_timeout_s=settings.reader.lost_timeout_s,
             workers=settings.pose.workers,
+            max_xy_95=settings.pose.max_xy_95,
         )
         hub.start()
         lag = asyncio.create_task(metrics_.watch_loop_lag(), name="loop lag")

@@ -35,6 +35,7 @@ from app.pose.dims import Dims
 from app.service.hub import Hub
 from app.service.metrics import ServiceMetrics
 from app.service.pose_store import PoseStore, StoredPose
+from app.trust import gate
 from drivers.cameras.base import Camera, CameraError, Frame
 
 log = logging.getLogger(__name__)
@@ -193,6 +194,7 @@ class Orchestrator:
         workers: int = 1,
         health_interval_s: float = 1.0,
         reader_down_after_s: float = 1.0,
+        max_xy_95: float | None = None,
     ) -> None:
         self.poller = poller
         self.presence = presence
@@ -212,6 +214,7 @@ class Orchestrator:
         self.workers = workers
         self.health_interval_s = health_interval_s
         self.reader_down_after_s = reader_down_after_s
+        self.max_xy_95 = max_xy_95  # poses less precise than this are `uncertain` (app.trust)
         self.units: str = calibration.units
         self.tags: dict[str, TagState] = {}
         self.present: dict[str, int | None] = {}  # present EPC -> antenna, in order of arrival
@@ -573,9 +576,10 @@ class Orchestrator:
             pose = pose.model_copy(
                 update={"detail": "dimensions from a cached PML copy: the PML store did not answer"}
             )
+        pose = gate(pose, self.max_xy_95)
         previous = self.store.get(epc)
         self.store.put(pose, frame_monotonic=frame.monotonic)
-        self.metrics.poses.labels("ok").inc()
+        self.metrics.poses.labels(pose.status).inc()
         if _moved(previous.pose if previous is not None else None, pose):
             assert pose.P is not None
             log.info(

@@ -84,6 +84,7 @@ EXAMPLE_POSE: dict[str, Any] = {
         "size_error": 0.01,
         "threshold": 121.0,
     },
+    "uncertainty": {"xy_95": 0.04, "z_95": 0.0, "angle_95_deg": 0.05},
     "antenna": 1,
     "urn": None,
 }

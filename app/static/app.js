@@ -185,6 +185,7 @@ function stateOf(pose) {
   if (pose.status === "ok") return "present";
   if (pose.status === "pending") return "pending";
   if (pose.status === "ambiguous") return "ambiguous";
+  if (pose.status === "uncertain") return "uncertain";
   return ERROR_STATUSES.has(pose.status) ? "error" : "pending";
 }
 
@@ -258,7 +259,9 @@ function renderTable() {
     cells.push(text(pose.side ?? "—", "side"));
     const phi = phiOf(pose);
     cells.push(text(phi == null ? "—" : fmt(((phi % 360) + 360) % 360), "phi"));
-    cells.push(text(pose.P ? `${pose.P.map((v) => fmt(v)).join(", ")} ${pose.units}` : "—", "pos"));
+    const pos = text(pose.P ? `${pose.P.map((v) => fmt(v)).join(", ")} ${pose.units}` : "—", "pos");
+    if (pose.uncertainty) pos.title = `95 %: within ${fmt(pose.uncertainty.xy_95, 3)} ${pose.units} on the shelf, ${fmt(pose.uncertainty.angle_95_deg, 2)}° in yaw`;
+    cells.push(pos);
     cells.push(text(pose.antenna ?? "—", "antenna"));
     cells.push(text(ageText(pose), "age"));
     cells.push(text(pose.frame ?? "—", "frame"));
@@ -378,10 +381,24 @@ function renderBoxes() {
     const phi = phiOf(geom);
     const [cx, cy] = sv(geom.P);
     g.append(el("circle", { cx, cy, r: 3 * unitPx, class: "centre" }));
+    const unc = geom.uncertainty;
+    if (unc) {
+      // The 95 % bound of the centre, at true scale (often under a millimetre: then a hairline ring).
+      g.append(el("circle", { cx, cy, r: unc.xy_95, class: "xy95", "data-xy95": unc.xy_95 }));
+    }
     if (phi != null) {
       // The read direction, from the centre half-way to the footprint's edge and beyond a little.
       const reach = Math.max(...hull.map(([x, y]) => Math.hypot(x - geom.P[0], y - geom.P[1]))) * 0.8;
       const r = (phi * Math.PI) / 180;
+      if (unc) {
+        // The yaw's 95 % bound as a wedge about the read direction, out to the arrow's tip.
+        const a = (Math.min(unc.angle_95_deg, 180) * Math.PI) / 180;
+        const [p0, p1] = [r - a, r + a].map((t) => sv([geom.P[0] + Math.cos(t) * reach, geom.P[1] + Math.sin(t) * reach]));
+        const large = a > Math.PI / 2 ? 1 : 0;
+        // Environment angles run counter-clockwise; SVG's y is flipped, so the arc sweeps clockwise.
+        const d = `M ${cx} ${cy} L ${p0[0]} ${p0[1]} A ${reach} ${reach} 0 ${large} 0 ${p1[0]} ${p1[1]} Z`;
+        g.append(el("path", { d, class: "angle95", "data-angle95": unc.angle_95_deg }));
+      }
       const tip = sv([geom.P[0] + Math.cos(r) * reach, geom.P[1] + Math.sin(r) * reach]);
       g.append(el("line", { x1: cx, y1: cy, x2: tip[0], y2: tip[1], class: "read" }));
       const back = 7 * unitPx;
@@ -397,8 +414,9 @@ function renderBoxes() {
       g.append(el("text", { x: cx + 6 * unitPx, y: cy + (line * 12 - 6) * unitPx, "font-size": fs * 0.9, class: "sub urn" }, pose.urn));
       line += 1;
     }
+    const bound = unc ? ` · ±${fmt(unc.xy_95, 2)} ${geom.units}` : "";
     const what = st === "present"
-      ? `side ${geom.side} up · ${fmt(((phi % 360) + 360) % 360)}°`
+      ? `side ${geom.side} up · ${fmt(((phi % 360) + 360) % 360)}°${bound}`
       : `${pose.present ? pose.status : "departed"} · last: side ${geom.side} · ${fmt(((phi % 360) + 360) % 360)}°`;
     g.append(el("text", { x: cx + 6 * unitPx, y: cy + (line * 12 - 6) * unitPx, "font-size": fs * 0.9, class: "sub what" }, what));
     const title = el("title", {}, `${pose.epc}${pose.urn ? `\n${pose.urn}` : ""}\n${pose.status}${pose.detail ? `: ${pose.detail}` : ""}`);

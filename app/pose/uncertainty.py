@@ -1,0 +1,283 @@
+"""95 % bounds of a pose, from the measurement that made it (SPEC §11 `uncertainty`).
+
+Three error sources, each a one-sigma figure per axis on the plane of the up face, added in quadrature:
+
+- **the edge fit**: the sub-pixel edge points scatter about the fitted rectangle's sides; a side's
+  offset is known to its scatter over the square root of its points. Neighbouring profiles see the
+  same blurred pixels, so a side has only as many independent points as blur widths fit along it
+  (`EdgeEvidence.effective_points`). The centre is the mean of two opposite sides, the direction a
+  line through all four: this gives the centre's sigma along and across the pattern and the yaw's.
+- **the edge bias**: the centre of a blurred fall sits a little outside a white frame thinner than
+  about twice the blur (the frame next to the always-black cell of small patterns, README "one known
+  bias"). It does not scatter, so no residual shows it; it grows with the blur relative to the
+  frame's width and is counted in pixels on the plane.
+- **the calibration**: the calibration's re-projection RMS and, where the file has them, the
+  standard deviations of the principal point (pixels), turned into plane units by the pixel's size on
+  the plane at the pattern. The synthetic camera's exact calibration contributes nothing.
+
+The thesis method has no sub-pixel edges: its centre of area and second-moment axis are biased by
+perspective and lens distortion, which is measured here by imaging its own rectangle back into the
+image (the centre of area of that quadrilateral against the image of its centre).
+
+The constants (`PINHOLE`, `THESIS`) were fitted on rendered frames of one seed range and are checked
+on another (benchmarks/bench_uncertainty.py). All functions are pure.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from app.models import PoseUncertainty
+
+# Quantiles of a normal distribution: two-sided 95 % for one axis.
+Z95 = 1.959964
+
+
+@dataclass(frozen=True)
+class CalibrationQuality:
+    """What a calibration file says about its own error (pixels); zeros for an exact calibration."""
+
+    rms_px: float = 0.0  # re-projection RMS of the calibration's corners
+    principal_std_px: float = 0.0  # one sigma of the principal point, as sqrt(std_cx² + std_cy²)
+
+    @property
+    def sigma_px(self) -> float:
+        """One sigma, per image axis, of where the calibration puts a point: the corners' residual RMS
+        shared between the two axes, and the principal point's own uncertainty likewise."""
+        return math.sqrt((self.rms_px**2 + self.principal_std_px**2) / 2.0)
+
+
+def calibration_quality(calibration: object) -> CalibrationQuality:
+    """The error figures a calibration carries (a pinhole file's `rms`, `intrinsics_rms` and
+    `std_dev_intrinsics`); zeros when it carries none (the synthetic camera's exact one, an fov file).
+    Of the two RMS figures the larger counts: both measure how far the model misses real corners."""
+    rms = max(getattr(calibration, "rms", None) or 0.0, getattr(calibration, "intrinsics_rms", None) or 0.0)
+    std = getattr(calibration, "std_dev_intrinsics", None) or []
+    pp = math.hypot(float(std[2]), float(std[3])) if len(std) >= 4 else 0.0
+    return CalibrationQuality(float(rms), pp)
+
+
+@dataclass(frozen=True)
+class EdgeEvidence:
+    """The pinhole method's rectangle fit, summarised for the bound (plane units of the up face)."""
+
+    resid_sigma: tuple[float, float, float, float]  # per side: RMS distance of its points to its line
+    points: tuple[int, int, int, int]  # per side: points kept
+    span_var: tuple[float, float, float, float]  # per side: variance of its points' positions along it
+    side_px: tuple[float, float, float, float]  # per side: length in image pixels
+    roll: int  # sides roll and roll + 2 are the long ones
+    length: float  # the rectangle's long side
+    unit_px: float  # plane units per image pixel at the pattern
+    spread_px: float  # blur across the edge (one sigma, pixels)
+    pattern_px: float  # the pattern's long side in pixels
+
+    def effective_points(self, profiles_per_side: int, span: float) -> np.ndarray:
+        """Independent points per side: one per correlation length (a blur width or a pixel, whichever
+        is longer) along the profiled part of the side, never more than the points there are."""
+        corr = PINHOLE.corr_blurs * max(self.spread_px, PINHOLE.min_spread_px)
+        step = np.array(self.side_px) * span / max(profiles_per_side - 1, 1)
+        return np.maximum(np.array(self.points) * np.minimum(1.0, step / corr), 2.0)
+
+
+@dataclass(frozen=True)
+class PinholeConstants:
+    """Fitted on renders of seeds 0..N of bench_uncertainty (see there); not tuned on the held-out ones."""
+
+    corr_blurs: float = 2.0  # a correlation length along a side, in blur sigmas
+    min_spread_px: float = 0.5
+    stat_scale: float = 1.0  # the edge-fit sigma's scale (the residual sigma is itself estimated)
+    bias_px: float = 0.1  # the edge bias, pixels, per (blur / frame width)²
+    floor_px: float = 0.0  # what the edges do not show at all (rendering, interpolation), pixels
+    angle_scale: float = 1.0
+    angle_bias: float = 1.0  # the edge bias's effect on the yaw, per (bias / pattern length)
+
+
+@dataclass(frozen=True)
+class ThesisConstants:
+    perspective_scale: float = 1.0  # the measured perspective bias, one sigma in its units
+    pixel_scale: float = 0.3  # the blob's pixel staircase, pixels
+    angle_scale: float = 1.0
+    angle_pixel: float = 0.5  # pixels at the pattern's ends
+
+
+PINHOLE = PinholeConstants()
+THESIS = ThesisConstants()
+
+# The 95 % radius of a 2-D normal with sigmas (1, q), q = 0..1 in steps of 0.1: between 1.96 (one axis
+# dominates) and 2.448 (a circle). Computed once by numerical integration of the Hoyt distribution.
+_R95 = np.array([1.9600, 1.9625, 1.9704, 1.9842, 2.0051, 2.0359, 2.0813, 2.1460, 2.2303, 2.3318, 2.4477])
+
+
+def radius_95(sigma_a: float, sigma_b: float) -> float:
+    """The radius within which a 2-D normal with independent per-axis sigmas falls 95 % of the time."""
+    hi, lo = max(sigma_a, sigma_b), min(sigma_a, sigma_b)
+    if hi <= 0:
+        return 0.0
+    q = lo / hi
+    return hi * float(np.interp(q, np.linspace(0.0, 1.0, len(_R95)), _R95))
+
+
+def pinhole_evidence(
+    points: np.ndarray,
+    kept: np.ndarray,
+    u: tuple[float, float],
+    roll: int,
+    side_px: list[float],
+    scale: float,
+    spread_px: float | None,
+    pattern_px: float,
+    length: float,
+) -> EdgeEvidence:
+    """The fit's residuals per side from the edge points on the fit plane (4 x K x 2), the points it
+    kept (4 x K), its direction u and which sides are long; `scale` takes fit-plane units to the up
+    face's plane, `length` is the rectangle's long side there."""
+    ux, uy = u
+    across, along = (-uy, ux), (ux, uy)
+    # Long sides' residuals are across u, short sides' along it; a side's points run the other way.
+    normals = np.array([across if (i - roll) % 2 == 0 else along for i in range(4)])
+    runs = np.array([along if (i - roll) % 2 == 0 else across for i in range(4)])
+    w = kept.astype(np.float64)
+    n = np.maximum(w.sum(axis=1), 1.0)
+    d = np.einsum("skj,sj->sk", points, normals)
+    t = np.einsum("skj,sj->sk", points, runs)
+    d_mean = (w * d).sum(axis=1) / n
+    t_mean = (w * t).sum(axis=1) / n
+    resid = (w * (d - d_mean[:, None]) ** 2).sum(axis=1) / np.maximum(n - 1, 1.0)
+    span = (w * (t - t_mean[:, None]) ** 2).sum(axis=1) / n
+    s = float(scale)
+    return EdgeEvidence(
+        tuple(float(v) for v in np.sqrt(resid) * s),  # type: ignore[arg-type]
+        tuple(int(v) for v in w.sum(axis=1)),  # type: ignore[arg-type]
+        tuple(float(v) for v in span * s * s),  # type: ignore[arg-type]
+        tuple(float(v) for v in side_px),  # type: ignore[arg-type]
+        roll,
+        float(length),
+        float(length) / max(pattern_px, 1e-9),
+        float(spread_px) if spread_px is not None else PINHOLE.min_spread_px,
+        float(pattern_px),
+    )
+
+
+def pinhole_sigmas(
+    ev: EdgeEvidence, profiles_per_side: int = 24, span: float = 0.7, c: PinholeConstants = PINHOLE
+) -> tuple[float, float, float]:
+    """(sigma along the pattern, sigma across it, in plane units; sigma of the yaw, radians) of the
+    vision alone."""
+    sig = np.array(ev.resid_sigma)
+    n_eff = ev.effective_points(profiles_per_side, span)
+    var_off = (c.stat_scale * sig) ** 2 / n_eff  # each side's offset
+    r = ev.roll
+    long_sides = [r % 4, (r + 2) % 4]
+    short_sides = [(r + 1) % 4, (r + 3) % 4]
+    var_along = float(var_off[short_sides].sum()) / 4.0
+    var_across = float(var_off[long_sides].sum()) / 4.0
+    info = float((n_eff * np.array(ev.span_var) / np.maximum((c.stat_scale * sig) ** 2, 1e-30)).sum())
+    var_angle = 1.0 / max(info, 1e-30)
+    frame_px = ev.pattern_px / 22.0  # the white frame is c/4 of a 5.5c pattern
+    bias_px = c.bias_px * (ev.spread_px / max(frame_px, 1e-6)) ** 2 + c.floor_px
+    bias = bias_px * ev.unit_px
+    var_along += bias**2
+    var_across += bias**2
+    var_angle = c.angle_scale**2 * var_angle + (c.angle_bias * bias / max(ev.length, 1e-9)) ** 2
+    return math.sqrt(var_along), math.sqrt(var_across), math.sqrt(var_angle)
+
+
+def thesis_sigmas(
+    perspective_bias: float, unit_px: float, length: float, c: ThesisConstants = THESIS
+) -> tuple[float, float, float]:
+    """The thesis method's sigmas: its perspective bias (plane units, measured per pose) and its pixel
+    staircase; the yaw from the same at the pattern's ends."""
+    s = math.hypot(c.perspective_scale * perspective_bias, c.pixel_scale * unit_px)
+    angle = math.hypot(c.angle_scale * perspective_bias, c.angle_pixel * unit_px) / max(length / 2, 1e-9)
+    return s, s, angle
+
+
+def bounds(
+    sigma_along: float,
+    sigma_across: float,
+    sigma_angle_rad: float,
+    *,
+    unit_px: float,
+    pattern_px: float,
+    calibration: CalibrationQuality,
+    height_sigma: float = 0.0,
+) -> PoseUncertainty:
+    """The 95 % bounds from the vision's sigmas, the calibration's error at this pixel size and, for a
+    face whose height was measured rather than known, that height's sigma (plane units)."""
+    cal = calibration.sigma_px * unit_px
+    a = math.hypot(sigma_along, cal)
+    b = math.hypot(sigma_across, cal)
+    # The calibration moves the pattern's two ends independently by `cal`: a turn of cal·√2 / length.
+    angle = math.hypot(sigma_angle_rad, calibration.sigma_px * math.sqrt(2) / max(pattern_px, 1e-9))
+    z = math.hypot(cal, height_sigma)
+    return PoseUncertainty(xy_95=radius_95(a, b), z_95=Z95 * z, angle_95_deg=math.degrees(Z95 * angle))
+
+
+def perspective_bias(quad_raw: np.ndarray, centre_raw: np.ndarray, unit_px: float) -> float:
+    """How far (plane units) the centre of area of the imaged rectangle `quad_raw` (4 x 2 raw pixels,
+    in order) is from the image of its centre `centre_raw`: the thesis method's centre error that
+    perspective and lens distortion make, the pixel's size on the plane `unit_px` converting it."""
+    q = np.asarray(quad_raw, float)
+    x, y = q[:, 0], q[:, 1]
+    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    cross = x * yn - xn * y
+    area = cross.sum() / 2.0
+    if abs(area) < 1e-9:
+        return 0.0
+    cx = ((x + xn) * cross).sum() / (6 * area)
+    cy = ((y + yn) * cross).sum() / (6 * area)
+    return math.hypot(cx - centre_raw[0], cy - centre_raw[1]) * unit_px
+
+
+def pinhole_uncertainty(ev: EdgeEvidence, calibration: object, height_sigma: float = 0.0) -> PoseUncertainty:
+    """The pinhole method's bounds from its edge fit and the calibration's own error."""
+    a, b, angle = pinhole_sigmas(ev)
+    return bounds(
+        a,
+        b,
+        angle,
+        unit_px=ev.unit_px,
+        pattern_px=ev.pattern_px,
+        calibration=calibration_quality(calibration),
+        height_sigma=height_sigma,
+    )
+
+
+@dataclass(frozen=True)
+class ThesisEvidence:
+    perspective_bias: float  # plane units
+    unit_px: float
+    length: float  # the pattern's long side on the plane
+    pattern_px: float
+
+
+def thesis_uncertainty(
+    plane_points: np.ndarray, long_px: float, calibration: Any, z: float, height_sigma: float = 0.0
+) -> tuple[PoseUncertainty, ThesisEvidence]:
+    """The thesis method's bounds. `plane_points` are its centre and the two ends of each axis on the
+    plane Z = z (5 x 2, as `_pose_thesis` maps them), `long_px` the blob's length in pixels."""
+    pl = np.asarray(plane_points, float)
+    half_u = (pl[2] - pl[1]) / 2
+    half_v = (pl[4] - pl[3]) / 2
+    length = float(np.linalg.norm(pl[2] - pl[1]))
+    unit_px = length / max(long_px, 1e-9)
+    corners = np.array(
+        [pl[0] - half_u - half_v, pl[0] + half_u - half_v, pl[0] + half_u + half_v, pl[0] - half_u + half_v]
+    )
+    raw = calibration.plane_to_raw(np.vstack([corners, pl[:1]]), z)
+    ev = ThesisEvidence(perspective_bias(raw[:4], raw[4], unit_px), unit_px, length, long_px)
+    a, b, angle = thesis_sigmas(ev.perspective_bias, unit_px, length)
+    unc = bounds(
+        a,
+        b,
+        angle,
+        unit_px=unit_px,
+        pattern_px=long_px,
+        calibration=calibration_quality(calibration),
+        height_sigma=height_sigma,
+    )
+    return unc, ev

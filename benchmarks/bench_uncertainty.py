@@ -1,0 +1,217 @@
+"""Do the 95 % bounds hold? Coverage and sharpness of `uncertainty` on renders with known truth.
+
+Sets (one box per frame, the scenes of bench_pose: random box, side, angle, position, camera tilt up to
+15°, lens distortion, gain, tint, specks):
+
+- `320x240`, `640x480`, `1920x1080`: the scenes' own photometry (blur 0.3-0.9 px, noise 0.5-4 grey levels);
+- `harsh` (640x480): heavy blur sigma 1.2-2.2 px, contrast times 0.45-0.7, noise sigma 4-9, JPEG
+  quality 50-70.
+
+Per set and method: posed frames, coverage (the share of poses whose true error lies inside the bound:
+target 95 % ± 3 %) of `xy_95` (|ΔP| on the plane), `angle_95_deg` (the yaw φ) and `z_95` where the
+height is measured, and sharpness (median bound ÷ median true error: target ≤ 3). Poses with the wrong
+side are counted apart (their error is not a measurement error). A reliability diagram (PNG): poses
+binned by their predicted bound, each bin's observed 95 % error quantile against its median bound.
+
+The model's constants (app/pose/uncertainty.py) were fitted on `--seed 900000`; the figures in the
+README are from the held-out `--seed 200000` (a different seed range: other scenes, other noise).
+
+    python benchmarks/bench_uncertainty.py [--frames 2000] [--sets 320x240,640x480,1920x1080,harsh]
+        [--seed 200000] [--workers 2] [--png docs/img/uncertainty_reliability.png] [--records FILE.npz]
+
+Frames are rendered with 2x2 supersampling (bench_pose: 4x4) except at 320x240, to keep 8,000 frames
+within minutes on two shared cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import platform
+import time
+from dataclasses import asdict, replace
+
+import cv2
+import numpy as np
+
+from app.pose.estimate import analyse_frame
+from app.pose.uncertainty import EdgeEvidence, ThesisEvidence
+from app.sim.render import Photometry, render
+from app.sim.scenes import random_scene
+
+SETS = ("320x240", "640x480", "1920x1080", "harsh")
+METHODS = ("pinhole", "thesis")
+FIELDS = ("xy", "angle", "z")
+
+
+def harsh(ph: Photometry, rng: np.random.Generator) -> tuple[Photometry, int]:
+    gain = float(rng.uniform(0.45, 0.7))
+    white = ph.black + gain * (ph.white - ph.black)
+    return (
+        replace(
+            ph, white=white, blur_sigma=float(rng.uniform(1.2, 2.2)), noise_sigma=float(rng.uniform(4, 9))
+        ),
+        int(rng.integers(50, 71)),
+    )
+
+
+def frame(args: tuple[str, int]) -> list[dict[str, object]]:
+    """Render one frame of a set and pose it with both methods: truth, estimate, bounds, evidence."""
+    name, seed = args
+    w, h = (640, 480) if name == "harsh" else (int(v) for v in name.split("x"))
+    scene = random_scene(seed, w, h)
+    ph, quality = scene.photometry, None
+    if name == "harsh":
+        ph, quality = harsh(ph, np.random.default_rng(seed + 7))
+    supersample = 4 if w <= 320 else 2  # time: 2x2 is plenty where a pattern spans tens of pixels
+    out = render(
+        scene.boxes, scene.camera, photometry=ph, specks=scene.specks, seed=seed, supersample=supersample
+    )
+    image = out.image
+    if quality is not None:
+        _, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
+        image = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    calib = scene.camera.to_calibration()
+    truth = out.truths[0]
+    rows: list[dict[str, object]] = []
+    for method in METHODS:
+        dets = analyse_frame(image, calib, [b.dims for b in scene.boxes], method=method).detections
+        row: dict[str, object] = {"set": name, "seed": seed, "method": method, "posed": bool(dets)}
+        if dets:
+            d = dets[0]
+            dphi = (d.phi_deg - truth.phi_deg + 180.0) % 360.0 - 180.0
+            assert d.uncertainty is not None
+            row.update(
+                wrong_side=d.side != truth.side,
+                xy=float(np.hypot(*(d.P[:2] - truth.P[:2]))),
+                angle=abs(dphi),
+                z=abs(float(d.P[2] - truth.P[2])),
+                xy_95=d.uncertainty.xy_95,
+                angle_95=d.uncertainty.angle_95_deg,
+                z_95=d.uncertainty.z_95,
+                evidence=asdict(d.evidence)
+                if isinstance(d.evidence, EdgeEvidence | ThesisEvidence)
+                else None,
+            )
+        rows.append(row)
+    return rows
+
+
+def collect(sets: list[str], frames: int, seed: int, workers: int) -> list[dict[str, object]]:
+    jobs = [(name, seed + i) for name in sets for i in range(frames)]
+    rows: list[dict[str, object]] = []
+    t0 = time.perf_counter()
+    with multiprocessing.get_context("fork").Pool(
+        workers, initializer=cv2.setNumThreads, initargs=(1,)
+    ) as pool:
+        for k, r in enumerate(pool.imap_unordered(frame, jobs, chunksize=8), 1):
+            rows.extend(r)
+            if k % 500 == 0:
+                print(f"  {k}/{len(jobs)} frames, {time.perf_counter() - t0:.0f} s", flush=True)
+    return rows
+
+
+def summarise(rows: list[dict[str, object]], sets: list[str]) -> list[str]:
+    lines = [
+        "| set | method | posed | wrong side | xy coverage | xy_95 med / err med (×) | angle coverage "
+        "| angle_95 med / err med (×) | z coverage |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name in sets:
+        for method in METHODS:
+            sel = [r for r in rows if r["set"] == name and r["method"] == method]
+            good = [r for r in sel if r["posed"] and not r["wrong_side"]]
+            if not sel:
+                continue
+            wrong = sum(1 for r in sel if r["posed"] and r["wrong_side"])
+            cells = [name, method, f"{len(good) + wrong}/{len(sel)}", str(wrong)]
+            for f in ("xy", "angle"):
+                err = np.array([r[f] for r in good], float)
+                bound = np.array([r[f"{f}_95"] for r in good], float)
+                if len(err) == 0:
+                    cells += ["-", "-"]
+                    continue
+                cov = 100 * float(np.mean(err <= bound))
+                unit = "mm" if f == "xy" else "°"
+                med_b, med_e = float(np.median(bound)), float(np.median(err))
+                cells += [
+                    f"{cov:.1f} %",
+                    f"{med_b:.4f} / {med_e:.4f} {unit} ({med_b / max(med_e, 1e-12):.2f})",
+                ]
+            z_err = np.array([r["z"] for r in good], float)
+            z_b = np.array([r["z_95"] for r in good], float)
+            measured = z_b > 0
+            cells.append(
+                f"{100 * float(np.mean(z_err[measured] <= z_b[measured])):.1f} %"
+                if measured.any()
+                else "height from PML (z err max %.1e)" % (float(z_err.max()) if len(z_err) else 0.0)
+            )
+            lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def reliability_png(rows: list[dict[str, object]], sets: list[str], path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.6))
+    for ax, f, unit in ((axes[0], "xy", "mm"), (axes[1], "angle", "°")):
+        lo, hi = np.inf, 0.0
+        for name in sets:
+            good = [r for r in rows if r["set"] == name and r["method"] == "pinhole" and r["posed"]]
+            good = [r for r in good if not r["wrong_side"]]
+            if len(good) < 50:
+                continue
+            err = np.array([r[f] for r in good], float)
+            bound = np.array([r[f"{f}_95"] for r in good], float)
+            order = np.argsort(bound)
+            xs, ys = [], []
+            for chunk in np.array_split(order, 10):
+                xs.append(float(np.median(bound[chunk])))
+                ys.append(float(np.quantile(err[chunk], 0.95)))
+            ax.plot(xs, ys, "o-", label=name, ms=4)
+            lo, hi = min(lo, min(xs), min(ys)), max(hi, max(xs), max(ys))
+        if hi > 0:
+            ax.plot([lo, hi], [lo, hi], "k--", lw=1, label="ideal")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(f"predicted {f}_95 ({unit}), bin median")
+        ax.set_ylabel(f"observed 95 % quantile of the true error ({unit})")
+        ax.set_title(f"{f}: pinhole method, 10 bins per set")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--frames", type=int, default=2000)
+    ap.add_argument("--sets", default=",".join(SETS))
+    ap.add_argument("--seed", type=int, default=200_000)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--png", default="docs/img/uncertainty_reliability.png")
+    ap.add_argument("--records", default=None, help="also save every pose's truth, bounds and evidence (npz)")
+    args = ap.parse_args()
+    sets = args.sets.split(",")
+    print(
+        f"# bench_uncertainty: {args.frames} frames per set, "
+        f"seeds {args.seed}..{args.seed + args.frames - 1}, "
+        f"OpenCV {cv2.__version__}, numpy {np.__version__}, {platform.machine()}, {args.workers} workers"
+    )
+    t0 = time.perf_counter()
+    rows = collect(sets, args.frames, args.seed, args.workers)
+    print()
+    print("\n".join(summarise(rows, sets)))
+    print(f"\n<!-- {time.perf_counter() - t0:.0f} s -->")
+    if args.png:
+        reliability_png(rows, sets, args.png)
+        print(f"reliability diagram: {args.png}")
+    if args.records:
+        np.savez_compressed(args.records, rows=np.array(rows, dtype=object))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,147 @@
+"""The 95 % bounds (app/pose/uncertainty.py): they follow the measurement, and the `uncertain` gate."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.models import Pose, PoseUncertainty
+from app.pose.calibration import calibration_from_dict
+from app.pose.dims import Dims
+from app.pose.estimate import detection_to_pose, estimate_poses
+from app.pose.uncertainty import CalibrationQuality, bounds, calibration_quality, radius_95
+from app.sim.render import BoxPlacement, CameraModel, Photometry, render
+from app.trust import gate
+
+pytestmark = pytest.mark.timeout(120)
+
+CAM = CameraModel.thesis_bench(
+    640, 480, tilt_deg=8, tilt_dir_deg=30, dist_coeffs=(-0.15, 0.04, 0.0, 0.0, 0.0)
+)
+DIMS = Dims(140.0, 90.0, 55.0)
+SEEDS = range(8)
+
+
+def _bounds(dims: Dims, photometry: Photometry, calibration=None, method: str = "pinhole") -> np.ndarray:
+    """xy_95 and angle_95_deg of one box at a few places and angles, one row per frame."""
+    cal = calibration or CAM.to_calibration()
+    out = []
+    for seed in SEEDS:
+        box = BoxPlacement(dims, 1 + seed % 6, 37.0 * seed, 150.0 + 12 * seed, 110.0 + 9 * seed)
+        res = render([box], CAM, photometry=photometry, seed=seed)
+        dets = estimate_poses(res.image, cal, dims, method=method)
+        assert len(dets) == 1, seed
+        u = dets[0].uncertainty
+        assert u is not None
+        out.append((u.xy_95, u.angle_95_deg))
+    return np.array(out)
+
+
+def test_wider_with_more_blur_and_noise():
+    clean = _bounds(DIMS, Photometry(blur_sigma=0.5, noise_sigma=1.0))
+    rough = _bounds(DIMS, Photometry(blur_sigma=1.8, noise_sigma=8.0))
+    assert np.median(rough[:, 0]) > 2 * np.median(clean[:, 0])
+    assert np.median(rough[:, 1]) > 2 * np.median(clean[:, 1])
+    assert np.mean(rough[:, 0] > clean[:, 0]) >= 0.75  # frame by frame too, not only on average
+
+
+def test_wider_with_a_smaller_pattern():
+    big = _bounds(DIMS, Photometry())
+    small = _bounds(Dims(70.0, 45.0, 30.0), Photometry())
+    assert np.median(small[:, 0]) > 1.5 * np.median(big[:, 0])
+    assert np.median(small[:, 1]) > 1.5 * np.median(big[:, 1])
+
+
+def _with_errors(rms: float | None, std: list[float] | None = None):
+    doc = CAM.to_calibration().to_file()
+    if rms is not None:
+        doc["rms"] = rms
+    if std is not None:
+        doc["std_dev_intrinsics"] = std
+    return calibration_from_dict(doc)
+
+
+def test_wider_with_a_worse_calibration():
+    exact = _bounds(DIMS, Photometry(), _with_errors(None))
+    good = _bounds(DIMS, Photometry(), _with_errors(0.1))
+    poor = _bounds(DIMS, Photometry(), _with_errors(1.0))
+    assert np.all(good[:, 0] > exact[:, 0]) and np.all(poor[:, 0] > good[:, 0])
+    assert np.all(poor[:, 1] > good[:, 1])
+    # The principal point's own sigma counts as well.
+    shaky = _bounds(DIMS, Photometry(), _with_errors(0.1, [1.0, 1.0, 2.0, 2.0, 0.01, 0.01, 0.0, 0.0, 0.0]))
+    assert np.all(shaky[:, 0] > good[:, 0])
+
+
+def test_calibration_file_carries_its_errors_and_round_trips():
+    cal = _with_errors(0.2, [1.0, 1.1, 0.5, 0.4, 0.001, 0.002, 0.0001, 0.0001, 0.003])
+    doc = cal.to_file()
+    assert doc["rms"] == 0.2 and doc["std_dev_intrinsics"][2] == 0.5
+    again = calibration_from_dict(doc)
+    q = calibration_quality(again)
+    assert q.rms_px == 0.2 and q.principal_std_px == pytest.approx(np.hypot(0.5, 0.4))
+    assert calibration_quality(CAM.to_calibration()) == CalibrationQuality()
+
+
+def test_exact_calibration_and_known_height_give_no_z_bound_but_a_measured_height_does():
+    u = bounds(0.01, 0.02, 1e-4, unit_px=0.5, pattern_px=100, calibration=CalibrationQuality())
+    assert u.z_95 == 0.0
+    assert bounds(
+        0.01, 0.02, 1e-4, unit_px=0.5, pattern_px=100, calibration=CalibrationQuality(), height_sigma=1.0
+    ).z_95 == pytest.approx(1.96, abs=0.01)
+
+
+def test_radius_95_between_one_axis_and_a_circle():
+    assert radius_95(1.0, 0.0) == pytest.approx(1.96, abs=1e-3)
+    assert radius_95(1.0, 1.0) == pytest.approx(2.4477, abs=1e-3)
+    rng = np.random.default_rng(0)
+    xy = rng.normal(size=(200_000, 2)) * [1.0, 0.5]
+    assert np.quantile(np.hypot(*xy.T), 0.95) == pytest.approx(radius_95(1.0, 0.5), rel=0.01)
+
+
+def test_thesis_method_bounds_wider_than_pinhole():
+    pin = _bounds(DIMS, Photometry())
+    thesis = _bounds(DIMS, Photometry(), method="thesis")
+    assert np.median(thesis[:, 0]) > 3 * np.median(pin[:, 0])
+
+
+def test_pose_json_carries_the_bounds():
+    box = BoxPlacement(DIMS, 2, 80.0, 200.0, 150.0)
+    res = render([box], CAM, seed=1)
+    det = estimate_poses(res.image, CAM.to_calibration(), DIMS)[0]
+    pose = detection_to_pose(det, epc=None, units="mm", captured_at=None, frame=None)
+    doc = pose.model_dump(mode="json")
+    assert set(doc["uncertainty"]) == {"xy_95", "z_95", "angle_95_deg"}
+    assert 0 < doc["uncertainty"]["xy_95"] < 1.0  # a good view: well under a millimetre
+    assert doc["quality"]["pattern_px"] > 0  # the raw figures stay
+
+
+def _pose(xy_95: float) -> Pose:
+    return Pose(
+        epc="3034257BF7194E4000003039",
+        P=[1.0, 2.0, 3.0],
+        R=[[1, 0, 0], [0, 1, 0], [0, 0, 1]],
+        units="mm",
+        side=5,
+        theta_deg=0.0,
+        delta_deg=0.0,
+        euler_xyz_deg=[0, 0, 0],
+        euler_zyz_deg=[0, 0, 0],
+        quaternion=[1, 0, 0, 0],
+        image_px=[1, 2],
+        dims=None,
+        captured_at=None,
+        frame=1,
+        method="pinhole",
+        uncertainty=PoseUncertainty(xy_95=xy_95, z_95=0.0, angle_95_deg=0.1),
+    )
+
+
+def test_gate_raises_and_clears_uncertain():
+    limit = 0.5
+    sequence = [gate(_pose(x), limit) for x in (0.1, 0.8, 0.4)]
+    assert [p.status for p in sequence] == ["ok", "uncertain", "ok"]
+    raised = sequence[1]
+    assert raised.P == [1.0, 2.0, 3.0] and raised.R is not None  # still given
+    assert "xy_95 0.8 mm exceeds the limit of 0.5 mm" in (raised.detail or "")
+    assert gate(_pose(0.8), None).status == "ok"  # unset = off
+    assert gate(_pose(0.8).model_copy(update={"status": "ambiguous"}), limit).status == "ambiguous"
