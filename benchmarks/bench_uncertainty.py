@@ -1,7 +1,7 @@
 """Do the 95 % bounds hold? Coverage and sharpness of `uncertainty` on renders with known truth.
 
 Sets (one box per frame, the scenes of bench_pose: random box, side, angle, position, camera tilt up to
-15°, lens distortion, gain, tint, specks):
+15°, lens distortion, gain, tint, specks; 20 consecutive frames share one random camera):
 
 - `320x240`, `640x480`, `1920x1080`: the scenes' own photometry (blur 0.3-0.9 px, noise 0.5-4 grey levels);
 - `harsh` (640x480): heavy blur sigma 1.2-2.2 px, contrast times 0.45-0.7, noise sigma 4-9, JPEG
@@ -17,7 +17,8 @@ The model's constants (app/pose/uncertainty.py) were fitted on `--seed 900000`; 
 README are from the held-out `--seed 200000` (a different seed range: other scenes, other noise).
 
     python benchmarks/bench_uncertainty.py [--frames 2000] [--sets 320x240,640x480,1920x1080,harsh]
-        [--seed 200000] [--workers 2] [--png docs/img/uncertainty_reliability.png] [--records FILE.npz]
+        [--seed 200000] [--workers 2] [--per-camera 20] [--png docs/img/uncertainty_reliability.png]
+        [--records FILE.jsonl] [--from-records FILE.jsonl,…]
 
 Frames are rendered with 2x2 supersampling (bench_pose: 4x4) except at 320x240, to keep 8,000 frames
 within minutes on two shared cores.
@@ -26,6 +27,7 @@ within minutes on two shared cores.
 from __future__ import annotations
 
 import argparse
+import json
 import multiprocessing
 import platform
 import time
@@ -35,9 +37,16 @@ import cv2
 import numpy as np
 
 from app.pose.estimate import analyse_frame
-from app.pose.uncertainty import EdgeEvidence, ThesisEvidence
+from app.pose.uncertainty import (
+    CalibrationQuality,
+    EdgeEvidence,
+    ThesisEvidence,
+    bounds,
+    pinhole_sigmas,
+    thesis_sigmas,
+)
 from app.sim.render import Photometry, render
-from app.sim.scenes import random_scene
+from app.sim.scenes import Scene, random_box, random_camera, random_photometry
 
 SETS = ("320x240", "640x480", "1920x1080", "harsh")
 METHODS = ("pinhole", "thesis")
@@ -55,11 +64,19 @@ def harsh(ph: Photometry, rng: np.random.Generator) -> tuple[Photometry, int]:
     )
 
 
-def frame(args: tuple[str, int]) -> list[dict[str, object]]:
+def scene_for(seed: int, width: int, height: int, per_camera: int) -> Scene:
+    """bench_pose's random scene, except that `per_camera` consecutive seeds share one random camera
+    (its lens-distortion map is the renderer's main cost at 1920x1080, and it is cached per camera)."""
+    camera = random_camera(np.random.default_rng(seed - seed % per_camera), width, height)
+    rng = np.random.default_rng([seed, 1])
+    return Scene(camera, (random_box(rng),), random_photometry(rng), int(rng.integers(0, 6)), seed)
+
+
+def frame(args: tuple[str, int, int]) -> list[dict[str, object]]:
     """Render one frame of a set and pose it with both methods: truth, estimate, bounds, evidence."""
-    name, seed = args
+    name, seed, per_camera = args
     w, h = (640, 480) if name == "harsh" else (int(v) for v in name.split("x"))
-    scene = random_scene(seed, w, h)
+    scene = scene_for(seed, w, h, per_camera)
     ph, quality = scene.photometry, None
     if name == "harsh":
         ph, quality = harsh(ph, np.random.default_rng(seed + 7))
@@ -97,17 +114,48 @@ def frame(args: tuple[str, int]) -> list[dict[str, object]]:
     return rows
 
 
-def collect(sets: list[str], frames: int, seed: int, workers: int) -> list[dict[str, object]]:
-    jobs = [(name, seed + i) for name in sets for i in range(frames)]
+def rebound(row: dict[str, object]) -> dict[str, object]:
+    """The row's bounds computed again from its stored evidence with the model's current constants
+    (the renders' calibration is exact: no calibration term). The constants change only the bounds,
+    never P or R, so this is what a new run would print, without rendering again."""
+    ev = row.get("evidence")
+    if not row["posed"] or not isinstance(ev, dict):
+        return row
+    if row["method"] == "pinhole":
+        e = EdgeEvidence(**{k: tuple(v) if isinstance(v, list) else v for k, v in ev.items()})
+        a, b, angle = pinhole_sigmas(e)
+        unit_px, pattern_px = e.unit_px, e.pattern_px
+    else:
+        t = ThesisEvidence(**ev)
+        a, b, angle = thesis_sigmas(t.perspective_bias, t.unit_px, t.length)
+        unit_px, pattern_px = t.unit_px, t.pattern_px
+    u = bounds(a, b, angle, unit_px=unit_px, pattern_px=pattern_px, calibration=CalibrationQuality())
+    return {**row, "xy_95": u.xy_95, "angle_95": u.angle_95_deg, "z_95": u.z_95}
+
+
+def collect(
+    sets: list[str], frames: int, seed: int, workers: int, per_camera: int, records: str | None
+) -> list[dict[str, object]]:
+    """Every frame of every set, with `workers` processes; each frame's rows also appended to the JSON
+    lines file `records` as they come (a long run that is stopped keeps what it did)."""
+    jobs = [(name, seed + i, per_camera) for name in sets for i in range(frames)]
     rows: list[dict[str, object]] = []
     t0 = time.perf_counter()
-    with multiprocessing.get_context("fork").Pool(
-        workers, initializer=cv2.setNumThreads, initargs=(1,)
-    ) as pool:
-        for k, r in enumerate(pool.imap_unordered(frame, jobs, chunksize=8), 1):
-            rows.extend(r)
-            if k % 500 == 0:
-                print(f"  {k}/{len(jobs)} frames, {time.perf_counter() - t0:.0f} s", flush=True)
+    sink = open(records, "a", encoding="utf-8") if records else None  # noqa: SIM115 - closed below
+    try:
+        with multiprocessing.get_context("fork").Pool(
+            workers, initializer=cv2.setNumThreads, initargs=(1,)
+        ) as pool:
+            for k, r in enumerate(pool.imap_unordered(frame, jobs, chunksize=per_camera), 1):
+                rows.extend(r)
+                if sink is not None:
+                    sink.writelines(json.dumps(row) + "\n" for row in r)
+                    sink.flush()
+                if k % 500 == 0:
+                    print(f"  {k}/{len(jobs)} frames, {time.perf_counter() - t0:.0f} s", flush=True)
+    finally:
+        if sink is not None:
+            sink.close()
     return rows
 
 
@@ -192,25 +240,46 @@ def main() -> None:
     ap.add_argument("--sets", default=",".join(SETS))
     ap.add_argument("--seed", type=int, default=200_000)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--per-camera", type=int, default=20, help="frames per random camera")
     ap.add_argument("--png", default="docs/img/uncertainty_reliability.png")
-    ap.add_argument("--records", default=None, help="also save every pose's truth, bounds and evidence (npz)")
+    ap.add_argument(
+        "--records",
+        default=None,
+        help="append every pose's truth, bounds and evidence to this JSON lines file",
+    )
+    ap.add_argument(
+        "--from-records",
+        default=None,
+        help="no rendering: the poses of a saved run, their bounds recomputed with the current constants",
+    )
     args = ap.parse_args()
     sets = args.sets.split(",")
     print(
         f"# bench_uncertainty: {args.frames} frames per set, "
         f"seeds {args.seed}..{args.seed + args.frames - 1}, "
-        f"OpenCV {cv2.__version__}, numpy {np.__version__}, {platform.machine()}, {args.workers} workers"
+        f"{args.per_camera} frames per random camera, OpenCV {cv2.__version__}, numpy {np.__version__}, "
+        f"{platform.machine()}, {args.workers} workers"
     )
     t0 = time.perf_counter()
-    rows = collect(sets, args.frames, args.seed, args.workers)
+    if args.from_records:
+        rows = [
+            rebound(json.loads(line))
+            for path in args.from_records.split(",")
+            for line in open(path, encoding="utf-8")  # noqa: SIM115 - read to the end at once
+        ]
+        seeds = sorted({int(r["seed"]) for r in rows})
+        print(
+            f"# from {args.from_records}: {len(rows)} rows, seeds {seeds[0]}..{seeds[-1]}, bounds recomputed"
+        )
+        sets = [s for s in sets if any(r["set"] == s for r in rows)]
+    else:
+        rows = collect(sets, args.frames, args.seed, args.workers, args.per_camera, args.records)
     print()
     print("\n".join(summarise(rows, sets)))
     print(f"\n<!-- {time.perf_counter() - t0:.0f} s -->")
     if args.png:
         reliability_png(rows, sets, args.png)
         print(f"reliability diagram: {args.png}")
-    if args.records:
-        np.savez_compressed(args.records, rows=np.array(rows, dtype=object))
 
 
 if __name__ == "__main__":

@@ -178,11 +178,15 @@ def pinhole_sigmas(
     info = float((n_eff * np.array(ev.span_var) / np.maximum((c.stat_scale * sig) ** 2, 1e-30)).sum())
     var_angle = 1.0 / max(info, 1e-30)
     frame_px = ev.pattern_px / 22.0  # the white frame is c/4 of a 5.5c pattern
-    bias_px = c.bias_px * (ev.spread_px / max(frame_px, 1e-6)) ** 2 + c.floor_px
-    bias = bias_px * ev.unit_px
-    var_along += bias**2
-    var_across += bias**2
-    var_angle = c.angle_scale**2 * var_angle + (c.angle_bias * bias / max(ev.length, 1e-9)) ** 2
+    # The thin frame is at the always-black end only (bit 4): the bias moves the centre along the
+    # pattern, not across it. What the edges cannot show at all (the floor) goes both ways.
+    bias = c.bias_px * (ev.spread_px / max(frame_px, 1e-6)) ** 2 * ev.unit_px
+    floor = c.floor_px * ev.unit_px
+    var_along += bias**2 + floor**2
+    var_across += floor**2
+    var_angle = (
+        c.angle_scale**2 * var_angle + (c.angle_bias * math.hypot(bias, floor) / max(ev.length, 1e-9)) ** 2
+    )
     return math.sqrt(var_along), math.sqrt(var_across), math.sqrt(var_angle)
 
 

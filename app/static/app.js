@@ -395,7 +395,7 @@ function renderBoxes() {
         const a = (Math.min(unc.angle_95_deg, 180) * Math.PI) / 180;
         const [p0, p1] = [r - a, r + a].map((t) => sv([geom.P[0] + Math.cos(t) * reach, geom.P[1] + Math.sin(t) * reach]));
         const large = a > Math.PI / 2 ? 1 : 0;
-        // Environment angles run counter-clockwise; SVG's y is flipped, so the arc sweeps clockwise.
+        // From r - a to r + a is counter-clockwise on screen too (Y drawn up): SVG's sweep flag 0.
         const d = `M ${cx} ${cy} L ${p0[0]} ${p0[1]} A ${reach} ${reach} 0 ${large} 0 ${p1[0]} ${p1[1]} Z`;
         g.append(el("path", { d, class: "angle95", "data-angle95": unc.angle_95_deg }));
       }
