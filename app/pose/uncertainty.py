@@ -21,6 +21,9 @@ image (the centre of area of that quadrilateral against the image of its centre)
 
 The constants (`PINHOLE`, `THESIS`) were fitted on rendered frames of one seed range and are checked
 on another (benchmarks/bench_uncertainty.py). All functions are pure.
+
+The edge fit's scale (3.6) says that the profiles' points are far from independent: neighbouring
+profiles sample the same few pixels, and at 320x240 a short side is only a few pixels long.
 """
 
 from __future__ import annotations
@@ -85,23 +88,30 @@ class EdgeEvidence:
 
 @dataclass(frozen=True)
 class PinholeConstants:
-    """Fitted on renders of seeds 0..N of bench_uncertainty (see there); not tuned on the held-out ones."""
+    """The model's constants. The defaults are fitted (Nelder-Mead on a smoothed coverage error per set
+    plus a small sharpness term) to bench_uncertainty's training seeds 900000..900299 (320x240,
+    640x480, harsh) and 900000..900149 (1920x1080); its README figures are from the held-out seeds
+    200000 and on."""
 
-    corr_blurs: float = 2.0  # a correlation length along a side, in blur sigmas
+    corr_blurs: float = 0.005116  # a correlation length along a side, in blur sigmas (fit: ~none)
     min_spread_px: float = 0.5
-    stat_scale: float = 1.0  # the edge-fit sigma's scale (the residual sigma is itself estimated)
-    bias_px: float = 0.1  # the edge bias, pixels, per (blur / frame width)²
-    floor_px: float = 0.0  # what the edges do not show at all (rendering, interpolation), pixels
-    angle_scale: float = 1.0
-    angle_bias: float = 1.0  # the edge bias's effect on the yaw, per (bias / pattern length)
+    stat_scale: float = 3.606  # the edge-fit sigma's scale: neighbouring profiles share pixels
+    bias_px: float = 7.377  # the edge bias, pixels, at a blur as wide as the frame
+    bias_power: float = 3.903  # how fast it grows with blur / frame width
+    floor_px: float = 0.0  # what the edges do not show at all, pixels (fit: none)
+    angle_scale: float = 0.3005
+    angle_bias: float = 0.001461  # the edge bias's effect on the yaw, per (bias / pattern length)
+    angle_floor_px: float = 0.01793  # what the edges do not show of the yaw: pixels at the pattern's ends
 
 
 @dataclass(frozen=True)
 class ThesisConstants:
-    perspective_scale: float = 1.0  # the measured perspective bias, one sigma in its units
-    pixel_scale: float = 0.3  # the blob's pixel staircase, pixels
-    angle_scale: float = 1.0
-    angle_pixel: float = 0.5  # pixels at the pattern's ends
+    """Fitted like `PinholeConstants`, on the same training seeds."""
+
+    perspective_scale: float = 1.319  # the measured perspective bias, one sigma in its units
+    pixel_scale: float = 0.01292  # the blob's pixel staircase, pixels
+    angle_scale: float = 1.217
+    angle_pixel: float = 0.0  # pixels at the pattern's ends (fit: none)
 
 
 PINHOLE = PinholeConstants()
@@ -180,12 +190,15 @@ def pinhole_sigmas(
     frame_px = ev.pattern_px / 22.0  # the white frame is c/4 of a 5.5c pattern
     # The thin frame is at the always-black end only (bit 4): the bias moves the centre along the
     # pattern, not across it. What the edges cannot show at all (the floor) goes both ways.
-    bias = c.bias_px * (ev.spread_px / max(frame_px, 1e-6)) ** 2 * ev.unit_px
+    bias = c.bias_px * (ev.spread_px / max(frame_px, 1e-6)) ** c.bias_power * ev.unit_px
     floor = c.floor_px * ev.unit_px
     var_along += bias**2 + floor**2
     var_across += floor**2
+    length = max(ev.length, 1e-9)
     var_angle = (
-        c.angle_scale**2 * var_angle + (c.angle_bias * math.hypot(bias, floor) / max(ev.length, 1e-9)) ** 2
+        c.angle_scale**2 * var_angle
+        + (c.angle_bias * math.hypot(bias, floor) / length) ** 2
+        + (c.angle_floor_px * ev.unit_px / length) ** 2
     )
     return math.sqrt(var_along), math.sqrt(var_across), math.sqrt(var_angle)
 
