@@ -200,6 +200,7 @@ def summarise(rows: list[dict[str, object]], sets: list[str]) -> list[str]:
 
 def reliability_png(rows: list[dict[str, object]], sets: list[str], path: str) -> None:
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -225,6 +226,8 @@ def reliability_png(rows: list[dict[str, object]], sets: list[str], path: str) -
             ax.plot([lo, hi], [lo, hi], "k--", lw=1, label="ideal")
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel(f"predicted {f}_95 ({unit}), bin median")
         ax.set_ylabel(f"observed 95 % quantile of the true error ({unit})")
         ax.set_title(f"{f}: pinhole method, 10 bins per set")
