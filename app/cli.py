@@ -17,13 +17,17 @@ from app import __version__
 
 # name -> (module, one-line help). Order is the order shown by --help.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("app.commands.demo", "run the whole system on simulated hardware at http://127.0.0.1:8000"),
+    "demo": (
+        "app.commands.demo",
+        "run the whole system on simulated hardware (service on 127.0.0.1, port 8000 or --port)",
+    ),
     "serve": ("app.commands.serve", "run the service as configured by environment / config file"),
     "detect": ("app.commands.detect", "find patterns in image files and print one JSON pose line each"),
     "pattern": ("app.commands.pattern", "write printable patterns (SVG and PNG) for the six faces of a box"),
     "reader-sim": ("app.commands.reader_sim", "simulate an RFID reader on a pseudo-terminal or TCP port"),
     "pml-store": ("app.commands.pml_store", "serve a directory of PML files over HTTP (ONS stand-in)"),
     "calibrate": ("app.commands.calibrate", "make and check camera calibration files"),
+    "fleet": ("app.commands.fleet", "the view of every station on an MQTT broker (warehouse controller)"),
 }
 
 

@@ -13,7 +13,6 @@ calibration file or an unknown reader protocol stops the program with one clear 
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import logging
 from collections.abc import AsyncIterator
@@ -29,11 +28,14 @@ from app import __version__
 from app.service.hub import Hub
 from app.service.metrics import ServiceMetrics, counter, gauge, labelled_counter
 from app.service.middleware import ServiceMiddleware
+from app.service.openapi import tidy_openapi
 from app.service.orchestrator import Orchestrator
 from app.service.pose_store import PoseStore, StoredPose
 from app.service.problems import install_problem_handlers
-from app.service.routes import dashboard, detect, frame, health, metrics, poses, tags, ws
+from app.service.routes import dashboard, detect, docs, frame, health, metrics, poses, tags, ws
 from app.service.service import Service
+from app.service.supervisor import close_all
+from app.service.uploads import UploadPool
 from app.settings import Settings, SettingsError
 from drivers.cameras.base import Camera
 
@@ -114,7 +116,8 @@ def build_parts(settings: Settings, parts: Parts | None = None) -> Parts:
         if not settings.reader.url:
             raise SettingsError(
                 "RFID_POSE_READER__URL is not set: give the reader's device path (/dev/ttyUSB0) or a "
-                "pyserial URL (socket://host:2189); `rfid-pose demo` runs with a simulated reader instead"
+                "pyserial URL (socket://host:2189), for LLRP tcp://host:5084; `rfid-pose demo` runs with a "
+                "simulated reader instead"
             )
         try:
             reader = create_reader(
@@ -168,8 +171,13 @@ def _collect(svc: Service) -> Any:
     yield counter("ws_messages_delivered", "pose messages written to websockets", hub.delivered)
     yield counter("ws_messages_conflated", "undelivered poses replaced by a newer one", hub.conflated)
     yield counter("ws_closed_slow", "websocket clients closed for lagging (1013)", hub.closed_slow)
+    yield counter("ws_refused", "websocket clients refused over the client limit (1013)", hub.refused)
     yield counter("pose_changes_published", "pose changes handed to the hub", hub.published)
     yield gauge("poses_stored", "EPCs in the pose store", len(svc.store))
+    if svc.uploads is not None:
+        counts = svc.uploads.counts
+        yield labelled_counter("detect_uploads", "POST /detect uploads by outcome", "outcome", counts)
+        yield gauge("detect_slots_taken", "POST /detect pool slots in use", svc.uploads.taken)
     orch = svc.orchestrator
     if orch is None:
         return
@@ -177,6 +185,12 @@ def _collect(svc: Service) -> Any:
     yield gauge("pose_queue", "EPCs waiting for a pose", orch.stats()["queued"])
     for name, h in orch.health.items():
         yield gauge("component_up", "1 when the component answers", 1 if h.ok else 0, {"component": name})
+    yield labelled_counter(
+        "task_failures",
+        "background loops that raised (each was restarted)",
+        "loop",
+        {name: st.failures for name, st in orch.supervisor.loops.items()},
+    )
     if orch.poller is not None:
         st = orch.poller.status()
         yield counter("reader_rounds", "inventory rounds completed by the reader", st.rounds)
@@ -197,10 +211,14 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
     if app.openapi_schema:
         return app.openapi_schema
     schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+    schema = tidy_openapi(schema)
     schema.setdefault("components", {}).setdefault("securitySchemes", {})["bearer"] = {
         "type": "http",
         "scheme": "bearer",
-        "description": "needed on every route but /healthz when RFID_POSE_API_TOKEN is set",
+        "description": (
+            "needed on every route but /healthz, / (the dashboard page) and its /static/* and "
+            "/docs-static/* files when RFID_POSE_API_TOKEN is set"
+        ),
     }
     for path, ops in schema.get("paths", {}).items():
         if path == "/healthz":
@@ -208,6 +226,15 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
         for op in ops.values():
             if isinstance(op, dict):
                 op["security"] = [{"bearer": []}, {}]
+                op.setdefault("responses", {}).setdefault(
+                    "401",
+                    {
+                        "description": "a token is set and the request did not carry it",
+                        "content": {
+                            "application/problem+json": {"schema": {"$ref": "#/components/schemas/Problem"}}
+                        },
+                    },
+                )
     app.openapi_schema = schema
     return schema
 
@@ -217,13 +244,23 @@ def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
     metrics_ = ServiceMetrics()
     hub = Hub(max_lag_s=settings.ws.max_lag_s, max_pending=settings.ws.max_pending)
 
+    pose_sinks: list[Any] = []  # adapters fed with every change, like the hub (the MQTT publisher)
+
     def on_change(stored: StoredPose) -> None:
         if stored.pose.epc is not None:
             hub.publish(stored.pose.epc, stored.json.decode())
+            for sink in pose_sinks:
+                sink(stored)
 
     store = PoseStore(on_change=on_change)
     svc = Service(settings=settings, store=store, hub=hub, metrics=metrics_)
     metrics_.add_collector(lambda: _collect(svc))
+    from app.mqtt.publisher import publisher_from_settings
+
+    mqtt = publisher_from_settings(settings, snapshot=store.all)  # None while RFID_POSE_MQTT__URL is unset
+    if mqtt is not None:
+        pose_sinks.append(mqtt.offer)
+        metrics_.add_collector(mqtt.collect)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -249,9 +286,20 @@ def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
             workers=settings.pose.workers,
             max_xy_95=settings.pose.max_xy_95,
         )
-        hub.start()
-        lag = asyncio.create_task(metrics_.watch_loop_lag(), name="loop lag")
-        await orch.start()
+        if mqtt is not None:
+            await mqtt.start()
+        try:
+            await orch.start()
+        except BaseException:
+            await orch.stop()  # whatever started is closed again
+            if mqtt is not None:
+                await mqtt.stop()
+            raise
+        hub.start(orch.supervisor.spawn)
+        orch.supervisor.spawn("loop lag", metrics_.watch_loop_lag)
+        svc.uploads = UploadPool(
+            workers=settings.http.detect_workers, deadline_s=settings.http.detect_timeout_s
+        )
         svc.orchestrator = orch
         log.info(
             "service up: reader %s at %s, camera %s, PML %s, calibration %s %sx%s",
@@ -266,11 +314,13 @@ def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
             yield
         finally:
             svc.orchestrator = None
-            await hub.close()
-            lag.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await lag
+            uploads, svc.uploads = svc.uploads, None
+            if uploads is not None:
+                await uploads.close()  # waiting uploads get 503, running ones are abandoned
+            await close_all([("websocket hub", hub.close)])
             await orch.stop()
+            if mqtt is not None:
+                await mqtt.stop()  # after the orchestrator: its last changes go out before `offline`
             log.info("service stopped")
 
     app = FastAPI(
@@ -281,11 +331,19 @@ def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
             "2002). Errors are RFC 9457 problem bodies (application/problem+json)."
         ),
         lifespan=lifespan,
+        docs_url=None,  # served from local files by app.service.routes.docs (no CDN)
+        redoc_url=None,
     )
     app.state.service = svc
+    app.state.mqtt = mqtt
     install_problem_handlers(app)
     for module in (poses, tags, detect, health, metrics, ws, frame, dashboard):
         app.include_router(module.router)
+    app.include_router(docs.router)
+    if (assets := docs.assets_dir()) is not None:
+        from fastapi.staticfiles import StaticFiles
+
+        app.mount(docs.ASSETS_PREFIX, StaticFiles(directory=assets), name="docs-static")
     if STATIC_DIR.is_dir():
         from fastapi.staticfiles import StaticFiles
 
