@@ -257,12 +257,6 @@ def main() -> None:
     )
     args = ap.parse_args()
     sets = args.sets.split(",")
-    print(
-        f"# bench_uncertainty: {args.frames} frames per set, "
-        f"seeds {args.seed}..{args.seed + args.frames - 1}, "
-        f"{args.per_camera} frames per random camera, OpenCV {cv2.__version__}, numpy {np.__version__}, "
-        f"{platform.machine()}, {args.workers} workers"
-    )
     t0 = time.perf_counter()
     if args.from_records:
         rows = [
@@ -276,6 +270,12 @@ def main() -> None:
         )
         sets = [s for s in sets if any(r["set"] == s for r in rows)]
     else:
+        print(
+            f"# bench_uncertainty: {args.frames} frames per set, "
+            f"seeds {args.seed}..{args.seed + args.frames - 1}, "
+            f"{args.per_camera} frames per random camera, OpenCV {cv2.__version__}, numpy {np.__version__}, "
+            f"{platform.machine()}, {args.workers} workers"
+        )
         rows = collect(sets, args.frames, args.seed, args.workers, args.per_camera, args.records)
     print()
     print("\n".join(summarise(rows, sets)))
