@@ -174,7 +174,12 @@ def edge_points(window: Window, quad: np.ndarray, slack: float = 0.5) -> EdgePoi
     spread = np.sqrt(np.maximum(second - s * s, 0.0))[valid]
     points = (feet + s[:, None] * normals).reshape(4, k, 2)
     points += (window.x0, window.y0)
-    spread_px = float(np.median(spread)) if spread.size else None
+    # The median by partition: np.median imports numpy.ma on its first call (0.4 s, a first pose's time).
+    spread_px = None
+    if spread.size:
+        m = spread.size // 2
+        part = np.partition(spread, [m - 1, m] if spread.size > 1 else [m])
+        spread_px = float(part[m] if spread.size % 2 else (part[m - 1] + part[m]) / 2)
     return EdgePoints(points, valid.reshape(4, k), black, white, lengths, spread_px)
 
 

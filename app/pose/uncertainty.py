@@ -127,8 +127,9 @@ def radius_95(sigma_a: float, sigma_b: float) -> float:
     hi, lo = max(sigma_a, sigma_b), min(sigma_a, sigma_b)
     if hi <= 0:
         return 0.0
-    q = lo / hi
-    return hi * float(np.interp(q, np.linspace(0.0, 1.0, len(_R95)), _R95))
+    x = (lo / hi) * (len(_R95) - 1)
+    i = min(int(x), len(_R95) - 2)
+    return hi * float(_R95[i] + (x - i) * (_R95[i + 1] - _R95[i]))
 
 
 def pinhole_evidence(
@@ -152,8 +153,10 @@ def pinhole_evidence(
     runs = np.array([along if (i - roll) % 2 == 0 else across for i in range(4)])
     w = kept.astype(np.float64)
     n = np.maximum(w.sum(axis=1), 1.0)
-    d = np.einsum("skj,sj->sk", points, normals)
-    t = np.einsum("skj,sj->sk", points, runs)
+    # Batched matrix products, not einsum: einsum's first call imports and builds its helpers (about
+    # 0.4 s), which the service would pay on its first pose.
+    d = (points @ normals[:, :, None])[..., 0]
+    t = (points @ runs[:, :, None])[..., 0]
     d_mean = (w * d).sum(axis=1) / n
     t_mean = (w * t).sum(axis=1) / n
     resid = (w * (d - d_mean[:, None]) ** 2).sum(axis=1) / np.maximum(n - 1, 1.0)
