@@ -32,6 +32,7 @@ from app.service.openapi import tidy_openapi
 from app.service.orchestrator import Orchestrator
 from app.service.pose_store import PoseStore, StoredPose
 from app.service.problems import install_problem_handlers
+from app.service.process_metrics import process_gauges
 from app.service.routes import dashboard, detect, docs, frame, health, metrics, poses, tags, ws
 from app.service.service import Service
 from app.service.supervisor import close_all
@@ -174,6 +175,7 @@ def _collect(svc: Service) -> Any:
     yield counter("ws_refused", "websocket clients refused over the client limit (1013)", hub.refused)
     yield counter("pose_changes_published", "pose changes handed to the hub", hub.published)
     yield gauge("poses_stored", "EPCs in the pose store", len(svc.store))
+    yield from process_gauges()
     if svc.uploads is not None:
         counts = svc.uploads.counts
         yield labelled_counter("detect_uploads", "POST /detect uploads by outcome", "outcome", counts)

@@ -94,7 +94,7 @@ class FrameAnalysisLike(Protocol):
     candidates: int
 
 
-Analyse = Callable[[np.ndarray, Any, Dims, str], FrameAnalysisLike]
+Analyse = Callable[[np.ndarray, Any, Any, str], FrameAnalysisLike]  # dims: one Dims or a list of them
 ToPose = Callable[..., Pose]
 
 
@@ -637,6 +637,23 @@ class Orchestrator:
             )
             for d in analysis.detections
         ]
+
+    async def analyse_upload(
+        self,
+        image: np.ndarray,
+        dims_list: list[Dims],
+        *,
+        calibration: Any | None = None,
+        method: str | None = None,
+        run: Callable[..., Awaitable[Any]] | None = None,
+    ) -> FrameAnalysisLike:
+        """The frame analysis of an uploaded image for several boxes (POST /detect with `box`); `run`
+        as for `detect`. Raises ValueError when the image does not fit the calibration."""
+        calib = calibration or self.calibration
+        result: FrameAnalysisLike = await (run or asyncio.to_thread)(
+            self._analyse, image, calib, dims_list, method or self.method
+        )
+        return result
 
     # -- views ------------------------------------------------------------------------------------------
 
