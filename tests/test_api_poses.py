@@ -154,8 +154,8 @@ async def test_fresh_for_an_absent_epc_is_404_or_409():
         assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json"
 
 
-async def test_two_epcs_are_ambiguous_then_the_remaining_one_is_posed():
-    app, poller, world = build_test_app()
+async def test_thesis_policy_two_epcs_are_ambiguous_then_the_remaining_one_is_posed():
+    app, poller, world = build_test_app(service_settings(pose={"policy": "thesis"}))
     cat = catalogue()
     world.put(cat[THESIS_EPC].__class__(**{**cat[THESIS_EPC].__dict__, "x": 150.0, "y": 150.0}))
     world.put(cat[CARTON_EPC].__class__(**{**cat[CARTON_EPC].__dict__, "x": 330.0, "y": 230.0}))
@@ -177,13 +177,43 @@ async def test_two_epcs_are_ambiguous_then_the_remaining_one_is_posed():
         assert r.json()["present"] is False and r.json()["status"] == "ambiguous"
 
 
-async def test_tag_without_a_visible_box_is_no_pattern():
-    app, poller, _ = build_test_app()  # empty shelf
+async def test_thesis_policy_tag_without_a_visible_box_is_no_pattern():
+    app, poller, _ = build_test_app(service_settings(pose={"policy": "thesis"}))  # empty shelf
     async with running(app) as client:
         poller.push([THESIS_EPC])
         pose = await _pose(client, THESIS_EPC, "no_pattern")
         assert pose["P"] is None and pose["frame"] is not None and "no pattern" in pose["detail"]
         assert pose["dims"]["length"] == 254.0
+
+
+async def test_shelf_policy_tag_without_a_visible_box_is_not_in_view():
+    app, poller, _ = build_test_app()  # empty shelf
+    async with running(app) as client:
+
+        async def not_in_view():
+            poller.push([THESIS_EPC])  # stays in the field however slow the first round is
+            r = await client.get(f"/pose/{THESIS_EPC}")
+            return r.json() if r.status_code == 200 and r.json()["status"] == "not_in_view" else None
+
+        pose = await wait_for(not_in_view)
+        assert pose["P"] is None and pose["frame"] is not None and "no pattern" in pose["detail"]
+        assert pose["dims"]["length"] == 254.0
+
+
+async def test_shelf_policy_poses_two_skus_from_one_frame():
+    app, poller, world = build_test_app()
+    cat = catalogue()
+    world.put(cat[THESIS_EPC].__class__(**{**cat[THESIS_EPC].__dict__, "x": 150.0, "y": 150.0}))
+    world.put(cat[CARTON_EPC].__class__(**{**cat[CARTON_EPC].__dict__, "x": 330.0, "y": 230.0}))
+    async with running(app) as client:
+        poller.push([THESIS_EPC, CARTON_EPC])
+        a = await _pose(client, THESIS_EPC)
+        b = await _pose(client, CARTON_EPC)
+        assert a["frame"] == b["frame"] and a["assigned_by"] == b["assigned_by"] == "dimensions"
+        for pose, epc in ((a, THESIS_EPC), (b, CARTON_EPC)):
+            p_true, r_true = _truth(world, epc)
+            assert np.linalg.norm(np.array(pose["P"]) - p_true) < 1.0
+            assert _rotation_error_deg(np.array(pose["R"]), r_true) < 0.5
 
 
 async def test_epc_without_pml_is_pml_error_and_the_loop_goes_on():
@@ -291,6 +321,37 @@ async def test_a_pose_from_a_stale_pml_copy_says_so():
         assert r.status_code == 200, r.text
         body = r.json()
         assert body["status"] == "ok" and "cached PML copy" in body["detail"]
+
+
+async def test_shelf_policy_two_of_one_sku_ambiguous_with_candidates_until_one_leaves():
+    """In process (the reader poller is the double): two cartons of one SKU arrive in one round, both
+    are ambiguous with both patterns as candidates; one tag and box go, the other is posed."""
+    a, b = "3034257BF7194E400000303A", "3034257BF7194E400000303B"
+    app, poller, world = build_test_app()
+    cat = catalogue()
+    world.put(cat[a].__class__(**{**cat[a].__dict__, "x": 100.0, "y": 100.0, "phi_deg": 20.0}))
+    world.put(cat[b].__class__(**{**cat[b].__dict__, "epc": b, "x": 300.0, "y": 200.0, "phi_deg": 200.0}))
+    async with running(app) as client:
+
+        async def both_ambiguous():
+            poller.push([a, b])
+            got = [(await client.get(f"/pose/{e}")).json() for e in (a, b)]
+            return got if all(p["status"] == "ambiguous" and p["candidates"] for p in got) else None
+
+        for pose in await wait_for(both_ambiguous):
+            assert pose["P"] is None and pose["present"] is True
+            assert sorted(round(c["P"][0]) for c in pose["candidates"]) == [100, 300]
+        world.remove(b)
+
+        async def a_posed():
+            poller.push([a])  # b is no longer read: it departs after the lost timeout
+            r = (await client.get(f"/pose/{a}")).json()
+            return r if r["status"] == "ok" else None
+
+        pose = await wait_for(a_posed)
+        p_true, _ = _truth(world, a)
+        assert np.linalg.norm(np.array(pose["P"]) - p_true) < 1.0 and pose["candidates"] is None
+        assert (await client.get(f"/pose/{b}")).json()["present"] is False
 
 
 async def test_failure_flags_of_epcs_that_never_get_a_pml_are_forgotten_with_the_tag():
