@@ -8,7 +8,15 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 PoseStatus = Literal[
-    "ok", "no_pattern", "ambiguous", "pml_error", "camera_error", "reader_error", "pending", "not_in_view"
+    "ok",
+    "no_pattern",
+    "ambiguous",
+    "pml_error",
+    "camera_error",
+    "reader_error",
+    "pending",
+    "not_in_view",
+    "uncertain",
 ]
 
 
@@ -75,6 +83,17 @@ class PoseCandidate(BaseModel):
     support: Literal["surface", "stack", "measured"] | None = None
 
 
+class PoseUncertainty(BaseModel):
+    """95 % bounds of the pose, computed per pose from the measurement (SPEC §11): on honest data 95 %
+    of true errors fall inside them."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    xy_95: float = Field(ge=0, description="radius on the surface plane, in `units`, around P's (x, y)")
+    z_95: float = Field(ge=0, description="bound of P's z, in `units`")
+    angle_95_deg: float = Field(ge=0, description="bound of the yaw phi, degrees")
+
+
 class Pose(BaseModel):
     """One box's pose: P and R in the environment frame (SPEC §5), with how it was found."""
 
@@ -106,6 +125,9 @@ class Pose(BaseModel):
     present: bool = True
     method: str | None = Field(description="pose method: pinhole (exact) or thesis")
     quality: PoseQuality | None = None
+    uncertainty: PoseUncertainty | None = Field(
+        default=None, description="95 % bounds of P and the yaw, from the measurement itself"
+    )
     antenna: int | None = None
     urn: str | None = Field(default=None, description="GS1 pure-identity URN of the EPC, where it decodes")
     candidates: list[PoseCandidate] | None = Field(

@@ -21,7 +21,7 @@ from datetime import datetime
 import cv2
 import numpy as np
 
-from app.models import DimsModel, Pose, PoseCandidate, PoseQuality
+from app.models import DimsModel, Pose, PoseCandidate, PoseQuality, PoseUncertainty
 from app.pose.calibration import Calibration, CalibrationError
 from app.pose.dims import Dims
 from app.pose.isolate import expected_cell_px, find_candidates_bounded, is_noise, local_binary
@@ -43,6 +43,7 @@ from app.pose.pattern import (
     up_height,
 )
 from app.pose.rotation import euler_xyz, euler_zyz, quaternion, rotation_for
+from app.pose.uncertainty import pinhole_evidence, pinhole_uncertainty, thesis_uncertainty
 from app.pose.vision import (
     Candidate,
     CellRead,
@@ -117,6 +118,8 @@ class Detection:
     method: str
     quality: dict[str, object] = field(default_factory=dict)
     fits: list[Fit] = field(default_factory=list)
+    uncertainty: PoseUncertainty | None = None  # 95 % bounds (app.pose.uncertainty)
+    evidence: object | None = None  # what the bounds were computed from, for benchmarks and logs
 
 
 @dataclass
@@ -344,6 +347,24 @@ def _pose_pinhole(
     assert best.P is not None and best.R is not None
     theta, delta = split_direction(best.phi_deg)
     quality.update(best.quality())
+    best_h = up_height(dims_list[best.dims_index], side)
+    at_best = _rectangle_at(best.support + best_h, rect, edges, calibration, roll, pattern_px)
+    uncertainty, evidence = None, None
+    if at_best is not None:
+        evidence = pinhole_evidence(
+            plane,
+            at_best.kept,
+            at_best.u,
+            roll,
+            e,
+            at_best.length / max(rect.length, 1e-12),
+            edges.blur_px,
+            pattern_px,
+            at_best.length,
+        )
+        # A height snapped to a feasible support is taken as known; one reported as measured has its sigma.
+        h_sigma = (best.z_sigma or 0.0) if best.support_kind == "measured" else 0.0
+        uncertainty = pinhole_uncertainty(evidence, calibration, h_sigma)
     return Detection(
         side,
         best.P,
@@ -357,6 +378,8 @@ def _pose_pinhole(
         "pinhole",
         quality,
         out,
+        uncertainty,
+        evidence,
     )
 
 
@@ -566,7 +589,9 @@ def _pose_thesis(
         axis = -axis
     phi = math.degrees(math.atan2(axis[1], axis[0])) % 360.0
     theta, delta = split_direction(phi)
-    p, r = _combine(side, phi, pl[0], up_height(dims, side))
+    h = up_height(dims, side)
+    p, r = _combine(side, phi, pl[0], h)
+    unc, evidence = thesis_uncertainty(pl, cand.long_px, calibration, h)
     return Detection(
         side,
         p,
@@ -588,6 +613,8 @@ def _pose_thesis(
             "support_z": 0.0,
         },
         [Fit(idx, 0.0, "surface", size_err, p, r, phi)],
+        unc,
+        evidence,
     )
 
 
@@ -839,6 +866,7 @@ def detection_to_pose(
         present=present,
         method=det.method,
         quality=PoseQuality.model_validate(det.quality),
+        uncertainty=det.uncertainty,
         antenna=antenna,
         urn=urn,
     )

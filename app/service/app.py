@@ -286,6 +286,7 @@ def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
             capture_timeout_s=settings.camera.capture_timeout_s,
             lost_timeout_s=settings.reader.lost_timeout_s,
             workers=settings.pose.workers,
+            max_xy_95=settings.pose.max_xy_95,
             shelf_policy=_shelf_policy(settings, built.calibration.units),
         )
         if mqtt is not None:

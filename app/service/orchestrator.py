@@ -40,6 +40,7 @@ from app.service.metrics import ServiceMetrics
 from app.service.pose_store import PoseStore, StoredPose
 from app.service.supervisor import Supervisor, SupervisorHealth, close_all
 from app.service.threads import DaemonExecutor
+from app.trust import gate
 from drivers.cameras.base import Camera, CameraError, Frame
 
 log = logging.getLogger(__name__)
@@ -200,6 +201,7 @@ class Orchestrator:
         workers: int = 1,
         health_interval_s: float = 1.0,
         reader_down_after_s: float = 1.0,
+        max_xy_95: float | None = None,
         shelf_policy: Any | None = None,
     ) -> None:
         self.poller = poller
@@ -220,6 +222,7 @@ class Orchestrator:
         self.workers = workers
         self.health_interval_s = health_interval_s
         self.reader_down_after_s = reader_down_after_s
+        self.max_xy_95 = max_xy_95  # poses less precise than this are `uncertain` (app.trust)
         self.units: str = calibration.units
         self.tags: dict[str, TagState] = {}
         self.present: dict[str, int | None] = {}  # present EPC -> antenna, in order of arrival
@@ -609,9 +612,10 @@ class Orchestrator:
             pose = pose.model_copy(
                 update={"detail": "dimensions from a cached PML copy: the PML store did not answer"}
             )
+        pose = gate(pose, self.max_xy_95)
         previous = self.store.get(epc)
         self.store.put(pose, frame_monotonic=frame.monotonic)
-        self.metrics.poses.labels("ok").inc()
+        self.metrics.poses.labels(pose.status).inc()
         if _moved(previous.pose if previous is not None else None, pose):
             assert pose.P is not None
             log.info(
@@ -768,10 +772,10 @@ class Orchestrator:
         update: dict[str, Any] = {"assigned_by": decision.rule}
         if epc in self._stale_dims:
             update["detail"] = "dimensions from a cached PML copy: the PML store did not answer"
-        pose = pose.model_copy(update=update)
+        pose = gate(pose.model_copy(update=update), self.max_xy_95)
         previous = self.store.get(epc)
         self.store.put(pose, frame_monotonic=frame.monotonic)
-        self.metrics.poses.labels("ok").inc()
+        self.metrics.poses.labels(pose.status).inc()
         if _moved(previous.pose if previous is not None else None, pose):
             assert pose.P is not None
             log.info(
