@@ -22,8 +22,10 @@ image (the centre of area of that quadrilateral against the image of its centre)
 The constants (`PINHOLE`, `THESIS`) were fitted on rendered frames of one seed range and are checked
 on another (benchmarks/bench_uncertainty.py). All functions are pure.
 
-The edge fit's scale (3.6) says that the profiles' points are far from independent: neighbouring
-profiles sample the same few pixels, and at 320x240 a short side is only a few pixels long.
+The edge fit's scale (1.5) says that the profiles' points are not independent: neighbouring
+profiles sample the same few pixels, and at 320x240 a short side is only a few pixels long. (Fitted
+on the pose core before issue 11's thin-frame bias correction it was 3.6, with a large edge bias; the
+corrected core leaves a small bias and a smaller scale.)
 """
 
 from __future__ import annotations
@@ -88,30 +90,31 @@ class EdgeEvidence:
 
 @dataclass(frozen=True)
 class PinholeConstants:
-    """The model's constants. The defaults are fitted (Nelder-Mead on a smoothed coverage error per set
-    plus a small sharpness term) to bench_uncertainty's training seeds 900000..900299 (320x240,
-    640x480, harsh) and 900000..900149 (1920x1080); its README figures are from the held-out seeds
-    200000 and on."""
+    """The model's constants. The defaults are fitted on the pose core with issue 11's thin-frame bias
+    correction (Nelder-Mead in log space, minimising per set and per bound (xy, yaw) the squared gap
+    between a smoothed coverage and 0.95 plus 0.002 x log(sharpness)², from several starts) to
+    bench_uncertainty's training records of seeds 900000..900299 (320x240, 640x480, harsh) and
+    900000..900149 (1920x1080); its README figures are from the held-out seeds 200000 and on."""
 
     corr_blurs: float = 0.005116  # a correlation length along a side, in blur sigmas (fit: ~none)
     min_spread_px: float = 0.5
-    stat_scale: float = 3.606  # the edge-fit sigma's scale: neighbouring profiles share pixels
-    bias_px: float = 7.377  # the edge bias, pixels, at a blur as wide as the frame
-    bias_power: float = 3.903  # how fast it grows with blur / frame width
-    floor_px: float = 0.0  # what the edges do not show at all, pixels (fit: none)
-    angle_scale: float = 0.3005
-    angle_bias: float = 0.001461  # the edge bias's effect on the yaw, per (bias / pattern length)
-    angle_floor_px: float = 0.01793  # what the edges do not show of the yaw: pixels at the pattern's ends
+    stat_scale: float = 1.471  # the edge-fit sigma's scale: neighbouring profiles share pixels
+    bias_px: float = 0.1025  # the edge bias, pixels, at a blur as wide as the frame
+    bias_power: float = 1.174  # how fast it grows with blur / frame width
+    floor_px: float = 0.006920  # what the edges do not show at all, pixels
+    angle_scale: float = 0.6657
+    angle_bias: float = 0.0  # the edge bias's effect on the yaw, per (bias / pattern length) (fit: none)
+    angle_floor_px: float = 0.01577  # what the edges do not show of the yaw: pixels at the pattern's ends
 
 
 @dataclass(frozen=True)
 class ThesisConstants:
     """Fitted like `PinholeConstants`, on the same training seeds."""
 
-    perspective_scale: float = 1.319  # the measured perspective bias, one sigma in its units
-    pixel_scale: float = 0.01292  # the blob's pixel staircase, pixels
-    angle_scale: float = 1.217
-    angle_pixel: float = 0.0  # pixels at the pattern's ends (fit: none)
+    perspective_scale: float = 0.9233  # the measured perspective bias, one sigma in its units
+    pixel_scale: float = 0.0  # the blob's pixel staircase, pixels (fit: none)
+    angle_scale: float = 0.2028
+    angle_pixel: float = 0.05620  # pixels at the pattern's ends
 
 
 PINHOLE = PinholeConstants()
