@@ -67,3 +67,16 @@ def test_a_side_longer_than_opencv_decodes_is_refused_not_a_500():
         detect.check_image_bytes(data)
     assert caught.value.status == 413
     assert detect._decode(data) is None
+
+
+def test_a_png_chunk_longer_than_the_upload_is_refused():
+    # Found by fuzz/fuzz_image_header.py: a 95-byte 8x6 PNG whose IEND chunk declares 4 GB made
+    # cv2.imdecode allocate 4 GB before failing.
+    data = (Path(__file__).resolve().parent.parent / "fuzz" / "regressions" / "image"
+            / "png-chunk-length-4gb.png").read_bytes()
+    with pytest.raises(ProblemError) as caught:
+        detect.check_image_bytes(data)
+    assert caught.value.status == 422
+    real = cv2.imencode(".png", np.zeros((6, 8, 3), np.uint8))[1].tobytes()
+    detect.check_image_bytes(real)  # a real PNG still passes
+    detect.check_image_bytes(real + b"trailing bytes after IEND")

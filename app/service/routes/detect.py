@@ -12,6 +12,7 @@ pool (`app.service.uploads`), where decoding and posing run, each within the req
 from __future__ import annotations
 
 import json
+import re
 import struct
 import time
 from typing import Annotated, Literal
@@ -35,6 +36,28 @@ MAX_SIDE = 1 << 20  # OpenCV's CV_IO_MAX_IMAGE_WIDTH / _HEIGHT: imdecode raises 
 # millions of tiny segments took seconds to walk on the event loop.
 MAX_JPEG_SEGMENTS = 256
 MAX_CALIBRATION_BYTES = 64_000
+# OpenCV reads every PNG chunk and allocates its declared length first: one lying length made a
+# 95-byte upload cost 4 GB (found by fuzz/fuzz_image_header.py). Real PNGs have at most a few
+# thousand chunks (IDATs of 8-64 kB); the walk over them is bounded by this.
+MAX_PNG_CHUNKS = 65_536
+_NOT_FF = re.compile(rb"[^\xff]")
+
+
+def _png_chunks_fit(data: bytes) -> bool:
+    """Whether every chunk's declared length fits in the bytes that follow it, up to IEND."""
+    i, n = 8, len(data)
+    for _ in range(MAX_PNG_CHUNKS):
+        if i == n:
+            return True  # truncated at a chunk boundary: OpenCV will say it cannot decode it
+        if i + 8 > n:
+            return False
+        (length,) = struct.unpack_from(">I", data, i)
+        if length > n - i - 12:
+            return False
+        if data[i + 4 : i + 8] == b"IEND":
+            return True
+        i += 12 + length
+    return False
 
 
 def _png_size(data: bytes) -> tuple[int, int] | None:
@@ -57,8 +80,8 @@ def _jpeg_size(data: bytes) -> tuple[int, int] | None:
             return None
         if data[i] != 0xFF:
             return None
-        while i + 1 < n and data[i + 1] == 0xFF:
-            i += 1
+        fill = _NOT_FF.search(data, i + 1)  # C speed: a run of fill bytes costs no Python loop
+        i = (fill.start() if fill else n) - 1
         if i + 4 > n:
             return None
         marker = data[i + 1]
@@ -87,7 +110,7 @@ def check_image_bytes(data: bytes, max_pixels: int = MAX_PIXELS) -> None:
     if not data:
         raise ProblemError(422, "Empty image", "the image part is empty", kind="bad-image")
     if data.startswith(b"\x89PNG\r\n\x1a\n"):
-        size = _png_size(data)
+        size = _png_size(data) if _png_chunks_fit(data) else None
     elif data.startswith(b"\xff\xd8"):
         size = _jpeg_size(data)
     elif data.startswith(b"BM"):
