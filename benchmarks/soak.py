@@ -37,6 +37,7 @@ import signal
 import sys
 import tempfile
 import time
+import zlib
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -333,7 +334,8 @@ async def rest_load(run: Run, rate: float) -> None:
 def hostile_bodies(run: Run) -> list[tuple[str, dict[str, Any], dict[str, str]]]:
     form = {"length": "152", "width": "101.6", "height": "50.8"}
     png_magic = b"\x89PNG\r\n\x1a\n"
-    lying = png_magic + b"\x00\x00\x00\rIHDR" + (60_000).to_bytes(4, "big") * 2 + b"\x08\x02\x00\x00\x00"
+    ihdr = b"IHDR" + (60_000).to_bytes(4, "big") * 2 + b"\x08\x02\x00\x00\x00"
+    lying = png_magic + b"\x00\x00\x00\r" + ihdr + zlib.crc32(ihdr).to_bytes(4, "big")
     jpeg_loop = b"\xff\xd8" + b"\xff\xe0\x00\x02" * 2000
     return [
         ("garbage", {"image": ("x.png", os.urandom(2000), "image/png")}, form),
