@@ -12,17 +12,19 @@
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
 
 import cv2
 import numpy as np
 
-from app.models import DimsModel, Pose, PoseQuality
+from app.models import DimsModel, Pose, PoseCandidate, PoseQuality, PoseUncertainty
 from app.pose.calibration import Calibration, CalibrationError
 from app.pose.dims import Dims
+from app.pose.isolate import expected_cell_px, find_candidates_bounded, is_noise, local_binary
 from app.pose.outline import (
     EdgePoints,
     Rectangle,
@@ -30,6 +32,7 @@ from app.pose.outline import (
     edge_points,
     fit_rectangle,
     initial_quad,
+    thin_frame_bias,
 )
 from app.pose.pattern import (
     CELL_OFFSETS,
@@ -40,6 +43,7 @@ from app.pose.pattern import (
     up_height,
 )
 from app.pose.rotation import euler_xyz, euler_zyz, quaternion, rotation_for
+from app.pose.uncertainty import pinhole_evidence, pinhole_uncertainty, thesis_uncertainty
 from app.pose.vision import (
     Candidate,
     CellRead,
@@ -49,6 +53,7 @@ from app.pose.vision import (
     find_candidates_fast,
     frame_threshold,
     local_levels,
+    otsu_threshold,
     thesis_read,
     to_grey,
 )
@@ -58,10 +63,49 @@ METHODS = ("pinhole", "thesis")
 # A pattern whose size on its supposed plane differs from the standard by more than this is not the up
 # face of that box: usually another face's pattern seen at a slant, or a box of other dimensions.
 MAX_SIZE_ERROR = 0.2
+# Opposite sides of a pattern on a level face are parallel on its plane to a fraction of a degree;
+# a vertical face's pattern back-projected onto a level plane converges toward the camera's foot point.
+MAX_SKEW_DEG = 7.0
+SUPPORT_SIGMAS = 3.0  # a feasible support this many standard uncertainties from the measured one snaps
+EDGE_BIAS_PX = 0.3  # per side: the blur bias of a thin white frame, which no averaging removes
+DEPTH_PENALTY = 2.0  # a fit's score: its distance in standard uncertainties, plus this per box under it
+FIT_MARGIN = 1.0  # fits scoring more than this above the best one are dropped
+MAX_STACK = 2  # boxes under a box, at most, when feasible supports are enumerated
+# A height neither the surface nor a stack explains is reported as measured only for a clean outline.
+MEASURED_MAX_ASPECT_ERROR = 0.06
+MEASURED_MAX_SKEW_DEG = 3.0
+
+
+@dataclass
+class Fit:
+    """One box a pattern may be the up face of: where that box would be (SPEC §12)."""
+
+    dims_index: int
+    support: float  # Z of the face the box rests on
+    support_kind: str  # "surface", "stack" or "measured"
+    size_error: float
+    P: np.ndarray | None
+    R: np.ndarray | None
+    phi_deg: float = 0.0
+    score: float = 0.0  # lower is likelier
+    z_measured: float | None = None  # the up face's Z from the pattern's size
+    z_sigma: float | None = None
+
+    def quality(self) -> dict[str, object]:
+        return {
+            "size_error": self.size_error,
+            "support": self.support_kind,
+            "support_z": self.support,
+            "height_measured": self.z_measured,
+            "height_sigma": self.z_sigma,
+        }
 
 
 @dataclass
 class Detection:
+    """A posed pattern: the fields describe its likeliest box (`dims_index`); `fits` lists every given
+    box it may belong to, likeliest first (the assignment by dimensions reads them)."""
+
     side: int
     P: np.ndarray
     R: np.ndarray
@@ -73,6 +117,9 @@ class Detection:
     dims_index: int
     method: str
     quality: dict[str, object] = field(default_factory=dict)
+    fits: list[Fit] = field(default_factory=list)
+    uncertainty: PoseUncertainty | None = None  # 95 % bounds (app.pose.uncertainty)
+    evidence: object | None = None  # what the bounds were computed from, for benchmarks and logs
 
 
 @dataclass
@@ -142,7 +189,11 @@ def classify_cells(vals: np.ndarray, level: float, contrast: float) -> CellRead:
         else:
             bits.append(None)
             margins.append(0.0)
-    return CellRead(tuple(bits), tuple(margins))
+    return CellRead(
+        tuple(bits),
+        tuple(margins),
+        tuple(lo if b != 0 else hi for lo, hi, b in zip(lows, highs, bits, strict=True)),
+    )
 
 
 _CELL_CENTRES = np.stack([CELL_OFFSETS, np.zeros(5)], 1)[:, None, :]
@@ -208,6 +259,7 @@ def _pose_pinhole(
     calibration: Calibration,
     dims_list: Sequence[Dims],
     threshold: float,
+    supports: Sequence[Sequence[tuple[float, int]]] | None = None,
 ) -> Detection | str:
     quad, slack = initial_quad(cand)
     edges = edge_points(window, quad, slack)
@@ -239,10 +291,171 @@ def _pose_pinhole(
     side = side_from_bits(oriented[0]) if oriented else None
     if oriented is None or side is None:
         return f"cells unreadable {read.bits}"
-    _, reversed_, margins = oriented
-    # The box whose up face this is: the one whose pattern, on the plane of its up face, has the
-    # standard's size. Another face's pattern seen at a slant fails this for every box.
-    best: tuple[float, int, Rectangle] | None = None
+    bits, reversed_, margins = oriented
+    rect = _without_thin_frame_bias(rect, plane, edges, read, bits, reversed_, roll, pattern_px)
+    aspect_err = abs((rect.length / rect.width) / (PATTERN_LONG_CELLS / PATTERN_SHORT_CELLS) - 1)
+    if aspect_err > MAX_SIZE_ERROR:
+        return f"side {side}: shape off by {aspect_err:.0%} (not a pattern on a level face)"
+    px_per_unit = pattern_px / rect.length
+    if rect.skew_deg > MAX_SKEW_DEG:
+        return f"side {side}: sides {rect.skew_deg:.1f}° from parallel (a face seen at a slant)"
+    kept = [int(v) for v in rect.kept.sum(axis=1).tolist()]
+    quality: dict[str, object] = {
+        "pattern_px": pattern_px,
+        "pattern_area_px": cand.area,
+        "cell_margins": list(margins),
+        "threshold": threshold,
+        "edge_rms_px": rect.rms * px_per_unit,
+        "edge_points": kept,
+        "aspect_error": aspect_err,
+        "skew_deg": rect.skew_deg,
+    }
+    cam_z = _camera_height(calibration)
+    fits: list[Fit] | str
+    if cam_z is None or supports is None:
+        fits = _fits_on_surface(rect, edges, calibration, dims_list, side, roll, pattern_px)
+    else:
+        fits = _fits_by_size(
+            rect, calibration, dims_list, side, cam_z, supports, px_per_unit, kept, aspect_err, quality
+        )
+    if isinstance(fits, str):
+        return fits
+    if not fits:
+        return f"side {side}: size fits none of the boxes at a feasible height (not a box's up face)"
+    out: list[Fit] = []
+    for fit in fits:
+        dims = dims_list[fit.dims_index]
+        h = up_height(dims, side)
+        try:
+            at_h = _rectangle_at(fit.support + h, rect, edges, calibration, roll, pattern_px)
+        except CalibrationError as exc:
+            return str(exc)
+        if at_h is None:
+            continue
+        ux, uy = at_h.u
+        if reversed_:
+            ux, uy = -ux, -uy
+        phi = math.degrees(math.atan2(uy, ux)) % 360.0
+        fit.phi_deg = phi
+        fit.size_error = size_error(at_h.length, at_h.width, cell_size(dims, side))
+        fit.P = np.array([at_h.centre[0], at_h.centre[1], fit.support + h / 2.0])
+        fit.R = rotation_for(side, math.radians(phi))
+        out.append(fit)
+    if not out:
+        return "outline not found to sub-pixel"
+    best = out[0]
+    assert best.P is not None and best.R is not None
+    theta, delta = split_direction(best.phi_deg)
+    quality.update(best.quality())
+    best_h = up_height(dims_list[best.dims_index], side)
+    at_best = _rectangle_at(best.support + best_h, rect, edges, calibration, roll, pattern_px)
+    uncertainty, evidence = None, None
+    if at_best is not None:
+        evidence = pinhole_evidence(
+            plane,
+            at_best.kept,
+            at_best.u,
+            roll,
+            e,
+            at_best.length / max(rect.length, 1e-12),
+            edges.blur_px,
+            pattern_px,
+            at_best.length,
+        )
+        # A height snapped to a feasible support is taken as known; one reported as measured has its sigma.
+        h_sigma = (best.z_sigma or 0.0) if best.support_kind == "measured" else 0.0
+        uncertainty = pinhole_uncertainty(evidence, calibration, h_sigma)
+    return Detection(
+        side,
+        best.P,
+        best.R,
+        theta,
+        delta,
+        best.phi_deg,
+        centre_px,
+        dims_list[best.dims_index],
+        best.dims_index,
+        "pinhole",
+        quality,
+        out,
+        uncertainty,
+        evidence,
+    )
+
+
+def _without_thin_frame_bias(
+    rect: Rectangle,
+    plane: np.ndarray,
+    edges: EdgePoints,
+    read: CellRead,
+    bits: tuple[int, ...],
+    reversed_: bool,
+    roll: int,
+    pattern_px: float,
+) -> Rectangle:
+    """The rectangle fitted again with the edge points that lie along a black cell moved back inward
+    by the thin frame's bias (`thin_frame_bias`, for the blur the profiles show): a white frame
+    thinner than about twice the blur puts its edge outward there, and only there (next to a white
+    cell the white is wide), which would make the pattern look larger (a wrong height) and move its
+    centre toward the black end."""
+    cell_px = pattern_px / PATTERN_LONG_CELLS
+    black_levels = [lv for lv, b in zip(read.levels, read.bits, strict=True) if b == 0] if read.levels else []
+    ink = min(black_levels) if black_levels else edges.black - 0.5 * (edges.white - edges.black)
+    bias_px = thin_frame_bias(edges.blur_px, cell_px / 4, edges.black, edges.white, ink)
+    if bias_px < 0.02:
+        return rect
+    bias = bias_px * rect.length / pattern_px  # plane units
+    ux, uy = rect.u
+    nx, ny = -uy, ux
+    rel = plane - np.array(rect.centre)
+    t = (rel[..., 0] * ux + rel[..., 1] * uy) / (rect.length / PATTERN_LONG_CELLS)  # cells along u
+    r = -t if reversed_ else t  # cells along the read direction
+    k = np.clip(np.floor(r + 2.5), 0, 4).astype(int)
+    black = np.array(bits)[k] == 0
+    shift = np.zeros(plane.shape[:2])
+    for i in range(4):
+        if (i - roll) % 2 == 0:  # a long side: biased along its black cells
+            shift[i] = np.where(black[i], bias, 0.0)
+        elif float(r[i].mean()) > 0:  # the short side at the end of bit 4, always black
+            shift[i] = bias
+    # Inward: toward the centre, across u on the long sides, along u on the short ones.
+    along = np.sign(np.sum(rel * np.array([ux, uy]), axis=-1))
+    across = np.sign(np.sum(rel * np.array([nx, ny]), axis=-1))
+    direction = np.zeros(plane.shape)
+    for i in range(4):
+        if (i - roll) % 2 == 0:
+            direction[i] = -across[i][:, None] * np.array([nx, ny])
+        else:
+            direction[i] = -along[i][:, None] * np.array([ux, uy])
+    moved = plane + direction * shift[..., None]
+    refit = fit_rectangle(moved, edges.valid, roll, pattern_px)
+    return rect if refit is None else refit
+
+
+def _camera_height_or_inf(calibration: Calibration) -> float:
+    z = _camera_height(calibration)
+    return math.inf if z is None else z
+
+
+def _camera_height(calibration: Calibration) -> float | None:
+    """The camera centre's Z where the model has one (pinhole), else None."""
+    if calibration.plane_scaling(_FIT_PLANE_Z, _FIT_PLANE_Z) is None:
+        return None
+    centre = getattr(calibration, "camera_centre", None)
+    return None if centre is None else float(centre[2])
+
+
+def _fits_on_surface(
+    rect: Rectangle,
+    edges: EdgePoints,
+    calibration: Calibration,
+    dims_list: Sequence[Dims],
+    side: int,
+    roll: int,
+    pattern_px: float,
+) -> list[Fit] | str:
+    """Models without a camera centre (fov): every box on the surface, the size checked there."""
+    fits = []
     for i, dims in enumerate(dims_list):
         try:
             at_h = _rectangle_at(up_height(dims, side), rect, edges, calibration, roll, pattern_px)
@@ -251,39 +464,78 @@ def _pose_pinhole(
         if at_h is None:
             continue
         err = size_error(at_h.length, at_h.width, cell_size(dims, side))
-        if best is None or err < best[0]:
-            best = (err, i, at_h)
-    if best is None:
-        return "outline not found to sub-pixel"
-    size_err, idx, at_h = best
-    if size_err > MAX_SIZE_ERROR:
-        return f"side {side}: size off by {size_err:.0%} (not this box's up face)"
-    dims = dims_list[idx]
-    ux, uy = at_h.u
-    if reversed_:
-        ux, uy = -ux, -uy
-    phi = math.degrees(math.atan2(uy, ux)) % 360.0
-    theta, delta = split_direction(phi)
-    p, r = _combine(side, phi, at_h.centre, up_height(dims, side))
-    return Detection(
-        side,
-        p,
-        r,
-        theta,
-        delta,
-        phi,
-        centre_px,
-        dims,
-        idx,
-        "pinhole",
-        {
-            "pattern_px": pattern_px,
-            "pattern_area_px": cand.area,
-            "cell_margins": list(margins),
-            "size_error": size_err,
-            "threshold": threshold,
-        },
-    )
+        if err <= MAX_SIZE_ERROR:
+            fits.append(Fit(i, 0.0, "surface", err, None, None))
+    fits.sort(key=lambda f: f.size_error)
+    return fits
+
+
+def _fits_by_size(
+    rect: Rectangle,
+    calibration: Calibration,
+    dims_list: Sequence[Dims],
+    side: int,
+    cam_z: float,
+    supports: Sequence[Sequence[tuple[float, int]]],
+    px_per_unit: float,
+    kept: list[int],
+    aspect_err: float,
+    quality: dict[str, object],
+) -> list[Fit]:
+    """The up face's height from the pattern's size (its physical size follows from each box's
+    dimensions, its size on the plane Z = 0 scales with the distance to the camera), snapped to the
+    nearest feasible support within the measurement's uncertainty (SPEC §12)."""
+    # Each side's offset is known to rms / sqrt(points), and no better than EDGE_BIAS_PX (the blur
+    # bias of thin frames); the length plus the width has four such offsets.
+    rms_px = rect.rms * px_per_unit
+    side_sigma = math.sqrt(rms_px * rms_px / max(min(kept), 1) + EDGE_BIAS_PX * EDGE_BIAS_PX)
+    sum_px = (rect.length + rect.width) * px_per_unit
+    rel_sigma = 2.0 * side_sigma / sum_px
+    fits: list[Fit] = []
+    measured_best: Fit | None = None
+    # An unknown support (a pallet, a box not given) is believed up to the height of a pile of every
+    # given box on its longest edge: any pattern's size is explained by *some* height, the wrong
+    # box's pattern included.
+    max_support = sum(d.length for d in dims_list)
+    for i, dims in enumerate(dims_list):
+        c = cell_size(dims, side)
+        h = up_height(dims, side)
+        scale = (PATTERN_LONG_CELLS + PATTERN_SHORT_CELLS) * c / (rect.length + rect.width)
+        z_meas = cam_z * (1.0 - scale)
+        z_sigma = max((cam_z - z_meas) * rel_sigma, 1e-9)
+        tol = SUPPORT_SIGMAS * z_sigma
+        support_meas = z_meas - h
+        best: tuple[float, float, int] | None = None
+        for z_support, depth in supports[i]:
+            d = abs(support_meas - z_support)
+            if d <= tol:
+                score = d / z_sigma + DEPTH_PENALTY * depth  # fewer boxes under it: likelier
+                if best is None or score < best[0]:
+                    best = (score, z_support, depth)
+        if best is not None:
+            fit = Fit(i, best[1], "surface" if best[2] == 0 else "stack", 0.0, None, None)
+            fit.score, fit.z_measured, fit.z_sigma = best[0], z_meas, z_sigma
+            fits.append(fit)
+        elif (
+            tol < support_meas <= max_support + tol
+            and aspect_err <= MEASURED_MAX_ASPECT_ERROR
+            and rect.skew_deg <= MEASURED_MAX_SKEW_DEG
+            and z_meas < cam_z
+        ):
+            fit = Fit(i, support_meas, "measured", 0.0, None, None)
+            fit.score, fit.z_measured, fit.z_sigma = 1e6, z_meas, z_sigma
+            if measured_best is None:
+                measured_best = fit
+    fits.sort(key=lambda f: f.score)
+    # Stack heights lie close together when many boxes are given, so a pattern may fit other boxes on
+    # some stack by chance: only fits about as likely as the best one stay (SPEC §12 wants every
+    # plausible box listed, not every arithmetically possible one).
+    fits = [f for f in fits if f.score <= fits[0].score + FIT_MARGIN]
+    if not fits and measured_best is not None:
+        fits = [measured_best]
+    if not fits:
+        quality["height_sigma"] = None
+    return fits
 
 
 # --- thesis method ----------------------------------------------------------------------------------
@@ -337,7 +589,9 @@ def _pose_thesis(
         axis = -axis
     phi = math.degrees(math.atan2(axis[1], axis[0])) % 360.0
     theta, delta = split_direction(phi)
-    p, r = _combine(side, phi, pl[0], up_height(dims, side))
+    h = up_height(dims, side)
+    p, r = _combine(side, phi, pl[0], h)
+    unc, evidence = thesis_uncertainty(pl, cand.long_px, calibration, h)
     return Detection(
         side,
         p,
@@ -355,11 +609,43 @@ def _pose_thesis(
             "cell_margins": list(margins),
             "size_error": size_err,
             "threshold": threshold,
+            "support": "surface",
+            "support_z": 0.0,
         },
+        [Fit(idx, 0.0, "surface", size_err, p, r, phi)],
+        unc,
+        evidence,
     )
 
 
 # --- entry points -----------------------------------------------------------------------------------
+
+
+def feasible_supports(
+    dims_list: Sequence[Dims], index: int, max_stack: int = MAX_STACK
+) -> list[tuple[float, int]]:
+    """(Z, boxes under) of every face box `index` may rest on: the surface, or the top of a stack of up
+    to `max_stack` of the other given boxes, each standing on any of its faces (SPEC §12)."""
+    others = [d for j, d in enumerate(dims_list) if j != index]
+    found: dict[float, int] = {0.0: 0}
+    level: dict[float, int] = {0.0: 0}
+    for depth in range(1, max_stack + 1):
+        nxt: dict[float, int] = {}
+        for z in level:
+            for d in others:
+                for h in {d.length, d.width, d.height}:
+                    key = round(z + h, 6)
+                    if key not in found and key not in nxt:
+                        nxt[key] = depth
+        found.update(nxt)
+        level = nxt
+    return sorted(found.items())
+
+
+@functools.lru_cache(maxsize=256)
+def _supports_cached(dims_list: tuple[Dims, ...], index: int) -> list[tuple[float, int]]:
+    # The same boxes are in the field frame after frame.
+    return feasible_supports(dims_list, index)
 
 
 def analyse_frame(
@@ -371,7 +657,13 @@ def analyse_frame(
     options: VisionOptions = VisionOptions(),
 ) -> FrameAnalysis:
     """Every pattern in the frame that is the up face of one of the given boxes, and why each other
-    candidate blob was rejected. Raises CalibrationError when the image does not fit the calibration."""
+    candidate blob was rejected. Raises CalibrationError when the image does not fit the calibration.
+
+    `dims` lists the boxes in the field (repeats allowed: boxes of one SKU). With the pinhole method and
+    a pinhole calibration, each pattern's height is measured from its size and snapped to a feasible
+    support: the surface or the top of a stack of the other given boxes (`Detection.fits`,
+    `quality.support`); each detection's `dims_index` is the first index of its likeliest box's
+    dimensions. Cost is bounded by the image size on any content (`app.pose.isolate`)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r} (use one of {', '.join(METHODS)})")
     dims_list = [dims] if isinstance(dims, Dims) else list(dims)
@@ -379,8 +671,11 @@ def analyse_frame(
         raise ValueError("at least one box's dimensions are needed")
     calibration.check_image(image)
     grey = to_grey(image)
-    threshold = frame_threshold(grey, options.threshold)
+    if method == "pinhole" and options.threshold == "local":
+        return _analyse_shelf(grey, calibration, dims_list, options)
+    threshold = frame_threshold(grey, "otsu" if options.threshold == "local" else options.threshold)
     binary = binarize(grey, threshold)
+    pose_fn: Callable[[Window, Candidate, Calibration, Sequence[Dims], float], Detection | str]
     if method == "pinhole":
         candidates = find_candidates_fast(binary, options)
         pose_fn = _pose_pinhole
@@ -396,6 +691,136 @@ def analyse_frame(
         else:
             rejections.append(Rejection(cand.centre, result))
     return FrameAnalysis(detections, rejections, threshold, len(candidates))
+
+
+def _analyse_shelf(
+    grey: np.ndarray, calibration: Calibration, dims_list: list[Dims], options: VisionOptions
+) -> FrameAnalysis:
+    """The pinhole method on a real shelf. First the frame's own threshold (Otsu) and one pass of
+    border following: on a dark surround, or whenever every given box is found that way, that is all
+    (the thesis bench's cost). Otherwise the local-contrast isolation of `app.pose.isolate` looks
+    again for the patterns the global threshold merged with their cardboard."""
+    # Fit each distinct box once; a repeated box still counts in the others' stacks.
+    unique = [i for i, d in enumerate(dims_list) if d not in dims_list[:i]]
+    fit_dims = [dims_list[i] for i in unique]
+    supports = [_supports_cached(tuple(dims_list), i) for i in unique]
+    threshold = otsu_threshold(grey)
+    cell_px, on_surface = _cell_sizes(calibration, tuple(fit_dims), supports)
+    # Both passes judge components on their statistics before tracing any (linear in the pixels on
+    # any content): a frame-wide contour hierarchy costs seconds on a noise frame.
+    binary = binarize(grey, threshold)
+    counts: list[int] = []
+    if _few_edges(binary):
+        # A clean binary image (few edges) has few contours: one pass of border following is the
+        # cheapest way to all of them, and its hierarchy stays small.
+        candidates = find_candidates_fast(binary, options)
+        counts.append(0)
+    else:
+        candidates = find_candidates_bounded(binary, cell_px, options, counts=counts)
+    detections, rejections = _pose_all(grey, candidates, calibration, fit_dims, unique, supports, threshold)
+    traced = len(candidates)
+    wanted = {i: dims_list.count(dims_list[i]) for i in unique}
+    # Local windows for the typical cell on the surface, then, where boxes of very different sizes
+    # are given, for the smallest (a small pattern's dark ring is too thin for a wide window).
+    scales = [math.sqrt(on_surface[0] * on_surface[1])]
+    if on_surface[0] < 0.7 * scales[0]:
+        scales.append(on_surface[0])
+    for scale in scales:
+        found = {
+            i: sum(any(f.dims_index == i for f in d.fits) for d in _distinct(detections)) for i in unique
+        }
+        if all(found[i] >= wanted[i] for i in unique):
+            break
+        if is_noise(binary, counts[-1]):
+            rejections.append(Rejection((0.0, 0.0), f"noise: {counts[-1]} blobs, not searched further"))
+            break
+        binary = local_binary(grey, scale)
+        local = find_candidates_bounded(binary, cell_px, options, counts=counts)
+        # A pattern already posed is not posed again from this pass's blob of it.
+        local = [
+            c
+            for c in local
+            if all(math.dist(c.centre, d.image_px) > 0.25 * _pattern_px(d) for d in detections)
+        ]
+        more, why = _pose_all(grey, local, calibration, fit_dims, unique, supports, -1.0)
+        detections += more
+        rejections += why
+        traced += len(local)
+    return FrameAnalysis(_distinct(detections), rejections, threshold, traced)
+
+
+def _few_edges(binary: np.ndarray) -> bool:
+    """Whether under 2 % of horizontally adjacent pixel pairs differ (one linear pass over every
+    fourth row): a scene, not noise."""
+    rows = binary[::4]
+    return int(np.count_nonzero(rows[:, 1:] != rows[:, :-1])) < 0.02 * rows.size
+
+
+def _cell_sizes(
+    calibration: Calibration, fit_dims: tuple[Dims, ...], supports: list[list[tuple[float, int]]]
+) -> tuple[tuple[float, float], tuple[float, float]]:
+    """(cell px range over every feasible height, the range on the surface): the local window suits
+    boxes on the surface, the usual case; higher faces show larger cells, which it still spans."""
+    key = (id(calibration), fit_dims, tuple(tuple(s) for s in supports))
+    hit = _CELL_CACHE.get(key)
+    if hit is None or hit[0] is not calibration:
+        top = _camera_height_or_inf(calibration)
+        heights = sorted({z for sup in supports for z, _ in sup if z < top})
+        sizes = (
+            expected_cell_px(calibration, fit_dims, heights),
+            expected_cell_px(calibration, fit_dims, (0.0,)),
+        )
+        if len(_CELL_CACHE) > 64:
+            _CELL_CACHE.clear()
+        _CELL_CACHE[key] = (calibration, sizes)
+        return sizes
+    return hit[1]
+
+
+_CELL_CACHE: dict[tuple, tuple[Calibration, tuple[tuple[float, float], tuple[float, float]]]] = {}
+
+
+def _pose_all(
+    grey: np.ndarray,
+    candidates: list[Candidate],
+    calibration: Calibration,
+    fit_dims: list[Dims],
+    unique: list[int],
+    supports: list[list[tuple[float, int]]],
+    threshold: float,
+) -> tuple[list[Detection], list[Rejection]]:
+    detections, rejections = [], []
+    for cand in candidates:
+        window = Window.around(grey, cand.bbox, margin=4)
+        result = _pose_pinhole(window, cand, calibration, fit_dims, threshold, supports)
+        if isinstance(result, Detection):
+            for fit in result.fits:
+                fit.dims_index = unique[fit.dims_index]
+            result.dims_index = unique[result.dims_index]
+            detections.append(result)
+        else:
+            rejections.append(Rejection(cand.centre, result))
+    return detections, rejections
+
+
+def _weakest_margin(det: Detection) -> float:
+    margins = det.quality.get("cell_margins")
+    return min(margins) if isinstance(margins, list) and margins else 0.0
+
+
+def _pattern_px(det: Detection) -> float:
+    value = det.quality.get("pattern_px")
+    return float(value) if isinstance(value, int | float) else 0.0
+
+
+def _distinct(detections: list[Detection]) -> list[Detection]:
+    """One detection per pattern: two blobs posed within a cell of each other are one pattern (a
+    frame split by a glint, say); the one read with the larger cell margins stays."""
+    out: list[Detection] = []
+    for det in sorted(detections, key=_weakest_margin, reverse=True):
+        if all(math.dist(det.image_px, o.image_px) > _pattern_px(o) / PATTERN_LONG_CELLS / 2 for o in out):
+            out.append(det)
+    return out
 
 
 def estimate_poses(
@@ -441,6 +866,60 @@ def detection_to_pose(
         present=present,
         method=det.method,
         quality=PoseQuality.model_validate(det.quality),
+        uncertainty=det.uncertainty,
         antenna=antenna,
+        urn=urn,
+    )
+
+
+def candidate_of(det: Detection) -> PoseCandidate:
+    """Where a box would be if this pattern were its (an entry of an ambiguous pose's `candidates`)."""
+    r = det.R
+    return PoseCandidate(
+        P=[float(x) for x in det.P],
+        R=[[float(x) for x in row] for row in r],
+        side=det.side,
+        phi_deg=det.phi_deg,
+        quaternion=list(quaternion(r)),
+        image_px=[det.image_px[0], det.image_px[1]],
+        support=det.quality.get("support"),  # type: ignore[arg-type]
+    )
+
+
+def unposed(
+    status: str,
+    *,
+    epc: str | None,
+    dims: Dims,
+    units: str,
+    detail: str | None,
+    captured_at: datetime | None,
+    frame: int | None,
+    present: bool = True,
+    method: str | None = None,
+    candidates: list[PoseCandidate] | None = None,
+    urn: str | None = None,
+) -> Pose:
+    """A box's Pose without a position: `ambiguous` (with candidates), `not_in_view` or `no_pattern`."""
+    return Pose(
+        epc=epc,
+        status=status,  # type: ignore[arg-type]
+        detail=detail,
+        P=None,
+        R=None,
+        units=units,
+        side=None,
+        theta_deg=None,
+        delta_deg=None,
+        euler_xyz_deg=None,
+        euler_zyz_deg=None,
+        quaternion=None,
+        image_px=None,
+        dims=DimsModel(**dims.as_dict()),
+        captured_at=captured_at,
+        frame=frame,
+        present=present,
+        method=method,
+        candidates=candidates,
         urn=urn,
     )
