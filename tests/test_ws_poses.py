@@ -116,7 +116,9 @@ def test_websocket_clients_are_capped_with_1013_and_resubscribe_snapshots_are_ra
                 a.send_text(json.dumps({"subscribe": None}))
             for _ in range(3):
                 assert json.loads(a.receive_text()) == []
-            assert time.monotonic() - started >= 0.85  # three snapshots, one per 0.3 s at most
+            # Three snapshots, one per 0.3 s at most: the second and third wait (the first may go at
+            # once when the connect snapshot is over 0.3 s old, as on a loaded machine).
+            assert time.monotonic() - started >= 0.58
         with client.websocket_connect("/ws/poses") as d:  # a place is free again
             assert json.loads(d.receive_text()) == []
 
