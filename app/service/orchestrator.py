@@ -612,25 +612,7 @@ class Orchestrator:
             pose = pose.model_copy(
                 update={"detail": "dimensions from a cached PML copy: the PML store did not answer"}
             )
-        pose = gate(pose, self.max_xy_95)
-        previous = self.store.get(epc)
-        self.store.put(pose, frame_monotonic=frame.monotonic)
-        self.metrics.poses.labels(pose.status).inc()
-        if _moved(previous.pose if previous is not None else None, pose):
-            assert pose.P is not None
-            log.info(
-                "posed %s: side %s up, P = (%.1f, %.1f, %.1f) %s, phi %.1f° (frame %s)",
-                epc,
-                pose.side,
-                *pose.P,
-                pose.units,
-                pose.phi_deg or 0.0,
-                pose.frame,
-            )
-        self._succeeded(epc)
-        tag = self.tags.get(epc)
-        if reason == "arrived" and tag is not None and tag.arrived_at is not None:
-            self.metrics.arrival_to_pose_seconds.observe(time.monotonic() - tag.arrived_at)
+        self._store_posed(epc, pose, frame, reason)
 
     # -- shelf policy: one frame per decision round for every present EPC ----------------------------
 
@@ -772,16 +754,23 @@ class Orchestrator:
         update: dict[str, Any] = {"assigned_by": decision.rule}
         if epc in self._stale_dims:
             update["detail"] = "dimensions from a cached PML copy: the PML store did not answer"
-        pose = gate(pose.model_copy(update=update), self.max_xy_95)
+        self._store_posed(epc, pose.model_copy(update=update), frame, reason, rule=decision.rule)
+
+    def _store_posed(
+        self, epc: str, pose: Pose, frame: Frame, reason: str | None, *, rule: str | None = None
+    ) -> None:
+        """Store a pose made from `frame` (through the uncertainty gate), log it when the box moved,
+        clear the EPC's failure flags and observe its arrival-to-pose time."""
+        pose = gate(pose, self.max_xy_95)
         previous = self.store.get(epc)
         self.store.put(pose, frame_monotonic=frame.monotonic)
         self.metrics.poses.labels(pose.status).inc()
         if _moved(previous.pose if previous is not None else None, pose):
             assert pose.P is not None
             log.info(
-                "posed %s (%s): side %s up, P = (%.1f, %.1f, %.1f) %s, phi %.1f° (frame %s)",
+                "posed %s%s: side %s up, P = (%.1f, %.1f, %.1f) %s, phi %.1f° (frame %s)",
                 epc,
-                decision.rule,
+                f" ({rule})" if rule else "",
                 pose.side,
                 *pose.P,
                 pose.units,
