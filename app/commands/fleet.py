@@ -46,14 +46,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def load(args: argparse.Namespace) -> Any:
+    from app.commands.serve import http_overrides
     from app.settings import SettingsError, load_settings
 
-    overrides: dict[str, Any] = {}
-    http: dict[str, Any] = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
-    if getattr(args, "insecure", False):
-        http["insecure"] = True
-    if http:
-        overrides["http"] = http
+    overrides = http_overrides(args)
     try:
         settings = load_settings(args.config, **overrides)
         if args.mqtt is not None:  # merged over the env / file's other MQTT keys, and validated like them

@@ -128,16 +128,19 @@ def make_server(app: Any, settings: Any) -> QuietServer:
     return server
 
 
+def http_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The `http` settings that `--host`, `--port` and `--insecure` override (flags beat env and file)."""
+    http: dict[str, Any] = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
+    if getattr(args, "insecure", False):
+        http["insecure"] = True
+    return {"http": http} if http else {}
+
+
 def load(args: argparse.Namespace) -> Any:
     from app.service.app import build_parts
     from app.settings import SettingsError, load_settings
 
-    overrides: dict[str, Any] = {}
-    http: dict[str, Any] = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
-    if getattr(args, "insecure", False):
-        http["insecure"] = True
-    if http:
-        overrides["http"] = http
+    overrides = http_overrides(args)
     try:
         settings = load_settings(args.config, **overrides)
         refuse_open_bind(settings)
