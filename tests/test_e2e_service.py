@@ -54,9 +54,9 @@ class Proc:
         self.popen.stdin.flush()
         return self.popen.stdout.readline().strip()
 
-    def stop(self) -> tuple[int, str]:
+    def stop(self, sig: int = signal.SIGINT) -> tuple[int, str]:
         if self.popen.poll() is None:
-            self.popen.send_signal(signal.SIGINT)
+            self.popen.send_signal(sig)
         try:
             _, err = self.popen.communicate(timeout=30)
         except subprocess.TimeoutExpired:

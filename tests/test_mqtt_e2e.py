@@ -13,8 +13,6 @@ import asyncio
 import json
 import os
 import signal
-import subprocess
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -24,7 +22,8 @@ import httpx
 import pytest
 import websockets
 from mosquitto_broker import MOSQUITTO, Mosquitto
-from service_doubles import CARTON_EPC, PML_STORE, REPO, THESIS_EPC
+from service_doubles import CARTON_EPC, PML_STORE, THESIS_EPC
+from test_e2e_service import Proc
 
 from app.pose.dims import Dims
 from app.sim.world import WorldBox, save_scene
@@ -46,42 +45,6 @@ BOXES = {
         CARTON_EPC, Dims.sorted(152.0, 102.0, 76.0), side_up=1, phi_deg=30.0, x=203.0, y=152.0
     ),
 }
-
-
-class Proc:
-    def __init__(self, *args: str, env: dict[str, str] | None = None, stdin: bool = False) -> None:
-        self.popen = subprocess.Popen(
-            [sys.executable, "-m", "app", *args],
-            cwd=REPO,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
-            env={**os.environ, **(env or {})},
-            text=True,
-        )
-
-    def first_line(self) -> str:
-        assert self.popen.stdout is not None
-        line = self.popen.stdout.readline().strip()
-        if not line:
-            raise AssertionError(f"{self.popen.args} printed nothing: {self.popen.stderr.read()[-3000:]}")
-        return line
-
-    def send(self, line: str) -> str:
-        assert self.popen.stdin is not None and self.popen.stdout is not None
-        self.popen.stdin.write(line + "\n")
-        self.popen.stdin.flush()
-        return self.popen.stdout.readline().strip()
-
-    def stop(self, sig: int = signal.SIGINT) -> tuple[int, str]:
-        if self.popen.poll() is None:
-            self.popen.send_signal(sig)
-        try:
-            _, err = self.popen.communicate(timeout=30)
-        except subprocess.TimeoutExpired:
-            self.popen.kill()
-            _, err = self.popen.communicate()
-        return self.popen.returncode, err
 
 
 class Station:
