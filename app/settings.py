@@ -302,6 +302,13 @@ class WsSettings(BaseModel):
     snapshot_interval_s: float = Field(
         default=1.0, ge=0, le=600, description="shortest time between two re-subscribe snapshots of a client"
     )
+    max_snapshot: int = Field(
+        default=1000,
+        ge=1,
+        le=100_000,
+        description="poses in one websocket snapshot at most (the newest changes); past it the client "
+        "is told the snapshot was truncated and pages the rest with GET /poses?limit=&offset=",
+    )
 
 
 def default_station() -> str:

@@ -13,6 +13,7 @@ from service_doubles import CARTON_EPC, THESIS_EPC, build_test_app, catalogue, s
 from starlette.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
+from app.models import Pose
 from app.service.hub import CLOSE_TRY_AGAIN_LATER, Hub
 
 pytestmark = pytest.mark.timeout(60)
@@ -121,6 +122,42 @@ def test_websocket_clients_are_capped_with_1013_and_resubscribe_snapshots_are_ra
             assert time.monotonic() - started >= 0.58
         with client.websocket_connect("/ws/poses") as d:  # a place is free again
             assert json.loads(d.receive_text()) == []
+
+
+def _pending(epc: str) -> Pose:
+    none = dict.fromkeys(("P", "R", "side", "theta_deg", "delta_deg", "euler_xyz_deg", "euler_zyz_deg",
+                          "quaternion", "image_px", "captured_at", "frame"))
+    return Pose(epc=epc, status="pending", units="mm", dims=None, method="pinhole", **none)
+
+
+def test_snapshots_are_capped_and_the_client_is_told_how_to_page_the_rest():
+    app, _, _ = build_test_app(service_settings(ws={"max_snapshot": 3, "snapshot_interval_s": 0}))
+    epcs = [f"3034257BF7194E40000030{i:02X}" for i in range(5)]
+    with TestClient(app) as client:
+        store = app.state.service.store
+        for epc in epcs:
+            store.put(_pending(epc))
+        with client.websocket_connect("/ws/poses") as ws:
+            snap = json.loads(ws.receive_text())
+            assert [p["epc"] for p in snap] == epcs[-3:]  # the most recently changed, oldest first
+            notice = json.loads(ws.receive_text())
+            assert notice["type"] == "urn:rfid-pose:problem:snapshot-truncated" and notice["status"] == 413
+            assert (notice["sent"], notice["total"]) == (3, 5)
+            # The REST paging it points to yields every EPC, in the snapshot's order.
+            seen, url = [], notice["rest"]
+            while url:
+                r = client.get(url)
+                assert r.headers["X-Total-Count"] == "5"
+                seen += [p["epc"] for p in r.json()]
+                link = r.headers.get("Link")
+                url = link[1 : link.index(">")] if link else None
+            assert seen == epcs
+            # A subscription that fits is whole: no notice follows it (the next message is a pose).
+            ws.send_text(json.dumps({"subscribe": epcs[:2]}))
+            assert [p["epc"] for p in json.loads(ws.receive_text())] == epcs[:2]
+            store.put(_pending(epcs[0]).model_copy(update={"present": False}))
+            msg = json.loads(ws.receive_text())
+            assert msg["epc"] == epcs[0] and msg["present"] is False
 
 
 # -- the hub on its own ----------------------------------------------------------------------------

@@ -92,6 +92,12 @@ class Client:
         """Queue a non-pose message (snapshot, error); conflated with the previous one of its key."""
         self.offer(CONTROL + key, message, now)
 
+    def drop_control(self, key: str) -> None:
+        """Withdraw an undelivered non-pose message (a truncation notice a newer snapshot outdates)."""
+        self.pending.pop(CONTROL + key, None)
+        if not self.pending:
+            self.oldest_pending_at = None
+
     @property
     def closing(self) -> bool:
         return self.close_code is not None

@@ -4,6 +4,9 @@ Messages (text frames, JSON):
 - a JSON **array** of Pose objects: a snapshot (on connect, and after each subscribe);
 - a JSON **object** with `epc`: one Pose (SPEC §11 Pose JSON, same as `GET /pose/{epc}`);
 - a JSON object with `type`/`title`/`status`: a problem (a bad client message); the socket stays open.
+  Right after a snapshot cut at `RFID_POSE_WS__MAX_SNAPSHOT` poses (the most recently changed are
+  kept), a problem of type `urn:rfid-pose:problem:snapshot-truncated` (status 413) with `sent`,
+  `total` and `rest` (the `GET /poses?limit=&offset=` URL to page all of them).
 
 Client → server: `{"subscribe": ["EPC", ...]}` limits the stream to those EPCs (any accepted EPC
 spelling; answered with a snapshot of them), `{"subscribe": null}` restores everything.
@@ -38,9 +41,43 @@ router = APIRouter(tags=["websocket"])
 MAX_SUBSCRIBE = 10_000
 
 
-def _snapshot(svc: Service, client: Client) -> str:
+def _snapshot(svc: Service, client: Client) -> tuple[str, str | None]:
+    """The snapshot the client wants, capped at `ws.max_snapshot` poses, and the notice to send
+    after it when the cap cut it (None when whole).
+
+    Capped because the store holds up to 100,000 EPCs: one unbounded snapshot per connect or
+    re-subscribe was megabytes of JSON joined on the event loop and queued in one mailbox. The
+    newest changes are kept (what a dashboard shows); the notice says how many there are in all and
+    how to page them over REST, whose order (oldest change first) is the snapshot's."""
     entries = [e for e in svc.store.all() if e.pose.epc is not None and client.wants(e.pose.epc)]
-    return "[" + ",".join(e.json.decode() for e in entries) + "]"
+    cap = svc.settings.ws.max_snapshot
+    total = len(entries)
+    if total > cap:
+        entries = entries[-cap:]
+    text = "[" + ",".join(e.json.decode() for e in entries) + "]"
+    if total <= cap:
+        return text, None
+    notice = problem_body(
+        413,
+        "Snapshot truncated",
+        f"the snapshot holds the {cap} most recently changed of {total} poses "
+        f"(RFID_POSE_WS__MAX_SNAPSHOT); page through all of them with GET /poses?limit={cap}&offset=0 "
+        "and the Link header's next page",
+        kind="snapshot-truncated",
+        sent=cap,
+        total=total,
+        rest=f"/poses?limit={cap}&offset=0",
+    )
+    return text, json.dumps(notice)
+
+
+def _send_snapshot(svc: Service, client: Client, now: float) -> None:
+    text, notice = _snapshot(svc, client)
+    client.control("snapshot", text, now)
+    if notice is None:
+        client.drop_control("snapshot-truncated")  # an older snapshot's notice no longer holds
+    else:
+        client.control("snapshot-truncated", notice, now)  # queued after the snapshot it is about
 
 
 def _parse_subscribe(text: str) -> list[str] | None:
@@ -93,7 +130,7 @@ async def _receiver(ws: WebSocket, svc: Service, client: Client) -> None:
         if wait > 0:
             await asyncio.sleep(wait)
         last_snapshot = time.monotonic()
-        client.control("snapshot", _snapshot(svc, client), last_snapshot)
+        _send_snapshot(svc, client, last_snapshot)
 
 
 @router.websocket("/ws/poses")
@@ -109,7 +146,7 @@ async def ws_poses(ws: WebSocket) -> None:
         await ws.close(CLOSE_TRY_AGAIN_LATER, f"too many websocket clients (limit {limit})")
         return
     client = hub.register(name=peer)
-    client.control("snapshot", _snapshot(svc, client), time.monotonic())
+    _send_snapshot(svc, client, time.monotonic())
     tasks = [
         asyncio.create_task(_sender(ws, hub, client), name=f"ws send {peer}"),
         asyncio.create_task(_receiver(ws, svc, client), name=f"ws recv {peer}"),
