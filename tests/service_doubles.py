@@ -43,8 +43,8 @@ class FakePoller:
         self.errors: dict[str, int] = {}
         self.stopped = False
 
-    def start(self) -> None:
-        pass
+    def start(self, spawn: Any = None) -> None:
+        self.spawn = spawn  # the orchestrator's supervisor hook; the test drives the rounds itself
 
     async def stop(self) -> None:
         self.stopped = True

@@ -42,6 +42,7 @@ from app.service.supervisor import Supervisor, SupervisorHealth, close_all
 from app.service.threads import DaemonExecutor
 from app.trust import gate
 from drivers.cameras.base import Camera, CameraError, Frame
+from drivers.supervision import Spawn
 
 log = logging.getLogger(__name__)
 
@@ -73,7 +74,7 @@ class PresenceLike(Protocol):
 class PollerLike(Protocol):
     def __aiter__(self) -> AsyncIterator[list[Any]]: ...
 
-    def start(self) -> None: ...
+    def start(self, spawn: Spawn | None = None) -> None: ...
 
     async def stop(self) -> None: ...
 
@@ -253,9 +254,10 @@ class Orchestrator:
     # -- lifecycle ------------------------------------------------------------------------------------
 
     async def start(self) -> None:
-        await self.camera.start()
         spawn = self.supervisor.spawn  # every loop restarts with back-off when it raises
+        await self.camera.start(spawn=spawn)  # the drivers' own loops and threads too
         if self.poller is not None:
+            self.poller.start(spawn)
             spawn("reader rounds", self._consume_rounds)
         if self.shelf is not None:
             spawn("shelf decision rounds", self._shelf_worker)

@@ -20,6 +20,7 @@ from datetime import UTC, datetime
 from typing import Any
 
 from drivers.cameras.base import Camera, CameraError, CameraStatus, Frame
+from drivers.supervision import Spawn
 
 log = logging.getLogger(__name__)
 
@@ -56,7 +57,8 @@ class SyntheticCamera(Camera):
         """The exact pinhole calibration of the simulated camera (what a perfect calibration finds)."""
         return self.model.to_calibration()
 
-    async def start(self) -> None:
+    async def start(self, spawn: Spawn | None = None) -> None:
+        # Renders on demand, nothing in the background: `spawn` is not needed.
         if self._no_world:
             log.warning("synthetic camera without a world or scene file: it shows an empty shelf")
         self._closed = False

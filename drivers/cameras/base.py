@@ -9,6 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from drivers.supervision import Spawn
+
 
 @dataclass(frozen=True, slots=True)
 class Frame:
@@ -39,7 +41,9 @@ class Camera(ABC):
     """A source of current frames. Implementations must never return a frame exposed before the request."""
 
     @abstractmethod
-    async def start(self) -> None: ...
+    async def start(self, spawn: Spawn | None = None) -> None:
+        """Open the source. A camera with a background thread runs it through `spawn` when given (its
+        owner's supervisor: see drivers.supervision); cameras without one ignore it."""
 
     @abstractmethod
     async def capture(self, *, timeout_s: float = 2.0) -> Frame:

@@ -9,6 +9,12 @@ When the device fails (read returns nothing, the file ends, the USB cable is pul
 releases it, waits with a growing back-off and opens it again; each failure is counted by kind and the
 status says what happened. Video files are throttled to their frame rate so that they behave like a
 device instead of spinning the CPU at decoding speed, and are re-opened at their end (they loop).
+
+A bug that escapes the thread (a backend that raises where it should return False) would end it
+with the camera silently frozen. Started with a `spawn` (drivers.supervision), the thread is awaited
+by a loop its owner supervises: its death is counted (`thread_died`), marks the camera disconnected
+and is raised there, so the owner logs it, reports it and starts a new thread after a back-off.
+Without one, the death is logged here with its traceback.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ import cv2
 import numpy as np
 
 from drivers.cameras.base import Camera, CameraError, CameraStatus, Frame
+from drivers.supervision import Spawn
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +68,7 @@ class OpenCVCamera(Camera):
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._supervised: asyncio.Task[None] | None = None  # the owner's loop around the thread
         self._loop: asyncio.AbstractEventLoop | None = None
         self._waiters: list[tuple[float, asyncio.Future[Frame]]] = []
         self._latest: Frame | None = None
@@ -187,15 +195,55 @@ class OpenCVCamera(Camera):
 
     # -- loop side -----------------------------------------------------------------------------------
 
-    async def start(self) -> None:
-        if self._thread is not None:
+    async def start(self, spawn: Spawn | None = None) -> None:
+        if self._thread is not None or self._supervised is not None:
             return
         self._loop = asyncio.get_running_loop()
-        self._thread = threading.Thread(target=self._run, name=f"camera {self._status.source}", daemon=True)
+        if spawn is not None:
+            self._supervised = spawn(f"camera capture {self._status.source}", self._capture_thread)
+            return
+        name = f"camera {self._status.source}"
+        self._thread = threading.Thread(target=self._run_logged, name=name, daemon=True)
         self._thread.start()
 
+    def _run_logged(self) -> None:
+        try:
+            self._run()
+        except Exception as exc:
+            self._thread_died(exc)
+            log.exception("camera %s: capture thread died; no more frames", self._status.source)
+
+    def _thread_died(self, exc: BaseException) -> None:
+        why = f"{type(exc).__name__}: {exc}"
+        self._count_error("thread_died", f"{self._status.source}: capture thread died: {why}")
+
+    async def _capture_thread(self) -> None:
+        """Run one capture thread and wait for its end; raise what ended it (for a supervisor)."""
+        if self._stop.is_set():
+            return
+        loop = asyncio.get_running_loop()
+        ended: asyncio.Future[BaseException | None] = loop.create_future()
+
+        def body() -> None:
+            error: BaseException | None = None
+            try:
+                self._run()
+            except BaseException as exc:  # handed to the awaiting loop, which raises it
+                error = exc
+            with contextlib.suppress(RuntimeError):  # the loop is closed: nobody awaits the end
+                loop.call_soon_threadsafe(_settle, ended, error)
+
+        self._thread = threading.Thread(target=body, name=f"camera {self._status.source}", daemon=True)
+        self._thread.start()
+        error = await ended
+        if error is not None:
+            self._thread_died(error)
+            raise RuntimeError(
+                f"camera {self._status.source}: capture thread died: {type(error).__name__}: {error}"
+            ) from error
+
     async def capture(self, *, timeout_s: float = 2.0) -> Frame:
-        if self._thread is None or self._stop.is_set():
+        if (self._thread is None and self._supervised is None) or self._stop.is_set():
             raise CameraError("camera is not started")
         requested = time.monotonic()
         fut: asyncio.Future[Frame] = asyncio.get_running_loop().create_future()
@@ -220,6 +268,11 @@ class OpenCVCamera(Camera):
 
     async def close(self) -> None:
         self._stop.set()
+        supervised, self._supervised = self._supervised, None
+        if supervised is not None:
+            supervised.cancel()  # the owner's loop; the thread itself ends on _stop, joined below
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await supervised
         thread, self._thread = self._thread, None
         if thread is not None:
             # A read blocked on a dead device may never return; the thread is a daemon, so don't hang.
@@ -232,3 +285,8 @@ class OpenCVCamera(Camera):
         for _, fut in waiters:
             if not fut.done():
                 fut.set_exception(CameraError("camera closed"))
+
+
+def _settle(fut: asyncio.Future[BaseException | None], error: BaseException | None) -> None:
+    if not fut.done():
+        fut.set_result(error)

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from drivers.cameras.base import Camera, CameraError, CameraStatus, Frame
+from drivers.supervision import Spawn
 
 log = logging.getLogger(__name__)
 
@@ -28,7 +29,8 @@ class StillCamera(Camera):
         self._counter = itertools.count(1)
         self._closed = False
 
-    async def start(self) -> None:
+    async def start(self, spawn: Spawn | None = None) -> None:
+        # Nothing runs in the background (each capture reads the file), so `spawn` is not needed.
         # A missing file at start is reported, not fatal: it may be written later.
         if self.path.is_file():
             self._status.connected = True

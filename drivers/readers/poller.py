@@ -25,6 +25,7 @@ from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any
 
 from drivers.readers.base import Reader, ReaderDisconnected, ReaderError, ReaderStatus, TagRead
+from drivers.supervision import Spawn
 
 log = logging.getLogger(__name__)
 
@@ -99,9 +100,22 @@ class ReaderPoller:
     def running(self) -> bool:
         return self._task is not None and not self._task.done()
 
-    def start(self) -> None:
-        if not self.running:
-            self._task = asyncio.get_running_loop().create_task(self.run(), name=f"poll {self.reader.url}")
+    def start(self, spawn: Spawn | None = None) -> None:
+        """Run the poll loop in the background. With `spawn` (see drivers.supervision) the owner runs
+        it, so that a bug that escapes the loop is reported and the loop restarted; without, it is a
+        plain task, whose end by an exception is logged here."""
+        if self.running:
+            return
+        if spawn is not None:
+            self._task = spawn(f"reader poller {self.reader.url}", self.run)
+            return
+        self._task = asyncio.get_running_loop().create_task(self.run(), name=f"poll {self.reader.url}")
+        self._task.add_done_callback(self._ended)
+
+    def _ended(self, task: asyncio.Task[None]) -> None:
+        if not task.cancelled() and task.exception() is not None:
+            log.error("reader %s: poll loop ended by an error; no more rounds", self.reader.url,
+                      exc_info=task.exception())
 
     async def stop(self) -> None:
         task, self._task = self._task, None
