@@ -635,7 +635,12 @@ async def soak(args: argparse.Namespace) -> dict[str, Any]:
         "RFID_POSE_LOG_LEVEL": "warning",
     }
     peer, _ = await spawn([py, "-c", LAG_PEER], logs / "lag-peer.log", {})
-    service, (base,) = await spawn([py, "-m", "app", "serve", "--host", "127.0.0.1", "--port", "0"],
+    probe_report = work / "probe.json"
+    entry = [py, "-m", "app"]
+    if args.probe or args.tracemalloc:  # the same service, with the stall sampler (and tracemalloc)
+        entry = [py, str(REPO / "benchmarks" / "soak_probe.py"), "--report", str(probe_report),
+                 *(["--tracemalloc", "--warm-s", "60"] if args.tracemalloc else [])]
+    service, (base,) = await spawn([*entry, "serve", "--host", "127.0.0.1", "--port", "0"],
                                    logs / "service.log", env)
     shutdown: tuple[int | None, float] = (None, 0.0)
     try:
@@ -705,6 +710,9 @@ async def soak(args: argparse.Namespace) -> dict[str, Any]:
     result["logs"] = str(logs)
     print(table(run))
     print_summary(result)
+    if probe_report.exists():
+        result["probe"] = json.loads(probe_report.read_text())
+        print_probe(result["probe"])
     if args.plot:
         plot(run, args.plot, result)
         print(f"plot: {args.plot}")
@@ -737,6 +745,26 @@ def print_summary(r: dict[str, Any]) -> None:
     print(f"  shutdown: exit {r['shutdown']['exit_code']} in {r['shutdown']['seconds']:.1f} s")
 
 
+def print_probe(report: dict[str, Any]) -> None:
+    loop = report["loop"]
+    print(f"\nprobe: {loop['stalls']} stalls of the loop over {loop['stall_ms']:.0f} ms (longest "
+          f"{loop['longest_stall_ms']:.0f} ms), sampled every {loop['sample_ms']:.0f} ms; by project frame:")
+    for where, n in loop["samples_by_project_frame"][:12]:
+        print(f"  {n:5d}  {where}")
+    print("  by innermost frame:")
+    for where, n in loop["samples_by_innermost_frame"][:8]:
+        print(f"  {n:5d}  {where}")
+    print(f"  other threads during stalls: {loop['other_threads_during_stalls'][:5]}")
+    print(f"  garbage collections: {loop['gc']}")
+    allocs = report.get("allocations")
+    if allocs:
+        print(f"  traced MB over time: {allocs['traced_mb_over_time']}")
+        first = allocs["first_snapshot_at_s"]
+        print(f"  top allocation growth since the snapshot at {first:.0f} s (kB, blocks):")
+        for where, kb, n in allocs["top_growth_kb_since_first"][:12]:
+            print(f"  {kb:+9.1f} kB {n:+6d}  {where}")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--minutes", type=float, default=30.0)
@@ -747,6 +775,11 @@ def main() -> int:
     parser.add_argument("--json", type=Path, help="write the figures here")
     parser.add_argument("--keep-logs", action="store_true", help="keep the temporary directory with the logs")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.add_argument("--probe", action="store_true",
+                        help="run the service under benchmarks/soak_probe.py: what held the loop over 20 ms")
+    parser.add_argument("--tracemalloc", action="store_true",
+                        help="--probe plus tracemalloc snapshots: what grew (slows the service: "
+                        "its lag figures are off)")
     parser.add_argument("--skip", action="append", default=[], metavar="NAME",
                         help=f"leave out a fault ({', '.join(FAULTS)}) or an upload kind (repeatable)")
     args = parser.parse_args()

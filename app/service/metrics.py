@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
@@ -79,7 +78,6 @@ class ServiceMetrics:
             registry=r,
         )
         self.ready = Gauge(f"{NS}_ready", "1 when reader, camera and PML store all answer", registry=r)
-        self.lag_samples: deque[float] = deque(maxlen=20_000)
 
     def add_collector(self, collect: Callable[[], Iterable[Any]]) -> None:
         self.registry.register(_FnCollector(collect))
@@ -92,7 +90,6 @@ class ServiceMetrics:
             await asyncio.sleep(interval_s)
             lag = max(0.0, loop.time() - start - interval_s)
             self.loop_lag.observe(lag)
-            self.lag_samples.append(lag)
 
 
 class _FnCollector(Collector):
