@@ -25,6 +25,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.utils import get_openapi
 
 from app import __version__
+from app.service import memory
 from app.service.hub import Hub
 from app.service.metrics import ServiceMetrics, counter, gauge, labelled_counter
 from app.service.middleware import ServiceMiddleware
@@ -300,6 +301,7 @@ def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
             raise
         hub.start(orch.supervisor.spawn)
         orch.supervisor.spawn("loop lag", metrics_.watch_loop_lag)
+        orch.supervisor.spawn("native heap trim", memory.trim_native_heap)
         svc.uploads = UploadPool(
             workers=settings.http.detect_workers, deadline_s=settings.http.detect_timeout_s
         )
@@ -313,6 +315,7 @@ def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
             built.calibration.units,
             *built.calibration.image_size,
         )
+        memory.freeze_startup_objects()  # last: everything start-up made is alive for good
         try:
             yield
         finally:
