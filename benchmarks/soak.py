@@ -755,7 +755,7 @@ def print_probe(report: dict[str, Any]) -> None:
     for where, n in loop["samples_by_innermost_frame"][:8]:
         print(f"  {n:5d}  {where}")
     print(f"  other threads during stalls: {loop['other_threads_during_stalls'][:5]}")
-    print(f"  garbage collections: {loop['gc']}")
+    print(f"  garbage collections after {loop['gc_after_s']:.0f} s: {loop['gc']}")
     allocs = report.get("allocations")
     if allocs:
         print(f"  traced MB over time: {allocs['traced_mb_over_time']}")

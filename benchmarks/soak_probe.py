@@ -12,7 +12,8 @@ Runs the CLI (`app.cli.main`) with:
 - with `--tracemalloc`, **allocation snapshots**: tracing starts at `--warm-s`, then one snapshot
   per `--snapshot-every-s`; the report lists what is still held by allocation site. tracemalloc
   slows the process down: the lag figures of such a run are not the service's.
-- the duration of every garbage collection (gc.callbacks), by generation, and during stalls what
+- the duration of every garbage collection after the first 30 s (gc.callbacks; wall time, so on
+  a loaded machine it includes time the process was not scheduled), and during stalls what
   the other threads' innermost project frames are (their Python code holds the GIL too).
 
 The report (JSON) is rewritten every 10 s and at exit, so a killed run still leaves one.
@@ -40,6 +41,7 @@ sys.path.insert(0, str(REPO))
 
 BEAT_S = 0.002
 SAMPLE_S = 0.005
+GC_WARM_S = 30.0  # collections are counted from then on
 OURS = (str(REPO / "app") + os.sep, str(REPO / "drivers") + os.sep)
 
 
@@ -63,6 +65,7 @@ class StallSampler:
         self.others: Counter[str] = Counter()
         self.gc_ms: dict[int, list[float]] = {0: [], 1: [], 2: []}
         self._gc_start = 0.0
+        self.started = time.monotonic()
         self.stalls = 0
         self.longest_s = 0.0
         self._in_stall = False
@@ -84,7 +87,7 @@ class StallSampler:
     def gc_callback(self, phase: str, info: dict[str, int]) -> None:
         if phase == "start":
             self._gc_start = time.perf_counter()
-        else:
+        elif time.monotonic() - self.started >= GC_WARM_S:  # start-up's collections are not steady state
             self.gc_ms[info["generation"]].append((time.perf_counter() - self._gc_start) * 1000)
 
     def idle(self) -> None:
@@ -128,6 +131,7 @@ class StallSampler:
             "samples_by_innermost_frame": self.by_leaf.most_common(25),
             "stacks": self.stacks.most_common(15),
             "other_threads_during_stalls": self.others.most_common(10),
+            "gc_after_s": GC_WARM_S,
             "gc": {
                 f"gen{g}": {"collections": len(v), "max_ms": round(max(v, default=0.0), 2),
                             "over_10ms": sum(x > 10 for x in v), "total_ms": round(sum(v), 1)}
