@@ -149,3 +149,27 @@ async def test_an_unsupervised_camera_thread_that_dies_is_logged_with_its_traceb
         finally:
             await cam.close()
     assert any(r.exc_info is not None and "capture thread died" in r.getMessage() for r in caplog.records)
+
+
+async def test_an_unsupervised_poller_loop_that_dies_is_logged_with_its_traceback(caplog):
+    sim = ReaderSimulator("r2000", seed=7)
+    url = await sim.start_tcp()
+    reader = create_reader("r2000", url, reply_timeout_s=2.0)
+
+    async def inventory():
+        raise RuntimeError("driver bug in a round")
+
+    async def close():
+        raise RuntimeError("close failed too")
+
+    reader.inventory, reader.close = inventory, close  # type: ignore[method-assign]
+    poller = ReaderPoller(reader, poll_interval_s=0.02)
+    try:
+        with caplog.at_level(logging.ERROR):
+            poller.start()
+            await wait_for(lambda: not poller.running)
+            await asyncio.sleep(0)  # the done callback runs
+    finally:
+        await sim.stop()
+    ended = [r for r in caplog.records if "poll loop ended by an error" in r.getMessage()]
+    assert len(ended) == 1 and "close failed too" in str(ended[0].exc_info[1])

@@ -5,10 +5,9 @@ from __future__ import annotations
 import asyncio
 import gc
 import logging
-import time
 
 import pytest
-from service_doubles import build_test_app, running
+from service_doubles import build_test_app, running, wait_for
 
 from app.service import memory
 
@@ -33,9 +32,7 @@ async def test_trim_loop_calls_malloc_trim_off_the_loop(caplog):
     del blocks
     with caplog.at_level(logging.DEBUG, logger="app.service.memory"):
         task = asyncio.create_task(memory.trim_native_heap(interval_s=0.01))
-        deadline = time.monotonic() + 30
-        while "malloc_trim: RSS" not in caplog.text and time.monotonic() < deadline:
-            await asyncio.sleep(0.01)
+        await wait_for(lambda: "malloc_trim: RSS" in caplog.text)
         task.cancel()
         with pytest.raises(asyncio.CancelledError):
             await task
