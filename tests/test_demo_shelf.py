@@ -132,3 +132,31 @@ def test_a_scene_file_world_follows_its_file(tmp_path: Path):
     path.write_text("{not json", encoding="utf-8")  # half-written: the last scene stays
     v3, placements = world.snapshot()
     assert v3 == v2 and len(placements) == 2
+
+
+def test_the_demo_cartons_are_kraft_grey_100_to_170_on_the_rendered_frame():
+    """SPEC §3 / issue 12: the demo's cardboard, as the camera sees it, spans the shades of real kraft
+    cartons; measured on pixels: where a carton's faces differ from the same box rendered without
+    cardboard (dark faces at the shelf's grey) is cardboard, tape or label, and its median is the shade."""
+    world = World()
+    script = ShelfScript(world, catalogue_from_boxes_json(PML_STORE / "boxes.json"), step_s=0, linger_s=0)
+    camera = CameraModel.thesis_bench(640, 480)
+    photometry = Photometry(black=DEMO_SHELF_GREY, noise_sigma=0.0)
+    medians = []
+    for box in script.boxes.values():
+        bare = WorldBox(box.epc, box.dims, x=box.x, y=box.y, phi_deg=box.phi_deg, side_up=box.side_up)
+        placed = WorldBox(
+            box.epc, box.dims, x=box.x, y=box.y, phi_deg=box.phi_deg, side_up=box.side_up,
+            cardboard=box.cardboard,
+        )
+        images = []
+        for b in (bare, placed):
+            w = World()
+            w.put(b)
+            _, placements = w.snapshot()
+            images.append(render(placements, camera, photometry=photometry, seed=1).image[..., 1])
+        changed = np.abs(images[1].astype(int) - images[0].astype(int)) > 8
+        assert changed.sum() > 500, f"{box.epc}: no cardboard drawn"
+        medians.append(float(np.median(images[1][changed])))
+    assert all(100 <= m <= 170 for m in medians), medians
+    assert max(medians) - min(medians) >= 40, medians  # light and dark cartons, not one shade

@@ -428,11 +428,11 @@ DEMO_ZONES: dict[int, list[list[tuple[float, float]]]] = {
 }
 DEMO_ANTENNAS = (1, 2, 3)
 
-# Kraft cardboard, lighter than the shelf and darker than the pattern's paper. The current pose core
-# splits white from dark with one threshold for the whole frame (Otsu), so the cardboard is kept
-# close to the shelf's grey (see DEMO_SHELF_GREY); paper, labels and tape stay brighter than both.
+# Kraft cardboard over the shelf's grey (DEMO_SHELF_GREY) up to well over half-way to the paper's white:
+# rendered faces at grey 103-164, the range of real kraft cartons (SPEC §3), so the demo needs the pose
+# core's local contrast (a frame-wide threshold would fall between the cardboard and the shelf).
 DEMO_SHELF_GREY = 90.0
-CARDBOARD_LEVELS = (0.1, 0.14, 0.18, 0.12, 0.16, 0.2)
+CARDBOARD_LEVELS = (0.1, 0.35, 0.55, 0.2, 0.45, 0.3)
 
 
 class ShelfScript:
