@@ -2,16 +2,16 @@
 `rfid-pose fleet`, and a station's REST/websocket figures with MQTT on versus off, in the same run.
 
 1. Fleet: `--stations` (200) plain MQTT clients x `--boxes` (5) boxes, each box's pose published at
-   `--rate` (10 Hz) retained at `--qos` (1), from a separate process (gmqtt, spread evenly over the
-   period), through a private Mosquitto (Debian's, loopback) into `rfid-pose fleet` in its own
-   process. Printed: pose messages/s sent and taken by the fleet view (its /metrics counter) over
-   the window; pose change -> fleet websocket latency (a client subscribed to `--probes` EPCs;
-   receive time - the pose's `captured_at`, which the publisher sets when it sends) and pose change
-   -> fleet `GET /pose` latency (one EPC polled every 2 ms on a keep-alive connection: when the
-   answer shows a new frame, receive time - `captured_at`; includes up to 2 ms of polling);
-   p50/p99 of each; CPU used by fleet, broker and publishers; then fleet memory per known EPC
-   (RSS growth while `--distinct` (20,000) new EPCs arrive, divided by their number).
-   Targets: 10,000 pose messages/s into the fleet view with p99 <= 50 ms.
+   `--rate` (10 Hz) retained at `--qos` (1), from a separate process (benchmarks/mqtt_load.py: one real
+   MQTT connection per station; PUBACKs counted), spread evenly over the period, through a private
+   Mosquitto (Debian's, loopback) into `rfid-pose fleet` in its own process. Printed: pose messages/s
+   sent and taken by the fleet view (its /metrics counter) over the window; pose change -> fleet
+   websocket latency (a client subscribed to `--probes` EPCs; receive time - the pose's `captured_at`,
+   which the publisher sets when it sends) and pose change -> fleet `GET /pose` latency (one EPC polled
+   every 2 ms on a keep-alive connection: when the answer shows a new frame, receive time -
+   `captured_at`; includes up to 2 ms of polling); p50/p99 of each; CPU used by fleet, broker and
+   publishers; then fleet memory per known EPC (RSS growth while `--distinct` (20,000) new EPCs arrive,
+   divided by their number). Targets: 10,000 pose messages/s into the fleet view with p99 <= 50 ms.
 2. Station: the websocket benchmark's server (bench_ws.py --serve: the real app, a pose stored 30
    times/s) with RFID_POSE_MQTT__URL unset and set (to the same Mosquitto), alternating off/on/off/on:
    `GET /pose/{epc}` latency at a fixed 1,000 req/s (service_common.open_loop) and websocket latency
@@ -104,71 +104,72 @@ POSE_TEMPLATE = (
 
 
 async def publish(args: argparse.Namespace) -> None:
-    from gmqtt import Client
-    from gmqtt.mqtt.constants import MQTTv311
+    from mqtt_load import connect
 
     host, port = args.mqtt.removeprefix("mqtt://").split(":")
     clients = []
-    for s in range(args.stations):
-        c = Client(f"bench-station-{args.first + s}-{os.getpid()}")
-        clients.append(c)
-    for i in range(0, len(clients), 25):
-        await asyncio.gather(
-            *(c.connect(host, int(port), keepalive=60, version=MQTTv311) for c in clients[i : i + 25])
+    for i in range(0, args.stations, 25):
+        clients += await asyncio.gather(
+            *(
+                connect(host, int(port), f"bench-station-{args.first + s}-{os.getpid()}", args.qos)
+                for s in range(i, min(i + 25, args.stations))
+            )
         )
     print("ready", flush=True)
-    names = [f"bench-{args.first + s:04d}" for s in range(args.stations)]
+    names = [f"bench-{args.first + s:04d}".encode() for s in range(args.stations)]
     topics = [
-        [f"{PREFIX}/{names[s]}/pose/{epc_of(args.first + s, b)}" for b in range(args.boxes)]
+        [f"{PREFIX}/{names[s].decode()}/pose/{epc_of(args.first + s, b)}" for b in range(args.boxes)]
         for s in range(args.stations)
     ]
-    epcs = [[epc_of(args.first + s, b) for b in range(args.boxes)] for s in range(args.stations)]
+    epcs = [[epc_of(args.first + s, b).encode() for b in range(args.boxes)] for s in range(args.stations)]
+    template = POSE_TEMPLATE.encode()
     if args.distinct:
         # Memory phase: `distinct` EPCs never seen before, once each, from the first client.
         c = clients[0]
-        now = datetime.now(UTC).isoformat().replace("+00:00", "Z")
-        for k in range(args.distinct):
-            epc = f"3034257BF8{k:014X}"
-            c.publish(
-                f"{PREFIX}/{names[0]}/pose/{epc}",
-                (POSE_TEMPLATE % (epc, 1.0, now, 1, names[0])).encode(),
-                qos=args.qos,
-                retain=True,
-            )
+        now = datetime.now(UTC).isoformat().replace("+00:00", "Z").encode()
+        for k in range(0, args.distinct, 50):
+            batch = []
+            for j in range(k, min(k + 50, args.distinct)):
+                epc = f"3034257BF8{j:014X}"
+                topic = f"{PREFIX}/{names[0].decode()}/pose/{epc}"
+                batch.append((topic, template % (epc.encode(), 1.0, now, 1, names[0])))
+            c.publish(batch)
             if k % 500 == 0:
                 await asyncio.sleep(0.01)
         await asyncio.sleep(2)
-        print(json.dumps({"sent": args.distinct}), flush=True)
+        sent = c.sent
     else:
         period = 1.0 / args.rate
         slot = period / args.stations  # station s publishes its boxes at s * slot into each period
         start = time.perf_counter() + 0.1
         end = start + args.seconds
-        sent = 0
-        frame = 0
         k = 0  # index of the next (period, station) slot
         while True:
             now = time.perf_counter()
             if now >= end:
                 break
             due_until = int((now - start) / slot)
-            stamp = datetime.now(UTC).isoformat().replace("+00:00", "Z")
+            stamp = datetime.now(UTC).isoformat().replace("+00:00", "Z").encode()
             while k <= due_until:
                 s = k % args.stations
                 frame = k // args.stations
-                for b in range(args.boxes):
-                    body = POSE_TEMPLATE % (epcs[s][b], 200.0 + (frame % 100) * 0.1, stamp, frame, names[s])
-                    clients[s].publish(topics[s][b], body.encode(), qos=args.qos, retain=True)
-                    sent += 1
+                x = 200.0 + (frame % 100) * 0.1
+                clients[s].publish(
+                    [
+                        (topics[s][b], template % (epcs[s][b], x, stamp, frame, names[s]))
+                        for b in range(args.boxes)
+                    ]
+                )
                 k += 1
             await asyncio.sleep(0.002)
         elapsed = time.perf_counter() - start
-        await asyncio.sleep(1.0)
-        print(
-            json.dumps({"sent": sent, "seconds": round(elapsed, 2), "rate": round(sent / elapsed)}),
-            flush=True,
-        )
+        sent = sum(c.sent for c in clients)
     await asyncio.gather(*(c.disconnect() for c in clients), return_exceptions=True)
+    acked = sum(c.acked for c in clients)
+    report: dict[str, object] = {"sent": sent, "acked": acked if args.qos else None}
+    if not args.distinct:
+        report |= {"seconds": round(elapsed, 2), "rate": round(sent / elapsed)}
+    print(json.dumps(report), flush=True)
 
 
 # -- measurements ----------------------------------------------------------------------------------
@@ -423,7 +424,12 @@ def main() -> None:
     parser.add_argument("--skip-station", action="store_true")
     args = parser.parse_args()
     if args.publish:
-        asyncio.run(publish(args))
+        try:
+            import uvloop  # the service's own loop (uvicorn[standard]); a cheaper load generator
+        except ImportError:
+            asyncio.run(publish(args))
+        else:
+            uvloop.run(publish(args))
         return
     args.distinct = args.memory_epcs
     print(f"machine: {machine()}", flush=True)

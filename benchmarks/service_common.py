@@ -34,7 +34,7 @@ class Child:
             stdout=subprocess.PIPE,
             stderr=subprocess.DEVNULL,
             stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
-            env={**os.environ, **(env or {})},
+            env=child_env(env),
             text=True,
         )
         assert self.popen.stdout is not None
@@ -64,6 +64,14 @@ class Child:
                 self.popen.kill()
                 self.popen.wait()
         return self.popen.returncode
+
+
+def child_env(extra: dict[str, str] | None = None) -> dict[str, str]:
+    """This environment for a child process, with this checkout first on PYTHONPATH: a child
+    (`python -m app`, `bench_ws.py --serve`) must import the `app` next to the benchmark, whether or
+    not the package is installed, and never another checkout's installed copy."""
+    paths = [str(REPO), *(p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p)]
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(dict.fromkeys(paths)), **(extra or {})}
 
 
 def wait_http(

@@ -46,6 +46,11 @@ def _collect(fleet: Fleet, hub: Hub) -> Iterator[Any]:
     yield counter("fleet_messages_received", "MQTT messages received", view.received)
     yield counter("fleet_messages_unchanged", "messages repeating what the view holds", view.unchanged)
     yield counter("fleet_messages_superseded", "poses older than another station's", view.superseded)
+    yield counter(
+        "fleet_messages_reserialised",
+        "poses only pydantic's lenient JSON mode accepted, or naming another station: stored re-serialised",
+        view.reserialised,
+    )
     yield labelled_counter("fleet_messages_rejected", "bad messages by kind", "kind", dict(view.rejected))
     yield gauge("fleet_stations", "stations seen", len(view.stations))
     yield gauge(

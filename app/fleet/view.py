@@ -13,7 +13,10 @@ the pose store's `max_entries`, longest-departed first), not by stations × EPCs
   arrives first, also when the fleet view starts and gets all retained messages at once.
 
 Bad messages (not JSON, not a Pose, an EPC that is not the topic's) are counted by kind and logged
-(the first of each kind loudly, then at debug), never stored.
+(the first of each kind loudly, then at debug), never stored. Every message is checked against the
+whole Pose schema (app.fleet.pose_decoder: msgspec first, pydantic for what it refuses); a message
+only pydantic's lenient mode accepts (`"side": "1"`), or whose `station` is not the topic's, is
+stored re-serialised, so what the fleet serves is always canonical Pose JSON.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from app.epc import InvalidEpc, normalize_epc
+from app.fleet.pose_decoder import PoseDecoder
 from app.models import Pose
 from app.mqtt.topics import parse_topic, rfc3339
 from app.service.pose_store import PoseStore, StoredPose
@@ -65,7 +69,7 @@ class StationState:
 
 class FleetPoses(PoseStore):
     """The fleet's pose store: entries are the stations' own JSON bytes, stored as received (no
-    re-serialisation on the hot path), beside a slim Pose (`_slim`); the routes, the websocket and the
+    re-serialisation on the hot path), beside a slim Pose (`slim_pose`); the routes, the websocket and the
     middleware read it like a station's store."""
 
     def adopt(self, stored: StoredPose) -> None:
@@ -77,16 +81,32 @@ class FleetPoses(PoseStore):
             self._on_change(stored)
 
 
-def _slim(pose: Pose) -> Pose:
-    """The fields the fleet's readers look at (routes, websocket, eviction), of a validated pose:
-    the stored JSON bytes are the answer, and a full Pose model costs about 6 KB per EPC."""
-    return Pose.model_construct(
-        epc=pose.epc,
-        station=pose.station,
-        present=pose.present,
-        status=pose.status,
-        captured_at=pose.captured_at,
+SLIM_FIELDS = ("epc", "station", "present", "status", "captured_at")
+_new_pose = Pose.__new__
+_set = object.__setattr__
+# What model_construct does for these five fields, without its walk over every field's default
+# (about 19 µs per message, more than the check itself); only for a plain model like Pose.
+_PLAIN_MODEL = not Pose.__private_attributes__ and not Pose.__pydantic_post_init__
+
+
+def slim_pose(epc: str, station: str, present: bool, status: str, captured_at: datetime | None) -> Pose:
+    """The fields the fleet's readers look at (routes, websocket, eviction), of a checked pose: the
+    stored JSON bytes are the answer, and a full Pose model costs about 6 KB per EPC. The other
+    fields are not set (reading one raises AttributeError)."""
+    if not _PLAIN_MODEL:
+        return Pose.model_construct(
+            epc=epc, station=station, present=present, status=status, captured_at=captured_at
+        )
+    slim = _new_pose(Pose)
+    _set(
+        slim,
+        "__dict__",
+        {"epc": epc, "station": station, "present": present, "status": status, "captured_at": captured_at},
     )
+    _set(slim, "__pydantic_fields_set__", set(SLIM_FIELDS))
+    _set(slim, "__pydantic_extra__", None)
+    _set(slim, "__pydantic_private__", None)
+    return slim
 
 
 class FleetView:
@@ -107,6 +127,8 @@ class FleetView:
         self.received = 0
         self.unchanged = 0  # a station's repeat of what the view holds (retained messages after a reconnect)
         self.superseded = 0  # a pose older than another station's newer one of the same EPC
+        self.reserialised = 0  # accepted by pydantic's lenient mode only, or naming another station
+        self._decoder = PoseDecoder()
         self.rejected: Counter[str] = Counter()
         self._rank_time: dict[str, float] = {}  # EPC -> the time its stored pose is ranked by
 
@@ -130,6 +152,12 @@ class FleetView:
         if current is not None and current.pose.station == ref.station and current.json == payload:
             self.unchanged += 1  # a retained message replayed after a reconnect: validated already
             return False
+        checked = self._decoder.decode(payload)
+        if checked is not None and checked.station == ref.station:  # the common case: stored as is
+            if checked.epc != epc:
+                return self._reject("epc", f"{topic}: the pose is of EPC {checked.epc}, not the topic's")
+            slim = slim_pose(epc, ref.station, checked.present, checked.status, checked.captured_at)
+            return self._pose(ref.station, epc, slim, payload)
         try:
             pose = Pose.model_validate_json(payload)
         except ValidationError as exc:
@@ -138,17 +166,18 @@ class FleetView:
             return self._reject("pose", f"{topic}: not a Pose JSON ({where}: {first.get('msg')})")
         if pose.epc != epc:
             return self._reject("epc", f"{topic}: the pose is of EPC {pose.epc}, not the topic's")
-        body = payload
-        if pose.station != ref.station:  # the topic names the station; the body must agree
-            pose = pose.model_copy(update={"station": ref.station})
-            body = pose.model_dump_json().encode()
-        return self._pose(ref.station, epc, pose, body)
+        # Lenient JSON (or a body naming another station than the topic, which names it): served
+        # re-serialised, so readers get canonical Pose JSON.
+        self.reserialised += 1
+        pose = pose.model_copy(update={"station": ref.station})
+        body = pose.model_dump_json().encode()
+        slim = slim_pose(epc, ref.station, pose.present, pose.status, pose.captured_at)
+        return self._pose(ref.station, epc, slim, body)
 
     def _pose(self, station: str, epc: str, pose: Pose, body: bytes) -> bool:
         self._known(station)
-        now = self.clock()
         current = self.store.get(epc)
-        at = pose.captured_at.timestamp() if pose.captured_at is not None else now
+        at = pose.captured_at.timestamp() if pose.captured_at is not None else self.clock()
         if current is not None:
             if current.pose.station == station:
                 if current.json == body:
@@ -160,7 +189,7 @@ class FleetView:
                 self.superseded += 1
                 return False
         self._rank_time[epc] = at
-        self.store.adopt(StoredPose(_slim(pose), body, time.monotonic(), None))
+        self.store.adopt(StoredPose(pose, body, time.monotonic(), None))
         if len(self._rank_time) > len(self.store) + 1024:  # the store evicted some: forget their times
             self._rank_time = {k: v for k, v in self._rank_time.items() if self.store.get(k) is not None}
         return True
