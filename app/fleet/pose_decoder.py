@@ -17,9 +17,8 @@ tests/test_fleet_pose_decoder.py checks both agree on valid and on hostile input
 from __future__ import annotations
 
 import types
-from dataclasses import dataclass
 from datetime import datetime
-from typing import Annotated, Any, Literal, Union, get_args, get_origin
+from typing import Annotated, Any, Literal, Protocol, Union, get_args, get_origin
 
 import annotated_types as at
 import msgspec
@@ -82,9 +81,9 @@ def _convert(kind: Any, made: dict[type[BaseModel], Any], bounds: dict[str, Any]
     raise TypeError(f"type {kind!r} is not derived")
 
 
-@dataclass(frozen=True, slots=True)
-class CheckedPose:
-    """The fields the fleet view decides with, of a message that passed the whole Pose check."""
+class CheckedPose(Protocol):
+    """The fields the fleet view decides with, of a message that passed the whole Pose check (the
+    decoded Struct itself: copying them out would cost more than the check of some fields)."""
 
     epc: str | None
     station: str | None
@@ -102,7 +101,7 @@ class PoseDecoder:
 
     def decode(self, payload: bytes) -> CheckedPose | None:
         try:
-            p = self._decoder.decode(payload)
+            checked: CheckedPose = self._decoder.decode(payload)
         except msgspec.DecodeError:  # not JSON, or (its subclass ValidationError) not a Pose
             return None
-        return CheckedPose(p.epc, p.station, p.present, p.status, p.captured_at)
+        return checked

@@ -31,7 +31,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-from app.epc import InvalidEpc, normalize_epc
+from app.epc import InvalidEpc, is_epc, normalize_epc
 from app.fleet.pose_decoder import PoseDecoder
 from app.models import Pose
 from app.mqtt.topics import parse_topic, rfc3339
@@ -73,10 +73,12 @@ class FleetPoses(PoseStore):
     middleware read it like a station's store."""
 
     def adopt(self, stored: StoredPose) -> None:
-        assert stored.pose.epc is not None
-        self._entries[stored.pose.epc] = stored
-        self._entries.move_to_end(stored.pose.epc)
-        self._evict()
+        epc = stored.pose.epc
+        assert epc is not None
+        self._entries[epc] = stored
+        self._entries.move_to_end(epc)
+        if len(self._entries) > self.max_entries:
+            self._evict()
         if self._on_change is not None:
             self._on_change(stored)
 
@@ -131,6 +133,7 @@ class FleetView:
         self._decoder = PoseDecoder()
         self.rejected: Counter[str] = Counter()
         self._rank_time: dict[str, float] = {}  # EPC -> the time its stored pose is ranked by
+        self._evicted_seen = 0  # store.evicted when _rank_time was last pruned
 
     # -- feeding ---------------------------------------------------------------------------------
 
@@ -145,7 +148,7 @@ class FleetView:
         if not payload:
             return False  # a retained message cleared by an operator: the view keeps what it knows
         try:
-            epc = normalize_epc(ref.epc)
+            epc = ref.epc if is_epc(ref.epc) else normalize_epc(ref.epc)
         except InvalidEpc:
             return self._reject("epc", f"{topic}: the last level is not an EPC")
         current = self.store.get(epc)
@@ -157,7 +160,7 @@ class FleetView:
             if checked.epc != epc:
                 return self._reject("epc", f"{topic}: the pose is of EPC {checked.epc}, not the topic's")
             slim = slim_pose(epc, ref.station, checked.present, checked.status, checked.captured_at)
-            return self._pose(ref.station, epc, slim, payload)
+            return self._pose(ref.station, epc, slim, payload, current)
         try:
             pose = Pose.model_validate_json(payload)
         except ValidationError as exc:
@@ -172,11 +175,10 @@ class FleetView:
         pose = pose.model_copy(update={"station": ref.station})
         body = pose.model_dump_json().encode()
         slim = slim_pose(epc, ref.station, pose.present, pose.status, pose.captured_at)
-        return self._pose(ref.station, epc, slim, body)
+        return self._pose(ref.station, epc, slim, body, current)
 
-    def _pose(self, station: str, epc: str, pose: Pose, body: bytes) -> bool:
+    def _pose(self, station: str, epc: str, pose: Pose, body: bytes, current: StoredPose | None) -> bool:
         self._known(station)
-        current = self.store.get(epc)
         at = pose.captured_at.timestamp() if pose.captured_at is not None else self.clock()
         if current is not None:
             if current.pose.station == station:
@@ -190,7 +192,8 @@ class FleetView:
                 return False
         self._rank_time[epc] = at
         self.store.adopt(StoredPose(pose, body, time.monotonic(), None))
-        if len(self._rank_time) > len(self.store) + 1024:  # the store evicted some: forget their times
+        if self.store.evicted - self._evicted_seen > 1024:  # forget the times of the evicted EPCs
+            self._evicted_seen = self.store.evicted
             self._rank_time = {k: v for k, v in self._rank_time.items() if self.store.get(k) is not None}
         return True
 

@@ -7,10 +7,11 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import re
-from dataclasses import dataclass
 from datetime import UTC, datetime
+from typing import NamedTuple
 
 STATION_RE = re.compile(r"[A-Za-z0-9_-]+")
 
@@ -31,25 +32,25 @@ def status_filter(prefix: str) -> str:
     return f"{prefix}/+/status"
 
 
-@dataclass(frozen=True, slots=True)
-class TopicRef:
-    """What a topic under the prefix names: a station's status (`epc` None) or one EPC's pose."""
+class TopicRef(NamedTuple):
+    """What a topic under the prefix names: a station's status (`epc` None) or one EPC's pose (a
+    tuple: one is made per message the fleet view takes, and a frozen dataclass costs 4x more)."""
 
     station: str
     epc: str | None
 
 
+@functools.lru_cache(maxsize=16)
+def _topic_re(prefix: str) -> re.Pattern[str]:
+    # One match per message (the fleet view parses 10,000 topics/s): group 2 is the EPC level of a
+    # pose topic, absent for a status topic.
+    return re.compile(re.escape(prefix) + r"/([A-Za-z0-9_-]+)/(?:status|pose/([^/]+))")
+
+
 def parse_topic(prefix: str, topic: str) -> TopicRef | None:
     """The station (and EPC) a topic names, or None when it is not one of SPEC §14's topics."""
-    head = prefix + "/"
-    if not topic.startswith(head):
-        return None
-    levels = topic[len(head) :].split("/")
-    if len(levels) == 2 and levels[1] == "status" and STATION_RE.fullmatch(levels[0]):
-        return TopicRef(levels[0], None)
-    if len(levels) == 3 and levels[1] == "pose" and STATION_RE.fullmatch(levels[0]) and levels[2]:
-        return TopicRef(levels[0], levels[2])
-    return None
+    m = _topic_re(prefix).fullmatch(topic)
+    return None if m is None else TopicRef(m[1], m[2])
 
 
 def rfc3339(moment: datetime | None = None) -> str:
