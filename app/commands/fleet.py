@@ -35,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=250_000,
         metavar="N",
-        help="EPCs kept at most (about 2.2 KB each; the longest-departed go first; default %(default)s)",
+        help="EPCs kept at most (about 2 KB each; the longest-departed go first; default %(default)s)",
     )
     parser.add_argument("--config", type=Path, metavar="FILE", help="TOML settings (env vars override it)")
     parser.add_argument("--host", help="address to listen on (default: RFID_POSE_HTTP__HOST or 127.0.0.1)")

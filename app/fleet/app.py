@@ -71,7 +71,7 @@ def create_fleet_app(settings: Settings, *, subscribe_qos: int = 0, max_epcs: in
     after a broken connection the retained messages replayed on resubscribing are the stations' final
     state; QoS 1 would add one PUBACK (a send() system call) per received message, about half of
     the fleet view's CPU per message in benchmarks/bench_fleet.py. `max_epcs` bounds the pose store
-    (about 2.2 KB per EPC; past it the longest-departed EPCs are forgotten first)."""
+    (about 2 KB per EPC; past it the longest-departed EPCs are forgotten first)."""
     if settings.mqtt.url is None:
         raise SettingsError(
             "the fleet view needs a broker: give --mqtt mqtt://host:1883 (or RFID_POSE_MQTT__URL)"
