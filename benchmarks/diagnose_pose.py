@@ -29,6 +29,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from app.pose.blurred import paper_or_ink
 from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
 from app.pose.estimate import (
@@ -87,7 +88,9 @@ def stats_check(stat: np.ndarray, shape: tuple[int, int], cell_px, options: Visi
     return None
 
 
-def trace_check(labels, lab, stat, options: VisionOptions) -> tuple[str | None, Candidate | None]:
+def trace_check(
+    labels, lab, stat, options: VisionOptions, min_holes: int = 1
+) -> tuple[str | None, Candidate | None]:
     """`isolate._trace` with the reason of its rejection."""
     x, y, w, h, _ = (int(v) for v in stat)
     x0, y0 = max(x - 1, 0), max(y - 1, 0)
@@ -107,7 +110,7 @@ def trace_check(labels, lab, stat, options: VisionOptions) -> tuple[str | None, 
         if cv2.contourArea(contours[child]) >= _MIN_HOLE_FRACTION * farea:
             holes += 1
         child = int(hier[child][0])
-    if holes < 1:
+    if holes < min_holes:
         return "no hole", None
     if holes > options.max_holes:
         return f"holes {holes}", None
@@ -126,9 +129,9 @@ def trace_check(labels, lab, stat, options: VisionOptions) -> tuple[str | None, 
     return None, Candidate((x, y, w, h), outline, farea, holes, (cx, cy), theta, long_px, short_px)
 
 
-def follow(binary, quad, grey, cal, fit_dims, supports, cell_px, threshold, options, box, uv):
+def follow(binary, min_holes, quad, grey, cal, fit_dims, supports, cell_px, threshold, options, box, uv):
     """(stage, detail) of the pattern at `quad` in one binary image."""
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8, ltype=cv2.CV_32S)
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8, ltype=cv2.CV_32S)
     qmask = np.zeros(binary.shape, np.uint8)
     cv2.fillConvexPoly(qmask, np.round(quad * 16).astype(np.int32), 1, shift=4)
     q_area = int(qmask.sum())
@@ -138,7 +141,6 @@ def follow(binary, quad, grey, cal, fit_dims, supports, cell_px, threshold, opti
         return "broken", "no white inside"
     lab = int(np.bincount(inside).argmax())
     # The component filled: its own pixels plus the holes it encloses inside the outline.
-    x, y, w, h, area = (int(v) for v in stats[lab])
     comp = (labels == lab).astype(np.uint8)
     cnts, _ = cv2.findContours(comp, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     filled = np.zeros_like(comp)
@@ -148,11 +150,11 @@ def follow(binary, quad, grey, cal, fit_dims, supports, cell_px, threshold, opti
     if cover < 0.5:
         return "broken", f"covers {cover:.0%}"
     if spill > 0.6:
-        return "merged", f"spills {10 * round(10 * spill)} %"
+        return "merged", f"spills {spill:.0%}"
     why = stats_check(stats[lab], binary.shape, cell_px, options)
     if why:
         return "stats", why
-    why, cand = trace_check(labels, lab, stats[lab], options)
+    why, cand = trace_check(labels, lab, stats[lab], options, min_holes)
     if why or cand is None:
         return "trace", why or "?"
     window = Window.around(grey, cand.bbox, margin=4)
@@ -166,6 +168,8 @@ def follow(binary, quad, grey, cal, fit_dims, supports, cell_px, threshold, opti
 
 def heavy(reason: str) -> str:
     """A rejection reason without its numbers, for counting."""
+    if reason.startswith(("spills", "covers")):
+        return reason.split()[0]
     for key in ("cells unreadable", "shape off", "sides ", "size fits none", "no edge", "outline not"):
         if key in reason:
             return key.strip()
@@ -185,7 +189,7 @@ def main() -> None:
     stages: collections.Counter[str] = collections.Counter()
     details: collections.Counter[str] = collections.Counter()
     heights: collections.Counter[str] = collections.Counter()
-    z_err: list[tuple[float, str, int, int]] = []
+    z_err: list[tuple] = []
     visible = posed = 0
     for k in range(args.frames):
         seed = 50_000 + 1000 * args.seed + k
@@ -203,8 +207,9 @@ def main() -> None:
         scales = [math.sqrt(on_surface[0] * on_surface[1])]
         if on_surface[0] < 0.7 * scales[0]:
             scales.append(on_surface[0])
-        passes = [("otsu", binarize(grey, threshold), threshold)]
-        passes += [(f"local {s:.1f}", local_binary(grey, s), -1.0) for s in scales]
+        passes = [("otsu", binarize(grey, threshold), 1, threshold)]
+        passes += [(f"local {s:.1f}", local_binary(grey, s), 1, -1.0) for s in scales]
+        passes.append(("paper/ink", paper_or_ink(grey, scales[0]), 0, -1.0))
         for i, box in enumerate(scene.boxes):
             if not shelf_render.fully_visible(scene, i):
                 continue
@@ -225,20 +230,22 @@ def main() -> None:
                     heights[kind] += 1
                     if abs(dz) > 3.0:
                         heights[f"{kind}, |z err| > 3 mm"] += 1
-                        z_err.append((dz, kind, seed, i))
+                        z_err.append(
+                            (dz, kind, seed, i, box.support, fit.support, fit.z_measured, fit.z_sigma, box.h)
+                        )
                 continue
             quad = outline_quad(scene, i)
             best = ("broken", "", "")
             seen = []
-            for name, binary, thr in passes:
+            for name, binary, min_holes, thr in passes:
                 stage, detail = follow(
-                    binary, quad, grey, cal, fit_dims, supports, cell_px, thr, options, box, uv
+                    binary, min_holes, quad, grey, cal, fit_dims, supports, cell_px, thr, options, box, uv
                 )
                 seen.append(f"{name}: {stage} ({detail})")
                 if STAGES.index(stage) >= STAGES.index(best[0]):
                     best = (stage, detail, name)
             stages[best[0]] += 1
-            details[f"{best[0]}: {heavy(best[1])}"] += 1
+            details[f"{best[0]}: {heavy(best[1])} ({best[2].split()[0]})"] += 1
             if args.verbose:
                 c = shelf_render.cell(box.dims, box.side_up)
                 px = math.dist(quad[0], quad[1]) / PATTERN_LONG_CELLS
@@ -257,8 +264,14 @@ def main() -> None:
     for d, c in details.most_common():
         print(f"    {c:3d}  {d}")
     print("posed heights:", dict(heights))
-    for dz, kind, seed, i in sorted(z_err, key=lambda t: -abs(t[0])):
-        print(f"  seed {seed} box {i}: {kind} z err {dz:+.1f} mm")
+    for dz, kind, seed, i, true_support, support, z_meas, z_sigma, h in sorted(
+        z_err, key=lambda t: -abs(t[0])
+    ):
+        print(
+            f"  seed {seed} box {i}: {kind} z err {dz:+.1f} mm "
+            f"(support {support:.1f}, truth {true_support:.1f}; "
+            f"up face measured {z_meas:.1f} ± {z_sigma:.1f}, truth {true_support + h:.1f})"
+        )
 
 
 if __name__ == "__main__":

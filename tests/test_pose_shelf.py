@@ -91,14 +91,9 @@ def test_cardboard_shades_on_metal_and_wood(shade, shelf):
         Look(vignetting=0.45, gradient=0.3, gradient_dir=20.0),
         Look(glare=70.0, glare_at=(0.3, 0.45), glare_radius=0.1),
         Look(blur=0.7, noise=4.0),
-        pytest.param(
-            Look(blur=0.9, noise=4.0),
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="known limit: a 2 px frame between a black cell and bright (160) cardboard, "
-                "blurred by 0.9 px, breaks or grows a sliver; its 9 px cells are missed",
-            ),
-        ),
+        # A 2 px frame between a black cell and bright (160) cardboard, blurred by 0.9 px, breaks:
+        # found by the paper-or-ink pass (app.pose.blurred).
+        Look(blur=0.9, noise=4.0),
         Look(jpeg=60, noise=3.0),
         Look(gain=0.6, offset=35.0, noise=5.0),
         Look(wb=(0.8, 1.0, 1.2), gain=0.9),

@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from app.models import DimsModel, Pose, PoseCandidate, PoseQuality, PoseUncertainty
+from app.pose.blurred import InferredRectangle, fit_rectangle_one_short_side, paper_or_ink
 from app.pose.calibration import Calibration, CalibrationError
 from app.pose.dims import Dims
 from app.pose.isolate import expected_cell_px, find_candidates_bounded, is_noise, local_binary
@@ -66,6 +67,14 @@ MAX_SIZE_ERROR = 0.2
 # Opposite sides of a pattern on a level face are parallel on its plane to a fraction of a degree;
 # a vertical face's pattern back-projected onto a level plane converges toward the camera's foot point.
 MAX_SKEW_DEG = 7.0
+# Above this fall spread (pixels) the outline's blur bias is no longer negligible; its uncertainty
+# grows by BLUR_BIAS_PER_PX pixels per pixel of spread beyond it (see `_blur_bias_px`).
+BLUR_BIAS_FROM_PX = 0.85
+BLUR_BIAS_PER_PX = 3.0
+BLUR_BIAS_MAX_PX = 0.5
+BLUR_BIAS_MEAN = 0.6  # the bias's mean outward shift, as a share of its uncertainty
+# A stack whose score is within this of another support's is not told apart from it (see _fits_by_size).
+SUPPORT_MARGIN = 1.0
 SUPPORT_SIGMAS = 3.0  # a feasible support this many standard uncertainties from the measured one snaps
 EDGE_BIAS_PX = 0.3  # per side: the blur bias of a thin white frame, which no averaging removes
 DEPTH_PENALTY = 2.0  # a fit's score: its distance in standard uncertainties, plus this per box under it
@@ -275,6 +284,10 @@ def _pose_pinhole(
     except CalibrationError as exc:
         return str(exc)
     rect = fit_rectangle(plane, edges.valid, roll, pattern_px)
+    if rect is None and edges.blur_px > BLUR_BIAS_FROM_PX:
+        # Heavy blur: the frame at the black end may show no edge at all (`app.pose.blurred`). On a
+        # sharp image a side without edge points is a broken blob, which another pass may find whole.
+        rect = fit_rectangle_one_short_side(plane, edges.valid, roll)
     if rect is None:
         return "outline not found to sub-pixel"
     black, white = edges.black, edges.white
@@ -316,7 +329,17 @@ def _pose_pinhole(
         fits = _fits_on_surface(rect, edges, calibration, dims_list, side, roll, pattern_px)
     else:
         fits = _fits_by_size(
-            rect, calibration, dims_list, side, cam_z, supports, px_per_unit, kept, aspect_err, quality
+            rect,
+            calibration,
+            dims_list,
+            side,
+            cam_z,
+            supports,
+            px_per_unit,
+            kept,
+            aspect_err,
+            quality,
+            spread_px=edges.blur_px,
         )
     if isinstance(fits, str):
         return fits
@@ -481,6 +504,7 @@ def _fits_by_size(
     kept: list[int],
     aspect_err: float,
     quality: dict[str, object],
+    spread_px: float = 0.0,
 ) -> list[Fit]:
     """The up face's height from the pattern's size (its physical size follows from each box's
     dimensions, its size on the plane Z = 0 scales with the distance to the camera), snapped to the
@@ -491,6 +515,20 @@ def _fits_by_size(
     side_sigma = math.sqrt(rms_px * rms_px / max(min(kept), 1) + EDGE_BIAS_PX * EDGE_BIAS_PX)
     sum_px = (rect.length + rect.width) * px_per_unit
     rel_sigma = 2.0 * side_sigma / sum_px
+    # Under heavy blur the thin frame's bias is only partly corrected, and what is left moves every
+    # side outward alike: four offsets that add up, not average out (`_blur_bias_px`).
+    # That bias is outward on average (BLUR_BIAS_MEAN of its uncertainty): the size is taken that
+    # much smaller, so that a stack above the truth does not win by it.
+    bias_px = _blur_bias_px(spread_px)
+    shrink = 1.0
+    if isinstance(rect, InferredRectangle):
+        # Its length is the width times 5.5 / 1.5: the size rests on the two long sides alone.
+        width_px = rect.width * px_per_unit
+        rel_sigma = math.hypot(math.sqrt(2.0) * side_sigma, 2.0 * bias_px) / width_px
+        shrink = 1.0 - 2.0 * BLUR_BIAS_MEAN * bias_px / width_px
+    elif bias_px > 0:
+        rel_sigma = math.hypot(2.0 * side_sigma, 4.0 * bias_px) / sum_px
+        shrink = 1.0 - 4.0 * BLUR_BIAS_MEAN * bias_px / sum_px
     fits: list[Fit] = []
     measured_best: Fit | None = None
     # An unknown support (a pallet, a box not given) is believed up to the height of a pile of every
@@ -500,19 +538,31 @@ def _fits_by_size(
     for i, dims in enumerate(dims_list):
         c = cell_size(dims, side)
         h = up_height(dims, side)
-        scale = (PATTERN_LONG_CELLS + PATTERN_SHORT_CELLS) * c / (rect.length + rect.width)
+        scale = (PATTERN_LONG_CELLS + PATTERN_SHORT_CELLS) * c / ((rect.length + rect.width) * shrink)
         z_meas = cam_z * (1.0 - scale)
         z_sigma = max((cam_z - z_meas) * rel_sigma, 1e-9)
         tol = SUPPORT_SIGMAS * z_sigma
         support_meas = z_meas - h
-        best: tuple[float, float, int] | None = None
-        for z_support, depth in supports[i]:
-            d = abs(support_meas - z_support)
-            if d <= tol:
-                score = d / z_sigma + DEPTH_PENALTY * depth  # fewer boxes under it: likelier
-                if best is None or score < best[0]:
-                    best = (score, z_support, depth)
-        if best is not None:
+        near = sorted(
+            (abs(support_meas - z_support) / z_sigma + DEPTH_PENALTY * depth, z_support, depth)
+            for z_support, depth in supports[i]
+            if abs(support_meas - z_support) <= tol  # fewer boxes under it: likelier
+        )
+        best = near[0] if near else None
+        if (
+            bias_px > 0
+            and best is not None
+            and best[2] > 0
+            and len(near) > 1
+            and near[1][0] < best[0] + SUPPORT_MARGIN
+        ):
+            # Two supports about as likely, the best a stack, and the size blurred (its bias only
+            # roughly known): snapping to either would be a guess; the height is reported as
+            # measured, with its uncertainty. On a sharp image the size's sigma is its error's.
+            fit = Fit(i, support_meas, "measured", 0.0, None, None)
+            fit.score, fit.z_measured, fit.z_sigma = best[0], z_meas, z_sigma
+            fits.append(fit)
+        elif best is not None:
             fit = Fit(i, best[1], "surface" if best[2] == 0 else "stack", 0.0, None, None)
             fit.score, fit.z_measured, fit.z_sigma = best[0], z_meas, z_sigma
             fits.append(fit)
@@ -536,6 +586,15 @@ def _fits_by_size(
     if not fits:
         quality["height_sigma"] = None
     return fits
+
+
+def _blur_bias_px(spread_px: float) -> float:
+    """The standard uncertainty (pixels, alike on every side) of the outline's residual blur bias,
+    for the fall spread `edge_points` measured: nil up to BLUR_BIAS_FROM_PX (the shelf sets' blur
+    measures 0.6-0.8 px there, and their sizes are right to 0.1 px), then growing with the spread
+    (on the harsh set, at 0.9-1.5 px, the sides sit 0.3 px outward on average, up to 1 px, the more
+    the thinner the frame), to BLUR_BIAS_MAX_PX."""
+    return min(BLUR_BIAS_MAX_PX, BLUR_BIAS_PER_PX * max(0.0, spread_px - BLUR_BIAS_FROM_PX))
 
 
 # --- thesis method ----------------------------------------------------------------------------------
@@ -725,17 +784,23 @@ def _analyse_shelf(
     scales = [math.sqrt(on_surface[0] * on_surface[1])]
     if on_surface[0] < 0.7 * scales[0]:
         scales.append(on_surface[0])
-    for scale in scales:
-        found = {
-            i: sum(any(f.dims_index == i for f in d.fits) for d in _distinct(detections)) for i in unique
-        }
+    # Last, for frames blurred past their patterns' frames: paper or ink against the cardboard, one
+    # solid blob per pattern (no holes to count; the pose judges it, `app.pose.blurred`).
+    passes: list[tuple[Callable[[], np.ndarray], int]] = [
+        (functools.partial(local_binary, grey, scale), 1) for scale in scales
+    ]
+    passes.append((functools.partial(paper_or_ink, grey, scales[0]), 0))
+    for make_binary, min_holes in passes:
+        # Counted by each pattern's likeliest box only: a pattern that several boxes' sizes explain
+        # (at some stack or measured height) does not stand in for all of them.
+        found = {i: sum(d.dims_index == i for d in _distinct(detections)) for i in unique}
         if all(found[i] >= wanted[i] for i in unique):
             break
         if is_noise(binary, counts[-1]):
             rejections.append(Rejection((0.0, 0.0), f"noise: {counts[-1]} blobs, not searched further"))
             break
-        binary = local_binary(grey, scale)
-        local = find_candidates_bounded(binary, cell_px, options, counts=counts)
+        binary = make_binary()
+        local = find_candidates_bounded(binary, cell_px, options, min_holes=min_holes, counts=counts)
         # A pattern already posed is not posed again from this pass's blob of it.
         local = [
             c

@@ -1,0 +1,139 @@
+"""Patterns whose white frame the blur has wiped out (SPEC §12: heavy blur, low contrast).
+
+The frame is a quarter of a cell wide: at 10 px cells, 2.5 px. Blurred by a Gaussian of 2 px between a
+black cell and the cardboard, its peak no longer rises above the cardboard, so the local-contrast
+binary of `app.pose.isolate` breaks the frame at every black cell: the white cells and the white end
+come out as separate blobs without holes, none shaped like a pattern. By eye the pattern is still
+plain: a bright bar with dark blots in it, both far from the cardboard's grey.
+
+So this pass looks for *paper or ink*: pixels well above or well below the local cardboard level (the
+median over a window of several cells, which a pattern of 5.5 x 1.5 cells cannot dominate), each side
+by at least a fraction of its local range. The white parts and the black cells of one pattern are then
+one solid blob (no holes: the cells are part of it); a closing of about half a cell fills the narrow
+neck where the ink's blur meets the frame's. The blob only proposes a candidate: the grey-level edge
+fit, the cell read (bit 0 white, bit 4 black, a valid side) and the size on the plane judge it as
+they judge every other candidate, so a label or a shadow it proposes is rejected there.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from app.pose.outline import Rectangle
+from app.pose.pattern import PATTERN_LONG_CELLS, PATTERN_SHORT_CELLS
+
+BETA = 0.3  # fraction of the local range (median to max, or median to min) a pixel must clear
+FLOOR = 10.0  # ... and at least this many grey levels: noisy flat cardboard stays background
+WINDOW_CELLS = 5.0  # the window of the cardboard's level: the pattern covers a third of it at most
+CLOSE_CELLS = 0.6  # closing diameter, in cells: fills the neck between a black cell and the frame
+_MAX_MEDIAN_KERNEL = 255  # OpenCV's limit for an 8-bit median filter
+
+
+def paper_or_ink(grey: np.ndarray, cell_px: float) -> np.ndarray:
+    """1 where a pixel is paper (well above the local cardboard level) or ink (well below it), after
+    a closing of `CLOSE_CELLS`; uint8, the size of `grey`. Local statistics on an image downsampled to
+    about a third of a cell per pixel, as in `app.pose.isolate.local_binary`, so the cost stays linear
+    in the pixels."""
+    h, w = grey.shape[:2]
+    down = max(1, int(cell_px / 3))
+    small = (
+        cv2.resize(grey, (max(1, w // down), max(1, h // down)), interpolation=cv2.INTER_AREA)
+        if down > 1
+        else grey
+    )
+    k = max(3, round(WINDOW_CELLS * cell_px / down) | 1)
+    level = cv2.medianBlur(small, min(k, _MAX_MEDIAN_KERNEL)).astype(np.float32)
+    kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))
+    brightest = cv2.dilate(small, kernel).astype(np.float32)
+    darkest = cv2.erode(small, kernel).astype(np.float32)
+    above = level + np.maximum(FLOOR, BETA * (brightest - level))
+    below = level - np.maximum(FLOOR, BETA * (level - darkest))
+    if down > 1:
+        above = cv2.resize(above, (w, h), interpolation=cv2.INTER_LINEAR)
+        below = cv2.resize(below, (w, h), interpolation=cv2.INTER_LINEAR)
+    g = cv2.GaussianBlur(grey, (3, 3), 0.8).astype(np.float32)
+    binary = ((g > above) | (g < below)).view(np.uint8)
+    size = max(3, round(CLOSE_CELLS * cell_px) | 1)
+    return cv2.morphologyEx(
+        binary, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
+    )
+
+
+@dataclass
+class InferredRectangle(Rectangle):
+    """A rectangle one of whose short sides was not seen: placed from the other short side at the
+    standard's length for the measured width (5.5 / 1.5 of it). Its length is no measurement, so the
+    pattern's size (its height) rests on the width alone."""
+
+
+def fit_rectangle_one_short_side(
+    points: np.ndarray, valid: np.ndarray, roll: int
+) -> InferredRectangle | None:
+    """The rectangle through edge points (4 x K x 2, sides roll and roll + 2 the long ones, as
+    `app.pose.outline.fit_rectangle` takes them) when both long sides and one short side have edge
+    points but the other short side has none: under heavy blur the frame at the end of bit 4 (always
+    black) shows no fall to the cardboard. The direction comes from the long sides (each side's
+    points about their own mean), the width from their offsets, the seen short side's offset from its
+    points; u points toward side roll + 1 as in `fit_rectangle`. None unless exactly that side is
+    missing (fewer than 3 points)."""
+    n = valid.sum(axis=1)
+    long_sides = (roll % 4, (roll + 2) % 4)
+    short_sides = ((roll + 1) % 4, (roll + 3) % 4)
+    if min(n[i] for i in long_sides) < 3:
+        return None
+    seen = [i for i in short_sides if n[i] >= 3]
+    if len(seen) != 1:
+        return None
+    good = seen[0]
+    means = {}
+    scatter = np.zeros((2, 2))
+    for i in (*long_sides, good):
+        p = points[i][valid[i]]
+        means[i] = p.mean(axis=0)
+        d = p - means[i]
+        c = d.T @ d
+        if i == good:  # a short side runs across u: turned a quarter turn (x, y -> -y, x)
+            c = np.array([[c[1, 1], -c[0, 1]], [-c[0, 1], c[0, 0]]])
+        scatter += c
+    a = 0.5 * math.atan2(2 * scatter[0, 1], scatter[0, 0] - scatter[1, 1])
+    u = np.array([math.cos(a), math.sin(a)])
+    nrm = np.array([-u[1], u[0]])
+    width = abs(float(nrm @ (means[long_sides[0]] - means[long_sides[1]])))
+    length = width * PATTERN_LONG_CELLS / PATTERN_SHORT_CELLS
+    across = 0.5 * float(nrm @ (means[long_sides[0]] + means[long_sides[1]]))
+    # The long sides' points lie between the two short sides: the missing one is on their far side.
+    mid_long = 0.5 * float(u @ (means[long_sides[0]] + means[long_sides[1]]))
+    at_good = float(u @ means[good])
+    toward = 1.0 if mid_long > at_good else -1.0
+    along = at_good + toward * length / 2
+    # u toward side roll + 1: from the centre that is the good side when good == roll + 1.
+    if (good == short_sides[0]) != (toward < 0):
+        u, nrm = -u, -nrm
+        along, across = -along, -across
+    centre = along * u + across * nrm
+    resid = []
+    for i in (*long_sides, good):
+        p = points[i][valid[i]] - means[i]
+        axis = u if i == good else nrm
+        resid.append(float(np.sqrt(np.mean((p @ axis) ** 2))))
+    dirs = []
+    for i in long_sides:
+        p = points[i][valid[i]] - means[i]
+        c = p.T @ p
+        dirs.append(0.5 * math.atan2(2 * c[0, 1], c[0, 0] - c[1, 1]))
+    skew = abs(dirs[0] - dirs[1]) % math.pi
+    skew = math.degrees(min(skew, math.pi - skew))
+    kept = valid.copy()
+    return InferredRectangle(
+        (float(centre[0]), float(centre[1])),
+        (float(u[0]), float(u[1])),
+        length,
+        width,
+        kept,
+        max(resid),
+        skew,
+    )
