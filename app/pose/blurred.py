@@ -23,13 +23,19 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from app.pose.isolate import find_candidates_bounded
 from app.pose.outline import Rectangle
 from app.pose.pattern import PATTERN_LONG_CELLS, PATTERN_SHORT_CELLS
+from app.pose.vision import Candidate, VisionOptions
 
 BETA = 0.3  # fraction of the local range (median to max, or median to min) a pixel must clear
 FLOOR = 10.0  # ... and at least this many grey levels: noisy flat cardboard stays background
 WINDOW_CELLS = 5.0  # the window of the cardboard's level: the pattern covers a third of it at most
 CLOSE_CELLS = 0.6  # closing diameter, in cells: fills the neck between a black cell and the frame
+# A pattern's ink share (black cells over paper and ink) lies between 1 and 4 of 8.25 cells; blur and
+# the bounding box's cardboard widen that a little either way.
+MIN_INK = 0.08
+MAX_INK = 0.6
 _MAX_MEDIAN_KERNEL = 255  # OpenCV's limit for an 8-bit median filter
 
 
@@ -38,6 +44,42 @@ def paper_or_ink(grey: np.ndarray, cell_px: float) -> np.ndarray:
     a closing of `CLOSE_CELLS`; uint8, the size of `grey`. Local statistics on an image downsampled to
     about a third of a cell per pixel, as in `app.pose.isolate.local_binary`, so the cost stays linear
     in the pixels."""
+    return _paper_and_ink(grey, cell_px)[0]
+
+
+def blurred_candidates(
+    grey: np.ndarray,
+    cell_px: float,
+    cell_range: tuple[float, float],
+    options: VisionOptions,
+    counts: list[int] | None = None,
+) -> tuple[np.ndarray, list[Candidate]]:
+    """The paper-or-ink binary and its pattern-like blobs (no holes required) that hold both paper
+    and ink as a pattern does: its black cells (bit 4 and up to three more) are 12-48 % of its area.
+    Tape, glare and the white of a label are paper alone, shadows and the shelf beside a box ink
+    alone: they are dropped here, before the pose's costlier tests."""
+    binary, paper, ink = _paper_and_ink(grey, cell_px)
+    cands = find_candidates_bounded(binary, cell_range, options, min_holes=0, counts=counts)
+    if not cands:
+        return binary, []
+    paper_sum = cv2.integral(paper)
+    ink_sum = cv2.integral(ink)
+    out = []
+    for cand in cands:
+        x, y, w, h = cand.bbox
+        p = _box_sum(paper_sum, x, y, w, h)
+        k = _box_sum(ink_sum, x, y, w, h)
+        if p > 0 and k > 0 and MIN_INK <= k / (p + k) <= MAX_INK:
+            out.append(cand)
+    return binary, out
+
+
+def _box_sum(integral: np.ndarray, x: int, y: int, w: int, h: int) -> int:
+    return int(integral[y + h, x + w] - integral[y, x + w] - integral[y + h, x] + integral[y, x])
+
+
+def _paper_and_ink(grey: np.ndarray, cell_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(paper or ink, closed; paper; ink), uint8 0/1 each."""
     h, w = grey.shape[:2]
     down = max(1, int(cell_px / 3))
     small = (
@@ -56,11 +98,11 @@ def paper_or_ink(grey: np.ndarray, cell_px: float) -> np.ndarray:
         above = cv2.resize(above, (w, h), interpolation=cv2.INTER_LINEAR)
         below = cv2.resize(below, (w, h), interpolation=cv2.INTER_LINEAR)
     g = cv2.GaussianBlur(grey, (3, 3), 0.8).astype(np.float32)
-    binary = ((g > above) | (g < below)).view(np.uint8)
+    paper = (g > above).view(np.uint8)
+    ink = (g < below).view(np.uint8)
     size = max(3, round(CLOSE_CELLS * cell_px) | 1)
-    return cv2.morphologyEx(
-        binary, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
-    )
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
+    return cv2.morphologyEx(paper | ink, cv2.MORPH_CLOSE, kernel), paper, ink
 
 
 @dataclass

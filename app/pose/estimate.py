@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from app.models import DimsModel, Pose, PoseCandidate, PoseQuality, PoseUncertainty
-from app.pose.blurred import InferredRectangle, fit_rectangle_one_short_side, paper_or_ink
+from app.pose.blurred import InferredRectangle, blurred_candidates, fit_rectangle_one_short_side
 from app.pose.calibration import Calibration, CalibrationError
 from app.pose.dims import Dims
 from app.pose.isolate import expected_cell_px, find_candidates_bounded, is_noise, local_binary
@@ -73,6 +73,9 @@ BLUR_BIAS_FROM_PX = 0.85
 BLUR_BIAS_PER_PX = 3.0
 BLUR_BIAS_MAX_PX = 0.5
 BLUR_BIAS_MEAN = 0.6  # the bias's mean outward shift, as a share of its uncertainty
+# The paper-or-ink pass runs where the posed patterns' edges spread wider than this (pixels): at a
+# render blur of 0.9 px (a spread of 0.78) a 2 px frame beside a black cell already breaks.
+BLURRED_PASS_FROM_PX = 0.75
 # A stack whose score is within this of another support's is not told apart from it (see _fits_by_size).
 SUPPORT_MARGIN = 1.0
 SUPPORT_SIGMAS = 3.0  # a feasible support this many standard uncertainties from the measured one snaps
@@ -786,21 +789,29 @@ def _analyse_shelf(
         scales.append(on_surface[0])
     # Last, for frames blurred past their patterns' frames: paper or ink against the cardboard, one
     # solid blob per pattern (no holes to count; the pose judges it, `app.pose.blurred`).
-    passes: list[tuple[Callable[[], np.ndarray], int]] = [
-        (functools.partial(local_binary, grey, scale), 1) for scale in scales
+    passes: list[Callable[[], tuple[np.ndarray, list[Candidate]]]] = [
+        functools.partial(_local_pass, grey, scale, cell_px, options, counts) for scale in scales
     ]
-    passes.append((functools.partial(paper_or_ink, grey, scales[0]), 0))
-    for make_binary, min_holes in passes:
-        # Counted by each pattern's likeliest box only: a pattern that several boxes' sizes explain
-        # (at some stack or measured height) does not stand in for all of them.
-        found = {i: sum(d.dims_index == i for d in _distinct(detections)) for i in unique}
+    blurred = functools.partial(blurred_candidates, grey, scales[0], cell_px, options, counts)
+    passes.append(blurred)
+    for run_pass in passes:
+        # A pattern that a box's size explains only at a measured height, and that is likelier some
+        # other box's, does not stand in for it (a blurred size fits several boxes that way).
+        found = {
+            i: sum(
+                any(f.dims_index == i and (f is d.fits[0] or f.support_kind != "measured") for f in d.fits)
+                for d in _distinct(detections)
+            )
+            for i in unique
+        }
         if all(found[i] >= wanted[i] for i in unique):
             break
+        if run_pass is blurred and not _blurred(detections):
+            break  # the patterns posed so far have sharp edges: no frame was blurred away
         if is_noise(binary, counts[-1]):
             rejections.append(Rejection((0.0, 0.0), f"noise: {counts[-1]} blobs, not searched further"))
             break
-        binary = make_binary()
-        local = find_candidates_bounded(binary, cell_px, options, min_holes=min_holes, counts=counts)
+        binary, local = run_pass()
         # A pattern already posed is not posed again from this pass's blob of it.
         local = [
             c
@@ -812,6 +823,24 @@ def _analyse_shelf(
         rejections += why
         traced += len(local)
     return FrameAnalysis(_distinct(detections), rejections, threshold, traced)
+
+
+def _blurred(detections: list[Detection]) -> bool:
+    """Whether the frame may be blurred past its patterns' frames: nothing posed yet, or the posed
+    patterns' edges spread wider than BLURRED_PASS_FROM_PX."""
+    spreads = [float(getattr(d.evidence, "spread_px", 0.0)) for d in detections if d.evidence is not None]
+    return not spreads or float(np.median(spreads)) > BLURRED_PASS_FROM_PX
+
+
+def _local_pass(
+    grey: np.ndarray,
+    scale: float,
+    cell_px: tuple[float, float],
+    options: VisionOptions,
+    counts: list[int],
+) -> tuple[np.ndarray, list[Candidate]]:
+    binary = local_binary(grey, scale)
+    return binary, find_candidates_bounded(binary, cell_px, options, counts=counts)
 
 
 def _few_edges(binary: np.ndarray) -> bool:
