@@ -1,13 +1,15 @@
 """Why the pose core misses a pattern: each fully visible up face that was not posed, classified by the
 stage that lost it, on the shelf renders of tests/shelf_render.py (the harsh set by default).
 
-For every pass the shelf path makes (the frame's Otsu threshold, then the local-contrast binaries of
-`app.pose.isolate` at each window scale), the white component that covers most of the pattern's true
-outline (projected from the scene's truth) is followed through the stages:
+For every pass the shelf path can make (the frame's Otsu threshold, the local-contrast binaries of
+`app.pose.isolate` at each window scale, the paper-or-ink binary of `app.pose.blurred` with its
+ink-share test; every pass here, whether or not the shelf path would have stopped before it), the
+component that covers most of the pattern's true outline (projected from the scene's truth) is
+followed through the stages:
 
 - `broken`: no component covers half of the outline's area (the frame is broken or swallowed);
 - `merged`: the component spills well outside the outline (fused with cardboard, a label, glare);
-- `stats: <check>`: rejected on its statistics before tracing (area, extent, border, fill);
+- `stats: <check>`: rejected on its statistics before tracing (area, extent, border, fill, ink share);
 - `trace: <check>`: rejected by the traced shape (holes, aspect, rectangularity, area);
 - `pose: <reason>`: traced, but the pose was rejected (no edge, cells unreadable, size fits no box...);
 - `posed elsewhere`: posed by this pass but not matched to the truth (centre off, wrong side).
@@ -29,7 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from app.pose.blurred import paper_or_ink
+from app.pose.blurred import MAX_INK, MIN_INK, _paper_and_ink
 from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
 from app.pose.estimate import (
@@ -129,7 +131,9 @@ def trace_check(
     return None, Candidate((x, y, w, h), outline, farea, holes, (cx, cy), theta, long_px, short_px)
 
 
-def follow(binary, min_holes, quad, grey, cal, fit_dims, supports, cell_px, threshold, options, box, uv):
+def follow(
+    binary, min_holes, shares, quad, grey, cal, fit_dims, supports, cell_px, threshold, options, box, uv
+):
     """(stage, detail) of the pattern at `quad` in one binary image."""
     _, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8, ltype=cv2.CV_32S)
     qmask = np.zeros(binary.shape, np.uint8)
@@ -154,6 +158,11 @@ def follow(binary, min_holes, quad, grey, cal, fit_dims, supports, cell_px, thre
     why = stats_check(stats[lab], binary.shape, cell_px, options)
     if why:
         return "stats", why
+    if shares is not None:  # the paper-or-ink pass: a pattern's share of ink (`blurred_candidates`)
+        x, y, w, h = (int(v) for v in stats[lab][:4])
+        p, k = (int(m[y : y + h, x : x + w].sum()) for m in shares)
+        if not (p and k and MIN_INK <= k / (p + k) <= MAX_INK):
+            return "stats", "ink share"
     why, cand = trace_check(labels, lab, stats[lab], options, min_holes)
     if why or cand is None:
         return "trace", why or "?"
@@ -209,7 +218,8 @@ def main() -> None:
             scales.append(on_surface[0])
         passes = [("otsu", binarize(grey, threshold), 1, threshold)]
         passes += [(f"local {s:.1f}", local_binary(grey, s), 1, -1.0) for s in scales]
-        passes.append(("paper/ink", paper_or_ink(grey, scales[0]), 0, -1.0))
+        paper_ink, paper, ink = _paper_and_ink(grey, scales[0])
+        passes.append(("paper/ink", paper_ink, 0, -1.0))
         for i, box in enumerate(scene.boxes):
             if not shelf_render.fully_visible(scene, i):
                 continue
@@ -239,7 +249,19 @@ def main() -> None:
             seen = []
             for name, binary, min_holes, thr in passes:
                 stage, detail = follow(
-                    binary, min_holes, quad, grey, cal, fit_dims, supports, cell_px, thr, options, box, uv
+                    binary,
+                    min_holes,
+                    (paper, ink) if name == "paper/ink" else None,
+                    quad,
+                    grey,
+                    cal,
+                    fit_dims,
+                    supports,
+                    cell_px,
+                    thr,
+                    options,
+                    box,
+                    uv,
                 )
                 seen.append(f"{name}: {stage} ({detail})")
                 if STAGES.index(stage) >= STAGES.index(best[0]):
