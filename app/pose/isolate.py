@@ -79,20 +79,21 @@ def local_binary(grey: np.ndarray, cell_px: float) -> np.ndarray:
     # Smoothing takes the edge off sensor noise, but would wipe out the frame of patterns whose cells
     # are only a few pixels (a frame of a pixel or two).
     smooth = cv2.GaussianBlur(grey, (3, 3), 0.8) if cell_px >= 8 else grey
-    down = max(1, int(cell_px / 3))
     h, w = grey.shape[:2]
-    small = (
-        cv2.resize(smooth, (max(1, w // down), max(1, h // down)), interpolation=cv2.INTER_AREA)
-        if down > 1
-        else smooth
-    )
+    down = max(1, min(int(cell_px / 3), w, h))
+    # Averaging whole down x down blocks: on the frame cut to a multiple of the block, INTER_AREA takes
+    # its integer-factor path, several times faster than its general one.
+    hc, wc = h - h % down, w - w % down
+    small = cv2.resize(smooth[:hc, :wc], (wc // down, hc // down), interpolation=cv2.INTER_AREA) if down > 1 else smooth
     k = max(3, round(WINDOW_CELLS * cell_px / down) | 1)
     kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))
     local_max = cv2.dilate(small, kernel).astype(np.float32)
     local_mean = cv2.blur(small.astype(np.float32), (k, k), borderType=cv2.BORDER_REFLECT)
     level = local_mean + np.maximum(FLOOR, BETA * (local_max - local_mean))
     if down > 1:
-        level = cv2.resize(level, (w, h), interpolation=cv2.INTER_LINEAR)
+        level = cv2.resize(level, (wc, hc), interpolation=cv2.INTER_LINEAR)
+        if (hc, wc) != (h, w):  # the last partial block takes its neighbour's level
+            level = cv2.copyMakeBorder(level, 0, h - hc, 0, w - wc, cv2.BORDER_REPLICATE)
     g = smooth.astype(np.float32)
     binary = (g > level).view(np.uint8)
     if cell_px >= 6:
@@ -119,14 +120,100 @@ def find_candidates_bounded(
     """The pattern-like white blobs of a binary image, in time bounded by its size: components are
     labelled in one linear pass and judged on their statistics before any is traced. `counts`, when
     given, gets the number of components appended (see `is_noise`)."""
+    if few_edges(binary):
+        return _candidates_from_contours(binary, cell_px, options, max_traced, min_holes, counts)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8, ltype=cv2.CV_32S)
     if counts is not None:
         counts.append(n - 1)
     if n <= 1:
         return []
     st = stats[1:]
-    x, y, bw, bh, area = st[:, 0], st[:, 1], st[:, 2], st[:, 3], st[:, 4]
-    h_img, w_img = binary.shape[:2]
+    idx = _plausible(st[:, 0], st[:, 1], st[:, 2], st[:, 3], st[:, 4], binary.shape, cell_px, options, max_traced)
+    out: list[Candidate] = []
+    for i in idx.tolist():
+        cand = _trace(labels, i + 1, stats[i + 1], options, min_holes)
+        if cand is not None:
+            out.append(cand)
+    return out
+
+
+def few_edges(binary: np.ndarray) -> bool:
+    """Whether under 2 % of horizontally adjacent pixel pairs differ (one linear pass over every
+    fourth row): a scene, whose contours are few and short, not noise."""
+    rows = binary[::4]
+    return int(np.count_nonzero(rows[:, 1:] != rows[:, :-1])) < 0.02 * rows.size
+
+
+def _candidates_from_contours(
+    binary: np.ndarray,
+    cell_px: tuple[float, float],
+    options: VisionOptions,
+    max_traced: int,
+    min_holes: int,
+    counts: list[int] | None,
+) -> list[Candidate]:
+    """`find_candidates_bounded` on a binary image with few edges: one frame-wide pass of border
+    following (linear there, and several times cheaper than labelling with statistics) gives every
+    component's outer border and holes, judged by the same statistics and the same shape tests."""
+    contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    if hierarchy is None:
+        if counts is not None:
+            counts.append(0)
+        return []
+    hier = hierarchy[0]
+    outer = np.nonzero(hier[:, 3] == -1)[0]
+    if counts is not None:
+        counts.append(int(outer.size))
+    # A border of fewer points than a pattern's smallest plausible outline is no pattern; dropping it
+    # here spares the statistics of the specks and texture that make up most of the borders.
+    min_len = 2 * (max(options.min_short_px, 0.6 * PATTERN_SHORT_CELLS * cell_px[0]) - 1)
+    outer = [int(i) for i in outer.tolist() if len(contours[i]) >= min_len]
+    if not outer:
+        return []
+    boxes = np.array([cv2.boundingRect(contours[i]) for i in outer], np.int64).reshape(-1, 4)
+    # The white pixel count of a component: its outer border's polygon encloses it to half a pixel all
+    # round; each hole's border runs on the white pixels around the hole, half a pixel inside it.
+    area = np.empty(len(outer))
+    for k, i in enumerate(outer):
+        c = contours[i]
+        a = cv2.contourArea(c) + 0.5 * len(c) + 1.0
+        child = int(hier[i][2])
+        while child != -1:
+            h = contours[child]
+            a -= max(cv2.contourArea(h) - 0.5 * len(h) + 1.0, 0.0)
+            child = int(hier[child][0])
+        area[k] = a
+    idx = _plausible(
+        boxes[:, 0], boxes[:, 1], boxes[:, 2], boxes[:, 3], area, binary.shape, cell_px, options, max_traced
+    )
+    out: list[Candidate] = []
+    for k in idx.tolist():
+        i = outer[k]
+        holes = []
+        child = int(hier[i][2])
+        while child != -1:
+            holes.append(contours[child])
+            child = int(hier[child][0])
+        cand = _judge(contours[i], holes, tuple(int(v) for v in boxes[k]), (0, 0), options, min_holes)
+        if cand is not None:
+            out.append(cand)
+    return out
+
+
+def _plausible(
+    x: np.ndarray,
+    y: np.ndarray,
+    bw: np.ndarray,
+    bh: np.ndarray,
+    area: np.ndarray,
+    shape: tuple[int, ...],
+    cell_px: tuple[float, float],
+    options: VisionOptions,
+    max_traced: int,
+) -> np.ndarray:
+    """Indices of the components whose statistics (bounding box, white pixel count) may be a
+    pattern's, the most pattern-like `max_traced` of them at most."""
+    h_img, w_img = shape[:2]
     b = options.border_px
     c_lo, c_hi = cell_px
     # The white part of a pattern (frame and white cells) is at least 3.25 of its 8.25 cells²; its
@@ -153,12 +240,7 @@ def find_candidates_bounded(
         expect = PATTERN_LONG_CELLS * math.sqrt(c_lo * c_hi)
         order = np.argsort(np.abs(np.log(extent[idx] / expect)))
         idx = idx[order[:max_traced]]
-    out: list[Candidate] = []
-    for i in idx.tolist():
-        cand = _trace(labels, i + 1, stats[i + 1], options, min_holes)
-        if cand is not None:
-            out.append(cand)
-    return out
+    return idx
 
 
 def _trace(
@@ -179,19 +261,34 @@ def _trace(
     if not outer:
         return None
     top = max(outer, key=lambda i: len(contours[i]))
-    contour = contours[top]
-    mom = cv2.moments(contour)
-    if mom["m00"] <= 0:
-        return None
-    farea = mom["m00"] + 0.5 * cv2.arcLength(contour, True)
-    if farea < options.min_area_px:
-        return None
-    holes = 0
+    holes = []
     child = int(hier[top][2])
     while child != -1:
-        if cv2.contourArea(contours[child]) >= _MIN_HOLE_FRACTION * farea:
-            holes += 1
+        holes.append(contours[child])
         child = int(hier[child][0])
+    return _judge(contours[top], holes, (x, y, w, h), (x0, y0), options, min_holes)
+
+
+def _judge(
+    contour: np.ndarray,
+    hole_borders: list[np.ndarray],
+    bbox: tuple[int, int, int, int],
+    origin: tuple[int, int],
+    options: VisionOptions,
+    min_holes: int,
+) -> Candidate | None:
+    """A component, from its outer border and its holes' borders (in coordinates whose origin is at
+    `origin` in the image), as a candidate; None when its shape is not a pattern's."""
+    x0, y0 = origin
+    if len(hole_borders) < min_holes:
+        return None  # the cheapest test first: most specks and texture have no hole at all
+    inside = cv2.contourArea(contour)  # the moments' m00, for a fraction of their cost
+    if inside <= 0:
+        return None
+    farea = inside + 0.5 * cv2.arcLength(contour, True)
+    if farea < options.min_area_px:
+        return None
+    holes = sum(cv2.contourArea(h) >= _MIN_HOLE_FRACTION * farea for h in hole_borders)
     if not min_holes <= holes <= options.max_holes:
         return None
     (_, _), (rw, rh), _ = cv2.minAreaRect(contour)
@@ -204,7 +301,8 @@ def _trace(
     # corner here; the sub-pixel fit trims what does not lie on the outline.
     if farea / (long_px * short_px) < LOCAL_RECTANGULARITY * options.min_rectangularity:
         return None
+    mom = cv2.moments(contour)
     cx, cy = mom["m10"] / mom["m00"] + x0, mom["m01"] / mom["m00"] + y0
     theta = 0.5 * math.atan2(2.0 * mom["mu11"], mom["mu20"] - mom["mu02"])
     outline = contour.reshape(-1, 2) + np.array([x0, y0], np.int32)
-    return Candidate((x, y, w, h), outline, farea, holes, (cx, cy), theta, long_px, short_px)
+    return Candidate(bbox, outline, farea, holes, (cx, cy), theta, long_px, short_px)
