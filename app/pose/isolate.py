@@ -84,7 +84,11 @@ def local_binary(grey: np.ndarray, cell_px: float) -> np.ndarray:
     # Averaging whole down x down blocks: on the frame cut to a multiple of the block, INTER_AREA takes
     # its integer-factor path, several times faster than its general one.
     hc, wc = h - h % down, w - w % down
-    small = cv2.resize(smooth[:hc, :wc], (wc // down, hc // down), interpolation=cv2.INTER_AREA) if down > 1 else smooth
+    small = (
+        cv2.resize(smooth[:hc, :wc], (wc // down, hc // down), interpolation=cv2.INTER_AREA)
+        if down > 1
+        else smooth
+    )
     k = max(3, round(WINDOW_CELLS * cell_px / down) | 1)
     kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))
     local_max = cv2.dilate(small, kernel).astype(np.float32)
@@ -128,7 +132,9 @@ def find_candidates_bounded(
     if n <= 1:
         return []
     st = stats[1:]
-    idx = _plausible(st[:, 0], st[:, 1], st[:, 2], st[:, 3], st[:, 4], binary.shape, cell_px, options, max_traced)
+    idx = _plausible(
+        st[:, 0], st[:, 1], st[:, 2], st[:, 3], st[:, 4], binary.shape, cell_px, options, max_traced
+    )
     out: list[Candidate] = []
     for i in idx.tolist():
         cand = _trace(labels, i + 1, stats[i + 1], options, min_holes)
