@@ -24,7 +24,7 @@ import numpy as np
 from app.models import DimsModel, Pose, PoseCandidate, PoseQuality, PoseUncertainty
 from app.pose.calibration import Calibration, CalibrationError
 from app.pose.dims import Dims
-from app.pose.isolate import expected_cell_px, find_candidates_bounded, is_noise, local_binary
+from app.pose.isolate import expected_cell_px, find_candidates_bounded, is_noise, local_binary, noise_mask
 from app.pose.outline import (
     EdgePoints,
     Rectangle,
@@ -709,6 +709,15 @@ def _analyse_shelf(
     # Both passes judge components on their statistics before tracing any (linear in the pixels on
     # any content): a frame-wide contour hierarchy costs seconds on a noise frame.
     binary = binarize(grey, threshold)
+    # Noise (high gain at night, a hostile upload) is blanked before any contour work, in this pass
+    # and the local ones: what is left costs what a clean frame does.
+    keep = None if _few_edges(binary) else noise_mask(binary)
+    if keep is not None:
+        binary = cv2.bitwise_and(binary, keep)
+        blanked = 1.0 - cv2.countNonZero(keep) / keep.size
+        rejections_noise = [Rejection((0.0, 0.0), f"noise: {blanked:.0%} of the frame not searched")]
+    else:
+        rejections_noise = []
     counts: list[int] = []
     if _few_edges(binary):
         # A clean binary image (few edges) has few contours: one pass of border following is the
@@ -718,6 +727,7 @@ def _analyse_shelf(
     else:
         candidates = find_candidates_bounded(binary, cell_px, options, counts=counts)
     detections, rejections = _pose_all(grey, candidates, calibration, fit_dims, unique, supports, threshold)
+    rejections = rejections_noise + rejections
     traced = len(candidates)
     wanted = {i: dims_list.count(dims_list[i]) for i in unique}
     # Local windows for the typical cell on the surface, then, where boxes of very different sizes
@@ -734,7 +744,11 @@ def _analyse_shelf(
         if is_noise(binary, counts[-1]):
             rejections.append(Rejection((0.0, 0.0), f"noise: {counts[-1]} blobs, not searched further"))
             break
+        if keep is not None and cv2.countNonZero(keep) == 0:
+            break  # all noise: nothing left to look at
         binary = local_binary(grey, scale)
+        if keep is not None:
+            binary = cv2.bitwise_and(binary, keep)
         local = find_candidates_bounded(binary, cell_px, options, counts=counts)
         # A pattern already posed is not posed again from this pass's blob of it.
         local = [

@@ -45,6 +45,11 @@ MAX_TRACED = 200  # components traced per pass at most; the rest, by plausibilit
 # A binary image with more components than one per this many pixels is noise (a camera at night on
 # high gain, a hostile upload): the caller stops looking further in that frame.
 NOISE_PIXELS_PER_COMPONENT = 64
+# Noise tiles (see `without_noise`): this many pixels square, where this share of adjacent pixel pairs
+# differs both ways (uniform noise: about half).
+NOISE_TILE_PX = 16
+NOISE_EDGE_SHARE = 0.42
+_TILE_KERNEL = np.ones((3, 3), np.uint8)
 _MIN_HOLE_FRACTION = 0.02  # holes smaller than this share of the filled area are specks, not cells
 
 
@@ -126,6 +131,19 @@ def find_candidates_bounded(
     given, gets the number of components appended (see `is_noise`)."""
     if few_edges(binary):
         return _candidates_from_contours(binary, cell_px, options, max_traced, min_holes, counts)
+    return _candidates_from_labels(binary, cell_px, options, max_traced, min_holes, counts)
+
+
+def _candidates_from_labels(
+    binary: np.ndarray,
+    cell_px: tuple[float, float],
+    options: VisionOptions,
+    max_traced: int,
+    min_holes: int,
+    counts: list[int] | None,
+) -> list[Candidate]:
+    """`find_candidates_bounded` on any binary image: one labelling pass with statistics, linear on
+    any content, then only the plausible components traced, each in its own window."""
     n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8, ltype=cv2.CV_32S)
     if counts is not None:
         counts.append(n - 1)
@@ -148,6 +166,40 @@ def few_edges(binary: np.ndarray) -> bool:
     fourth row): a scene, whose contours are few and short, not noise."""
     rows = binary[::4]
     return int(np.count_nonzero(rows[:, 1:] != rows[:, :-1])) < 0.02 * rows.size
+
+
+def noise_mask(
+    binary: np.ndarray, tile: int = NOISE_TILE_PX, limit: float = NOISE_EDGE_SHARE
+) -> np.ndarray | None:
+    """255 outside and 0 on the noise of a frame's binary image (at one threshold for the frame), or
+    None when it has none: the tiles where more than `limit` of the adjacent pixel pairs differ along
+    the rows and along the columns both. Sensor noise at high gain (a camera at night, a hostile
+    upload) is that (about half of them); a scene is not: a pattern with 3 px cells changes every 3 px
+    along its length and far less across it, a barcode along one direction only (renders of shelves
+    reach 0.35). A few linear passes; the binary images of the frame with the mask applied have few
+    edges where there was noise, so their contours cost what a clean frame's do."""
+    h, w = binary.shape[:2]
+    th, tw = (h - 1) // tile, (w - 1) // tile
+    if th == 0 or tw == 0:
+        return None
+    hc, wc = th * tile, tw * tile
+    # 255 where a pixel differs from its right (lower) neighbour; block means give each tile's share.
+    along = cv2.compare(binary[:hc, 1 : wc + 1], binary[:hc, :wc], cv2.CMP_NE)
+    across = cv2.compare(binary[1 : hc + 1, :wc], binary[:hc, :wc], cv2.CMP_NE)
+    share_along = cv2.resize(along, (tw, th), interpolation=cv2.INTER_AREA)
+    share_across = cv2.resize(across, (tw, th), interpolation=cv2.INTER_AREA)
+    noisy = (share_along > 255 * limit) & (share_across > 255 * limit)
+    if not noisy.any():
+        return None
+    # A tile of noise that passed the test by chance (a few in a hundred do) is closed in by its
+    # neighbours; the edge of the noise stays where it is.
+    noisy = cv2.morphologyEx(
+        noisy.view(np.uint8), cv2.MORPH_CLOSE, _TILE_KERNEL, borderType=cv2.BORDER_REPLICATE
+    )
+    keep = np.where(noisy > 0, 0, 255).astype(np.uint8)
+    keep = cv2.resize(keep, (wc, hc), interpolation=cv2.INTER_NEAREST)
+    # The strips past the last whole tile take their neighbouring tile's verdict.
+    return cv2.copyMakeBorder(keep, 0, h - hc, 0, w - wc, cv2.BORDER_REPLICATE)
 
 
 def _candidates_from_contours(
