@@ -188,16 +188,16 @@ def noise_mask(
     across = cv2.compare(binary[1 : hc + 1, :wc], binary[:hc, :wc], cv2.CMP_NE)
     share_along = cv2.resize(along, (tw, th), interpolation=cv2.INTER_AREA)
     share_across = cv2.resize(across, (tw, th), interpolation=cv2.INTER_AREA)
-    noisy = (share_along > 255 * limit) & (share_across > 255 * limit)
-    if not noisy.any():
+    is_noise_tile = (share_along > 255 * limit) & (share_across > 255 * limit)
+    if not is_noise_tile.any():
         return None
     # A tile of noise that passed the test by chance (a few in a hundred do) is closed in by its
     # neighbours; the edge of the noise stays where it is.
     noisy = cv2.morphologyEx(
-        noisy.view(np.uint8), cv2.MORPH_CLOSE, _TILE_KERNEL, borderType=cv2.BORDER_REPLICATE
+        is_noise_tile.view(np.uint8), cv2.MORPH_CLOSE, _TILE_KERNEL, borderType=cv2.BORDER_REPLICATE
     )
-    keep = np.where(noisy > 0, 0, 255).astype(np.uint8)
-    keep = cv2.resize(keep, (wc, hc), interpolation=cv2.INTER_NEAREST)
+    tiles = np.where(noisy > 0, 0, 255).astype(np.uint8)
+    keep = cv2.resize(tiles, (wc, hc), interpolation=cv2.INTER_NEAREST)
     # The strips past the last whole tile take their neighbouring tile's verdict.
     return cv2.copyMakeBorder(keep, 0, h - hc, 0, w - wc, cv2.BORDER_REPLICATE)
 
@@ -219,13 +219,13 @@ def _candidates_from_contours(
             counts.append(0)
         return []
     hier = hierarchy[0]
-    outer = np.nonzero(hier[:, 3] == -1)[0]
+    tops = np.nonzero(hier[:, 3] == -1)[0]
     if counts is not None:
-        counts.append(int(outer.size))
+        counts.append(int(tops.size))
     # A border of fewer points than a pattern's smallest plausible outline is no pattern; dropping it
     # here spares the statistics of the specks and texture that make up most of the borders.
     min_len = 2 * (max(options.min_short_px, 0.6 * PATTERN_SHORT_CELLS * cell_px[0]) - 1)
-    outer = [int(i) for i in outer.tolist() if len(contours[i]) >= min_len]
+    outer = [i for i in tops.tolist() if len(contours[i]) >= min_len]
     if not outer:
         return []
     boxes = np.array([cv2.boundingRect(contours[i]) for i in outer], np.int64).reshape(-1, 4)
@@ -237,8 +237,8 @@ def _candidates_from_contours(
         a = cv2.contourArea(c) + 0.5 * len(c) + 1.0
         child = int(hier[i][2])
         while child != -1:
-            h = contours[child]
-            a -= max(cv2.contourArea(h) - 0.5 * len(h) + 1.0, 0.0)
+            hole = contours[child]
+            a -= max(cv2.contourArea(hole) - 0.5 * len(hole) + 1.0, 0.0)
             child = int(hier[child][0])
         area[k] = a
     idx = _plausible(
@@ -252,7 +252,8 @@ def _candidates_from_contours(
         while child != -1:
             holes.append(contours[child])
             child = int(hier[child][0])
-        cand = _judge(contours[i], holes, tuple(int(v) for v in boxes[k]), (0, 0), options, min_holes)
+        x, y, w, h = (int(v) for v in boxes[k])
+        cand = _judge(contours[i], holes, (x, y, w, h), (0, 0), options, min_holes)
         if cand is not None:
             out.append(cand)
     return out
