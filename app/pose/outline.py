@@ -216,7 +216,10 @@ def thin_frame_bias(blur_px: float, frame_px: float, black: float, white: float,
     x = np.arange(-max(_EDGE_REACH, f + 3 * sigma) - 1, _EDGE_REACH_OUT + 0.001, EDGE_STEP)
     z_out = x / sigma / math.sqrt(2)
     z_in = (x + f) / sigma / math.sqrt(2)
-    erf = np.vectorize(math.erf)
+
+    def erf(z: np.ndarray) -> np.ndarray:  # math.erf over a few dozen samples: np.vectorize costs more
+        return np.array([math.erf(v) for v in z.tolist()])
+
     # Outward along x: inside the cell (ink) up to -f, the frame (white) to 0, then the surface.
     ink_level = white - key[2] / 10 * contrast
     vals = black + (white - black) * 0.5 * (1 - erf(z_out)) - (white - ink_level) * 0.5 * (1 - erf(z_in))
