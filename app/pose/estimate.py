@@ -408,28 +408,31 @@ def _without_thin_frame_bias(
     ux, uy = rect.u
     nx, ny = -uy, ux
     rel = plane - np.array(rect.centre)
-    t = (rel[..., 0] * ux + rel[..., 1] * uy) / (rect.length / PATTERN_LONG_CELLS)  # cells along u
+    # Whole arrays (4 sides x K points), not side by side: a handful of numpy calls per pattern.
+    proj = rel @ np.array([[ux, nx], [uy, ny]])  # along u, across u
+    t = proj[..., 0] / (rect.length / PATTERN_LONG_CELLS)  # cells along u
     r = -t if reversed_ else t  # cells along the read direction
     k = np.clip(np.floor(r + 2.5), 0, 4).astype(int)
     black = np.array(bits)[k] == 0
-    shift = np.zeros(plane.shape[:2])
-    for i in range(4):
-        if (i - roll) % 2 == 0:  # a long side: biased along its black cells
-            shift[i] = np.where(black[i], bias, 0.0)
-        elif float(r[i].mean()) > 0:  # the short side at the end of bit 4, always black
-            shift[i] = bias
+    long_side = _LONG_SIDES[roll]
+    # A long side is biased along its black cells; the short side at the end of bit 4 (always black)
+    # all along.
+    shift = np.where(long_side, black, (r.mean(axis=1) > 0)[:, None]) * bias
     # Inward: toward the centre, across u on the long sides, along u on the short ones.
-    along = np.sign(np.sum(rel * np.array([ux, uy]), axis=-1))
-    across = np.sign(np.sum(rel * np.array([nx, ny]), axis=-1))
-    direction = np.zeros(plane.shape)
-    for i in range(4):
-        if (i - roll) % 2 == 0:
-            direction[i] = -across[i][:, None] * np.array([nx, ny])
-        else:
-            direction[i] = -along[i][:, None] * np.array([ux, uy])
+    sign = np.sign(proj)
+    direction = np.where(
+        long_side[..., None], -sign[..., 1:2] * np.array([nx, ny]), -sign[..., 0:1] * np.array([ux, uy])
+    )
     moved = plane + direction * shift[..., None]
     refit = fit_rectangle(moved, edges.valid, roll, pattern_px)
     return rect if refit is None else refit
+
+
+# Per roll (which sides are the long ones), 4 x 1: the long sides.
+_LONG_SIDES = (
+    np.array([[True], [False], [True], [False]]),
+    np.array([[False], [True], [False], [True]]),
+)
 
 
 def _camera_height_or_inf(calibration: Calibration) -> float:
