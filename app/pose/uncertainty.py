@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from app.models import PoseUncertainty
+from app.pose.outline import _side_sums
 
 # Quantiles of a normal distribution: two-sided 95 % for one axis.
 Z95 = 1.959964
@@ -151,23 +152,27 @@ def pinhole_evidence(
     face's plane, `length` is the rectangle's long side there."""
     ux, uy = u
     across, along = (-uy, ux), (ux, uy)
-    # Long sides' residuals are across u, short sides' along it; a side's points run the other way.
-    normals = np.array([across if (i - roll) % 2 == 0 else along for i in range(4)])
-    runs = np.array([along if (i - roll) % 2 == 0 else across for i in range(4)])
-    w = kept.astype(np.float64)
-    n = np.maximum(w.sum(axis=1), 1.0)
-    # Batched matrix products, not einsum: einsum's first call imports and builds its helpers (about
-    # 0.4 s), which the service would pay on its first pose.
-    d = (points @ normals[:, :, None])[..., 0]
-    t = (points @ runs[:, :, None])[..., 0]
-    d_mean = (w * d).sum(axis=1) / n
-    t_mean = (w * t).sum(axis=1) / n
-    resid = (w * (d - d_mean[:, None]) ** 2).sum(axis=1) / np.maximum(n - 1, 1.0)
-    span = (w * (t - t_mean[:, None]) ** 2).sum(axis=1) / n
+    # Per side, from its weighted sums (a line fit's four numpy calls): the scatter of its points
+    # about their mean, across its line (the residuals) and along it (the span). Long sides' residuals
+    # are across u, short sides' along it; a side's points run the other way.
+    n_raw, first, second = _side_sums(points, kept.astype(np.float64))
+    resid_l, span_l = [], []
+    for i in range(4):
+        nx, ny = across if (i - roll) % 2 == 0 else along
+        rx, ry = along if (i - roll) % 2 == 0 else across
+        n = max(n_raw[i], 1.0)
+        mx, my = first[i][0] / n, first[i][1] / n
+        cxx = second[i][0][0] - n_raw[i] * mx * mx
+        cyy = second[i][1][1] - n_raw[i] * my * my
+        cxy = second[i][0][1] - n_raw[i] * mx * my
+        resid_l.append(max(nx * nx * cxx + ny * ny * cyy + 2 * nx * ny * cxy, 0.0) / max(n - 1, 1.0))
+        span_l.append(max(rx * rx * cxx + ry * ry * cyy + 2 * rx * ry * cxy, 0.0) / n)
+    resid = np.array(resid_l)
+    span = np.array(span_l)
     s = float(scale)
     return EdgeEvidence(
         tuple(float(v) for v in np.sqrt(resid) * s),  # type: ignore[arg-type]
-        tuple(int(v) for v in w.sum(axis=1)),  # type: ignore[arg-type]
+        tuple(int(v) for v in n_raw),  # type: ignore[arg-type]
         tuple(float(v) for v in span * s * s),  # type: ignore[arg-type]
         tuple(float(v) for v in side_px),  # type: ignore[arg-type]
         roll,
