@@ -714,7 +714,8 @@ def _analyse_shelf(
     binary = binarize(grey, threshold)
     # Noise (high gain at night, a hostile upload) is blanked before any contour work, in this pass
     # and the local ones: what is left costs what a clean frame does.
-    keep = None if _few_edges(binary) else noise_mask(binary)
+    clean = _few_edges(binary)
+    keep = None if clean else noise_mask(binary)
     if keep is not None:
         binary = cv2.bitwise_and(binary, keep)
         blanked = 1.0 - cv2.countNonZero(keep) / keep.size
@@ -722,7 +723,7 @@ def _analyse_shelf(
     else:
         rejections_noise = []
     counts: list[int] = []
-    if _few_edges(binary):
+    if clean or (keep is not None and _few_edges(binary)):
         # A clean binary image (few edges) has few contours: one pass of border following is the
         # cheapest way to all of them, and its hierarchy stays small.
         candidates = find_candidates_fast(binary, options)
