@@ -16,11 +16,13 @@ vignetting, light gradients, a glare spot, gain, offset and white-balance drift.
 sensor noise on flat cardboard black.
 
 Cost is bounded by the image size on any content: the local statistics are computed on an image
-downsampled to about a third of a cell per pixel, the components come from one linear-time labelling
-pass, every component is judged first on its statistics (area, extent, fill), and only the few of
-plausible size are traced, each in its own small window, at most `max_traced` of them. A noise frame
-therefore costs about what a clean one does (the unbounded contour hierarchy of a noise frame grows
-much faster than its pixel count).
+downsampled to about a third of a cell per pixel; noise (tiles whose pixels change both along the rows
+and along the columns, `noise_mask`) is blanked before any contour work; a binary image with few edges
+(a scene) gives its components' borders in one frame-wide pass of border following, any other in one
+linear-time labelling pass; every component is judged first on its statistics (area, extent, fill),
+and only the few of plausible size are traced, at most `max_traced` of them. A noise frame therefore
+costs no more than a clean one does (the unbounded contour hierarchy of a noise frame grows much faster
+than its pixel count).
 """
 
 from __future__ import annotations
