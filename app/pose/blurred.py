@@ -53,12 +53,15 @@ def blurred_candidates(
     cell_range: tuple[float, float],
     options: VisionOptions,
     counts: list[int] | None = None,
+    keep: np.ndarray | None = None,
 ) -> tuple[np.ndarray, list[Candidate]]:
     """The paper-or-ink binary and its pattern-like blobs (no holes required) that hold both paper
     and ink as a pattern does: its black cells (bit 4 and up to three more) are 12-48 % of its area.
     Tape, glare and the white of a label are paper alone, shadows and the shelf beside a box ink
     alone: they are dropped here, before the pose's costlier tests."""
     binary, paper, ink = _paper_and_ink(grey, cell_px)
+    if keep is not None:  # noise tiles (`app.pose.isolate.noise_mask`) stay blanked
+        binary = cv2.bitwise_and(binary, keep)
     cands = find_candidates_bounded(binary, cell_range, options, min_holes=0, counts=counts)
     if not cands:
         return binary, []

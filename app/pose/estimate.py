@@ -25,7 +25,7 @@ from app.models import DimsModel, Pose, PoseCandidate, PoseQuality, PoseUncertai
 from app.pose.blurred import InferredRectangle, blurred_candidates, fit_rectangle_one_short_side
 from app.pose.calibration import Calibration, CalibrationError
 from app.pose.dims import Dims
-from app.pose.isolate import expected_cell_px, find_candidates_bounded, is_noise, local_binary
+from app.pose.isolate import expected_cell_px, find_candidates_bounded, is_noise, local_binary, noise_mask
 from app.pose.outline import (
     EdgePoints,
     Rectangle,
@@ -434,28 +434,31 @@ def _without_thin_frame_bias(
     ux, uy = rect.u
     nx, ny = -uy, ux
     rel = plane - np.array(rect.centre)
-    t = (rel[..., 0] * ux + rel[..., 1] * uy) / (rect.length / PATTERN_LONG_CELLS)  # cells along u
+    # Whole arrays (4 sides x K points), not side by side: a handful of numpy calls per pattern.
+    proj = rel @ np.array([[ux, nx], [uy, ny]])  # along u, across u
+    t = proj[..., 0] / (rect.length / PATTERN_LONG_CELLS)  # cells along u
     r = -t if reversed_ else t  # cells along the read direction
     k = np.clip(np.floor(r + 2.5), 0, 4).astype(int)
     black = np.array(bits)[k] == 0
-    shift = np.zeros(plane.shape[:2])
-    for i in range(4):
-        if (i - roll) % 2 == 0:  # a long side: biased along its black cells
-            shift[i] = np.where(black[i], bias, 0.0)
-        elif float(r[i].mean()) > 0:  # the short side at the end of bit 4, always black
-            shift[i] = bias
+    long_side = _LONG_SIDES[roll]
+    # A long side is biased along its black cells; the short side at the end of bit 4 (always black)
+    # all along.
+    shift = np.where(long_side, black, (r.mean(axis=1) > 0)[:, None]) * bias
     # Inward: toward the centre, across u on the long sides, along u on the short ones.
-    along = np.sign(np.sum(rel * np.array([ux, uy]), axis=-1))
-    across = np.sign(np.sum(rel * np.array([nx, ny]), axis=-1))
-    direction = np.zeros(plane.shape)
-    for i in range(4):
-        if (i - roll) % 2 == 0:
-            direction[i] = -across[i][:, None] * np.array([nx, ny])
-        else:
-            direction[i] = -along[i][:, None] * np.array([ux, uy])
+    sign = np.sign(proj)
+    direction = np.where(
+        long_side[..., None], -sign[..., 1:2] * np.array([nx, ny]), -sign[..., 0:1] * np.array([ux, uy])
+    )
     moved = plane + direction * shift[..., None]
     refit = fit_rectangle(moved, edges.valid, roll, pattern_px)
     return rect if refit is None else refit
+
+
+# Per roll (which sides are the long ones), 4 x 1: the long sides.
+_LONG_SIDES = (
+    np.array([[True], [False], [True], [False]]),
+    np.array([[False], [True], [False], [True]]),
+)
 
 
 def _camera_height_or_inf(calibration: Calibration) -> float:
@@ -771,8 +774,18 @@ def _analyse_shelf(
     # Both passes judge components on their statistics before tracing any (linear in the pixels on
     # any content): a frame-wide contour hierarchy costs seconds on a noise frame.
     binary = binarize(grey, threshold)
+    # Noise (high gain at night, a hostile upload) is blanked before any contour work, in this pass
+    # and the local ones: what is left costs what a clean frame does.
+    clean = _few_edges(binary)
+    keep = None if clean else noise_mask(binary)
+    if keep is not None:
+        binary = cv2.bitwise_and(binary, keep)
+        blanked = 1.0 - cv2.countNonZero(keep) / keep.size
+        rejections_noise = [Rejection((0.0, 0.0), f"noise: {blanked:.0%} of the frame not searched")]
+    else:
+        rejections_noise = []
     counts: list[int] = []
-    if _few_edges(binary):
+    if clean or (keep is not None and _few_edges(binary)):
         # A clean binary image (few edges) has few contours: one pass of border following is the
         # cheapest way to all of them, and its hierarchy stays small.
         candidates = find_candidates_fast(binary, options)
@@ -780,6 +793,7 @@ def _analyse_shelf(
     else:
         candidates = find_candidates_bounded(binary, cell_px, options, counts=counts)
     detections, rejections = _pose_all(grey, candidates, calibration, fit_dims, unique, supports, threshold)
+    rejections = rejections_noise + rejections
     traced = len(candidates)
     wanted = {i: dims_list.count(dims_list[i]) for i in unique}
     # Local windows for the typical cell on the surface, then, where boxes of very different sizes
@@ -790,9 +804,9 @@ def _analyse_shelf(
     # Last, for frames blurred past their patterns' frames: paper or ink against the cardboard, one
     # solid blob per pattern (no holes to count; the pose judges it, `app.pose.blurred`).
     passes: list[Callable[[], tuple[np.ndarray, list[Candidate]]]] = [
-        functools.partial(_local_pass, grey, scale, cell_px, options, counts) for scale in scales
+        functools.partial(_local_pass, grey, scale, cell_px, options, counts, keep) for scale in scales
     ]
-    blurred = functools.partial(blurred_candidates, grey, scales[0], cell_px, options, counts)
+    blurred = functools.partial(blurred_candidates, grey, scales[0], cell_px, options, counts, keep)
     passes.append(blurred)
     for run_pass in passes:
         # A pattern that a box's size explains only at a measured height, and that is likelier some
@@ -811,6 +825,8 @@ def _analyse_shelf(
         if is_noise(binary, counts[-1]):
             rejections.append(Rejection((0.0, 0.0), f"noise: {counts[-1]} blobs, not searched further"))
             break
+        if keep is not None and cv2.countNonZero(keep) == 0:
+            break  # all noise: nothing left to look at
         binary, local = run_pass()
         # A pattern already posed is not posed again from this pass's blob of it.
         local = [
@@ -838,8 +854,11 @@ def _local_pass(
     cell_px: tuple[float, float],
     options: VisionOptions,
     counts: list[int],
+    keep: np.ndarray | None = None,
 ) -> tuple[np.ndarray, list[Candidate]]:
     binary = local_binary(grey, scale)
+    if keep is not None:  # the noise tiles of the frame-wide pass stay blanked
+        binary = cv2.bitwise_and(binary, keep)
     return binary, find_candidates_bounded(binary, cell_px, options, counts=counts)
 
 
