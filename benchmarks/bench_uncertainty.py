@@ -5,37 +5,52 @@ Sets (one box per frame, the scenes of bench_pose: random box, side, angle, posi
 
 - `320x240`, `640x480`, `1920x1080`: the scenes' own photometry (blur 0.3-0.9 px, noise 0.5-4 grey levels);
 - `harsh` (640x480): heavy blur sigma 1.2-2.2 px, contrast times 0.45-0.7, noise sigma 4-9, JPEG
-  quality 50-70.
+  quality 50-70;
+- `shelf-640x480`, `shelf-1920x1080`, `shelf-harsh` (640x480): the shelf issue's scenes
+  (tests/shelf_render.py, as bench_pose's shelf sets: 2-5 cardboard boxes, same-SKU pairs, stacks,
+  labels, tape, vignetting, light gradient, glare; harsh: heavy blur, low contrast, JPEG), posed as the
+  service does (shelf core, then the assignment by dimensions), one row per box whose up face is fully
+  visible (`--shelf-frames` frames: about 3.3 such boxes a frame).
 
 Per set and method: posed frames, coverage (the share of poses whose true error lies inside the bound:
 target 95 % ± 3 %) of `xy_95` (|ΔP| on the plane), `angle_95_deg` (the yaw φ) and `z_95` where the
 height is measured, and sharpness (median bound ÷ median true error: target ≤ 3). Poses with the wrong
-side are counted apart (their error is not a measurement error). A reliability diagram (PNG): poses
+side (on a shelf: or another box's pattern) are counted apart (their error is not a measurement
+error). `z_95` is checked where the height came from the image: snapped to a stack of the given
+boxes (exact when the snap is right) or measured. A reliability diagram (PNG): poses
 binned by their predicted bound, each bin's observed 95 % error quantile against its median bound.
 
 The model's constants (app/pose/uncertainty.py) were fitted on `--seed 900000`; the figures in the
 README are from the held-out `--seed 200000` (a different seed range: other scenes, other noise).
 
-    python benchmarks/bench_uncertainty.py [--frames 2000] [--sets 320x240,640x480,1920x1080,harsh]
+    python benchmarks/bench_uncertainty.py [--frames 2000] [--shelf-frames 600]
+        [--sets 320x240,640x480,1920x1080,harsh,shelf-640x480,shelf-1920x1080,shelf-harsh]
         [--seed 200000] [--workers 2] [--per-camera 20] [--png docs/img/uncertainty_reliability.png]
         [--records FILE.jsonl] [--from-records FILE.jsonl,…]
 
 Frames are rendered with 2x2 supersampling (bench_pose: 4x4) except at 320x240, to keep 8,000 frames
-within minutes on two shared cores.
+within minutes on two shared cores; shelves with 1x1. The constants are refitted from
+records by benchmarks/fit_uncertainty.py (its docstring has the commands).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing
 import platform
+import sys
 import time
 from dataclasses import asdict, replace
+from pathlib import Path
 
 import cv2
 import numpy as np
 
+from app.pose.assign import as_detection, assign_by_dimensions
+from app.pose.calibration import calibration_from_dict
+from app.pose.dims import Dims
 from app.pose.estimate import analyse_frame
 from app.pose.uncertainty import (
     CalibrationQuality,
@@ -48,7 +63,14 @@ from app.pose.uncertainty import (
 from app.sim.render import Photometry, render
 from app.sim.scenes import Scene, random_box, random_camera, random_photometry
 
-SETS = ("320x240", "640x480", "1920x1080", "harsh")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+import shelf_render
+
+SETS = ("320x240", "640x480", "1920x1080", "harsh", "shelf-640x480", "shelf-1920x1080", "shelf-harsh")
+# bench_pose's shelf seeds start at 50_000 + 1000 x its --seed; these sets add their own seed to this.
+SHELF_SEED0 = 1_000_000
+# The pose's raw figures kept in the records beside the evidence (for fitting and for looking into misses).
+QUALITY_KEPT = ("size_error", "aspect_error", "skew_deg", "height_measured", "support_z", "edge_rms_px")
 METHODS = ("pinhole", "thesis")
 FIELDS = ("xy", "angle", "z")
 
@@ -75,6 +97,8 @@ def scene_for(seed: int, width: int, height: int, per_camera: int) -> Scene:
 def frame(args: tuple[str, int, int]) -> list[dict[str, object]]:
     """Render one frame of a set and pose it with both methods: truth, estimate, bounds, evidence."""
     name, seed, per_camera = args
+    if name.startswith("shelf-"):
+        return shelf_frame(name, seed)
     w, h = (640, 480) if name == "harsh" else (int(v) for v in name.split("x"))
     scene = scene_for(seed, w, h, per_camera)
     ph, quality = scene.photometry, None
@@ -106,9 +130,67 @@ def frame(args: tuple[str, int, int]) -> list[dict[str, object]]:
                 xy_95=d.uncertainty.xy_95,
                 angle_95=d.uncertainty.angle_95_deg,
                 z_95=d.uncertainty.z_95,
+                support=d.quality.get("support"),
+                height_sigma=d.quality.get("height_sigma"),
+                snap_95=d.fits[0].snap_95 if d.fits else 0.0,
+                quality={k: d.quality.get(k) for k in QUALITY_KEPT},
                 evidence=asdict(d.evidence)
                 if isinstance(d.evidence, EdgeEvidence | ThesisEvidence)
                 else None,
+            )
+        rows.append(row)
+    return rows
+
+
+def shelf_frame(name: str, seed: int) -> list[dict[str, object]]:
+    """One random shelf of tests/shelf_render.py (2-5 boxes, same-SKU pairs, stacks, labels, tape;
+    `shelf-harsh`: heavy blur, low contrast, glare, JPEG), posed as the service poses it: the shelf
+    core, then the assignment by dimensions. One row per box whose up face is fully visible: its
+    assigned pose's truth, bounds and evidence; a box given another box's pattern or the wrong side
+    counts apart, like a wrong side of the one-box sets. Rendered at 1x supersampling (the renderer's
+    default 2x costs 1 s a frame at 640x480 and 5 s at 1920x1080; the scenes' blur is 0.5 px and up)."""
+    res = "640x480" if name == "shelf-harsh" else name.removeprefix("shelf-")
+    w, h = (int(v) for v in res.split("x"))
+    scene = shelf_render.shelf_scene(SHELF_SEED0 + seed, (w, h), harsh=name == "shelf-harsh")
+    image = shelf_render.render(scene, supersample=1)
+    calib = calibration_from_dict(scene.camera.calibration_doc())
+    dims = [Dims(*b.dims) for b in scene.boxes]
+    detections = analyse_frame(image, calib, dims).detections
+    decided = assign_by_dimensions(detections, dims)
+    rows: list[dict[str, object]] = []
+    for i, box in enumerate(scene.boxes):
+        if not shelf_render.fully_visible(scene, i):
+            continue
+        row: dict[str, object] = {
+            "set": name,
+            "seed": seed,
+            "box": i,
+            "method": "pinhole",
+            "posed": decided[i].status == "ok",
+            "stacked": box.support > 0,
+        }
+        a = decided[i]
+        if a.status == "ok" and a.choice is not None:
+            d = as_detection(a.choice, dims[i])
+            top = box.P + np.array([0.0, 0.0, box.h / 2])
+            uv = scene.camera.project(top[None])[0]
+            own = math.dist(d.image_px, uv) < 0.02 * w  # the box's own pattern, not another's
+            dphi = (d.phi_deg - box.phi_deg + 180.0) % 360.0 - 180.0
+            assert d.uncertainty is not None
+            row.update(
+                wrong_side=d.side != box.side_up or not own,
+                xy=float(np.hypot(*(d.P[:2] - box.P[:2]))),
+                angle=abs(dphi),
+                z=abs(float(d.P[2] - box.P[2])),
+                xy_95=d.uncertainty.xy_95,
+                angle_95=d.uncertainty.angle_95_deg,
+                z_95=d.uncertainty.z_95,
+                support=d.quality.get("support"),
+                height_sigma=d.quality.get("height_sigma"),
+                snap_95=d.fits[0].snap_95,  # the uncertainty is the best fit's (as_detection keeps it)
+                best_fit=a.choice.fit is d.fits[0],
+                quality={k: d.quality.get(k) for k in QUALITY_KEPT},
+                evidence=asdict(d.evidence) if isinstance(d.evidence, EdgeEvidence) else None,
             )
         rows.append(row)
     return rows
@@ -129,16 +211,40 @@ def rebound(row: dict[str, object]) -> dict[str, object]:
         t = ThesisEvidence(**ev)
         a, b, angle = thesis_sigmas(t.perspective_bias, t.unit_px, t.length)
         unit_px, pattern_px = t.unit_px, t.pattern_px
-    u = bounds(a, b, angle, unit_px=unit_px, pattern_px=pattern_px, calibration=CalibrationQuality())
+    # A height measured rather than snapped to a support carries its sigma into z_95 (as the pose core).
+    h_sigma = float(row.get("height_sigma") or 0.0) if row.get("support") == "measured" else 0.0  # type: ignore[arg-type]
+    u = bounds(
+        a,
+        b,
+        angle,
+        unit_px=unit_px,
+        pattern_px=pattern_px,
+        calibration=CalibrationQuality(),
+        height_sigma=h_sigma,
+        height_95=float(row.get("snap_95") or 0.0),  # type: ignore[arg-type]
+    )
     return {**row, "xy_95": u.xy_95, "angle_95": u.angle_95_deg, "z_95": u.z_95}
 
 
 def collect(
-    sets: list[str], frames: int, seed: int, workers: int, per_camera: int, records: str | None
+    sets: list[str],
+    frames: int,
+    seed: int,
+    workers: int,
+    per_camera: int,
+    records: str | None,
+    shelf_frames: int = 600,
 ) -> list[dict[str, object]]:
     """Every frame of every set, with `workers` processes; each frame's rows also appended to the JSON
     lines file `records` as they come (a long run that is stopped keeps what it did)."""
-    jobs = [(name, seed + i, per_camera) for name in sets for i in range(frames)]
+    # The sets take turns, a camera's block of frames at a time: a run stopped early has some of each.
+    count = {name: shelf_frames if name.startswith("shelf-") else frames for name in sets}
+    jobs = [
+        (name, seed + i, per_camera)
+        for block in range(0, max(count.values(), default=0), per_camera)
+        for name in sets
+        for i in range(block, min(block + per_camera, count[name]))
+    ]
     rows: list[dict[str, object]] = []
     t0 = time.perf_counter()
     sink = open(records, "a", encoding="utf-8") if records else None  # noqa: SIM115 - closed below
@@ -159,11 +265,17 @@ def collect(
     return rows
 
 
+def _height_from_image(row: dict[str, object]) -> bool:
+    """The pose's height came from the image (snapped to a stack of the given boxes, or measured),
+    not from the PML with the box on the surface: where `z_95` is checked."""
+    return row.get("support") in ("stack", "measured")
+
+
 def summarise(rows: list[dict[str, object]], sets: list[str]) -> list[str]:
     lines = [
         "| set | method | posed | wrong side | xy coverage | xy_95 med / err med (×) | angle coverage "
-        "| angle_95 med / err med (×) | z coverage |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| angle_95 med / err med (×) | z: height from the image | z coverage | z_95 med / err med (×) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name in sets:
         for method in METHODS:
@@ -186,14 +298,23 @@ def summarise(rows: list[dict[str, object]], sets: list[str]) -> list[str]:
                     f"{cov:.1f} %",
                     f"{med_b:.4f} / {med_e:.4f} {unit} ({med_b / max(med_e, 1e-12):.2f})",
                 ]
-            z_err = np.array([r["z"] for r in good], float)
-            z_b = np.array([r["z_95"] for r in good], float)
-            measured = z_b > 0
-            cells.append(
-                f"{100 * float(np.mean(z_err[measured] <= z_b[measured])):.1f} %"
-                if measured.any()
-                else "height from PML (z err max %.1e)" % (float(z_err.max()) if len(z_err) else 0.0)
-            )
+            measured = [r for r in good if _height_from_image(r)]
+            kinds = {k: sum(1 for r in measured if r.get("support") == k) for k in ("stack", "measured")}
+            cells.append(f"{len(measured)} (stack {kinds['stack']}, measured {kinds['measured']})")
+            if measured:
+                z_err = np.array([r["z"] for r in measured], float)
+                z_b = np.array([r["z_95"] for r in measured], float)
+                # A height snapped to a stack is exact when the snap is right (z_95 = the calibration's
+                # share, 0 here): 1e-6 absorbs the sum of box heights' rounding, nothing else.
+                cells.append(f"{100 * float(np.mean(z_err <= z_b + 1e-6)):.1f} %")
+                med_b, med_e = float(np.median(z_b)), float(np.median(z_err))
+                cells.append(
+                    f"{med_b:.3f} / {med_e:.3f} mm ({med_b / med_e:.2f})"
+                    if med_e > 1e-6
+                    else f"{med_b:.3f} / {med_e:.3f} mm (snapped: exact)"
+                )
+            else:
+                cells += ["-", "-"]
             lines.append("| " + " | ".join(cells) + " |")
     return lines
 
@@ -240,6 +361,9 @@ def reliability_png(rows: list[dict[str, object]], sets: list[str], path: str) -
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=2000)
+    ap.add_argument(
+        "--shelf-frames", type=int, default=600, help="frames per shelf set (2-5 boxes each: ~2,000 poses)"
+    )
     ap.add_argument("--sets", default=",".join(SETS))
     ap.add_argument("--seed", type=int, default=200_000)
     ap.add_argument("--workers", type=int, default=2)
@@ -271,12 +395,14 @@ def main() -> None:
         sets = [s for s in sets if any(r["set"] == s for r in rows)]
     else:
         print(
-            f"# bench_uncertainty: {args.frames} frames per set, "
-            f"seeds {args.seed}..{args.seed + args.frames - 1}, "
+            f"# bench_uncertainty: {args.frames} frames per one-box set, {args.shelf_frames} per shelf set, "
+            f"seeds {args.seed}.. (shelves: shelf_scene seeds {SHELF_SEED0 + args.seed}..), "
             f"{args.per_camera} frames per random camera, OpenCV {cv2.__version__}, numpy {np.__version__}, "
             f"{platform.machine()}, {args.workers} workers"
         )
-        rows = collect(sets, args.frames, args.seed, args.workers, args.per_camera, args.records)
+        rows = collect(
+            sets, args.frames, args.seed, args.workers, args.per_camera, args.records, args.shelf_frames
+        )
     print()
     print("\n".join(summarise(rows, sets)))
     print(f"\n<!-- {time.perf_counter() - t0:.0f} s -->")

@@ -9,7 +9,13 @@ from app.models import Pose, PoseUncertainty
 from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
 from app.pose.estimate import detection_to_pose, estimate_poses
-from app.pose.uncertainty import CalibrationQuality, bounds, calibration_quality, radius_95
+from app.pose.uncertainty import (
+    CalibrationQuality,
+    bounds,
+    calibration_quality,
+    radius_95,
+    snapped_height_95,
+)
 from app.sim.render import BoxPlacement, CameraModel, Photometry, render
 from app.trust import gate
 
@@ -88,6 +94,19 @@ def test_exact_calibration_and_known_height_give_no_z_bound_but_a_measured_heigh
     assert bounds(
         0.01, 0.02, 1e-4, unit_px=0.5, pattern_px=100, calibration=CalibrationQuality(), height_sigma=1.0
     ).z_95 == pytest.approx(1.96, abs=0.01)
+
+
+def test_a_sure_snap_adds_nothing_to_z_and_a_doubtful_one_its_alternative():
+    supports = [(0.0, 0), (100.0, 1), (104.0, 2), (300.0, 1)]
+    # The measurement at 1 mm sigma, 0.3 mm off the surface: the next support is 100 sigmas away.
+    assert snapped_height_95(0.3, 1.0, 0.0, supports, 2.0) == 0.0
+    # Between two stack levels 4 mm apart with a 3 mm sigma: either may be true, the bound says so.
+    assert snapped_height_95(101.0, 3.0, 100.0, supports, 2.0) == pytest.approx(4.0)
+    # A sharper measurement settles it again.
+    assert snapped_height_95(100.2, 0.5, 100.0, supports, 2.0) == 0.0
+    # ... and the snap's bound enters z_95 beside the calibration's share.
+    u = bounds(0.01, 0.02, 1e-4, unit_px=0.5, pattern_px=100, calibration=CalibrationQuality(), height_95=4.0)
+    assert u.z_95 == pytest.approx(4.0)
 
 
 def test_radius_95_between_one_axis_and_a_circle():

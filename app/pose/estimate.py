@@ -43,7 +43,12 @@ from app.pose.pattern import (
     up_height,
 )
 from app.pose.rotation import euler_xyz, euler_zyz, quaternion, rotation_for
-from app.pose.uncertainty import pinhole_evidence, pinhole_uncertainty, thesis_uncertainty
+from app.pose.uncertainty import (
+    pinhole_evidence,
+    pinhole_uncertainty,
+    snapped_height_95,
+    thesis_uncertainty,
+)
 from app.pose.vision import (
     Candidate,
     CellRead,
@@ -90,6 +95,7 @@ class Fit:
     score: float = 0.0  # lower is likelier
     z_measured: float | None = None  # the up face's Z from the pattern's size
     z_sigma: float | None = None
+    snap_95: float = 0.0  # a snapped support: how far (95 %) the true one may be (uncertainty.py)
 
     def quality(self) -> dict[str, object]:
         return {
@@ -364,7 +370,7 @@ def _pose_pinhole(
         )
         # A height snapped to a feasible support is taken as known; one reported as measured has its sigma.
         h_sigma = (best.z_sigma or 0.0) if best.support_kind == "measured" else 0.0
-        uncertainty = pinhole_uncertainty(evidence, calibration, h_sigma)
+        uncertainty = pinhole_uncertainty(evidence, calibration, h_sigma, best.snap_95)
     return Detection(
         side,
         best.P,
@@ -515,6 +521,7 @@ def _fits_by_size(
         if best is not None:
             fit = Fit(i, best[1], "surface" if best[2] == 0 else "stack", 0.0, None, None)
             fit.score, fit.z_measured, fit.z_sigma = best[0], z_meas, z_sigma
+            fit.snap_95 = snapped_height_95(support_meas, z_sigma, best[1], supports[i], DEPTH_PENALTY)
             fits.append(fit)
         elif (
             tol < support_meas <= max_support + tol

@@ -31,6 +31,7 @@ corrected core leaves a small bias and a smaller scale.)
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -79,6 +80,10 @@ class EdgeEvidence:
     unit_px: float  # plane units per image pixel at the pattern
     spread_px: float  # blur across the edge (one sigma, pixels)
     pattern_px: float  # the pattern's long side in pixels
+    # per side: the slope of its own line through its points against the shared direction (radians);
+    # the four are independent readings of the yaw, so their disagreement shows what the residuals'
+    # RMS misses (a bent or shifted stretch of a side, a speck the trim kept)
+    slopes: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
     def effective_points(self, profiles_per_side: int, span: float) -> np.ndarray:
         """Independent points per side: one per correlation length (a blur width or a pixel, whichever
@@ -164,6 +169,7 @@ def pinhole_evidence(
     t_mean = (w * t).sum(axis=1) / n
     resid = (w * (d - d_mean[:, None]) ** 2).sum(axis=1) / np.maximum(n - 1, 1.0)
     span = (w * (t - t_mean[:, None]) ** 2).sum(axis=1) / n
+    slopes = (w * (d - d_mean[:, None]) * (t - t_mean[:, None])).sum(axis=1) / np.maximum(span * n, 1e-30)
     s = float(scale)
     return EdgeEvidence(
         tuple(float(v) for v in np.sqrt(resid) * s),  # type: ignore[arg-type]
@@ -175,6 +181,7 @@ def pinhole_evidence(
         float(length) / max(pattern_px, 1e-9),
         float(spread_px) if spread_px is not None else PINHOLE.min_spread_px,
         float(pattern_px),
+        tuple(float(v) for v in slopes),  # type: ignore[arg-type]
     )
 
 
@@ -228,16 +235,46 @@ def bounds(
     pattern_px: float,
     calibration: CalibrationQuality,
     height_sigma: float = 0.0,
+    height_95: float = 0.0,
 ) -> PoseUncertainty:
     """The 95 % bounds from the vision's sigmas, the calibration's error at this pixel size and, for a
-    face whose height was measured rather than known, that height's sigma (plane units)."""
+    face whose height was measured rather than known, that height's sigma (plane units); for one
+    snapped to a support, the snap's own 95 % bound `height_95` (`snapped_height_95`)."""
     cal = calibration.sigma_px * unit_px
     a = math.hypot(sigma_along, cal)
     b = math.hypot(sigma_across, cal)
     # The calibration moves the pattern's two ends independently by `cal`: a turn of cal·√2 / length.
     angle = math.hypot(sigma_angle_rad, calibration.sigma_px * math.sqrt(2) / max(pattern_px, 1e-9))
     z = math.hypot(cal, height_sigma)
-    return PoseUncertainty(xy_95=radius_95(a, b), z_95=Z95 * z, angle_95_deg=math.degrees(Z95 * angle))
+    return PoseUncertainty(
+        xy_95=radius_95(a, b), z_95=math.hypot(Z95 * z, height_95), angle_95_deg=math.degrees(Z95 * angle)
+    )
+
+
+def snapped_height_95(
+    measured: float, sigma: float, chosen: float, supports: Sequence[tuple[float, int]], depth_penalty: float
+) -> float:
+    """How far (95 %) the true support may be from the one a measured height was snapped to.
+
+    The measured support is normal about the true one with `sigma`; the true one is one of the
+    feasible `supports` (Z, boxes under it), each a priori as likely as the snap's score makes it
+    (e^-depth_penalty per box under it, as `_fits_by_size` ranks them). The bound is the smallest
+    distance from `chosen` within which the supports hold 95 % of the posterior: 0 when the snap is
+    sure (stack heights far apart against the measurement), a stack level when another one is about
+    as likely. Stacks of many similar boxes put feasible heights millimetres apart: there a snap
+    is a guess and this says so."""
+    if sigma <= 0 or not supports:
+        return 0.0
+    z = np.array([zs for zs, _ in supports], float)
+    depth = np.array([d for _, d in supports], float)
+    log_w = -0.5 * ((measured - z) / sigma) ** 2 - depth_penalty * depth
+    w = np.exp(log_w - log_w.max())
+    w /= w.sum()
+    dist = np.abs(z - chosen)
+    order = np.argsort(dist, kind="stable")
+    held = np.cumsum(w[order])
+    k = int(np.searchsorted(held, 0.95 - 1e-12))
+    return float(dist[order][min(k, len(order) - 1)])
 
 
 def perspective_bias(quad_raw: np.ndarray, centre_raw: np.ndarray, unit_px: float) -> float:
@@ -256,7 +293,9 @@ def perspective_bias(quad_raw: np.ndarray, centre_raw: np.ndarray, unit_px: floa
     return math.hypot(cx - centre_raw[0], cy - centre_raw[1]) * unit_px
 
 
-def pinhole_uncertainty(ev: EdgeEvidence, calibration: object, height_sigma: float = 0.0) -> PoseUncertainty:
+def pinhole_uncertainty(
+    ev: EdgeEvidence, calibration: object, height_sigma: float = 0.0, height_95: float = 0.0
+) -> PoseUncertainty:
     """The pinhole method's bounds from its edge fit and the calibration's own error."""
     a, b, angle = pinhole_sigmas(ev)
     return bounds(
@@ -267,6 +306,7 @@ def pinhole_uncertainty(ev: EdgeEvidence, calibration: object, height_sigma: flo
         pattern_px=ev.pattern_px,
         calibration=calibration_quality(calibration),
         height_sigma=height_sigma,
+        height_95=height_95,
     )
 
 

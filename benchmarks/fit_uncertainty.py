@@ -1,0 +1,252 @@
+"""Fit the constants of the 95 % bounds (app/pose/uncertainty.py) to training records.
+
+The records are bench_uncertainty's `--records` files (truth, bounds and evidence per pose). The model
+is evaluated here in a vectorised copy (thousands of evaluations per fit); before anything is printed
+or written, the copy is checked against the module's own `pinhole_sigmas` / `thesis_sigmas` on every
+record, so a change of the model that is not made here too stops the fit instead of fitting something
+else.
+
+Objective, per set and per bound (xy, yaw), summed: (smoothed coverage - 0.95)² + λ · log(sharpness)²
+(coverage smoothed by a logistic of log(bound / error), width 0.08, so that Nelder-Mead sees a slope);
+Nelder-Mead in log space from several starts, the best kept. Constants the fit drives to nothing stay
+at their floor. `--write` puts the fitted values into the dataclass defaults of
+app/pose/uncertainty.py (the one place they live) and prints the diff's lines.
+
+The whole refit, from nothing, on one command per step (the training seeds 900000.. are never the
+held-out seeds 200000.. of the README's table):
+
+    python benchmarks/bench_uncertainty.py --frames 300 --shelf-frames 150 --seed 900000 \\
+        --records train.jsonl --png /tmp/train.png
+    python benchmarks/fit_uncertainty.py train.jsonl --write
+
+then the held-out check (README "How far a pose can be trusted").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+from dataclasses import fields, replace
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import minimize
+
+from app.pose import uncertainty as U
+
+PINHOLE_FITTED = ("stat_scale", "bias_px", "bias_power", "floor_px", "angle_scale", "angle_floor_px")
+THESIS_FITTED = ("perspective_scale", "angle_scale", "angle_pixel")
+MODULE = Path(U.__file__)
+
+
+def radius95(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    hi, lo = np.maximum(a, b), np.minimum(a, b)
+    q = np.where(hi > 0, lo / np.maximum(hi, 1e-300), 0.0)
+    return hi * np.interp(q * (len(U._R95) - 1), np.arange(len(U._R95)), U._R95)
+
+
+def usable(rows: list[dict]) -> list[dict]:
+    return [r for r in rows if r["posed"] and not r.get("wrong_side") and isinstance(r.get("evidence"), dict)]
+
+
+class Pinhole:
+    """The pinhole rows' evidence as arrays, and the model's bounds for given constants."""
+
+    def __init__(self, rows: list[dict]) -> None:
+        self.rows = [r for r in rows if r["method"] == "pinhole"]
+        ev = [r["evidence"] for r in self.rows]
+
+        def g(k: str) -> np.ndarray:
+            return np.array([e[k] for e in ev], float)
+
+        self.set = np.array([r["set"] for r in self.rows])
+        self.xy = np.array([r["xy"] for r in self.rows])
+        self.angle = np.array([r["angle"] for r in self.rows])
+        self.sig, self.pts, self.span, self.side = g("resid_sigma"), g("points"), g("span_var"), g("side_px")
+        roll = np.array([e["roll"] for e in ev])
+        self.length, self.unit, self.spread, self.ppx = (
+            g("length"),
+            g("unit_px"),
+            g("spread_px"),
+            g("pattern_px"),
+        )
+        self.long = (np.arange(4)[None, :] - roll[:, None]) % 2 == 0
+
+    def bounds(
+        self, c: U.PinholeConstants, profiles: int = 24, span: float = 0.7
+    ) -> tuple[np.ndarray, np.ndarray]:
+        corr = c.corr_blurs * np.maximum(self.spread, c.min_spread_px)
+        step = self.side * span / max(profiles - 1, 1)
+        n_eff = np.maximum(self.pts * np.minimum(1.0, step / corr[:, None]), 2.0)
+        s2 = (c.stat_scale * self.sig) ** 2
+        var_off = s2 / n_eff
+        var_along = (var_off * ~self.long).sum(1) / 4
+        var_across = (var_off * self.long).sum(1) / 4
+        info = (n_eff * self.span / np.maximum(s2, 1e-30)).sum(1)
+        var_angle = 1 / np.maximum(info, 1e-30)
+        bias = c.bias_px * (self.spread / np.maximum(self.ppx / 22.0, 1e-6)) ** c.bias_power * self.unit
+        floor = c.floor_px * self.unit
+        var_along = var_along + bias**2 + floor**2
+        var_across = var_across + floor**2
+        length = np.maximum(self.length, 1e-9)
+        var_angle = (
+            c.angle_scale**2 * var_angle
+            + (c.angle_bias * np.hypot(bias, floor) / length) ** 2
+            + (c.angle_floor_px * self.unit / length) ** 2
+        )
+        return radius95(np.sqrt(var_along), np.sqrt(var_across)), np.degrees(U.Z95 * np.sqrt(var_angle))
+
+    def module_bounds(self, c: U.PinholeConstants) -> tuple[np.ndarray, np.ndarray]:
+        xy, ang = [], []
+        for r in self.rows:
+            e = U.EdgeEvidence(
+                **{k: tuple(v) if isinstance(v, list) else v for k, v in r["evidence"].items()}
+            )
+            a, b, angle = U.pinhole_sigmas(e, c=c)
+            xy.append(U.radius_95(a, b))
+            ang.append(math.degrees(U.Z95 * angle))
+        return np.array(xy), np.array(ang)
+
+
+class Thesis:
+    def __init__(self, rows: list[dict]) -> None:
+        self.rows = [r for r in rows if r["method"] == "thesis"]
+        ev = [r["evidence"] for r in self.rows]
+        self.set = np.array([r["set"] for r in self.rows])
+        self.xy = np.array([r["xy"] for r in self.rows])
+        self.angle = np.array([r["angle"] for r in self.rows])
+        self.pb = np.array([e["perspective_bias"] for e in ev], float)
+        self.unit = np.array([e["unit_px"] for e in ev], float)
+        self.length = np.array([e["length"] for e in ev], float)
+
+    def bounds(self, c: U.ThesisConstants) -> tuple[np.ndarray, np.ndarray]:
+        s = np.hypot(c.perspective_scale * self.pb, c.pixel_scale * self.unit)
+        ang = np.hypot(c.angle_scale * self.pb, c.angle_pixel * self.unit) / np.maximum(self.length / 2, 1e-9)
+        return radius95(s, s), np.degrees(U.Z95 * ang)
+
+    def module_bounds(self, c: U.ThesisConstants) -> tuple[np.ndarray, np.ndarray]:
+        xy, ang = [], []
+        for pb, unit, length in zip(self.pb, self.unit, self.length, strict=True):
+            a, b, angle = U.thesis_sigmas(float(pb), float(unit), float(length), c=c)
+            xy.append(U.radius_95(a, b))
+            ang.append(math.degrees(U.Z95 * angle))
+        return np.array(xy), np.array(ang)
+
+
+def objective(model, make, lam: float, tau: float = 0.08):
+    sets = sorted(set(model.set))
+
+    def f(x: np.ndarray) -> float:
+        xb, ab = model.bounds(make(x))
+        loss = 0.0
+        for s in sets:
+            k = model.set == s
+            for err, b in ((model.xy[k], xb[k]), (model.angle[k], ab[k])):
+                b = np.maximum(b, 1e-12)
+                cov = np.mean(1 / (1 + np.exp(-np.log(b / np.maximum(err, 1e-12)) / tau)))
+                loss += (cov - 0.95) ** 2 + lam * math.log(np.median(b) / max(np.median(err), 1e-12)) ** 2
+        return float(loss)
+
+    return f
+
+
+def fit(model, base, names: tuple[str, ...], lam: float, starts: int, seed: int):
+    def make(x: np.ndarray):
+        return replace(base, **{n: float(np.exp(v)) for n, v in zip(names, x, strict=True)})
+
+    f = objective(model, make, lam)
+    x0 = np.log([max(getattr(base, n), 1e-3) for n in names])
+    rng = np.random.default_rng(seed)
+    best = None
+    for k in range(starts):
+        start = x0 + (rng.normal(0.0, 0.7, len(x0)) if k else 0.0)
+        r = minimize(f, start, method="Nelder-Mead", options={"maxiter": 4000, "xatol": 1e-5, "fatol": 1e-10})
+        r = minimize(f, r.x, method="Nelder-Mead", options={"maxiter": 4000, "xatol": 1e-5, "fatol": 1e-10})
+        if best is None or r.fun < best.fun:
+            best = r
+    assert best is not None
+    return make(best.x)
+
+
+def report(model, c, label: str) -> None:
+    xb, ab = model.bounds(c)
+    for s in sorted(set(model.set)):
+        k = model.set == s
+        print(
+            f"  {label} {s:16s} n={int(k.sum()):5d}  xy cov {100 * np.mean(model.xy[k] <= xb[k]):5.1f} % "
+            f"sharp {np.median(xb[k]) / np.median(model.xy[k]):5.2f}  |  angle cov "
+            f"{100 * np.mean(model.angle[k] <= ab[k]):5.1f} % "
+            f"sharp {np.median(ab[k]) / np.median(model.angle[k]):5.2f}"
+        )
+
+
+def check_copy(model, c) -> None:
+    """The vectorised copy must give the module's bounds, to rounding."""
+    if not model.rows:
+        return
+    xb, ab = model.bounds(c)
+    mx, ma = model.module_bounds(c)
+    worst = max(
+        float(np.max(np.abs(xb - mx) / np.maximum(mx, 1e-12))),
+        float(np.max(np.abs(ab - ma) / np.maximum(ma, 1e-12))),
+    )
+    if worst > 1e-6:
+        raise SystemExit(
+            f"the fit's copy of the model differs from app/pose/uncertainty.py by {worst:.2e}: update it"
+        )
+
+
+def write_constants(cls_name: str, values: dict[str, float]) -> None:
+    """Replace `name: float = value` defaults inside dataclass `cls_name` of the module."""
+    text = MODULE.read_text(encoding="utf-8")
+    start = text.index(f"class {cls_name}")
+    end = text.index("\n\n\n", start)
+    body = text[start:end]
+    for name, value in values.items():
+        body, n = re.subn(rf"(\n    {name}: float = )[-0-9.e+]+", rf"\g<1>{value:.4g}", body)
+        if n != 1:
+            raise SystemExit(f"{cls_name}.{name} not found once in {MODULE}")
+    MODULE.write_text(text[:start] + body + text[end:], encoding="utf-8")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("records", help="bench_uncertainty --records files, comma-separated")
+    ap.add_argument("--lam", type=float, default=0.002, help="weight of log(sharpness)² against coverage")
+    ap.add_argument("--starts", type=int, default=4)
+    ap.add_argument("--seed", type=int, default=0, help="of the random starts")
+    ap.add_argument("--write", action="store_true", help="write the fitted constants into the module")
+    args = ap.parse_args()
+    rows = usable(
+        [json.loads(line) for p in args.records.split(",") for line in open(p, encoding="utf-8")]  # noqa: SIM115
+    )
+    pin, the = Pinhole(rows), Thesis(rows)
+    check_copy(pin, U.PINHOLE)
+    check_copy(the, U.THESIS)
+    print(f"# {len(pin.rows)} pinhole and {len(the.rows)} thesis poses from {args.records}")
+    print("current constants:")
+    report(pin, U.PINHOLE, "pinhole")
+    if the.rows:
+        report(the, U.THESIS, "thesis ")
+    cp = fit(pin, U.PINHOLE, PINHOLE_FITTED, args.lam, args.starts, args.seed)
+    print("fitted:")
+    report(pin, cp, "pinhole")
+    values = {f.name: getattr(cp, f.name) for f in fields(cp) if f.name in PINHOLE_FITTED}
+    print("  PinholeConstants:", {k: round(v, 5) for k, v in values.items()})
+    tvalues: dict[str, float] = {}
+    if the.rows:
+        ct = fit(the, U.THESIS, THESIS_FITTED, args.lam, args.starts, args.seed)
+        report(the, ct, "thesis ")
+        tvalues = {f.name: getattr(ct, f.name) for f in fields(ct) if f.name in THESIS_FITTED}
+        print("  ThesisConstants:", {k: round(v, 5) for k, v in tvalues.items()})
+    if args.write:
+        write_constants("PinholeConstants", values)
+        if tvalues:
+            write_constants("ThesisConstants", tvalues)
+        print(f"written to {MODULE}")
+
+
+if __name__ == "__main__":
+    main()
