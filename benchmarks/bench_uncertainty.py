@@ -311,7 +311,7 @@ def summarise(rows: list[dict[str, object]], sets: list[str]) -> list[str]:
                 cells.append(
                     f"{med_b:.3f} / {med_e:.3f} mm ({med_b / med_e:.2f})"
                     if med_e > 1e-6
-                    else f"{med_b:.3f} / {med_e:.3f} mm (snapped: exact)"
+                    else f"{med_b:.3f} / {med_e:.3f} mm (most snaps right: error 0)"
                 )
             else:
                 cells += ["-", "-"]
