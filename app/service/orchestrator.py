@@ -764,6 +764,12 @@ class Orchestrator:
         """Store a pose made from `frame` (through the uncertainty gate), log it when the box moved,
         clear the EPC's failure flags and observe its arrival-to-pose time."""
         pose = gate(pose, self.max_xy_95)
+        if self._reader_error_marked and pose.status == "ok":
+            # A pose in flight when the reader went down: its frame is good, but whether the box is
+            # still in the field is unknown until rounds succeed again (then it is re-posed).
+            pose = pose.model_copy(
+                update={"status": "reader_error", "detail": f"reader down: {self.health['reader'].detail}"}
+            )
         previous = self.store.get(epc)
         self.store.put(pose, frame_monotonic=frame.monotonic)
         self.metrics.poses.labels(pose.status).inc()
