@@ -20,6 +20,7 @@ from app.fleet.routes import router as fleet_router
 from app.fleet.subscriber import FleetSubscriber
 from app.fleet.view import FleetView
 from app.mqtt.broker import broker_from_settings
+from app.service import memory
 from app.service.hub import Hub
 from app.service.metrics import ServiceMetrics, counter, gauge, labelled_counter
 from app.service.middleware import ServiceMiddleware
@@ -94,6 +95,7 @@ def create_fleet_app(settings: Settings, *, subscribe_qos: int = 0, max_epcs: in
         hub.start()
         await subscriber.start()
         log.info("fleet view: stations under %s/ on %s", settings.mqtt.topic_prefix, subscriber.broker.where)
+        memory.freeze_startup_objects()  # as a station does: full collections skip what start-up made
         try:
             yield
         finally:
