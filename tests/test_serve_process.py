@@ -100,20 +100,23 @@ def test_no_token_reaches_the_log_even_from_urls():
     assert TOKEN not in log and encoded not in log
 
 
-def _noise_upload(size: int) -> tuple[bytes, bytes]:
+def _block_noise_upload(size: int, block: int = 6) -> tuple[bytes, bytes]:
+    """Random black and white blocks of `block` px: costly for the pose core (many pattern-sized
+    components in every pass; pixel noise is blanked before any contour work and costs little)."""
     rng = np.random.default_rng(7)
-    image = rng.integers(0, 256, (size, size, 3), dtype=np.uint8)
-    ok, png = cv2.imencode(".png", image)
+    small = rng.integers(0, 2, (size // block + 1, size // block + 1), dtype=np.uint8) * 255
+    grey = cv2.resize(small, (size, size), interpolation=cv2.INTER_NEAREST)
+    ok, png = cv2.imencode(".png", grey)
     assert ok
     calibration = json.dumps(CameraModel.thesis_bench(size, size).to_calibration().to_file()).encode()
     return png.tobytes(), calibration
 
 
 def test_sigterm_ends_serve_within_its_grace_while_uploads_run():
-    # A noise frame large enough that its pose job still runs when the signal comes: the pose core's
-    # cost is linear in pixels even on noise, so 2000x2000 (4 Mpx) finished within a second and
-    # answered 200 before SIGTERM; 4400x4400 (19 Mpx, under the 24 Mpx cap) takes several seconds.
-    png, calibration = _noise_upload(4400)
+    # An upload whose pose job still runs when the signal comes: 4400x4400 (19 Mpx, under the 24 Mpx
+    # cap) of 6 px random blocks takes about 10 s in the pose core on a quiet machine (uniform pixel
+    # noise of that size, now blanked as noise, finished in under a second and answered 200).
+    png, calibration = _block_noise_upload(4400)
     proc, url = start_serve(
         RFID_POSE_HTTP__SHUTDOWN_GRACE_S="1",
         RFID_POSE_HTTP__DETECT_WORKERS="1",
