@@ -550,21 +550,15 @@ class Orchestrator:
         if found is None:
             return
         dims, stale_pml = found
-        asked = time.perf_counter()
         try:
-            frame = await self.camera.capture(timeout_s=self.capture_timeout_s)
+            frame = await self._capture()
         except CameraError as exc:
             self.metrics.failures.labels("camera").inc()
             self._once("camera", epc, "camera failed while posing %s: %s", epc, exc)
             self._put_status(epc, "camera_error", str(exc), dims=dims)
             return
-        self.metrics.capture_seconds.observe(time.perf_counter() - asked)
-        loop = asyncio.get_running_loop()
-        started = time.perf_counter()
         try:
-            analysis = await loop.run_in_executor(
-                self.executor, self._analyse, frame.image, self.calibration, dims, self.method
-            )
+            analysis = await self._analyse_timed(frame, dims)
         except ValueError as exc:  # CalibrationError is a ValueError: the frame does not fit the calibration
             self.metrics.failures.labels("pose_core").inc()
             self._once("core", epc, "cannot pose %s: %s", epc, exc)
@@ -572,8 +566,6 @@ class Orchestrator:
                 epc, "camera_error", f"frame does not fit the calibration: {exc}", dims=dims, frame=frame
             )
             return
-        finally:
-            self.metrics.pose_seconds.observe(time.perf_counter() - started)
         self.last_frame = (frame, analysis, epc)
         present = epc in self.present
         if len(self.present) > 1:
@@ -689,30 +681,22 @@ class Orchestrator:
         dims_list = self.shelf.dims_list()
         if not dims_list:
             return  # every present EPC's PML failed; their status says why
-        asked = time.perf_counter()
         try:
-            frame = await self.camera.capture(timeout_s=self.capture_timeout_s)
+            frame = await self._capture()
         except CameraError as exc:
             self.metrics.failures.labels("camera").inc()
             self._once("camera", "*", "camera failed in a decision round: %s", exc)
             for epc in self.present:
                 self._put_status(epc, "camera_error", str(exc))
             return
-        self.metrics.capture_seconds.observe(time.perf_counter() - asked)
-        loop = asyncio.get_running_loop()
-        started = time.perf_counter()
         try:
-            analysis = await loop.run_in_executor(
-                self.executor, self._analyse, frame.image, self.calibration, dims_list, self.method
-            )
+            analysis = await self._analyse_timed(frame, dims_list)
         except ValueError as exc:  # the frame does not fit the calibration
             self.metrics.failures.labels("pose_core").inc()
             self._once("core", "*", "cannot pose frame %s: %s", frame.index, exc)
             for epc in self.present:
                 self._put_status(epc, "camera_error", f"frame does not fit the calibration: {exc}")
             return
-        finally:
-            self.metrics.pose_seconds.observe(time.perf_counter() - started)
         self._failing.pop(("camera", "*"), None)
         self._failing.pop(("core", "*"), None)
         decisions = self.shelf.decide(dims_list, analysis.detections)
@@ -723,6 +707,24 @@ class Orchestrator:
             # (it was in the field when the frame was taken), as under the thesis policy.
             if epc not in failed:
                 self._store_decision(epc, decision, analysis.detections, frame, reasons.get(epc))
+
+    async def _capture(self) -> Frame:
+        """A frame from the camera (CameraError as it raises), its wait in the capture metric."""
+        asked = time.perf_counter()
+        frame = await self.camera.capture(timeout_s=self.capture_timeout_s)
+        self.metrics.capture_seconds.observe(time.perf_counter() - asked)
+        return frame
+
+    async def _analyse_timed(self, frame: Frame, dims: Any) -> Any:
+        """The pose core on `frame` in the pose workers (ValueError when it does not fit the
+        calibration), its time in the pose metric whatever happens."""
+        started = time.perf_counter()
+        try:
+            return await asyncio.get_running_loop().run_in_executor(
+                self.executor, self._analyse, frame.image, self.calibration, dims, self.method
+            )
+        finally:
+            self.metrics.pose_seconds.observe(time.perf_counter() - started)
 
     def _store_decision(
         self, epc: str, decision: Any, detections: Sequence[Any], frame: Frame, reason: str | None
