@@ -777,7 +777,9 @@ def _analyse_shelf(
     fit_dims = [dims_list[i] for i in unique]
     supports = [_supports_cached(tuple(dims_list), i) for i in unique]
     threshold = otsu_threshold(grey)
-    cell_px, on_surface = _cell_sizes(calibration, tuple(fit_dims), supports)
+    # The expected cell sizes cost a few back-projections when the calibration is new to the cache; a
+    # frame whose boxes the global pass finds on a clean binary never needs them.
+    sizes = functools.cache(lambda: _cell_sizes(calibration, tuple(fit_dims), supports))
     # Both passes judge components on their statistics before tracing any (linear in the pixels on
     # any content): a frame-wide contour hierarchy costs seconds on a noise frame.
     binary = binarize(grey, threshold)
@@ -798,24 +800,16 @@ def _analyse_shelf(
         candidates = find_candidates_fast(binary, options)
         counts.append(0)
     else:
-        candidates = find_candidates_bounded(binary, cell_px, options, counts=counts)
+        candidates = find_candidates_bounded(binary, sizes()[0], options, counts=counts)
     detections, rejections = _pose_all(grey, candidates, calibration, fit_dims, unique, supports, threshold)
     rejections = rejections_noise + rejections
     traced = len(candidates)
     wanted = {i: dims_list.count(dims_list[i]) for i in unique}
     # Local windows for the typical cell on the surface, then, where boxes of very different sizes
-    # are given, for the smallest (a small pattern's dark ring is too thin for a wide window).
-    scales = [math.sqrt(on_surface[0] * on_surface[1])]
-    if on_surface[0] < 0.7 * scales[0]:
-        scales.append(on_surface[0])
-    # Last, for frames blurred past their patterns' frames: paper or ink against the cardboard, one
-    # solid blob per pattern (no holes to count; the pose judges it, `app.pose.blurred`).
-    passes: list[Callable[[], tuple[np.ndarray, list[Candidate]]]] = [
-        functools.partial(_local_pass, grey, scale, cell_px, options, counts, keep) for scale in scales
-    ]
-    blurred = functools.partial(blurred_candidates, grey, scales[0], cell_px, options, counts, keep)
-    passes.append(blurred)
-    for run_pass in passes:
+    # are given, for the smallest (a small pattern's dark ring is too thin for a wide window). Last,
+    # for frames blurred past their patterns' frames: paper or ink against the cardboard, one solid
+    # blob per pattern (no holes to count; the pose judges it, `app.pose.blurred`).
+    for stage in ("local", "local, smallest cell", "blurred"):
         # A pattern that a box's size explains only at a measured height, and that is likelier some
         # other box's, does not stand in for it (a blurred size fits several boxes that way).
         found = {
@@ -827,14 +821,21 @@ def _analyse_shelf(
         }
         if all(found[i] >= wanted[i] for i in unique):
             break
-        if run_pass is blurred and not _blurred(detections):
+        cell_px, on_surface = sizes()
+        scale = math.sqrt(on_surface[0] * on_surface[1])
+        if stage == "local, smallest cell":
+            if on_surface[0] >= 0.7 * scale:
+                continue  # boxes of similar sizes: the first window suits them all
+            scale = on_surface[0]
+        if stage == "blurred" and not _blurred(detections):
             break  # the patterns posed so far have sharp edges: no frame was blurred away
         if is_noise(binary, counts[-1]):
             rejections.append(Rejection((0.0, 0.0), f"noise: {counts[-1]} blobs, not searched further"))
             break
         if keep is not None and cv2.countNonZero(keep) == 0:
             break  # all noise: nothing left to look at
-        binary, local = run_pass()
+        run_pass = blurred_candidates if stage == "blurred" else _local_pass
+        binary, local = run_pass(grey, scale, cell_px, options, counts, keep)
         # A pattern already posed is not posed again from this pass's blob of it.
         local = [
             c
