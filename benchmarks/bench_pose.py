@@ -41,6 +41,7 @@ from app.pose.assign import assign_by_dimensions
 from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
 from app.pose.estimate import analyse_frame
+from app.pose.heap import keep_frame_buffers
 from app.pose.rotation import rotation_angle_deg
 from app.sim.render import render
 from app.sim.scenes import random_scene
@@ -341,9 +342,11 @@ def main() -> None:
     ap.add_argument("--noise", action="store_true", help="also time noise frames at 1, 2 and 4 Mpx")
     args = ap.parse_args()
     cv2.setNumThreads(1)
+    kept = keep_frame_buffers()  # as the service and `rfid-pose detect` run the pose core (app.pose.heap)
     print(
         f"# bench_pose: {args.frames} frames per resolution, seed {args.seed}, OpenCV {cv2.__version__}, "
-        f"numpy {np.__version__}, {platform.processor() or platform.machine()}, cv2 threads 1"
+        f"numpy {np.__version__}, {platform.processor() or platform.machine()}, cv2 threads 1, "
+        f"C heap keeps frame buffers: {kept}"
     )
     print()
     print(

@@ -38,6 +38,7 @@ import numpy as np
 from app.pose import estimate
 from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
+from app.pose.heap import keep_frame_buffers
 from app.sim.render import render
 from app.sim.scenes import random_scene
 
@@ -166,12 +167,14 @@ def main() -> None:
     ap.add_argument("--sets", default=SETS)
     args = ap.parse_args()
     cv2.setNumThreads(1)
+    kept = keep_frame_buffers()  # as the service and `rfid-pose detect` run the pose core (app.pose.heap)
     detector = cv2.aruco.ArucoDetector(
         cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50), cv2.aruco.DetectorParameters()
     )
     print(
         f"# bench_pose_cost: best of {args.repeat} per frame, OpenCV {cv2.__version__}, "
-        f"numpy {np.__version__}, {platform.processor() or platform.machine()}, cv2 threads 1"
+        f"numpy {np.__version__}, {platform.processor() or platform.machine()}, cv2 threads 1, "
+        f"C heap keeps frame buffers: {kept}"
     )
     print()
     print(

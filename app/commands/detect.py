@@ -30,6 +30,7 @@ from app.pose.box_spec import Box, parse_box
 from app.pose.calibration import Calibration, CalibrationError, load_calibration
 from app.pose.dims import Dims
 from app.pose.estimate import METHODS, analyse_frame, detection_to_pose
+from app.pose.heap import keep_frame_buffers
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -151,6 +152,7 @@ def run(args: argparse.Namespace) -> int:
     except CalibrationError as exc:
         raise CliError(str(exc)) from None
     failures = []
+    keep_frame_buffers()  # several frames: the heap keeps their buffers (app.pose.heap)
     for i, path in enumerate(args.images):
         line, failed = detect_one(path, i, calibration, dims, epc, args.method, boxes)
         print(json.dumps(line), flush=True)

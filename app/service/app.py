@@ -25,6 +25,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.utils import get_openapi
 
 from app import __version__
+from app.pose.heap import keep_frame_buffers
 from app.service import memory
 from app.service.hub import Hub
 from app.service.metrics import ServiceMetrics, counter, gauge, labelled_counter
@@ -302,6 +303,7 @@ def create_app(settings: Settings, *, parts: Parts | None = None) -> FastAPI:
         hub.start(orch.supervisor.spawn)
         orch.supervisor.spawn("loop lag", metrics_.watch_loop_lag)
         orch.supervisor.spawn("native heap trim", memory.trim_native_heap)
+        keep_frame_buffers()  # frame-sized buffers stay in the C heap between frames (app.pose.heap)
         svc.uploads = UploadPool(
             workers=settings.http.detect_workers, deadline_s=settings.http.detect_timeout_s
         )
