@@ -45,9 +45,11 @@ from app.pose.pattern import (
 )
 from app.pose.rotation import euler_xyz, euler_zyz, quaternion, rotation_for
 from app.pose.uncertainty import (
+    SupportList,
     pinhole_evidence,
     pinhole_uncertainty,
     snapped_height_95,
+    support_arrays,
     thesis_uncertainty,
 )
 from app.pose.vision import (
@@ -555,10 +557,13 @@ def _fits_by_size(
         z_sigma = max((cam_z - z_meas) * rel_sigma, 1e-9)
         tol = SUPPORT_SIGMAS * z_sigma
         support_meas = z_meas - h
+        # The few feasible supports within tol, likeliest first (fewer boxes under it: likelier); a
+        # stack of a few boxes has dozens, picked out on their arrays.
+        sup = supports[i]
+        gap = np.abs(support_meas - support_arrays(sup)[0])
+        within = np.flatnonzero(gap <= tol).tolist()
         near = sorted(
-            (abs(support_meas - z_support) / z_sigma + DEPTH_PENALTY * depth, z_support, depth)
-            for z_support, depth in supports[i]
-            if abs(support_meas - z_support) <= tol  # fewer boxes under it: likelier
+            (float(gap[j]) / z_sigma + DEPTH_PENALTY * sup[j][1], sup[j][0], sup[j][1]) for j in within
         )
         best = near[0] if near else None
         if (
@@ -715,9 +720,9 @@ def feasible_supports(
 
 
 @functools.lru_cache(maxsize=256)
-def _supports_cached(dims_list: tuple[Dims, ...], index: int) -> list[tuple[float, int]]:
+def _supports_cached(dims_list: tuple[Dims, ...], index: int) -> SupportList:
     # The same boxes are in the field frame after frame.
-    return feasible_supports(dims_list, index)
+    return SupportList(feasible_supports(dims_list, index))
 
 
 def analyse_frame(
@@ -878,7 +883,7 @@ def _few_edges(binary: np.ndarray) -> bool:
 
 
 def _cell_sizes(
-    calibration: Calibration, fit_dims: tuple[Dims, ...], supports: list[list[tuple[float, int]]]
+    calibration: Calibration, fit_dims: tuple[Dims, ...], supports: Sequence[Sequence[tuple[float, int]]]
 ) -> tuple[tuple[float, float], tuple[float, float]]:
     """(cell px range over every feasible height, the range on the surface): the local window suits
     boxes on the surface, the usual case; higher faces show larger cells, which it still spans."""
@@ -907,7 +912,7 @@ def _pose_all(
     calibration: Calibration,
     fit_dims: list[Dims],
     unique: list[int],
-    supports: list[list[tuple[float, int]]],
+    supports: Sequence[Sequence[tuple[float, int]]],
     threshold: float,
 ) -> tuple[list[Detection], list[Rejection]]:
     detections, rejections = [], []

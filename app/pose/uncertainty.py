@@ -31,7 +31,7 @@ corrected core leaves a small bias and a smaller scale.)
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -258,6 +258,24 @@ def bounds(
     )
 
 
+class SupportList(list[tuple[float, int]]):
+    """Feasible supports (Z, boxes under it), with their heights and depths also as arrays, made once:
+    a frame asks for them for every pattern and box, and stacks of a few boxes give dozens of them.
+    Not to be changed once made (the arrays would not follow)."""
+
+    def __init__(self, supports: Iterable[tuple[float, int]] = ()) -> None:
+        super().__init__(supports)
+        self.z = np.array([z for z, _ in self], float)
+        self.depth = np.array([d for _, d in self], float)
+
+
+def support_arrays(supports: Sequence[tuple[float, int]]) -> tuple[np.ndarray, np.ndarray]:
+    """(Z, boxes under) of the supports as two float arrays."""
+    if isinstance(supports, SupportList):
+        return supports.z, supports.depth
+    return np.array([z for z, _ in supports], float), np.array([d for _, d in supports], float)
+
+
 def snapped_height_95(
     measured: float, sigma: float, chosen: float, supports: Sequence[tuple[float, int]], depth_penalty: float
 ) -> float:
@@ -272,12 +290,14 @@ def snapped_height_95(
     is a guess and this says so."""
     if sigma <= 0 or not supports:
         return 0.0
-    z = np.array([zs for zs, _ in supports], float)
-    depth = np.array([d for _, d in supports], float)
+    z, depth = support_arrays(supports)
     log_w = -0.5 * ((measured - z) / sigma) ** 2 - depth_penalty * depth
     w = np.exp(log_w - log_w.max())
     w /= w.sum()
     dist = np.abs(z - chosen)
+    first = int(dist.argmin())
+    if w[first] >= 0.95 - 1e-12:
+        return float(dist[first])  # the usual case: the chosen support alone holds 95 %
     order = np.argsort(dist, kind="stable")
     held = np.cumsum(w[order])
     k = int(np.searchsorted(held, 0.95 - 1e-12))
