@@ -102,11 +102,15 @@ def local_binary(grey: np.ndarray, cell_px: float) -> np.ndarray:
     local_mean = cv2.blur(small.astype(np.float32), (k, k), borderType=cv2.BORDER_REFLECT)
     level = local_mean + np.maximum(FLOOR, BETA * (local_max - local_mean))
     if down > 1:
-        level = cv2.resize(level, (wc, hc), interpolation=cv2.INTER_LINEAR)
-        if (hc, wc) != (h, w):  # the last partial block takes its neighbour's level
-            level = cv2.copyMakeBorder(level, 0, h - hc, 0, w - wc, cv2.BORDER_REPLICATE)
-    g = smooth.astype(np.float32)
-    binary = (g > level).view(np.uint8)
+        full = np.empty((h, w), np.float32)
+        cv2.resize(level, (wc, hc), dst=full[:hc, :wc], interpolation=cv2.INTER_LINEAR)
+        # The last partial block takes its neighbour's level.
+        if wc < w:
+            full[:hc, wc:] = full[:hc, wc - 1 : wc]
+        if hc < h:
+            full[hc:] = full[hc - 1 : hc]
+        level = full
+    binary = np.greater(smooth, level).view(np.uint8)
     if cell_px >= 6:
         # A white frame thinner than the blur dips under the level where it runs between a black cell
         # and bright cardboard; closing bridges such a gap of a pixel or two, and fills no cell (cells
@@ -227,10 +231,12 @@ def _candidates_from_contours(
     # A border of fewer points than a pattern's smallest plausible outline is no pattern; dropping it
     # here spares the statistics of the specks and texture that make up most of the borders.
     min_len = 2 * (max(options.min_short_px, 0.6 * PATTERN_SHORT_CELLS * cell_px[0]) - 1)
-    outer = [i for i in tops.tolist() if len(contours[i]) >= min_len]
+    # Most of the rest have no hole at all (texture, specks, tape): they go before any statistics.
+    outer = [i for i in tops.tolist() if len(contours[i]) >= min_len and (min_holes == 0 or hier[i][2] != -1)]
     if not outer:
         return []
-    boxes = np.array([cv2.boundingRect(contours[i]) for i in outer], np.int64).reshape(-1, 4)
+    rects = [cv2.boundingRect(contours[i]) for i in outer]
+    boxes = np.array(rects, np.int64).reshape(-1, 4)
     # The white pixel count of a component: its outer border's polygon encloses it to half a pixel all
     # round; each hole's border runs on the white pixels around the hole, half a pixel inside it.
     area = np.empty(len(outer))
@@ -254,8 +260,7 @@ def _candidates_from_contours(
         while child != -1:
             holes.append(contours[child])
             child = int(hier[child][0])
-        x, y, w, h = (int(v) for v in boxes[k])
-        cand = _judge(contours[i], holes, (x, y, w, h), (0, 0), options, min_holes)
+        cand = _judge(contours[i], holes, rects[k], (0, 0), options, min_holes)
         if cand is not None:
             out.append(cand)
     return out
@@ -365,5 +370,7 @@ def _judge(
     mom = cv2.moments(contour)
     cx, cy = mom["m10"] / mom["m00"] + x0, mom["m01"] / mom["m00"] + y0
     theta = 0.5 * math.atan2(2.0 * mom["mu11"], mom["mu20"] - mom["mu02"])
-    outline = contour.reshape(-1, 2) + np.array([x0, y0], np.int32)
+    outline = contour.reshape(-1, 2)
+    if x0 or y0:
+        outline = outline + np.array([x0, y0], np.int32)
     return Candidate(bbox, outline, farea, holes, (cx, cy), theta, long_px, short_px)
