@@ -149,12 +149,12 @@ def edge_points(window: Window, quad: np.ndarray, slack: float = 0.5) -> EdgePoi
         lengths.append(length)
     k = PROFILES_PER_SIDE
     frames = np.array(sides, np.float32)  # per side: origin, direction and outward normal, as rows
-    feet = (_FEET @ frames).reshape(4 * k, 2)
-    normals = np.repeat(frames[:, 2], k, axis=0)
+    feet = _FEET @ frames  # 4 x k x 2
+    normals = frames[:, 2:3]  # 4 x 1 x 2, for every profile of the side
     offsets, between = _profile_offsets(max(_EDGE_REACH, slack + _EDGE_REACH_BEYOND_SLACK))
     # Samples x profiles: numpy reduces along the first axis of a C-ordered array several times faster
     # than along the last, and every reduction below runs across the samples of each profile.
-    grid = feet + offsets * normals
+    grid = (feet + offsets[..., None] * normals).reshape(len(offsets), 4 * k, 2)
     vals = cv2.remap(window.image, grid, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     k_black, k_white = 2 * k, int(4 * k * 0.9)
     black = float(np.partition(vals[-1], k_black)[k_black])
@@ -168,7 +168,7 @@ def edge_points(window: Window, quad: np.ndarray, slack: float = 0.5) -> EdgePoi
     total = fall.sum(axis=0)
     valid = total > _MIN_FALL * contrast
     s = (between @ fall) / np.maximum(total, 1e-6)  # invalid profiles get a finite s of no weight
-    points = (feet + s[:, None] * normals).reshape(4, k, 2)
+    points = feet + s.reshape(4, k, 1) * normals
     points += (window.x0, window.y0)
     spread = (between * between) @ fall / np.maximum(total, 1e-6) - s * s
     sv = spread[valid]
@@ -277,8 +277,8 @@ def _side_sums(
 
 
 def _skew_deg(scatters: list[tuple[float, float, float]]) -> float:
-    """The larger angle between opposite sides' own principal directions (the short sides' scatters
-    come turned a quarter turn, which changes no angle between them)."""
+    """The larger angle between opposite sides' own principal directions, from each side's scatter
+    (xx, yy, xy) about its mean."""
     angles = [0.5 * math.atan2(2 * cxy, cxx - cyy) for cxx, cyy, cxy in scatters]
     worst = 0.0
     for i in (0, 1):
@@ -289,18 +289,19 @@ def _skew_deg(scatters: list[tuple[float, float, float]]) -> float:
 
 def _rectangle_from_sums(
     n: list[float], first: list[list[float]], second: list[list[list[float]]], roll: int
-) -> tuple[list[tuple[float, float]], float, float, float]:
-    """Side means, the shared direction (cos, sin) and the largest side's RMS distance of its points
-    to its line, from per-side sums (Python floats: a handful of numbers). Each side's scatter about
-    its own mean, the short sides' turned a quarter turn (x, y -> -y, x swaps xx and yy and negates
-    xy), summed: the direction is its principal axis."""
-    means, scatters = [], []
+) -> tuple[list[tuple[float, float]], float, float, float, float]:
+    """Side means, the shared direction (cos, sin), the largest side's RMS distance of its points
+    to its line and the skew (`_skew_deg`), from per-side sums (Python floats: a handful of
+    numbers). Each side's scatter about its own mean, the short sides' turned a quarter turn (x, y ->
+    -y, x swaps xx and yy and negates xy), summed: the direction is its principal axis."""
+    means, scatters, own = [], [], []
     sxx = syy = sxy = 0.0
     for i in range(4):
         mx, my = first[i][0] / n[i], first[i][1] / n[i]
         cxx = second[i][0][0] - n[i] * mx * mx
         cyy = second[i][1][1] - n[i] * my * my
         cxy = second[i][0][1] - n[i] * mx * my
+        own.append((cxx, cyy, cxy))
         if (i - roll) % 2:
             cxx, cyy, cxy = cyy, cxx, -cxy
         sxx, syy, sxy = sxx + cxx, syy + cyy, sxy + cxy
@@ -313,7 +314,7 @@ def _rectangle_from_sums(
         (uy * uy * cxx + ux * ux * cyy - 2 * ux * uy * cxy) / n_i
         for (cxx, cyy, cxy), n_i in zip(scatters, n, strict=True)
     )
-    return means, ux, uy, math.sqrt(max(worst, 0.0))
+    return means, ux, uy, math.sqrt(max(worst, 0.0)), _skew_deg(own)
 
 
 def fit_rectangle(
@@ -330,8 +331,7 @@ def fit_rectangle(
     n, first, second = _side_sums(points, w)
     if min(n) < 3:
         return None
-    means, ux, uy, worst_rms = _rectangle_from_sums(n, first, second, roll)
-    skew = _skew_deg(_scatters(n, first, second))
+    means, ux, uy, worst_rms, skew = _rectangle_from_sums(n, first, second, roll)
     kept = valid
     px = math.dist(means[(1 + roll) % 4], means[(3 + roll) % 4]) / pattern_px  # plane units per pixel
     if trim and worst_rms > _TRIM_SKIP_RMS_PX * px:
@@ -355,8 +355,7 @@ def fit_rectangle(
             n, first, second = _side_sums(points, keep.astype(np.float64))
             if min(n) < 3:
                 return None
-            means, ux, uy, worst_rms = _rectangle_from_sums(n, first, second, roll)
-            skew = _skew_deg(_scatters(n, first, second))
+            means, ux, uy, worst_rms, skew = _rectangle_from_sums(n, first, second, roll)
             kept = keep
     s0, s1, s2, s3 = (means[(roll + i) % 4] for i in range(4))
     if ux * (s1[0] - s3[0]) + uy * (s1[1] - s3[1]) < 0:
@@ -368,19 +367,3 @@ def fit_rectangle(
     width = abs(nx * (s0[0] - s2[0]) + ny * (s0[1] - s2[1]))
     centre = (along * ux + across * nx, along * uy + across * ny)
     return Rectangle(centre, (ux, uy), length, width, kept, worst_rms, skew)
-
-
-def _scatters(
-    n: list[float], first: list[list[float]], second: list[list[list[float]]]
-) -> list[tuple[float, float, float]]:
-    out = []
-    for i in range(4):
-        mx, my = first[i][0] / n[i], first[i][1] / n[i]
-        out.append(
-            (
-                second[i][0][0] - n[i] * mx * mx,
-                second[i][1][1] - n[i] * my * my,
-                second[i][0][1] - n[i] * mx * my,
-            )
-        )
-    return out
