@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -446,22 +447,25 @@ def _without_thin_frame_bias(
     proj = rel @ np.array([[ux, nx], [uy, ny]])  # along u, across u
     t = proj[..., 0] / (rect.length / PATTERN_LONG_CELLS)  # cells along u
     r = -t if reversed_ else t  # cells along the read direction
-    k = np.clip(np.floor(r + 2.5), 0, 4).astype(int)
-    black = np.array(bits)[k] == 0
+    k = np.floor(r + 2.5)
+    np.maximum(k, 0, out=k)
+    np.minimum(k, 4, out=k)
+    black = _BLACK_CELLS[bits][k.astype(np.intp)]
     long_side = _LONG_SIDES[roll]
     # A long side is biased along its black cells; the short side at the end of bit 4 (always black)
     # all along.
-    shift = np.where(long_side, black, (r.mean(axis=1) > 0)[:, None]) * bias
+    shift = np.where(long_side, black, (r.sum(axis=1) > 0)[:, None]) * bias
     # Inward: toward the centre, across u on the long sides, along u on the short ones.
     sign = np.sign(proj)
-    direction = np.where(
-        long_side[..., None], -sign[..., 1:2] * np.array([nx, ny]), -sign[..., 0:1] * np.array([ux, uy])
-    )
-    moved = plane + direction * shift[..., None]
+    step = np.where(long_side, sign[..., 1], sign[..., 0]) * shift
+    inward = np.array([(-nx, -ny), (-ux, -uy)] * 3)[roll : roll + 4, None, :]  # per side, 4 x 1 x 2
+    moved = plane + step[..., None] * inward
     refit = fit_rectangle(moved, edges.valid, roll, pattern_px)
     return rect if refit is None else refit
 
 
+# Per pattern's bits (bit 0 to 4), which of its cells are black.
+_BLACK_CELLS = {bits: np.array(bits) == 0 for bits in itertools.product((0, 1), repeat=5)}
 # Per roll (which sides are the long ones), 4 x 1: the long sides.
 _LONG_SIDES = (
     np.array([[True], [False], [True], [False]]),

@@ -174,21 +174,18 @@ def pinhole_evidence(
         span_l.append(max(rx * rx * cxx + ry * ry * cyy + 2 * rx * ry * cxy, 0.0) / n)
         cross = nx * rx * cxx + ny * ry * cyy + (nx * ry + ny * rx) * cxy  # across x along
         slope_l.append(cross / max(span_l[-1] * n, 1e-30))  # the side's own tilt against its line
-    resid = np.array(resid_l)
-    span = np.array(span_l)
-    slopes = slope_l
     s = float(scale)
     return EdgeEvidence(
-        tuple(float(v) for v in np.sqrt(resid) * s),  # type: ignore[arg-type]
+        tuple(math.sqrt(v) * s for v in resid_l),  # type: ignore[arg-type]
         tuple(int(v) for v in n_raw),  # type: ignore[arg-type]
-        tuple(float(v) for v in span * s * s),  # type: ignore[arg-type]
+        tuple(v * s * s for v in span_l),  # type: ignore[arg-type]
         tuple(float(v) for v in side_px),  # type: ignore[arg-type]
         roll,
         float(length),
         float(length) / max(pattern_px, 1e-9),
         float(spread_px) if spread_px is not None else PINHOLE.min_spread_px,
         float(pattern_px),
-        tuple(float(v) for v in slopes),  # type: ignore[arg-type]
+        tuple(float(v) for v in slope_l),  # type: ignore[arg-type]
     )
 
 
@@ -197,15 +194,19 @@ def pinhole_sigmas(
 ) -> tuple[float, float, float]:
     """(sigma along the pattern, sigma across it, in plane units; sigma of the yaw, radians) of the
     vision alone."""
-    sig = np.array(ev.resid_sigma)
-    n_eff = ev.effective_points(profiles_per_side, span)
-    var_off = (c.stat_scale * sig) ** 2 / n_eff  # each side's offset
+    # Four sides: Python floats, the same arithmetic as `effective_points` on arrays, for a fraction
+    # of the numpy calls' cost.
+    corr = c.corr_blurs * max(ev.spread_px, c.min_spread_px)
+    steps = max(profiles_per_side - 1, 1)
+    n_eff = [
+        max(p * min(1.0, px * span / steps / corr), 2.0) for p, px in zip(ev.points, ev.side_px, strict=True)
+    ]
+    scaled = [(c.stat_scale * v) * (c.stat_scale * v) for v in ev.resid_sigma]
+    var_off = [v / n for v, n in zip(scaled, n_eff, strict=True)]  # each side's offset
     r = ev.roll
-    long_sides = [r % 4, (r + 2) % 4]
-    short_sides = [(r + 1) % 4, (r + 3) % 4]
-    var_along = float(var_off[short_sides].sum()) / 4.0
-    var_across = float(var_off[long_sides].sum()) / 4.0
-    info = float((n_eff * np.array(ev.span_var) / np.maximum((c.stat_scale * sig) ** 2, 1e-30)).sum())
+    var_along = (var_off[(r + 1) % 4] + var_off[(r + 3) % 4]) / 4.0
+    var_across = (var_off[r % 4] + var_off[(r + 2) % 4]) / 4.0
+    info = sum(n * sv / max(v, 1e-30) for n, sv, v in zip(n_eff, ev.span_var, scaled, strict=True))
     var_angle = 1.0 / max(info, 1e-30)
     frame_px = ev.pattern_px / 22.0  # the white frame is c/4 of a 5.5c pattern
     # The thin frame is at the always-black end only (bit 4): the bias moves the centre along the
