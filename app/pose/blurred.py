@@ -65,20 +65,15 @@ def blurred_candidates(
     cands = find_candidates_bounded(binary, cell_range, options, min_holes=0, counts=counts)
     if not cands:
         return binary, []
-    paper_sum = cv2.integral(paper)
-    ink_sum = cv2.integral(ink)
     out = []
     for cand in cands:
+        # Counted in each candidate's box: a few boxes cost less than two frame-sized integral images.
         x, y, w, h = cand.bbox
-        p = _box_sum(paper_sum, x, y, w, h)
-        k = _box_sum(ink_sum, x, y, w, h)
+        p = cv2.countNonZero(paper[y : y + h, x : x + w])
+        k = cv2.countNonZero(ink[y : y + h, x : x + w])
         if p > 0 and k > 0 and MIN_INK <= k / (p + k) <= MAX_INK:
             out.append(cand)
     return binary, out
-
-
-def _box_sum(integral: np.ndarray, x: int, y: int, w: int, h: int) -> int:
-    return int(integral[y + h, x + w] - integral[y, x + w] - integral[y + h, x] + integral[y, x])
 
 
 def _paper_and_ink(grey: np.ndarray, cell_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
