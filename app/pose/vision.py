@@ -289,6 +289,9 @@ def find_candidates_fast(binary: np.ndarray, options: VisionOptions = VisionOpti
     contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     if hierarchy is None:
         return []
+    # Outer borders with at least one hole, picked out on the whole hierarchy at once: on a textured
+    # shelf most borders are holes' or hole-less specks'.
+    outer = np.flatnonzero((hierarchy[0, :, 3] == -1) & (hierarchy[0, :, 2] != -1)).tolist()
     hier = hierarchy[0].tolist()  # Python lists: the loop indexes it a few times per contour
     h_img, w_img = binary.shape[:2]
     b = options.border_px
@@ -296,10 +299,11 @@ def find_candidates_fast(binary: np.ndarray, options: VisionOptions = VisionOpti
     # about 2 (5.5 + 1.5) / sqrt(5.5 * 1.5) ~ 4.9 times the square root of the area).
     min_outline = 4.0 * math.sqrt(options.min_area_px)
     out: list[Candidate] = []
-    for i, contour in enumerate(contours):
-        _, _, child, parent = hier[i]
-        if parent != -1 or len(contour) < min_outline:
-            continue  # a hole's border, or too small
+    for i in outer:
+        contour = contours[i]
+        child = hier[i][2]
+        if len(contour) < min_outline:
+            continue  # too small
         holes = 0
         while child != -1:
             holes += 1
