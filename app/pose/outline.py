@@ -101,19 +101,20 @@ _FEET = np.stack(
     ],
     axis=1,
 ).astype(np.float32)  # rows (1, f, 0): times a side's (origin, direction, normal), its profiles' feet
-_OFFSETS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+_OFFSETS: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
 
-def _profile_offsets(reach: float) -> tuple[np.ndarray, np.ndarray]:
+def _profile_offsets(reach: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sample positions along a profile, from `reach` inside the quad's side to `_EDGE_REACH_OUT`
-    outside (m x 1 x 1, to broadcast over profiles and x, y), and the m - 1 positions between
-    consecutive samples; cached per whole number of steps."""
+    outside (m x 1 x 1, to broadcast over profiles and x, y), the m - 1 positions between
+    consecutive samples and their squares; cached per whole number of steps."""
     n = math.ceil(reach / EDGE_STEP)
     hit = _OFFSETS.get(n)
     if hit is None:
         offsets = np.arange(-n, round(_EDGE_REACH_OUT / EDGE_STEP) + 1) * EDGE_STEP
         between = (offsets[:-1] + offsets[1:]) / 2
-        hit = (offsets.astype(np.float32)[:, None, None], between.astype(np.float32))
+        between32 = between.astype(np.float32)
+        hit = (offsets.astype(np.float32)[:, None, None], between32, between32 * between32)
         _OFFSETS[n] = hit
     return hit
 
@@ -151,7 +152,7 @@ def edge_points(window: Window, quad: np.ndarray, slack: float = 0.5) -> EdgePoi
     frames = np.array(sides, np.float32)  # per side: origin, direction and outward normal, as rows
     feet = _FEET @ frames  # 4 x k x 2
     normals = frames[:, 2:3]  # 4 x 1 x 2, for every profile of the side
-    offsets, between = _profile_offsets(max(_EDGE_REACH, slack + _EDGE_REACH_BEYOND_SLACK))
+    offsets, between, between_sq = _profile_offsets(max(_EDGE_REACH, slack + _EDGE_REACH_BEYOND_SLACK))
     # Samples x profiles: numpy reduces along the first axis of a C-ordered array several times faster
     # than along the last, and every reduction below runs across the samples of each profile.
     grid = (feet + offsets[..., None] * normals).reshape(len(offsets), 4 * k, 2)
@@ -167,10 +168,11 @@ def edge_points(window: Window, quad: np.ndarray, slack: float = 0.5) -> EdgePoi
     np.maximum(fall, 0.0, out=fall)
     total = fall.sum(axis=0)
     valid = total > _MIN_FALL * contrast
-    s = (between @ fall) / np.maximum(total, 1e-6)  # invalid profiles get a finite s of no weight
+    weight = np.maximum(total, 1e-6)
+    s = (between @ fall) / weight  # invalid profiles get a finite s of no weight
     points = feet + s.reshape(4, k, 1) * normals
     points += (window.x0, window.y0)
-    spread = (between * between) @ fall / np.maximum(total, 1e-6) - s * s
+    spread = between_sq @ fall / weight - s * s
     sv = spread[valid]
     blur = math.sqrt(max(float(np.partition(sv, sv.size // 2)[sv.size // 2]), 0.0)) if sv.size else 0.0
     return EdgePoints(points, valid.reshape(4, k), black, white, lengths, blur)
