@@ -358,6 +358,7 @@ def _pose_pinhole(
     if not fits:
         return f"side {side}: size fits none of the boxes at a feasible height (not a box's up face)"
     out: list[Fit] = []
+    at_best: Rectangle | None = None  # the rectangle on the likeliest box's up face
     for fit in fits:
         dims = dims_list[fit.dims_index]
         h = up_height(dims, side)
@@ -375,6 +376,8 @@ def _pose_pinhole(
         fit.size_error = size_error(at_h.length, at_h.width, cell_size(dims, side))
         fit.P = np.array([at_h.centre[0], at_h.centre[1], fit.support + h / 2.0])
         fit.R = rotation_for(side, math.radians(phi))
+        if not out:
+            at_best = at_h
         out.append(fit)
     if not out:
         return "outline not found to sub-pixel"
@@ -382,8 +385,6 @@ def _pose_pinhole(
     assert best.P is not None and best.R is not None
     theta, delta = split_direction(best.phi_deg)
     quality.update(best.quality())
-    best_h = up_height(dims_list[best.dims_index], side)
-    at_best = _rectangle_at(best.support + best_h, rect, edges, calibration, roll, pattern_px)
     uncertainty, evidence = None, None
     if at_best is not None:
         evidence = pinhole_evidence(
