@@ -14,8 +14,9 @@ tape, shadows, vignetting, glare, JPEG) at 640x480 and 1920x1080, and a harsh se
 1.2-2.2 px, gain 0.45-0.7 plus an offset, noise 4-9, strong glare, JPEG 50-70), drawn by the
 independent renderer of tests/shelf_render.py; the same scenes with ArUco DICT_4X4_50 markers of the
 same size in place of the patterns (id = 6 x box + side - 1) go to `detectMarkers` + IPPE_SQUARE.
-Last, the cost of a random-noise frame against a clean one at 1, 2 and 4 Mpx (and, for comparison,
-the frame-wide contour hierarchy of the single-threshold path, which grows much faster on noise).
+Last, the cost of noise frames (random pixels, 6 px random blocks) against a clean one at 1 to 16 Mpx
+(and, for comparison, the frame-wide contour hierarchy of the single-threshold path, which grows much
+faster on noise).
 
     python benchmarks/bench_pose.py [--frames 300] [--res 320x240,640x480,1920x1080] [--memory-frames 1000]
         [--shelf-frames 40] [--noise]
@@ -296,38 +297,52 @@ def shelf_set(size: tuple[int, int], frames: int, seed0: int, harsh: bool, detec
     }
 
 
+def block_noise(w: int, h: int, rng: np.random.Generator, block: int = 6) -> np.ndarray:
+    """Random black and white blocks of `block` px: what JPEG at low quality can make of a noisy
+    frame, and many pattern-sized blobs in every pass (pixel noise is blanked before those)."""
+    small = rng.integers(0, 2, (h // block + 1, w // block + 1), dtype=np.uint8) * 255
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_NEAREST)
+
+
 def noise_costs() -> None:
-    """Seconds per frame, clean shelf against uniform noise, at 1, 2 and 4 Mpx."""
+    """Seconds per frame, clean shelf against uniform noise and 6 px random blocks, at 1-16 Mpx."""
     print()
     print(
-        "| frame | clean shelf (s) | noise (s) | noise ÷ clean "
+        "| frame | clean shelf (s) | noise (s) | noise ÷ clean | 6 px blocks (s) | blocks ÷ clean "
         "| single threshold + frame-wide contours on noise (s) |"
     )
-    print("|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|")
     dims = [Dims(240.0, 180.0, 120.0), Dims(200.0, 150.0, 100.0), Dims(300.0, 200.0, 150.0)]
     rng = np.random.default_rng(0)
-    for w, h in ((1280, 800), (1920, 1080), (2560, 1600)):
+    for w, h in ((1280, 800), (1920, 1080), (2560, 1600), (5120, 3200)):
         scene = shelf_render.shelf_scene(7, (w, h), n_boxes=3, same_sku=False, stack=False)
         clean = shelf_render.render(scene, supersample=1)
         cal = calibration_from_dict(scene.camera.calibration_doc())
         noise = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+        blocks = block_noise(w, h, rng)
 
-        def best(img, cal=cal):
+        runs = 3 if w * h < 8e6 else 1
+
+        def best(img, cal=cal, runs=runs):
             times = []
-            for _ in range(3):
+            for _ in range(runs):
                 t0 = time.perf_counter()
                 analyse_frame(img, cal, dims)
                 times.append(time.perf_counter() - t0)
             return min(times)
 
-        c, nz = best(clean), best(noise)
-        t0 = time.perf_counter()
-        grey = cv2.cvtColor(noise, cv2.COLOR_BGR2GRAY)
-        _, binary = cv2.threshold(grey, 0, 1, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
-        cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
-        old = time.perf_counter() - t0
+        c, nz, bl = best(clean), best(noise), best(blocks)
+        old = "-"  # at 16 Mpx the frame-wide hierarchy takes minutes
+        if w * h < 8e6:
+            t0 = time.perf_counter()
+            grey = cv2.cvtColor(noise, cv2.COLOR_BGR2GRAY)
+            _, binary = cv2.threshold(grey, 0, 1, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+            cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+            old = f"{time.perf_counter() - t0:.3f}"
         print(
-            f"| {w}x{h} ({w * h / 1e6:.1f} Mpx) | {c:.3f} | {nz:.3f} | {nz / c:.2f} | {old:.3f} |", flush=True
+            f"| {w}x{h} ({w * h / 1e6:.1f} Mpx) | {c:.3f} | {nz:.3f} | {nz / c:.2f} "
+            f"| {bl:.3f} | {bl / c:.2f} | {old} |",
+            flush=True,
         )
 
 
@@ -338,7 +353,7 @@ def main() -> None:
     ap.add_argument("--memory-frames", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--shelf-frames", type=int, default=40, help="frames per shelf set (0: skip)")
-    ap.add_argument("--noise", action="store_true", help="also time noise frames at 1, 2 and 4 Mpx")
+    ap.add_argument("--noise", action="store_true", help="also time noise frames at 1 to 16 Mpx")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     print(

@@ -156,8 +156,13 @@ def main() -> None:
         url = server.first.replace("http", "ws") + "/ws/poses"
         time.sleep(1.0)
         out = {}
-        runs = (("baseline", False), ("one_stalled", True), ("baseline_2", False), ("one_stalled_2", True),
-                ("baseline_3", False))
+        runs = (
+            ("baseline", False),
+            ("one_stalled", True),
+            ("baseline_2", False),
+            ("one_stalled_2", True),
+            ("baseline_3", False),
+        )
         for name, stalled in runs:
             out[name] = asyncio.run(one_run(url, server.pid, args.clients, args.seconds, stalled))
             print(json.dumps({name: out[name]}), flush=True)

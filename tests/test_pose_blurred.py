@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -13,7 +14,13 @@ from hypothesis import strategies as st
 from shelf_render import Box, Look, Scene, fully_visible, shelf_scene
 from test_pose_shelf import analyse, camera, matches
 
-from app.pose.blurred import InferredRectangle, fit_rectangle_one_short_side, paper_or_ink
+from app.pose.blurred import (
+    MAX_CLOSE_PX,
+    InferredRectangle,
+    close_bounded,
+    fit_rectangle_one_short_side,
+    paper_or_ink,
+)
 from app.pose.dims import Dims
 from app.pose.estimate import _cell_sizes, _supports_cached
 from app.pose.isolate import find_candidates_bounded, local_binary
@@ -166,3 +173,56 @@ def test_labels_and_tape_alone_under_heavy_blur_are_not_patterns():
         scene = Scene(camera(), boxes, harsh_look(blur), seed=8)
         _, _, analysis = analyse(scene)
         assert analysis.detections == []
+
+
+def _blots(shape: tuple[int, int], cell: int, seed: int) -> np.ndarray:
+    """Pattern-like 0/1 blobs: paper bars with ink cells cut out and narrow gaps between them."""
+    rng = np.random.default_rng(seed)
+    img = np.zeros(shape, np.uint8)
+    h, w = shape
+    for _ in range(12):
+        x, y = int(rng.integers(0, w - 6 * cell)), int(rng.integers(0, h - 2 * cell))
+        img[y : y + int(1.5 * cell), x : x + int(5.5 * cell)] = 1
+        for k in range(4):
+            if rng.random() < 0.6:  # an ink cell with a thin gap of background around it
+                x0 = x + int((0.25 + 1.25 * k) * cell)
+                img[y + cell // 4 : y + cell + cell // 4, x0 : x0 + cell] = 0
+    return img
+
+
+@pytest.mark.parametrize("cell", [8, 20])
+def test_a_narrow_closing_is_the_exact_elliptical_closing(cell):
+    binary = _blots((300, 400), cell, seed=cell)
+    size = max(3, round(0.6 * cell) | 1)
+    assert size <= MAX_CLOSE_PX
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
+    exact = cv2.morphologyEx(binary, cv2.MORPH_CLOSE, kernel)
+    np.testing.assert_array_equal(close_bounded(binary, size), exact)
+
+
+def _exact_close(binary: np.ndarray, size: int) -> np.ndarray:
+    size = max(3, size | 1)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
+    return cv2.morphologyEx(binary, cv2.MORPH_CLOSE, kernel)
+
+
+@pytest.mark.parametrize("cell,shape", [(60, (700, 1100)), (130, (1301, 1999)), (200, (2000, 2600))])
+def test_a_wide_closing_runs_shrunk_and_lies_between_the_exact_ones_a_block_either_side(cell, shape):
+    # Big cells (a 16 Mpx frame of the thesis bench): the exact closing would cost size^2 a pixel.
+    binary = _blots(shape, cell, seed=cell)
+    size = round(0.6 * cell) | 1
+    assert size > MAX_CLOSE_PX
+    block = math.ceil(size / MAX_CLOSE_PX)
+    got = close_bounded(binary, size)
+    assert got.shape == binary.shape and got.dtype == np.uint8
+    assert np.all(got >= binary)  # a closing only adds
+    # A closing whose diameter is the asked one within two blocks either way, its outline within a
+    # block: it fills what the narrower exact closing fills, and nothing the wider one leaves open.
+    grow = np.ones((2 * block + 1, 2 * block + 1), np.uint8)
+    narrower = cv2.erode(_exact_close(binary, size - 2 * block), grow) | binary
+    wider = cv2.dilate(_exact_close(binary, size + 2 * block), grow)
+    assert np.count_nonzero(narrower & (1 - got)) <= 1e-4 * np.count_nonzero(narrower)
+    assert np.count_nonzero(got & (1 - wider)) == 0
+    # ... and it is no exact closing of some other size: it does fill the necks of this one.
+    filled = (_exact_close(binary, size) == 1) & (binary == 0)
+    assert got[filled].mean() > 0.9

@@ -113,9 +113,9 @@ def _block_noise_upload(size: int, block: int = 6) -> tuple[bytes, bytes]:
 
 
 def test_sigterm_ends_serve_within_its_grace_while_uploads_run():
-    # An upload whose pose job still runs when the signal comes: 4400x4400 (19 Mpx, under the 24 Mpx
-    # cap) of 6 px random blocks takes about 10 s in the pose core on a quiet machine (uniform pixel
-    # noise of that size, now blanked as noise, finished in under a second and answered 200).
+    # An upload whose pose job still runs when the signal comes, 0.5 s after it started: 4400x4400
+    # (19 Mpx, under the 24 Mpx cap) of 6 px random blocks takes 2-3 s in the pose core (every pass
+    # runs, finding nothing); uniform pixel noise of that size is blanked as noise in under a second.
     png, calibration = _block_noise_upload(4400)
     proc, url = start_serve(
         RFID_POSE_HTTP__SHUTDOWN_GRACE_S="1",

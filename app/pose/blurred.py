@@ -36,6 +36,7 @@ CLOSE_CELLS = 0.6  # closing diameter, in cells: fills the neck between a black 
 # the bounding box's cardboard widen that a little either way.
 MIN_INK = 0.08
 MAX_INK = 0.6
+MAX_CLOSE_PX = 15  # closings wider than this run on a shrunk image (`close_bounded`)
 _MAX_MEDIAN_KERNEL = 255  # OpenCV's limit for an 8-bit median filter
 
 
@@ -104,8 +105,31 @@ def _paper_and_ink(grey: np.ndarray, cell_px: float) -> tuple[np.ndarray, np.nda
     paper = (g > above).view(np.uint8)
     ink = (g < below).view(np.uint8)
     size = max(3, round(CLOSE_CELLS * cell_px) | 1)
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
-    return cv2.morphologyEx(paper | ink, cv2.MORPH_CLOSE, kernel), paper, ink
+    return close_bounded(paper | ink, size), paper, ink
+
+
+def close_bounded(binary: np.ndarray, size: int) -> np.ndarray:
+    """A closing of a 0/1 image by a disc `size` px across, at a cost linear in its pixels whatever
+    the size: an elliptical kernel costs about size² per pixel (seconds on a 16 Mpx frame whose cells
+    are 100 px), so past MAX_CLOSE_PX the closing runs on the image shrunk by a whole factor (a pixel
+    set where most of its block is) and is brought back with the original pixels kept. Its outline
+    is then a block coarser than the exact closing's, a few hundredths of a cell: the blob only
+    proposes a candidate, whose edges the grey-level fit measures."""
+    if size <= MAX_CLOSE_PX:
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
+        return cv2.morphologyEx(binary, cv2.MORPH_CLOSE, kernel)
+    h, w = binary.shape[:2]
+    f = math.ceil(size / MAX_CLOSE_PX)
+    # Whole blocks (the frame padded with background to a multiple of f), so the shrunk image's
+    # pixels lie exactly on blocks of the frame's and come back to them.
+    hp, wp = -(-h // f) * f, -(-w // f) * f
+    padded = cv2.copyMakeBorder(binary, 0, hp - h, 0, wp - w, cv2.BORDER_CONSTANT, value=0)
+    # INTER_AREA of 0/1 rounds each block's mean: set where about half of the block or more is.
+    small = cv2.resize(padded, (wp // f, hp // f), interpolation=cv2.INTER_AREA)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (max(3, round(size / f) | 1),) * 2)
+    closed = cv2.morphologyEx(small, cv2.MORPH_CLOSE, kernel)
+    full = cv2.resize(closed, (wp, hp), interpolation=cv2.INTER_NEAREST)[:h, :w]
+    return cv2.bitwise_or(full, binary)
 
 
 @dataclass
