@@ -57,13 +57,16 @@ class FleetSubscriber:
         self.connected = True
         self.connects += 1
         self.since = time.monotonic()
-        client.subscribe(pose_filter(self.view.prefix), qos=self.qos)
+        # Statuses first: the broker sends each subscription's retained messages as it takes it, so
+        # every station's online/offline is known before its retained poses are ranked by it (a box
+        # carried between stations), and `/stations` never shows a posing station as unknown.
         client.subscribe(status_filter(self.view.prefix), qos=self.qos)
+        client.subscribe(pose_filter(self.view.prefix), qos=self.qos)
         log.info(
             "fleet: connected to %s, subscribed to %s and %s (QoS %d)",
             self.broker.where,
-            pose_filter(self.view.prefix),
             status_filter(self.view.prefix),
+            pose_filter(self.view.prefix),
             self.qos,
         )
 
