@@ -39,8 +39,14 @@ def _rotation_error_deg(r1: np.ndarray, r2: np.ndarray) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
 
 
-async def _pose(client, epc, status="ok"):
+async def _pose(client, epc, status="ok", *, reading=None):
+    """The pose of `epc` once its status is `status`. `reading`: the poller and tags it reads every
+    try, as a reader reads a box in its field every round (read once, a tag departs after the
+    settings' 0.5 s lost timeout, sooner than a loaded machine may pose it)."""
+
     async def ready():
+        if reading is not None:
+            reading[0].push(reading[1])
         r = await client.get(f"/pose/{epc}")
         return r.json() if r.status_code == 200 and r.json()["status"] == status else None
 
@@ -77,8 +83,7 @@ async def test_a_box_that_arrives_is_posed_to_the_truth():
     box = catalogue()[THESIS_EPC]
     world.put(box.__class__(**{**box.__dict__, "phi_deg": 33.0, "x": 200.0, "y": 150.0}))
     async with running(app) as client:
-        poller.push([THESIS_EPC])
-        pose = await _pose(client, THESIS_EPC)
+        pose = await _pose(client, THESIS_EPC, reading=(poller, [THESIS_EPC]))
         p_true, r_true = _truth(world, THESIS_EPC)
         assert np.linalg.norm(np.array(pose["P"]) - p_true) < 1.0
         assert _rotation_error_deg(np.array(pose["R"]), r_true) < 0.5
@@ -160,9 +165,9 @@ async def test_thesis_policy_two_epcs_are_ambiguous_then_the_remaining_one_is_po
     world.put(cat[THESIS_EPC].__class__(**{**cat[THESIS_EPC].__dict__, "x": 150.0, "y": 150.0}))
     world.put(cat[CARTON_EPC].__class__(**{**cat[CARTON_EPC].__dict__, "x": 330.0, "y": 230.0}))
     async with running(app) as client:
-        poller.push([THESIS_EPC, CARTON_EPC])
-        a = await _pose(client, THESIS_EPC, "ambiguous")
-        b = await _pose(client, CARTON_EPC, "ambiguous")
+        both = (poller, [THESIS_EPC, CARTON_EPC])
+        a = await _pose(client, THESIS_EPC, "ambiguous", reading=both)
+        b = await _pose(client, CARTON_EPC, "ambiguous", reading=both)
         assert a["P"] is None and "2 EPCs" in a["detail"] and b["present"] is True
 
         async def carton_gone_thesis_posed():
