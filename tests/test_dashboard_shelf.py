@@ -105,7 +105,10 @@ def shelf_demo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, A
         log.close()
 
 
-@pytest.mark.timeout(300)
+# Above the sum of the waits below (150 s + 150 s + the page's): on a quiet machine the test takes
+# about 30 s; at load average 15 (other jobs on the 2 cores) it took over 300 s, and a timeout below
+# the waits' sum ended it with a stack dump instead of the message of the step that was late.
+@pytest.mark.timeout(420)
 def test_shelf_dashboard_candidates_zones_labels_departed(shelf_demo: dict[str, Any]) -> None:
     http: httpx.Client = shelf_demo["http"]
     context = shelf_demo["browser"].new_context(viewport={"width": 1400, "height": 1100})
