@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import socket
 import statistics
 import sys
 import tempfile
@@ -45,6 +44,7 @@ def serve_peer() -> None:
     import uvicorn
     from fastapi import FastAPI
 
+    from app.net import tcp_listener
     from app.service.schemas import EXAMPLE_POSE
 
     app = FastAPI()
@@ -53,8 +53,7 @@ def serve_peer() -> None:
     async def pose(epc: str) -> dict:
         return EXAMPLE_POSE
 
-    sock = socket.socket()
-    sock.bind(("127.0.0.1", 0))
+    sock = tcp_listener("127.0.0.1", 0)
     print(f"http://127.0.0.1:{sock.getsockname()[1]}", flush=True)
     uvicorn.Server(uvicorn.Config(app, access_log=False, log_level="warning")).run(sockets=[sock])
 

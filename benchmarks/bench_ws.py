@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import socket
 import sys
 import time
 from datetime import UTC, datetime
@@ -35,14 +34,14 @@ def serve(rate: float) -> None:
 
     from app.commands.serve import QuietServer
     from app.models import Pose
+    from app.net import tcp_listener
     from app.service.app import Parts, create_app
     from app.service.schemas import EXAMPLE_POSE
     from app.settings import Settings
 
     settings = Settings(reader={"url": "none"}, pose={"repose_interval_s": 0})
     app = create_app(settings, parts=Parts(no_reader=True))
-    sock = socket.socket()
-    sock.bind(("127.0.0.1", 0))
+    sock = tcp_listener("127.0.0.1", 0)
     print(f"http://127.0.0.1:{sock.getsockname()[1]}", flush=True)
     server = QuietServer(uvicorn.Config(app, access_log=False, log_level="warning", ws_ping_interval=None))
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import socket
 import sys
 import time
 from collections import Counter
@@ -26,6 +25,7 @@ import uvicorn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from app.net import tcp_listener
 from app.pml.store_server import create_store_app
 
 
@@ -68,9 +68,7 @@ def main() -> int:
     parser.add_argument("--dir", type=Path, required=True)
     parser.add_argument("--port", type=int, default=0)
     args = parser.parse_args()
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.bind(("127.0.0.1", args.port))
+    sock = tcp_listener("127.0.0.1", args.port)
     print(f"http://127.0.0.1:{sock.getsockname()[1]}", flush=True)
     app = FaultSwitch(create_store_app(args.dir))
     config = uvicorn.Config(app, lifespan="off", log_level="warning", access_log=False)

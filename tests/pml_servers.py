@@ -18,6 +18,7 @@ from typing import Any, Self
 
 import uvicorn
 
+from app.net import tcp_listener
 from app.pml.parser import format_pml
 from app.pml.store_server import create_store_app
 
@@ -27,9 +28,7 @@ class UvicornThread:
 
     def __init__(self, app: Any) -> None:
         self.app = app
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self._sock.bind(("127.0.0.1", 0))
+        self._sock = tcp_listener("127.0.0.1", 0)
         self.port: int = self._sock.getsockname()[1]
         self.url = f"http://127.0.0.1:{self.port}"
         config = uvicorn.Config(

@@ -17,6 +17,7 @@ from typing import Any
 
 import httpx
 
+from app.net import tcp_listener
 from app.pml.client import PmlClient
 from app.pml.store_server import create_store_app
 from app.presence import PresenceTracker
@@ -169,14 +170,11 @@ class ServerThread:
     so that real sockets, TCP back-pressure and close handshakes are exercised. `url` is http://..."""
 
     def __init__(self, app: Any, **config: Any) -> None:
-        import socket
         import threading
 
         import uvicorn
 
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self._sock.bind(("127.0.0.1", 0))
+        self._sock = tcp_listener("127.0.0.1", 0)
         self.port: int = self._sock.getsockname()[1]
         self.url = f"http://127.0.0.1:{self.port}"
         cfg = uvicorn.Config(app, log_level="warning", access_log=False, log_config=None, **config)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
-import socket
 import sys
 from pathlib import Path
 
@@ -31,6 +30,7 @@ def _url(host: str, port: int) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from app.cli import CliError
+    from app.net import tcp_listener
 
     directory: Path = args.dir
     if not directory.is_dir():
@@ -44,13 +44,9 @@ def run(args: argparse.Namespace) -> int:
     from app.pml.store_server import create_store_app
 
     app = create_store_app(directory)
-    family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
-        sock.bind((args.host, args.port))
+        sock = tcp_listener(args.host, args.port)
     except OSError as exc:
-        sock.close()
         raise CliError(f"cannot listen on {args.host}:{args.port}: {exc.strerror or exc}") from exc
     # Listening before the URL is printed: whoever reads the line can connect at once, and the
     # kernel queues the connection until uvicorn starts accepting.
