@@ -13,8 +13,8 @@
    publishers; then fleet memory per known EPC (RSS growth while `--distinct` (20,000) new EPCs arrive,
    divided by their number). Targets: 10,000 pose messages/s into the fleet view with p99 <= 50 ms.
 2. Station: the websocket benchmark's server (bench_ws.py --serve: the real app, a pose stored 30
-   times/s) with RFID_POSE_MQTT__URL unset and set (to the same Mosquitto), alternating off/on/off/on:
-   `GET /pose/{epc}` latency at a fixed 1,000 req/s (service_common.open_loop) and websocket latency
+   times/s) with RFID_POSE_MQTT__URL unset and set (to the same Mosquitto), off then on, `--station-pairs`
+   times: `GET /pose/{epc}` latency at a fixed 1,000 req/s (service_common.open_loop) and websocket latency
    of 50 clients (bench_ws.run_clients). Target: on within noise of off.
 
 Run: `python benchmarks/bench_fleet.py [--stations 200 --boxes 5 --rate 10 --seconds 20]`
@@ -364,7 +364,7 @@ def bench_station(args: argparse.Namespace, broker: Broker) -> dict[str, object]
     from bench_ws import run_clients
 
     out: dict[str, list[dict[str, object]]] = {"off": [], "on": []}
-    for mode in ("off", "on", "off", "on"):
+    for mode in ("off", "on") * args.station_pairs:
         env = (
             {"RFID_POSE_MQTT__URL": broker.url, "RFID_POSE_STATION": "bench-station"} if mode == "on" else {}
         )
@@ -422,6 +422,13 @@ def main() -> None:
     parser.add_argument("--memory-epcs", dest="memory_epcs", type=int, default=20_000)
     parser.add_argument("--station-seconds", type=float, default=8.0)
     parser.add_argument("--skip-station", action="store_true")
+    parser.add_argument(
+        "--station-pairs",
+        dest="station_pairs",
+        type=int,
+        default=2,
+        help="station runs off then on, this many times",
+    )
     args = parser.parse_args()
     if args.publish:
         try:
