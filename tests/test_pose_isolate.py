@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 from shelf_render import fully_visible, render, shelf_scene
@@ -57,6 +58,39 @@ def test_noise_mask_blanks_uniform_noise_and_nothing_of_a_scene():
     for seed in range(51000, 51006):
         grey = to_grey(render(shelf_scene(seed, (640, 480))))
         assert noise_mask(binarize(grey, otsu_threshold(grey))) is None
+
+
+@pytest.mark.parametrize("block", [2, 3, 4, 6, 9])
+def test_noise_mask_blanks_noise_of_blocks_up_to_9_px(block):
+    # What JPEG at low quality makes of sensor noise: each pass would find pattern-sized blobs in it.
+    rng = np.random.default_rng(block)
+    small = rng.integers(0, 2, (800 // block + 1, 1280 // block + 1), dtype=np.uint8)
+    binary = cv2.resize(small, (1280, 800), interpolation=cv2.INTER_NEAREST)
+    keep = noise_mask(binary)
+    assert keep is not None and keep.shape == binary.shape
+    assert cv2.countNonZero(keep) == 0
+
+
+@pytest.mark.parametrize("size,harsh", [((1920, 1080), False), ((640, 480), True)])
+def test_the_noise_test_costs_no_pattern_of_a_shelf_scene(size, harsh, monkeypatch):
+    # A flat face whose grey sits at the frame's threshold binarizes to noise in a tile or two (seed
+    # 52007 at 1080p): blanked, it must not cut into a pattern.
+    import app.pose.estimate as estimate
+
+    for seed in range(52000, 52012):
+        scene = shelf_scene(seed, size, harsh=harsh)
+        image = render(scene)
+        cal = calibration_from_dict(scene.camera.calibration_doc())
+        dims = [Dims(*b.dims) for b in scene.boxes]
+        with monkeypatch.context() as m:
+            m.setattr(estimate, "noise_mask", lambda binary: None)
+            unmasked = analyse_frame(image, cal, dims)
+        analysis = analyse_frame(image, cal, dims)
+        noise = [r.reason for r in analysis.rejections if r.reason.startswith("noise")]
+        assert noise in ([], ["noise: 0% of the frame not searched"]), (seed, noise)
+        assert [(d.image_px, d.side) for d in analysis.detections] == [
+            (d.image_px, d.side) for d in unmasked.detections
+        ], seed
 
 
 def test_noise_mask_spares_stripes_that_change_one_way_only():

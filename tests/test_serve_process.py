@@ -101,8 +101,8 @@ def test_no_token_reaches_the_log_even_from_urls():
 
 
 def _block_noise_upload(size: int, block: int = 6) -> tuple[bytes, bytes]:
-    """Random black and white blocks of `block` px: costly for the pose core (many pattern-sized
-    components in every pass; pixel noise is blanked before any contour work and costs little)."""
+    """Random black and white blocks of `block` px: past 9 px not blanked as noise, so every pass of the
+    pose core runs on them (blocks up to 9 px, like pixel noise, are blanked before any contour work)."""
     rng = np.random.default_rng(7)
     small = rng.integers(0, 2, (size // block + 1, size // block + 1), dtype=np.uint8) * 255
     grey = cv2.resize(small, (size, size), interpolation=cv2.INTER_NEAREST)
@@ -113,10 +113,10 @@ def _block_noise_upload(size: int, block: int = 6) -> tuple[bytes, bytes]:
 
 
 def test_sigterm_ends_serve_within_its_grace_while_uploads_run():
-    # An upload whose pose job still runs when the signal comes, 0.5 s after it started: 4400x4400
-    # (19 Mpx, under the 24 Mpx cap) of 6 px random blocks takes 2-3 s in the pose core (every pass
-    # runs, finding nothing); uniform pixel noise of that size is blanked as noise in under a second.
-    png, calibration = _block_noise_upload(4400)
+    # An upload whose pose job still runs when the signal comes, 0.2 s after it started: 4400x4400
+    # (19 Mpx, under the 24 Mpx cap) of 12 px random blocks takes 1.2-2 s in the pose core (every pass
+    # runs, finding nothing); pixel noise, and blocks of up to 9 px, are blanked as noise at once.
+    png, calibration = _block_noise_upload(4400, block=12)
     proc, url = start_serve(
         RFID_POSE_HTTP__SHUTDOWN_GRACE_S="1",
         RFID_POSE_HTTP__DETECT_WORKERS="1",
@@ -147,7 +147,7 @@ def test_sigterm_ends_serve_within_its_grace_while_uploads_run():
             break
         assert time.monotonic() < deadline, "the upload never started"
         time.sleep(0.05)
-    time.sleep(0.5)
+    time.sleep(0.2)
     started = time.monotonic()
     proc.send_signal(signal.SIGTERM)
     try:

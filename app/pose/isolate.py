@@ -51,6 +51,7 @@ NOISE_PIXELS_PER_COMPONENT = 64
 # differs both ways (uniform noise: about half).
 NOISE_TILE_PX = 16
 NOISE_EDGE_SHARE = 0.42
+NOISE_STRIDES = (1, 4, 8)  # ... on every pixel, and on every 4th and 8th (noise of blocks up to ~10 px)
 _TILE_KERNEL = np.ones((3, 3), np.uint8)
 _MIN_HOLE_FRACTION = 0.02  # holes smaller than this share of the filled area are specks, not cells
 
@@ -178,8 +179,34 @@ def noise_mask(
     the rows and along the columns both. Sensor noise at high gain (a camera at night, a hostile
     upload) is that (about half of them); a scene is not: a pattern with 3 px cells changes every 3 px
     along its length and far less across it, a barcode along one direction only (renders of shelves
-    reach 0.35). A few linear passes; the binary images of the frame with the mask applied have few
-    edges where there was noise, so their contours cost what a clean frame's do."""
+    reach 0.35). Noise of blocks (what JPEG at low quality makes of it) is the same test on every
+    `NOISE_STRIDES`-th pixel, with tiles as many times larger: blocks of up to about that stride look
+    like pixel noise there. A few linear passes; the binary images of the frame with the mask
+    applied have few edges where there was noise, so their contours cost what a clean frame's do."""
+    h, w = binary.shape[:2]
+    noisy = np.zeros((h, w), np.uint8)
+    found = False
+    for stride in NOISE_STRIDES:
+        sampled = binary[::stride, ::stride] if stride > 1 else binary
+        tiles = _noise_tiles(sampled, tile, limit)
+        if tiles is None:
+            continue
+        found = True
+        size = tile * stride  # pixels of the frame per tile
+        th, tw = tiles.shape
+        up = cv2.resize(tiles, (tw * size, th * size), interpolation=cv2.INTER_NEAREST)
+        # The strips past the last whole tile take their neighbouring tile's verdict.
+        pad_h, pad_w = max(0, h - th * size), max(0, w - tw * size)
+        up = cv2.copyMakeBorder(up, 0, pad_h, 0, pad_w, cv2.BORDER_REPLICATE)[:h, :w]
+        np.maximum(noisy, up, out=noisy)
+    if not found:
+        return None
+    return np.where(noisy > 0, 0, 255).astype(np.uint8)
+
+
+def _noise_tiles(binary: np.ndarray, tile: int, limit: float) -> np.ndarray | None:
+    """1 on the tiles of `tile` x `tile` pixels that `noise_mask` calls noise, closed in (uint8, one
+    element a whole tile), or None where no tile is."""
     h, w = binary.shape[:2]
     th, tw = (h - 1) // tile, (w - 1) // tile
     if th == 0 or tw == 0:
@@ -195,13 +222,9 @@ def noise_mask(
         return None
     # A tile of noise that passed the test by chance (a few in a hundred do) is closed in by its
     # neighbours; the edge of the noise stays where it is.
-    noisy = cv2.morphologyEx(
+    return cv2.morphologyEx(
         is_noise_tile.view(np.uint8), cv2.MORPH_CLOSE, _TILE_KERNEL, borderType=cv2.BORDER_REPLICATE
     )
-    tiles = np.where(noisy > 0, 0, 255).astype(np.uint8)
-    keep = cv2.resize(tiles, (wc, hc), interpolation=cv2.INTER_NEAREST)
-    # The strips past the last whole tile take their neighbouring tile's verdict.
-    return cv2.copyMakeBorder(keep, 0, h - hc, 0, w - wc, cv2.BORDER_REPLICATE)
 
 
 def _candidates_from_contours(
