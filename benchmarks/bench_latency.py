@@ -22,81 +22,51 @@ import asyncio
 import json
 import random
 import sys
-import threading
 import time
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from service_common import THESIS_EPC, Child, machine, quantile
+from service_common import THESIS_EPC, Child, machine, quantile, run_demo_stack
 
 POLL_S = 0.1
 
 
 def serve(reads: int) -> None:
-    import logging
+    from dataclasses import replace
 
-    from app.commands.demo import _start_store, _stop_store, loop_factory, quiet_libraries
-    from app.commands.serve import bind, make_server
     from app.service.app import Parts, create_app
     from app.settings import Settings
-    from app.sim.world import World, catalogue_from_boxes_json, random_spot
-    from drivers.readers.simserver import ReaderSimulator
+    from app.sim.world import catalogue_from_boxes_json, random_spot
 
-    logging.basicConfig(level=logging.WARNING)
-    quiet_libraries()
     repo = Path(__file__).resolve().parent.parent
     box0 = next(
         b for b in catalogue_from_boxes_json(repo / "pml_store" / "boxes.json") if b.epc == THESIS_EPC
     )
+    rng = random.Random(7)
 
-    async def main() -> None:
-        sim = ReaderSimulator("r2000", seed=1)
-        pty = await sim.start_pty()
-        store, store_url = await _start_store(repo / "pml_store")
-        world = World(sim.field)
+    def make_app(pty: str, store_url: str, world: Any) -> tuple[Any, Any]:
         settings = Settings(
             reader={"url": pty, "poll_interval_s": POLL_S, "reads_to_arrive": reads, "lost_timeout_s": 0.5},
             pml={"url_template": store_url + "/{epc}.xml"},
             pose={"repose_interval_s": 0},
         )
-        app = create_app(settings, parts=Parts(world=world))
-        sock = bind("127.0.0.1", 0)
-        server = make_server(app, settings)
-        rng = random.Random(7)
-        loop = asyncio.get_running_loop()
-        lines: asyncio.Queue[str] = asyncio.Queue()
-        threading.Thread(
-            target=lambda: [loop.call_soon_threadsafe(lines.put_nowait, ln) for ln in sys.stdin], daemon=True
-        ).start()
+        return create_app(settings, parts=Parts(world=world)), settings
 
-        async def control() -> None:
-            while not server.started:  # noqa: ASYNC110
-                await asyncio.sleep(0.05)
-            print(f"http://127.0.0.1:{sock.getsockname()[1]}", flush=True)
-            while True:
-                cmd = (await lines.get()).strip()
-                if cmd == "enter":
-                    from dataclasses import replace
+    async def control(app: Any, world: Any, lines: asyncio.Queue[str]) -> None:
+        while True:
+            cmd = (await lines.get()).strip()
+            if cmd == "enter":
+                box = replace(box0, side_up=rng.choice([1, 2]), phi_deg=round(rng.uniform(0, 360), 1))
+                x, y = random_spot(box, rng)
+                world.put(replace(box, x=x, y=y))  # the box is in view, then its tag enters the field
+                print(f"entered {time.monotonic():.6f}", flush=True)
+            elif cmd == "leave":
+                world.remove(THESIS_EPC)
+                print("left", flush=True)
 
-                    box = replace(box0, side_up=rng.choice([1, 2]), phi_deg=round(rng.uniform(0, 360), 1))
-                    x, y = random_spot(box, rng)
-                    world.put(replace(box, x=x, y=y))  # the box is in view, then its tag enters the field
-                    print(f"entered {time.monotonic():.6f}", flush=True)
-                elif cmd == "leave":
-                    world.remove(THESIS_EPC)
-                    print("left", flush=True)
-
-        task = asyncio.create_task(control())
-        try:
-            await server.serve(sockets=[sock])
-        finally:
-            task.cancel()
-            await sim.stop()
-            await _stop_store(store)
-
-    with asyncio.Runner(loop_factory=loop_factory()) as runner:
-        runner.run(main())
+    run_demo_stack(repo / "pml_store", make_app, control)
 
 
 async def measure(server: Child, trials: int) -> list[float]:

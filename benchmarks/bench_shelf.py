@@ -28,14 +28,14 @@ import random
 import re
 import sys
 import tempfile
-import threading
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from service_common import Child, machine, quantile
+from service_common import Child, machine, quantile, run_demo_stack
 
 POLL_S = 0.1
 DIMS = (63.5, 50.8, 40.64)
@@ -101,76 +101,44 @@ def cached_camera(world, model):  # type: ignore[no-untyped-def]
 
 
 def serve(n: int) -> None:
-    import logging
-
-    from app.commands.demo import _start_store, _stop_store, loop_factory, quiet_libraries
-    from app.commands.serve import bind, make_server
     from app.service.app import Parts, create_app
     from app.settings import Settings
     from app.sim.render import CameraModel
-    from app.sim.world import World
-    from drivers.readers.simserver import ReaderSimulator
 
-    logging.basicConfig(level=logging.WARNING)
-    quiet_libraries()
     rng = random.Random(7)
     trial = n - 1  # the slot of the box that comes and goes
 
-    async def main() -> None:
-        with tempfile.TemporaryDirectory() as tmp:
-            write_store(Path(tmp), n)
-            sim = ReaderSimulator("r2000", seed=1)
-            pty = await sim.start_pty()
-            store, store_url = await _start_store(Path(tmp))
-            world = World(sim.field)
-            settings = Settings(
-                reader={"url": pty, "poll_interval_s": POLL_S, "reads_to_arrive": 1, "lost_timeout_s": 0.5},
-                pml={"url_template": store_url + "/{epc}.xml"},
-                pose={"repose_interval_s": 0, "policy": "shelf"},
-            )
-            model = CameraModel.thesis_bench(640, 480)
-            camera = cached_camera(world, model)
-            app = create_app(settings, parts=Parts(world=world, camera=camera, camera_model=model))
-            sock = bind("127.0.0.1", 0)
-            server = make_server(app, settings)
-            trials_done = [0]
-            loop = asyncio.get_running_loop()
-            lines: asyncio.Queue[str] = asyncio.Queue()
-            threading.Thread(
-                target=lambda: [loop.call_soon_threadsafe(lines.put_nowait, ln) for ln in sys.stdin],
-                daemon=True,
-            ).start()
+    def make_app(pty: str, store_url: str, world: Any) -> tuple[Any, Any]:
+        settings = Settings(
+            reader={"url": pty, "poll_interval_s": POLL_S, "reads_to_arrive": 1, "lost_timeout_s": 0.5},
+            pml={"url_template": store_url + "/{epc}.xml"},
+            pose={"repose_interval_s": 0, "policy": "shelf"},
+        )
+        model = CameraModel.thesis_bench(640, 480)
+        camera = cached_camera(world, model)
+        return create_app(settings, parts=Parts(world=world, camera=camera, camera_model=model)), settings
 
-            async def control() -> None:
-                while not server.started:  # noqa: ASYNC110
-                    await asyncio.sleep(0.05)
-                print(f"http://127.0.0.1:{sock.getsockname()[1]}", flush=True)
-                # The shelf fills one box at a time (boxes of one SKU arriving together would be
-                # ambiguous, rightly): each arrives once the one before is posed.
-                for i in range(trial):
-                    world.put(slot_box(i, rng))
-                    await _posed(app, epc(i))
-                print("filled", flush=True)
-                while True:
-                    cmd = (await lines.get()).strip()
-                    if cmd == "enter":
-                        world.put(trial_box(n, trials_done[0]))  # in view, then its tag enters the field
-                        trials_done[0] += 1
-                        print(f"entered {time.monotonic():.6f}", flush=True)
-                    elif cmd == "leave":
-                        world.remove(epc(trial))
-                        print("left", flush=True)
+    async def control(app: Any, world: Any, lines: asyncio.Queue[str]) -> None:
+        # The shelf fills one box at a time (boxes of one SKU arriving together would be ambiguous,
+        # rightly): each arrives once the one before is posed.
+        for i in range(trial):
+            world.put(slot_box(i, rng))
+            await _posed(app, epc(i))
+        print("filled", flush=True)
+        trials_done = 0
+        while True:
+            cmd = (await lines.get()).strip()
+            if cmd == "enter":
+                world.put(trial_box(n, trials_done))  # in view, then its tag enters the field
+                trials_done += 1
+                print(f"entered {time.monotonic():.6f}", flush=True)
+            elif cmd == "leave":
+                world.remove(epc(trial))
+                print("left", flush=True)
 
-            task = asyncio.create_task(control())
-            try:
-                await server.serve(sockets=[sock])
-            finally:
-                task.cancel()
-                await sim.stop()
-                await _stop_store(store)
-
-    with asyncio.Runner(loop_factory=loop_factory()) as runner:
-        runner.run(main())
+    with tempfile.TemporaryDirectory() as tmp:
+        write_store(Path(tmp), n)
+        run_demo_stack(Path(tmp), make_app, control)
 
 
 async def _posed(app, epc_: str) -> None:  # type: ignore[no-untyped-def]

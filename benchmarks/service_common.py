@@ -13,10 +13,12 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import httpx
 
@@ -202,3 +204,55 @@ def machine() -> str:
             cpu = line.split(":", 1)[1].strip()
             break
     return f"{os.cpu_count()} cores ({cpu}), Python {sys.version.split()[0]}"
+
+
+def run_demo_stack(
+    store_dir: Path,
+    make_app: Callable[[str, str, Any], tuple[Any, Any]],
+    control: Callable[[Any, Any, asyncio.Queue[str]], Awaitable[None]],
+) -> None:
+    """The demo stack in this (child) process, for the latency benchmarks: the R2000 reader simulator on
+    a pty, the PML store of `store_dir` over HTTP (its own child), a World in the simulator's field and
+    the service `make_app(pty, store_url, world)` returns as (app, settings), on a free loopback port
+    printed as the first stdout line once it serves. `control(app, world, lines)` then runs beside it
+    with the parent's stdin lines; everything is stopped when the server ends."""
+    import logging
+
+    from app.commands.demo import _start_store, _stop_store, loop_factory, quiet_libraries
+    from app.commands.serve import bind, make_server
+    from app.sim.world import World
+    from drivers.readers.simserver import ReaderSimulator
+
+    logging.basicConfig(level=logging.WARNING)
+    quiet_libraries()
+
+    async def main() -> None:
+        sim = ReaderSimulator("r2000", seed=1)
+        pty = await sim.start_pty()
+        store, store_url = await _start_store(store_dir)
+        world = World(sim.field)
+        app, settings = make_app(pty, store_url, world)
+        sock = bind("127.0.0.1", 0)
+        server = make_server(app, settings)
+        loop = asyncio.get_running_loop()
+        lines: asyncio.Queue[str] = asyncio.Queue()
+        threading.Thread(
+            target=lambda: [loop.call_soon_threadsafe(lines.put_nowait, ln) for ln in sys.stdin], daemon=True
+        ).start()
+
+        async def run_control() -> None:
+            while not server.started:  # noqa: ASYNC110 (uvicorn exposes only a flag)
+                await asyncio.sleep(0.05)
+            print(f"http://127.0.0.1:{sock.getsockname()[1]}", flush=True)
+            await control(app, world, lines)
+
+        task = asyncio.create_task(run_control())
+        try:
+            await server.serve(sockets=[sock])
+        finally:
+            task.cancel()
+            await sim.stop()
+            await _stop_store(store)
+
+    with asyncio.Runner(loop_factory=loop_factory()) as runner:
+        runner.run(main())
