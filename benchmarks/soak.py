@@ -62,14 +62,8 @@ VISITORS = ["3034257BF7194E400000303A", "3034257BF7194E8000000001", "3034257BF71
 SECOND = "3034257BF7194EC0000003E8"  # in the field beside another: ambiguous
 NO_PML = "3114257BF4499602D2000000"  # the store has no document for it
 FAULTS = ("reader_unplug", "pml_5xx", "camera_drop", "reader_noise", "pml_stall", "noise_frames")
-FAULT_SECONDS = {
-    "reader_unplug": 3.0,
-    "pml_5xx": 5.0,
-    "camera_drop": 4.0,
-    "reader_noise": 2.0,
-    "pml_stall": 5.0,
-    "noise_frames": 4.0,
-}
+FAULT_SECONDS = {"reader_unplug": 3.0, "pml_5xx": 5.0, "camera_drop": 4.0, "reader_noise": 2.0,
+                 "pml_stall": 5.0, "noise_frames": 4.0}
 LOST_TIMEOUT_S = 2.0
 
 
@@ -129,12 +123,8 @@ asyncio.run(main())
 
 async def spawn(args: list[str], log: Path, env: dict[str, str], lines: int = 1) -> tuple[Any, list[str]]:
     proc = await asyncio.create_subprocess_exec(
-        *args,
-        cwd=REPO,
-        env={**os.environ, **env},
-        stdin=asyncio.subprocess.DEVNULL,
-        stdout=asyncio.subprocess.PIPE,
-        stderr=log.open("ab"),
+        *args, cwd=REPO, env={**os.environ, **env}, stdin=asyncio.subprocess.DEVNULL,
+        stdout=asyncio.subprocess.PIPE, stderr=log.open("ab"),
     )
     assert proc.stdout is not None
     out = []
@@ -326,18 +316,8 @@ async def ws_churn(run: Run) -> None:
 
 
 async def rest_load(run: Run, rate: float) -> None:
-    paths = [
-        "/healthz",
-        "/readyz",
-        "/poses",
-        "/tags",
-        f"/pose/{RESIDENT}",
-        "/poses?present=true",
-        "/pose/NOT-AN-EPC",
-        f"/pose/{'0' * 24}",
-        "/frame.jpg",
-        f"/pose/{RESIDENT}?fresh=true",
-    ]
+    paths = ["/healthz", "/readyz", "/poses", "/tags", f"/pose/{RESIDENT}", "/poses?present=true",
+             "/pose/NOT-AN-EPC", f"/pose/{'0' * 24}", "/frame.jpg", f"/pose/{RESIDENT}?fresh=true"]
     async with httpx.AsyncClient(base_url=run.base, timeout=15) as client:
         k = 0
         while not run.stop.is_set():
@@ -505,18 +485,15 @@ def analyse(run: Run, minutes: float, settle_s: float, shutdown: tuple[int | Non
     end = run.samples[-1]["t"]
     warm = min(120.0, max(20.0, 0.1 * minutes * 60))
     steady = [s for s in run.samples if s["t"] >= warm]
-    growth = {
-        k: slope_per_hour([s["t"] for s in steady], [s[k] for s in steady])
-        for k in ("rss_mb", "fds", "threads", "tasks", "ws_clients")
-    }
+    growth = {k: slope_per_hour([s["t"] for s in steady], [s[k] for s in steady])
+              for k in ("rss_mb", "fds", "threads", "tasks", "ws_clients")}
     spans = {k: (min(s[k] for s in steady), max(s[k] for s in steady)) for k in growth}
     windows = posable_windows(run, end)
     gap, gap_clean = longest_pose_gap(run, windows)
     arrivals, orphans = orphan_arrivals(run, end, settle_s)
     service_5xx = sum(v for k, v in run.http.items() if k.startswith("5") and k not in ("503", "504"))
-    upload_5xx = sum(
-        v for k, v in run.uploads.items() if k.split()[-1].startswith("5") and not k.endswith(" 503")
-    )
+    upload_5xx = sum(v for k, v in run.uploads.items() if k.split()[-1].startswith("5")
+                     and not k.endswith(" 503"))
     return {
         "minutes": minutes,
         "warm_up_s": warm,
@@ -559,9 +536,8 @@ def table(run: Run, rows: int = 16) -> str:
     picked = samples[::step]
     if picked[-1] is not samples[-1]:
         picked.append(samples[-1])
-    head = (
-        "| t (s) | RSS MB | open fds | threads | asyncio tasks | ws clients | loop lag p99 ms | ok poses/s |"
-    )
+    head = ("| t (s) | RSS MB | open fds | threads | asyncio tasks | ws clients | loop lag p99 ms "
+            "| ok poses/s |")
     out = [head, "|" + "---|" * 8]
     prev = samples[0]
     for s in picked:
@@ -569,10 +545,8 @@ def table(run: Run, rows: int = 16) -> str:
         lag = lag_p99(window) if len(window) > 1 else float("nan")
         dt = s["t"] - prev["t"]
         rate = (s["poses_ok"] - prev["poses_ok"]) / dt if dt > 0 else float("nan")
-        out.append(
-            f"| {s['t']:.0f} | {s['rss_mb']:.1f} | {s['fds']:.0f} | {s['threads']:.0f} | "
-            f"{s['tasks']:.0f} | {s['ws_clients']:.0f} | {lag * 1000:.1f} | {rate:.2f} |"
-        )
+        out.append(f"| {s['t']:.0f} | {s['rss_mb']:.1f} | {s['fds']:.0f} | {s['threads']:.0f} | "
+                   f"{s['tasks']:.0f} | {s['ws_clients']:.0f} | {lag * 1000:.1f} | {rate:.2f} |")
         prev = s
     return "\n".join(out)
 
@@ -585,12 +559,8 @@ def plot(run: Run, path: Path, result: dict[str, Any]) -> None:
 
     t = np.array([s["t"] for s in run.samples]) / 60
     fig, axes = plt.subplots(3, 2, figsize=(11, 8), sharex=True)
-    panels = [
-        ("rss_mb", "RSS (MB)"),
-        ("fds", "open file descriptors"),
-        ("threads", "threads"),
-        ("tasks", "asyncio tasks"),
-    ]
+    panels = [("rss_mb", "RSS (MB)"), ("fds", "open file descriptors"), ("threads", "threads"),
+              ("tasks", "asyncio tasks")]
     for ax, (key, title) in zip(axes.flat, panels, strict=False):
         ax.plot(t, [s[key] for s in run.samples], lw=1)
         ax.set_title(title, fontsize=10)
@@ -613,11 +583,9 @@ def plot(run: Run, path: Path, result: dict[str, Any]) -> None:
             ax.axvspan(ft / 60, (ft + d) / 60, color="orange", alpha=0.12, lw=0)
     for ax in axes[2]:
         ax.set_xlabel("minutes")
-    fig.suptitle(
-        f"soak: {result['minutes']:g} min, faults shaded; RSS growth "
-        f"{result['growth_per_hour']['rss_mb']:+.1f} MB/h after {result['warm_up_s']:.0f} s warm-up",
-        fontsize=11,
-    )
+    fig.suptitle(f"soak: {result['minutes']:g} min, faults shaded; RSS growth "
+                 f"{result['growth_per_hour']['rss_mb']:+.1f} MB/h after {result['warm_up_s']:.0f} s warm-up",
+                 fontsize=11)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=80)
@@ -646,29 +614,11 @@ async def soak(args: argparse.Namespace) -> dict[str, Any]:
     logs = work / "logs"
     logs.mkdir()
     py = sys.executable
-    store, (store_url,) = await spawn(
-        [py, str(REPO / "benchmarks" / "soak_store.py"), "--dir", str(pml_dir)], logs / "store.log", {}
-    )
+    store, (store_url,) = await spawn([py, str(REPO / "benchmarks" / "soak_store.py"), "--dir", str(pml_dir)],
+                                      logs / "store.log", {})
     sim, (reader_url, control_line) = await spawn(
-        [
-            py,
-            "-m",
-            "app",
-            "reader-sim",
-            "--protocol",
-            "r2000",
-            "--tcp",
-            "0",
-            "--control-port",
-            "0",
-            "--no-stdin",
-            "--seed",
-            "1",
-        ],
-        logs / "reader-sim.log",
-        {},
-        lines=2,
-    )
+        [py, "-m", "app", "reader-sim", "--protocol", "r2000", "--tcp", "0", "--control-port", "0",
+         "--no-stdin", "--seed", "1"], logs / "reader-sim.log", {}, lines=2)
     env = {
         "PYTHONPATH": str(REPO),
         "RFID_POSE_READER__PROTOCOL": "r2000",
@@ -688,41 +638,24 @@ async def soak(args: argparse.Namespace) -> dict[str, Any]:
     probe_report = work / "probe.json"
     entry = [py, "-m", "app"]
     if args.probe or args.tracemalloc:  # the same service, with the stall sampler (and tracemalloc)
-        entry = [
-            py,
-            str(REPO / "benchmarks" / "soak_probe.py"),
-            "--report",
-            str(probe_report),
-            *(["--tracemalloc", "--warm-s", "60"] if args.tracemalloc else []),
-        ]
-    service, (base,) = await spawn(
-        [*entry, "serve", "--host", "127.0.0.1", "--port", "0"], logs / "service.log", env
-    )
+        entry = [py, str(REPO / "benchmarks" / "soak_probe.py"), "--report", str(probe_report),
+                 *(["--tracemalloc", "--warm-s", "60"] if args.tracemalloc else [])]
+    service, (base,) = await spawn([*entry, "serve", "--host", "127.0.0.1", "--port", "0"],
+                                   logs / "service.log", env)
     shutdown: tuple[int | None, float] = (None, 0.0)
     try:
         host, port = control_line.removeprefix("control socket://").rsplit(":", 1)
         ctl = await asyncio.open_connection(host, int(port))
-        run = Run(
-            base,
-            service.pid,
-            ctl,
-            store_url,
-            camera_path,
-            shelf_png,
-            noise_png(shape),
-            skip=frozenset(args.skip),
-        )
+        run = Run(base, service.pid, ctl, store_url, camera_path, shelf_png, noise_png(shape),
+                  skip=frozenset(args.skip))
         async with httpx.AsyncClient(timeout=5) as c:
             for _ in range(300):
                 with contextlib.suppress(httpx.HTTPError):
                     if (await c.get(base + "/healthz")).status_code == 200:
                         break
                 await asyncio.sleep(0.1)
-        print(
-            f"soak: service {base} (pid {service.pid}), reader {reader_url}, PML {store_url}, "
-            f"{args.minutes:g} min, logs in {logs}",
-            flush=True,
-        )
+        print(f"soak: service {base} (pid {service.pid}), reader {reader_url}, PML {store_url}, "
+              f"{args.minutes:g} min, logs in {logs}", flush=True)
         run.t0 = time.monotonic()
         loads = [
             asyncio.create_task(sampler(run, 1.0)),
@@ -740,12 +673,9 @@ async def soak(args: argparse.Namespace) -> dict[str, Any]:
             await asyncio.sleep(min(progress_every, deadline - run.now()))
             if run.samples and not args.quiet:
                 s = run.samples[-1]
-                print(
-                    f"  t={s['t']:.0f}s RSS {s['rss_mb']:.1f} MB fds {s['fds']} threads {s['threads']} "
-                    f"tasks {s['tasks']:.0f} ws {s['ws_clients']:.0f} ok poses {s['poses_ok']:.0f} "
-                    f"faults {len(run.faults)}",
-                    flush=True,
-                )
+                print(f"  t={s['t']:.0f}s RSS {s['rss_mb']:.1f} MB fds {s['fds']} threads {s['threads']} "
+                      f"tasks {s['tasks']:.0f} ws {s['ws_clients']:.0f} ok poses {s['poses_ok']:.0f} "
+                      f"faults {len(run.faults)}", flush=True)
             if service.returncode is not None:
                 raise RuntimeError(f"the service exited ({service.returncode}); see {logs / 'service.log'}")
         # Settle: faults off, the field left as it is, the fast client still listening.
@@ -799,21 +729,15 @@ def print_summary(r: dict[str, Any]) -> None:
         print(f"  {key:10s} growth {g[key]:+8.2f} {unit}/h   min {lo:.1f} max {hi:.1f}")
     print(f"  RSS {r['rss_mb_start_end'][0]:.1f} -> {r['rss_mb_start_end'][1]:.1f} MB")
     lag = r["loop_lag_p99_s"]
-    print(
-        f"  event-loop lag p99 <= {lag * 1000:.1f} ms (histogram bucket bound; target 20 ms); an idle "
-        f"asyncio process beside it, same run: p99 <= {r['peer_loop_lag_p99_s'] * 1000:.1f} ms"
-    )
-    print(
-        f"  longest stretch without an ok pose while one box with a PML was in the field: "
-        f"{r['longest_pose_gap_s']:.1f} s ({r['longest_pose_gap_without_fault_s']:.1f} s with no fault "
-        f"in it; longest fault {r['longest_fault_s']:.0f} s)"
-    )
-    print(
-        f"  arrivals {r['arrivals_seen_on_ws']} seen on the websocket "
-        f"({r['arrivals_counted_by_service']:.0f} counted by the service), "
-        f"{r['arrivals_without_status']} left without a status; EPCs still pending at the end: "
-        f"{r['pending_at_end'] or 'none'}"
-    )
+    print(f"  event-loop lag p99 <= {lag * 1000:.1f} ms (histogram bucket bound; target 20 ms); an idle "
+          f"asyncio process beside it, same run: p99 <= {r['peer_loop_lag_p99_s'] * 1000:.1f} ms")
+    print(f"  longest stretch without an ok pose while one box with a PML was in the field: "
+          f"{r['longest_pose_gap_s']:.1f} s ({r['longest_pose_gap_without_fault_s']:.1f} s with no fault "
+          f"in it; longest fault {r['longest_fault_s']:.0f} s)")
+    print(f"  arrivals {r['arrivals_seen_on_ws']} seen on the websocket "
+          f"({r['arrivals_counted_by_service']:.0f} counted by the service), "
+          f"{r['arrivals_without_status']} left without a status; EPCs still pending at the end: "
+          f"{r['pending_at_end'] or 'none'}")
     print(f"  poses stored: {r['poses_all']:.0f} ({r['poses_ok']:.0f} ok); faults: {dict(r['faults'])}")
     print(f"  REST: {r['http']}  (unexpected 5xx: {r['service_5xx']})")
     print(f"  uploads: {r['uploads']}")
@@ -823,10 +747,8 @@ def print_summary(r: dict[str, Any]) -> None:
 
 def print_probe(report: dict[str, Any]) -> None:
     loop = report["loop"]
-    print(
-        f"\nprobe: {loop['stalls']} stalls of the loop over {loop['stall_ms']:.0f} ms (longest "
-        f"{loop['longest_stall_ms']:.0f} ms), sampled every {loop['sample_ms']:.0f} ms; by project frame:"
-    )
+    print(f"\nprobe: {loop['stalls']} stalls of the loop over {loop['stall_ms']:.0f} ms (longest "
+          f"{loop['longest_stall_ms']:.0f} ms), sampled every {loop['sample_ms']:.0f} ms; by project frame:")
     for where, n in loop["samples_by_project_frame"][:12]:
         print(f"  {n:5d}  {where}")
     print("  by innermost frame:")
@@ -853,23 +775,13 @@ def main() -> int:
     parser.add_argument("--json", type=Path, help="write the figures here")
     parser.add_argument("--keep-logs", action="store_true", help="keep the temporary directory with the logs")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
-    parser.add_argument(
-        "--probe",
-        action="store_true",
-        help="run the service under benchmarks/soak_probe.py: what held the loop over 20 ms",
-    )
-    parser.add_argument(
-        "--tracemalloc",
-        action="store_true",
-        help="--probe plus tracemalloc snapshots: what grew (slows the service: its lag figures are off)",
-    )
-    parser.add_argument(
-        "--skip",
-        action="append",
-        default=[],
-        metavar="NAME",
-        help=f"leave out a fault ({', '.join(FAULTS)}) or an upload kind (repeatable)",
-    )
+    parser.add_argument("--probe", action="store_true",
+                        help="run the service under benchmarks/soak_probe.py: what held the loop over 20 ms")
+    parser.add_argument("--tracemalloc", action="store_true",
+                        help="--probe plus tracemalloc snapshots: what grew (slows the service: "
+                        "its lag figures are off)")
+    parser.add_argument("--skip", action="append", default=[], metavar="NAME",
+                        help=f"leave out a fault ({', '.join(FAULTS)}) or an upload kind (repeatable)")
     args = parser.parse_args()
     result = asyncio.run(soak(args))
     if args.json:

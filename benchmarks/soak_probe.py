@@ -133,12 +133,8 @@ class StallSampler:
             "other_threads_during_stalls": self.others.most_common(10),
             "gc_after_s": GC_WARM_S,
             "gc": {
-                f"gen{g}": {
-                    "collections": len(v),
-                    "max_ms": round(max(v, default=0.0), 2),
-                    "over_10ms": sum(x > 10 for x in v),
-                    "total_ms": round(sum(v), 1),
-                }
+                f"gen{g}": {"collections": len(v), "max_ms": round(max(v, default=0.0), 2),
+                            "over_10ms": sum(x > 10 for x in v), "total_ms": round(sum(v), 1)}
                 for g, v in self.gc_ms.items()
             },
         }
@@ -168,30 +164,20 @@ class Allocations:
             self.traced_mb.append((round(now), round(tracemalloc.get_traced_memory()[0] / 1e6, 2)))
             stats = snap.compare_to(self.first, "traceback")
             self.growth = [
-                (
-                    " <- ".join(f"{_short(fr.filename)}:{fr.lineno}" for fr in list(st.traceback)[-1:-7:-1]),
-                    round(st.size_diff / 1e3, 1),
-                    st.count_diff,
-                )
+                (" <- ".join(f"{_short(fr.filename)}:{fr.lineno}" for fr in list(st.traceback)[-1:-7:-1]),
+                 round(st.size_diff / 1e3, 1), st.count_diff)
                 for st in stats[:20]
             ]
 
     @staticmethod
     def _snapshot() -> tracemalloc.Snapshot:
         snap = tracemalloc.take_snapshot()
-        return snap.filter_traces(
-            [
-                tracemalloc.Filter(False, tracemalloc.__file__),
-                tracemalloc.Filter(False, "<frozen importlib._bootstrap*>"),
-            ]
-        )
+        return snap.filter_traces([tracemalloc.Filter(False, tracemalloc.__file__),
+                                   tracemalloc.Filter(False, "<frozen importlib._bootstrap*>")])
 
     def report(self) -> dict[str, Any]:
-        return {
-            "first_snapshot_at_s": self.first_at,
-            "traced_mb_over_time": self.traced_mb,
-            "top_growth_kb_since_first": self.growth,
-        }
+        return {"first_snapshot_at_s": self.first_at, "traced_mb_over_time": self.traced_mb,
+                "top_growth_kb_since_first": self.growth}
 
 
 def _short(name: str) -> str:

@@ -179,26 +179,9 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     log = log_path.open("w")
     env = {**os.environ, "RFID_POSE_API_TOKEN": TOKEN, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "app",
-            "demo",
-            "--port",
-            "0",
-            "--pml-dir",
-            str(pml),
-            "--seed",
-            "5",
-            "--step",
-            "3",
-        ],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=log,
-        stdin=subprocess.DEVNULL,
-        env=env,
-        text=True,
+        [sys.executable, "-m", "app", "demo", "--port", "0", "--pml-dir", str(pml), "--seed", "5",
+         "--step", "3"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=log, stdin=subprocess.DEVNULL, env=env, text=True,
     )
     proxy = None
     try:
@@ -463,9 +446,8 @@ def test_dashboard_in_chromium_follows_the_demo_and_survives_a_dropped_websocket
         _until(lambda: _table_matches(page, http) is None, 60, "table never matched GET /poses")
 
         # The annotated frame: a JPEG with the detection drawn, and the statuses.
-        page.wait_for_function(
-            "Number(document.getElementById('frame').dataset.detections) >= 1", timeout=60_000
-        )
+        page.wait_for_function("Number(document.getElementById('frame').dataset.detections) >= 1",
+                               timeout=60_000)
         page.wait_for_selector("#status-reader.ok", timeout=30_000)
         assert "ok" in page.inner_text("#status-camera")
         assert "R2000" in page.inner_text("#status-details").upper()
@@ -491,8 +473,7 @@ def test_dashboard_in_chromium_follows_the_demo_and_survives_a_dropped_websocket
         before = {r["epc"]: (r["status"], r["pos"]) for r in page.evaluate(TABLE_JS)}
         _until(
             lambda: {r["epc"]: (r["status"], r["pos"]) for r in page.evaluate(TABLE_JS)} != before,
-            60,
-            "no pose change reached the page after the reconnect",
+            60, "no pose change reached the page after the reconnect",
         )
         _until(lambda: _table_matches(page, http) is None, 60, "table never matched /poses after reconnect")
         assert not problems, problems

@@ -146,12 +146,7 @@ def test_the_demo_cartons_are_kraft_grey_100_to_170_on_the_rendered_frame():
     for box in script.boxes.values():
         bare = WorldBox(box.epc, box.dims, x=box.x, y=box.y, phi_deg=box.phi_deg, side_up=box.side_up)
         placed = WorldBox(
-            box.epc,
-            box.dims,
-            x=box.x,
-            y=box.y,
-            phi_deg=box.phi_deg,
-            side_up=box.side_up,
+            box.epc, box.dims, x=box.x, y=box.y, phi_deg=box.phi_deg, side_up=box.side_up,
             cardboard=box.cardboard,
         )
         images = []

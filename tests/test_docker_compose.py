@@ -31,14 +31,8 @@ DOCKER = REPO / "docker"
 COMPOSE = DOCKER / "docker-compose.yml"
 ENV_EXAMPLE = DOCKER / "rfid-pose.env.example"
 IMAGE_SERVICES = (
-    "rfid-pose",
-    "reader-sim",
-    "rfid-pose-sim",
-    "reader-sim-llrp",
-    "rfid-pose-sim-llrp",
-    "station-a",
-    "station-b",
-    "fleet",
+    "rfid-pose", "reader-sim", "rfid-pose-sim", "reader-sim-llrp", "rfid-pose-sim-llrp",
+    "station-a", "station-b", "fleet",
 )
 # Each simulation profile: its reader simulator and the service reading it.
 SIM_PAIRS = {"sim": ("reader-sim", "rfid-pose-sim"), "sim-llrp": ("reader-sim-llrp", "rfid-pose-sim-llrp")}

@@ -71,19 +71,13 @@ def test_install_steps_replayed_in_a_fresh_virtualenv(tmp_path: Path) -> None:
             elif words[:2] == ["pip", "install"]:
                 assert venv_target is not None, "pip install before the virtualenv exists"
                 proc = subprocess.run(
-                    [str(venv / "bin" / "pip"), *words[1:]],
-                    cwd=cwd,
-                    env=env,
-                    capture_output=True,
-                    text=True,
+                    [str(venv / "bin" / "pip"), *words[1:]], cwd=cwd, env=env, capture_output=True, text=True,
                     timeout=540,
                 )
                 assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
             else:
-                pytest.fail(
-                    f"Dockerfile line {ins.line}: RUN {ins.args!r} is not replayable here "
-                    "(keep the build stage to `python -m venv` and `pip install` lines)"
-                )
+                pytest.fail(f"Dockerfile line {ins.line}: RUN {ins.args!r} is not replayable here "
+                            "(keep the build stage to `python -m venv` and `pip install` lines)")
             replayed.append(ins.args)
     assert venv_target == "/opt/rfid-pose" and any(r.startswith("pip install") for r in replayed)
     # The final stage runs what the virtualenv holds: its PATH starts there and CMD is rfid-pose serve.
@@ -91,24 +85,14 @@ def test_install_steps_replayed_in_a_fresh_virtualenv(tmp_path: Path) -> None:
     cmd = final.all("CMD")[-1].exec_form()
     assert cmd == ["rfid-pose", "serve"]
     exe = venv / "bin" / cmd[0]
-    proc = subprocess.run(
-        [str(exe), *cmd[1:], "--help"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=tmp_path,
-        env={k: v for k, v in env.items() if not k.startswith("RFID_POSE_")},
-    )
+    proc = subprocess.run([str(exe), *cmd[1:], "--help"], capture_output=True, text=True, timeout=120,
+                          cwd=tmp_path, env={k: v for k, v in env.items() if not k.startswith("RFID_POSE_")})
     assert proc.returncode == 0, proc.stderr
     assert "usage: rfid-pose serve" in proc.stdout and "--config" in proc.stdout
     # The package data the service serves (the dashboard) and reads (the sample) came along.
     found = subprocess.run(
         [str(venv / "bin" / "python"), "-c", "import app, pathlib; print(pathlib.Path(app.__file__).parent)"],
-        capture_output=True,
-        text=True,
-        check=True,
-        cwd=tmp_path,
-        timeout=60,
+        capture_output=True, text=True, check=True, cwd=tmp_path, timeout=60,
     ).stdout.strip()
     installed = Path(found)
     assert installed.is_relative_to(venv)  # not the checkout

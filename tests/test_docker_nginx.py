@@ -125,15 +125,8 @@ def test_documents_with_validators_and_revalidation(nginx: dict[str, Any]) -> No
 def test_only_pml_names_are_served(nginx: dict[str, Any]) -> None:
     base = nginx["url"]
     assert httpx.get(f"{base}/healthz").text == "ok\n"
-    for path in (
-        "/",
-        f"/{EPC.lower()}.xml",
-        "/boxes.json",
-        "/README.md",
-        f"/{EPC}.xml.bak",
-        "/%2e%2e/pyproject.toml",
-        "/0000.xml",
-    ):
+    for path in ("/", f"/{EPC.lower()}.xml", "/boxes.json", "/README.md", f"/{EPC}.xml.bak",
+                 "/%2e%2e/pyproject.toml", "/0000.xml"):
         r = httpx.get(base + path)
         assert r.status_code in (400, 404), path  # 400: nginx refuses a path that climbs out of the root
         assert r.headers.get("server", "nginx") == "nginx", r.headers  # server_tokens off: no version
@@ -155,12 +148,8 @@ def test_the_sim_profile_on_loopback_fetches_its_pml_through_nginx(
     sim_log = logs.enter_context((tmp_path / "sim.log").open("w"))
     serve_log = logs.enter_context((tmp_path / "serve.log").open("w"))
     sim = subprocess.Popen(
-        [sys.executable, "-m", "app", *argv[1:]],
-        cwd=tmp_path,
-        stdout=subprocess.PIPE,
-        stderr=sim_log,
-        stdin=subprocess.DEVNULL,
-        text=True,
+        [sys.executable, "-m", "app", *argv[1:]], cwd=tmp_path, stdout=subprocess.PIPE,
+        stderr=sim_log, stdin=subprocess.DEVNULL, text=True,
     )
     serve: subprocess.Popen[str] | None = None
     try:
@@ -169,10 +158,7 @@ def test_the_sim_profile_on_loopback_fetches_its_pml_through_nginx(
         control = sim.stdout.readline().strip()
         scheme = "tcp" if profile == "sim-llrp" else "socket"
         assert reader_url.startswith(f"{scheme}://127.0.0.1:") and control.startswith("control socket://"), (
-            reader_url,
-            control,
-            (tmp_path / "sim.log").read_text(),
-        )
+            reader_url, control, (tmp_path / "sim.log").read_text())
         # The service, with the compose environment of rfid-pose-sim(-llrp) and the image's ENV.
         service = services[app_name]
         env = {k: v for k, v in os.environ.items() if not k.startswith("RFID_POSE_")}
@@ -181,20 +167,14 @@ def test_the_sim_profile_on_loopback_fetches_its_pml_through_nginx(
         assert env["RFID_POSE_READER__URL"].startswith(f"{scheme}://{sim_name}:")
         env["RFID_POSE_READER__URL"] = reader_url
         env["RFID_POSE_PML__URL_TEMPLATE"] = _rewrite(
-            env["RFID_POSE_PML__URL_TEMPLATE"], "//pml-store:8081/", f"//127.0.0.1:{nginx['port']}/", 1
-        )
+            env["RFID_POSE_PML__URL_TEMPLATE"], "//pml-store:8081/", f"//127.0.0.1:{nginx['port']}/", 1)
         scene = host_path_of(service, env["RFID_POSE_CAMERA__SOURCE"].removeprefix("synthetic:"))
         env["RFID_POSE_CAMERA__SOURCE"] = f"synthetic:{scene}"
         env["RFID_POSE_HTTP__HOST"] = "127.0.0.1"  # tests listen on loopback only
         env["RFID_POSE_PML__TTL_S"] = "0"  # every re-pose revalidates: the 304s must come from nginx
         serve = subprocess.Popen(
-            [sys.executable, "-m", "app", "serve", "--port", "0"],
-            cwd=tmp_path,
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=serve_log,
-            stdin=subprocess.DEVNULL,
-            text=True,
+            [sys.executable, "-m", "app", "serve", "--port", "0"], cwd=tmp_path, env=env,
+            stdout=subprocess.PIPE, stderr=serve_log, stdin=subprocess.DEVNULL, text=True,
         )
         assert serve.stdout is not None
         base = serve.stdout.readline().strip()
@@ -214,7 +194,7 @@ def test_the_sim_profile_on_loopback_fetches_its_pml_through_nginx(
 
         def revalidated() -> bool:
             log = nginx["log"].read_text()
-            return f'GET /{EPC}.xml HTTP/1.1" 200' in log and f'GET /{EPC}.xml HTTP/1.1" 304' in log
+            return f"GET /{EPC}.xml HTTP/1.1\" 200" in log and f"GET /{EPC}.xml HTTP/1.1\" 304" in log
 
         _until(revalidated, 30, "nginx never answered the service's revalidation with a 304")
         # The image's HEALTHCHECK against this service: healthy.
@@ -222,12 +202,8 @@ def test_the_sim_profile_on_loopback_fetches_its_pml_through_nginx(
         cmd = health.exec_form()
         assert cmd is not None
         port = base.rsplit(":", 1)[1]
-        check = subprocess.run(
-            [sys.executable, *cmd[1:]],
-            env={**env, "RFID_POSE_HTTP__PORT": port},
-            capture_output=True,
-            timeout=30,
-        )
+        check = subprocess.run([sys.executable, *cmd[1:]], env={**env, "RFID_POSE_HTTP__PORT": port},
+                               capture_output=True, timeout=30)
         assert check.returncode == 0, check.stderr
     finally:
         if serve is not None:

@@ -43,20 +43,9 @@ def test_bounded_fuzz_run_finds_no_crash(corpus: str, tmp_path: Path) -> None:
     work = tmp_path / "corpus"
     shutil.copytree(FUZZ / "corpus" / corpus, work)
     proc = subprocess.run(
-        [
-            sys.executable,
-            str(FUZZ / f"{HARNESSES[corpus]}.py"),
-            "-runs=20000",
-            "-max_total_time=8",
-            "-timeout=60",
-            "-rss_limit_mb=2048",
-            f"-artifact_prefix={tmp_path}/",
-            str(work),
-        ],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=100,
+        [sys.executable, str(FUZZ / f"{HARNESSES[corpus]}.py"), "-runs=20000", "-max_total_time=8",
+         "-timeout=60", "-rss_limit_mb=2048", f"-artifact_prefix={tmp_path}/", str(work)],
+        cwd=tmp_path, capture_output=True, text=True, timeout=100,
     )
     assert proc.returncode == 0, proc.stderr[-4000:]
     assert "Done" in proc.stderr and not list(tmp_path.glob("crash-*"))

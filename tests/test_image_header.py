@@ -61,13 +61,8 @@ def test_fill_bytes_before_every_marker_are_read_through():
 def test_a_side_longer_than_opencv_decodes_is_refused_not_a_500():
     # Found by fuzz/fuzz_image_header.py: 2,000,000 x 1 is under the pixel limit, but cv2.imdecode
     # raises cv2.error above 2**20 pixels a side, which nothing in POST /detect caught (a 500).
-    data = (
-        Path(__file__).resolve().parent.parent
-        / "fuzz"
-        / "regressions"
-        / "image"
-        / "bmp-wider-than-opencv-decodes.bmp"
-    ).read_bytes()
+    data = (Path(__file__).resolve().parent.parent / "fuzz" / "regressions" / "image"
+            / "bmp-wider-than-opencv-decodes.bmp").read_bytes()
     with pytest.raises(ProblemError) as caught:
         detect.check_image_bytes(data)
     assert caught.value.status == 413
@@ -77,9 +72,8 @@ def test_a_side_longer_than_opencv_decodes_is_refused_not_a_500():
 def test_a_png_chunk_longer_than_the_upload_is_refused():
     # Found by fuzz/fuzz_image_header.py: a 95-byte 8x6 PNG whose IEND chunk declares 4 GB made
     # cv2.imdecode allocate 4 GB before failing.
-    data = (
-        Path(__file__).resolve().parent.parent / "fuzz" / "regressions" / "image" / "png-chunk-length-4gb.png"
-    ).read_bytes()
+    data = (Path(__file__).resolve().parent.parent / "fuzz" / "regressions" / "image"
+            / "png-chunk-length-4gb.png").read_bytes()
     with pytest.raises(ProblemError) as caught:
         detect.check_image_bytes(data)
     assert caught.value.status == 422

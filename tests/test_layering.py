@@ -17,10 +17,7 @@ def test_no_driver_module_imports_app() -> None:
                 names = [alias.name for alias in node.names]
             elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
                 names = [node.module]
-            offenders += [
-                f"{path.relative_to(DRIVERS.parent)}:{node.lineno} {n}"
-                for n in names
-                if n == "app" or n.startswith("app.")
-            ]
+            offenders += [f"{path.relative_to(DRIVERS.parent)}:{node.lineno} {n}" for n in names
+                          if n == "app" or n.startswith("app.")]
     assert not offenders, offenders
     assert len(list(DRIVERS.rglob("*.py"))) > 5

@@ -26,51 +26,22 @@ def test_short_soak_keeps_counts_bounded_and_loses_nothing(tmp_path: Path) -> No
     pytest.importorskip("websockets")
     out, png = tmp_path / "soak.json", tmp_path / "soak.png"
     proc = subprocess.run(
-        [
-            sys.executable,
-            str(REPO / "benchmarks" / "soak.py"),
-            "--minutes",
-            "1.2",
-            "--fault-every",
-            "7",
-            "--settle",
-            "6",
-            "--json",
-            str(out),
-            "--plot",
-            str(png),
-            "--quiet",
-        ],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=220,
+        [sys.executable, str(REPO / "benchmarks" / "soak.py"), "--minutes", "1.2", "--fault-every", "7",
+         "--settle", "6", "--json", str(out), "--plot", str(png), "--quiet"],
+        cwd=REPO, capture_output=True, text=True, timeout=220,
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     r = json.loads(out.read_text())
-    assert set(r["faults"]) == {
-        "reader_unplug",
-        "pml_5xx",
-        "camera_drop",
-        "reader_noise",
-        "pml_stall",
-        "noise_frames",
-    }
+    assert set(r["faults"]) == {"reader_unplug", "pml_5xx", "camera_drop", "reader_noise", "pml_stall",
+                                "noise_frames"}
     assert r["shutdown"]["exit_code"] == 0
     assert r["pending_at_end"] == [] and r["arrivals_without_status"] == 0
     assert r["arrivals_counted_by_service"] >= 3 and r["poses_ok"] > 0
     assert r["service_5xx"] == 0 and r["upload_5xx"] == 0
     uploads = r["uploads"]
-    for kind, status in (
-        ("garbage", 415),
-        ("truncated_png", 422),
-        ("lying_png_header", 413),
-        ("jpeg_marker_walk", 422),
-        ("over_size", 413),
-        ("missing_fields", 422),
-        ("bad_dims", 422),
-        ("valid", 200),
-    ):
+    for kind, status in (("garbage", 415), ("truncated_png", 422), ("lying_png_header", 413),
+                         ("jpeg_marker_walk", 422), ("over_size", 413), ("missing_fields", 422),
+                         ("bad_dims", 422), ("valid", 200)):
         got = {k.split()[-1] for k in uploads if k.split()[0] == kind}
         assert got == {str(status)}, (kind, uploads)
     span = r["steady_min_max"]

@@ -125,21 +125,8 @@ def test_websocket_clients_are_capped_with_1013_and_resubscribe_snapshots_are_ra
 
 
 def _pending(epc: str) -> Pose:
-    none = dict.fromkeys(
-        (
-            "P",
-            "R",
-            "side",
-            "theta_deg",
-            "delta_deg",
-            "euler_xyz_deg",
-            "euler_zyz_deg",
-            "quaternion",
-            "image_px",
-            "captured_at",
-            "frame",
-        )
-    )
+    none = dict.fromkeys(("P", "R", "side", "theta_deg", "delta_deg", "euler_xyz_deg", "euler_zyz_deg",
+                          "quaternion", "image_px", "captured_at", "frame"))
     return Pose(epc=epc, status="pending", units="mm", dims=None, method="pinhole", **none)
 
 

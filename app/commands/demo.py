@@ -51,16 +51,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 async def _start_store(directory: Path) -> tuple[asyncio.subprocess.Process, str]:
     proc = await asyncio.create_subprocess_exec(
-        sys.executable,
-        "-m",
-        "app",
-        "pml-store",
-        "--dir",
-        str(directory),
-        "--port",
-        "0",
-        stdout=subprocess.PIPE,
-        stdin=subprocess.DEVNULL,
+        sys.executable, "-m", "app", "pml-store", "--dir", str(directory), "--port", "0",
+        stdout=subprocess.PIPE, stdin=subprocess.DEVNULL,
     )
     assert proc.stdout is not None
     try:
@@ -127,12 +119,8 @@ async def _demo(args: argparse.Namespace) -> int:
     else:
         sim = ReaderSimulator(args.protocol, seed=args.seed)
         reader_url = await sim.start_pty()
-        log.info(
-            "reader simulator: %s protocol on pseudo-terminal %s (-> %s)",
-            args.protocol.upper(),
-            reader_url,
-            sim.pty_slave_path,
-        )
+        log.info("reader simulator: %s protocol on pseudo-terminal %s (-> %s)", args.protocol.upper(),
+                 reader_url, sim.pty_slave_path)
     store, store_url = await _start_store(directory)
     log.info("PML store: %s serving %s over HTTP (pid %d)", store_url, directory, store.pid)
     world = World(sim.field)
@@ -216,3 +204,5 @@ def run(args: argparse.Namespace) -> int:
         status = runner.run(_demo(args))
     exit_past_abandoned_work()
     return status
+
+

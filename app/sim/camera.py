@@ -99,10 +99,7 @@ class SyntheticCamera(Camera):
         self._status.last_frame_at = time.monotonic()
         self._status.connected = True
         return Frame(
-            image=result.image,
-            index=next(self._counter),
-            captured_at=datetime.now(UTC),
-            monotonic=taken,
+            image=result.image, index=next(self._counter), captured_at=datetime.now(UTC), monotonic=taken,
             truth=list(result.truths),
         )
 

@@ -182,13 +182,7 @@ def draw_mark(img: np.ndarray, calibration: Any, mark: Mark, unit: float) -> Non
         if np.all(np.isfinite(read)):
             tip = float(np.hypot(*(read[1] - read[0])))
             cv2.arrowedLine(
-                img,
-                _px(read[0]),
-                _px(read[1]),
-                READ_BGR,
-                thick + 1,
-                cv2.LINE_AA,
-                shift=4,
+                img, _px(read[0]), _px(read[1]), READ_BGR, thick + 1, cv2.LINE_AA, shift=4,
                 tipLength=min(0.4, 12 * unit / max(tip, 1.0)),
             )
         if mark.image_px is not None:
@@ -264,13 +258,8 @@ def _marks_of(picked: Picked, store: Any) -> tuple[list[Mark], list[tuple[float,
         d = pose.dims
         marks.append(
             Mark(
-                (pose.P[0], pose.P[1], pose.P[2]),
-                pose.side,
-                float(phi),
-                Dims(d.length, d.width, d.height),
-                None,
-                f"{short_epc(pose.epc)} last pose (frame {pose.frame})",
-                last=True,
+                (pose.P[0], pose.P[1], pose.P[2]), pose.side, float(phi), Dims(d.length, d.width, d.height),
+                None, f"{short_epc(pose.epc)} last pose (frame {pose.frame})", last=True,
             )
         )
     return marks, rejections
