@@ -191,6 +191,35 @@ def test_random_shelves_never_give_a_wrong_side():
     assert posed >= 0.9 * visible
 
 
+@pytest.mark.parametrize("seed", [1_200_139, 1_200_176, 1_200_240])
+def test_a_harsh_shelf_never_gives_a_box_another_box_s_pattern(seed):
+    # Held-out harsh shelves of bench_uncertainty (rendered as it renders them, at 1x): a label or
+    # tape merged into the blurred frame stretched one pattern's outline (aspect error 6-10 %, or a
+    # skew of 5.7°), its size then fitted another box on a stack or at a measured height and not its
+    # own box, and that other box was reported `ok` at this pattern's place. Such an outline now
+    # snaps to no stack and its size's uncertainty includes its distortion.
+    scene = shelf_scene(seed, VGA, harsh=True)
+    image = render(scene, supersample=1)
+    cal = calibration_from_dict(scene.camera.calibration_doc())
+    dims = [Dims(*b.dims) for b in scene.boxes]
+    analysis = analyse_frame(image, cal, dims)
+    decided = assign_by_dimensions(analysis.detections, dims)
+    for i, (box, a) in enumerate(zip(scene.boxes, decided, strict=True)):
+        if a.status != "ok":
+            continue
+        assert a.choice is not None
+        top = box.P + np.array([0.0, 0.0, box.h / 2])
+        uv = scene.camera.project(top[None])[0]
+        det = a.choice.detection
+        assert np.hypot(*(np.array(det.image_px) - uv)) < 0.02 * VGA[0], f"box {i}: another box's pattern"
+        assert det.side == box.side_up, f"box {i}: wrong side"
+    # Not by refusing the patterns: each visible one is still posed (ambiguous where sizes tell
+    # boxes apart no longer).
+    visible = [i for i in range(len(scene.boxes)) if fully_visible(scene, i)]
+    posed = [i for i in visible if any(d.side == scene.boxes[i].side_up for d in matches(scene, analysis, i))]
+    assert len(posed) >= len(visible) - 1
+
+
 # --- stacks ----------------------------------------------------------------------------------------
 
 

@@ -88,7 +88,10 @@ EDGE_BIAS_PX = 0.3  # per side: the blur bias of a thin white frame, which no av
 DEPTH_PENALTY = 2.0  # a fit's score: its distance in standard uncertainties, plus this per box under it
 FIT_MARGIN = 1.0  # fits scoring more than this above the best one are dropped
 MAX_STACK = 2  # boxes under a box, at most, when feasible supports are enumerated
-# A height neither the surface nor a stack explains is reported as measured only for a clean outline.
+# A height above the surface (a stack snap, or a height neither the surface nor a stack explains,
+# reported as measured) is taken from a clean outline only: a label, tape or glare merged into a
+# blurred frame stretches one side (aspect error) or tilts one (skew), and the size then puts the
+# pattern on a stack of the wrong height, or gives it to another box, with all its cells read right.
 MEASURED_MAX_ASPECT_ERROR = 0.06
 MEASURED_MAX_SKEW_DEG = 3.0
 
@@ -108,6 +111,7 @@ class Fit:
     z_measured: float | None = None  # the up face's Z from the pattern's size
     z_sigma: float | None = None
     snap_95: float = 0.0  # a snapped support: how far (95 %) the true one may be (uncertainty.py)
+    widened: bool = False  # listed only because the outline is distorted (_distorted_size_fits)
 
     def quality(self) -> dict[str, object]:
         return {
@@ -547,6 +551,7 @@ def _fits_by_size(
     # given box on its longest edge: any pattern's size is explained by *some* height, the wrong
     # box's pattern included.
     max_support = sum(d.length for d in dims_list)
+    clean = aspect_err <= MEASURED_MAX_ASPECT_ERROR and rect.skew_deg <= MEASURED_MAX_SKEW_DEG
     for i, dims in enumerate(dims_list):
         c = cell_size(dims, side)
         h = up_height(dims, side)
@@ -579,12 +584,7 @@ def _fits_by_size(
             fit.score, fit.z_measured, fit.z_sigma = best[0], z_meas, z_sigma
             fit.snap_95 = snapped_height_95(support_meas, z_sigma, best[1], supports[i], DEPTH_PENALTY)
             fits.append(fit)
-        elif (
-            tol < support_meas <= max_support + tol
-            and aspect_err <= MEASURED_MAX_ASPECT_ERROR
-            and rect.skew_deg <= MEASURED_MAX_SKEW_DEG
-            and z_meas < cam_z
-        ):
+        elif tol < support_meas <= max_support + tol and clean and z_meas < cam_z:
             fit = Fit(i, support_meas, "measured", 0.0, None, None)
             fit.score, fit.z_measured, fit.z_sigma = 1e6, z_meas, z_sigma
             if measured_best is None:
@@ -596,9 +596,56 @@ def _fits_by_size(
     fits = [f for f in fits if f.score <= fits[0].score + FIT_MARGIN]
     if not fits and measured_best is not None:
         fits = [measured_best]
+    if fits and not clean:
+        fits += _distorted_size_fits(fits, dims_list, side, cam_z, supports, rect, aspect_err, rel_sigma)
     if not fits:
         quality["height_sigma"] = None
     return fits
+
+
+def _distorted_size_fits(
+    fits: list[Fit],
+    dims_list: Sequence[Dims],
+    side: int,
+    cam_z: float,
+    supports: Sequence[Sequence[tuple[float, int]]],
+    rect: Rectangle,
+    aspect_err: float,
+    rel_sigma: float,
+) -> list[Fit]:
+    """The other boxes a distorted outline (aspect error or skew past the clean limits) may be the
+    up face of, listed after its fits, so that the assignment calls it ambiguous rather than some
+    box's. A label, tape or glare merged into a blurred frame stretches one side or tilts one, and the
+    size (length plus width) is then off by up to 0.8 times the aspect error, and by 5-9 % (90th
+    percentile) at 3-7° of skew (the harsh shelves): beyond the size's own sigma, so that the pattern
+    fitted another box and not its own, and that box was reported at this pattern's place. Their
+    sigma takes half of each (3 sigma: 1.5 times the aspect error, 13 % at 5°). The height stays the
+    best fit's (snapped as before)."""
+    wide = math.hypot(rel_sigma, 0.5 * aspect_err, 0.5 * math.tan(math.radians(rect.skew_deg)))
+    have = {f.dims_index for f in fits}
+    score = fits[0].score + FIT_MARGIN
+    more: list[Fit] = []
+    for i, dims in enumerate(dims_list):
+        if i in have:
+            continue
+        c = cell_size(dims, side)
+        scale = (PATTERN_LONG_CELLS + PATTERN_SHORT_CELLS) * c / (rect.length + rect.width)
+        z_meas = cam_z * (1.0 - scale)
+        z_sigma = max((cam_z - z_meas) * wide, 1e-9)
+        support_meas = z_meas - up_height(dims, side)
+        near = sorted(
+            (abs(support_meas - z) / z_sigma + DEPTH_PENALTY * depth, z, depth)
+            for z, depth in supports[i]
+            if abs(support_meas - z) <= SUPPORT_SIGMAS * z_sigma
+        )
+        if near:
+            _, z, depth = near[0]
+            fit = Fit(i, z, "surface" if depth == 0 else "stack", 0.0, None, None)
+            fit.score, fit.z_measured, fit.z_sigma = score, z_meas, z_sigma
+            fit.snap_95 = snapped_height_95(support_meas, z_sigma, z, supports[i], DEPTH_PENALTY)
+            fit.widened = True
+            more.append(fit)
+    return more
 
 
 def _blur_bias_px(spread_px: float) -> float:
@@ -817,10 +864,14 @@ def _analyse_shelf(
     passes.append(blurred)
     for run_pass in passes:
         # A pattern that a box's size explains only at a measured height, and that is likelier some
-        # other box's, does not stand in for it (a blurred size fits several boxes that way).
+        # other box's, does not stand in for it (a blurred size fits several boxes that way), nor
+        # does one that a distorted outline only may be.
         found = {
             i: sum(
-                any(f.dims_index == i and (f is d.fits[0] or f.support_kind != "measured") for f in d.fits)
+                any(
+                    f.dims_index == i and not f.widened and (f is d.fits[0] or f.support_kind != "measured")
+                    for f in d.fits
+                )
                 for d in _distinct(detections)
             )
             for i in unique
