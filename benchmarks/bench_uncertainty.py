@@ -10,13 +10,15 @@ Sets (one box per frame, the scenes of bench_pose: random box, side, angle, posi
   (tests/shelf_render.py, as bench_pose's shelf sets: 2-5 cardboard boxes, same-SKU pairs, stacks,
   labels, tape, vignetting, light gradient, glare; harsh: heavy blur, low contrast, JPEG), posed as the
   service does (shelf core, then the assignment by dimensions), one row per box whose up face is fully
-  visible (`--shelf-frames` frames: about 3.3 such boxes a frame).
+  visible (`--shelf-frames` frames: about 3.3 such boxes a frame): posed where the box is `ok`, or
+  `ambiguous` with its own pattern among the candidates (`posed` counts both, `ok` the first).
 
 Per set and method: posed frames, coverage (the share of poses whose true error lies inside the bound:
 target 95 % ± 3 %) of `xy_95` (|ΔP| on the plane), `angle_95_deg` (the yaw φ) and `z_95` where the
 height is measured, and sharpness (median bound ÷ median true error: target ≤ 3). Poses with the wrong
 side (on a shelf: or another box's pattern) are counted apart (their error is not a measurement
-error). `z_95` is checked where the height came from the image: snapped to a stack of the given
+error; on a shelf also a box whose up face is hidden and that is `ok` all the same: "+ N hidden").
+`z_95` is checked where the height came from the image: snapped to a stack of the given
 boxes (exact when the snap is right) or measured. A reliability diagram (PNG): poses
 binned by their predicted bound, each bin's observed 95 % error quantile against its median bound.
 
@@ -29,7 +31,7 @@ README are from the held-out `--seed 200000` (a different seed range: other scen
         [--records FILE.jsonl] [--from-records FILE.jsonl,…]
 
 Frames are rendered with 2x2 supersampling (bench_pose: 4x4) except at 320x240, to keep 8,000 frames
-within minutes on two shared cores; shelves with 1x1. The constants are refitted from
+within minutes on two shared cores; shelves with 1x1 (`shelf_frame` says why). The constants are refitted from
 records by benchmarks/fit_uncertainty.py (its docstring has the commands).
 """
 
@@ -48,7 +50,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from app.pose.assign import as_detection, assign_by_dimensions
+from app.pose.assign import Choice, as_detection, assign_by_dimensions
 from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
 from app.pose.estimate import analyse_frame
@@ -145,10 +147,16 @@ def frame(args: tuple[str, int, int]) -> list[dict[str, object]]:
 def shelf_frame(name: str, seed: int) -> list[dict[str, object]]:
     """One random shelf of tests/shelf_render.py (2-5 boxes, same-SKU pairs, stacks, labels, tape;
     `shelf-harsh`: heavy blur, low contrast, glare, JPEG), posed as the service poses it: the shelf
-    core, then the assignment by dimensions. One row per box whose up face is fully visible: its
-    assigned pose's truth, bounds and evidence; a box given another box's pattern or the wrong side
-    counts apart, like a wrong side of the one-box sets. Rendered at 1x supersampling (the renderer's
-    default 2x costs 1 s a frame at 640x480 and 5 s at 1920x1080; the scenes' blur is 0.5 px and up)."""
+    core, then the assignment by dimensions. One row per box whose up face is fully visible: the pose
+    of its own pattern where the box is `ok`, or `ambiguous` with its own pattern among the
+    candidates (the pose the service gives once its weaker cues, continuity or arrival, pick it;
+    `assigned` says which): its truth, bounds and evidence. A box given another box's pattern or the
+    wrong side counts apart, like a wrong side of the one-box sets; so does a box whose up face is
+    not visible (under a stack, outside the view) and is `ok` all the same (a row with `visible`
+    false). Rendered at 1x supersampling: at 2x (the renderer's default, bench_pose's) the frames cost
+    twice as much and the share of patterns posed is the same (135 of 138 fully visible at either on
+    seeds 200000-200039 at 640x480); the yaw's median error is 0.028° at 2x against 0.037° at 1x,
+    so 1x errs on the side of wider misses."""
     res = "640x480" if name == "shelf-harsh" else name.removeprefix("shelf-")
     w, h = (int(v) for v in res.split("x"))
     scene = shelf_render.shelf_scene(SHELF_SEED0 + seed, (w, h), harsh=name == "shelf-harsh")
@@ -159,26 +167,37 @@ def shelf_frame(name: str, seed: int) -> list[dict[str, object]]:
     decided = assign_by_dimensions(detections, dims)
     rows: list[dict[str, object]] = []
     for i, box in enumerate(scene.boxes):
-        if not shelf_render.fully_visible(scene, i):
-            continue
+        a = decided[i]
+        top = box.P + np.array([0.0, 0.0, box.h / 2])
+        uv = scene.camera.project(top[None])[0]
+
+        def own(c: Choice, uv: np.ndarray = uv) -> bool:
+            return math.dist(c.detection.image_px, uv) < 0.02 * w  # the box's own pattern, not another's
+
+        choice: Choice | None = None
+        if a.status == "ok" and a.choice is not None:
+            choice = a.choice
+        elif a.status == "ambiguous":
+            choice = next((c for c in a.candidates if own(c)), None)
+        visible = shelf_render.fully_visible(scene, i)
+        if not visible and not (a.status == "ok" and choice is not None and not own(choice)):
+            continue  # only a hidden box reported `ok` at another's pattern has a row
         row: dict[str, object] = {
             "set": name,
             "seed": seed,
             "box": i,
             "method": "pinhole",
-            "posed": decided[i].status == "ok",
+            "posed": choice is not None,
+            "assigned": a.status,
+            "visible": visible,
             "stacked": box.support > 0,
         }
-        a = decided[i]
-        if a.status == "ok" and a.choice is not None:
-            d = as_detection(a.choice, dims[i])
-            top = box.P + np.array([0.0, 0.0, box.h / 2])
-            uv = scene.camera.project(top[None])[0]
-            own = math.dist(d.image_px, uv) < 0.02 * w  # the box's own pattern, not another's
+        if choice is not None:
+            d = as_detection(choice, dims[i])
             dphi = (d.phi_deg - box.phi_deg + 180.0) % 360.0 - 180.0
             assert d.uncertainty is not None
             row.update(
-                wrong_side=d.side != box.side_up or not own,
+                wrong_side=d.side != box.side_up or not own(choice),
                 xy=float(np.hypot(*(d.P[:2] - box.P[:2]))),
                 angle=abs(dphi),
                 z=abs(float(d.P[2] - box.P[2])),
@@ -188,7 +207,7 @@ def shelf_frame(name: str, seed: int) -> list[dict[str, object]]:
                 support=d.quality.get("support"),
                 height_sigma=d.quality.get("height_sigma"),
                 snap_95=d.fits[0].snap_95,  # the uncertainty is the best fit's (as_detection keeps it)
-                best_fit=a.choice.fit is d.fits[0],
+                best_fit=choice.fit is d.fits[0],
                 quality={k: d.quality.get(k) for k in QUALITY_KEPT},
                 evidence=asdict(d.evidence) if isinstance(d.evidence, EdgeEvidence) else None,
             )
@@ -206,11 +225,11 @@ def rebound(row: dict[str, object]) -> dict[str, object]:
     if row["method"] == "pinhole":
         e = EdgeEvidence(**{k: tuple(v) if isinstance(v, list) else v for k, v in ev.items()})
         a, b, angle = pinhole_sigmas(e)
-        unit_px, pattern_px = e.unit_px, e.pattern_px
+        unit_px, pattern_px, lever = e.unit_px, e.pattern_px, e.lever
     else:
         t = ThesisEvidence(**ev)
         a, b, angle = thesis_sigmas(t.perspective_bias, t.unit_px, t.length)
-        unit_px, pattern_px = t.unit_px, t.pattern_px
+        unit_px, pattern_px, lever = t.unit_px, t.pattern_px, 0.0
     # A height measured rather than snapped to a support carries its sigma into z_95 (as the pose core).
     h_sigma = float(row.get("height_sigma") or 0.0) if row.get("support") == "measured" else 0.0  # type: ignore[arg-type]
     u = bounds(
@@ -222,6 +241,7 @@ def rebound(row: dict[str, object]) -> dict[str, object]:
         calibration=CalibrationQuality(),
         height_sigma=h_sigma,
         height_95=float(row.get("snap_95") or 0.0),  # type: ignore[arg-type]
+        lever=lever,
     )
     return {**row, "xy_95": u.xy_95, "angle_95": u.angle_95_deg, "z_95": u.z_95}
 
@@ -279,12 +299,17 @@ def summarise(rows: list[dict[str, object]], sets: list[str]) -> list[str]:
     ]
     for name in sets:
         for method in METHODS:
-            sel = [r for r in rows if r["set"] == name and r["method"] == method]
+            every = [r for r in rows if r["set"] == name and r["method"] == method]
+            sel = [r for r in every if r.get("visible", True)]
             good = [r for r in sel if r["posed"] and not r["wrong_side"]]
             if not sel:
                 continue
             wrong = sum(1 for r in sel if r["posed"] and r["wrong_side"])
-            cells = [name, method, f"{len(good) + wrong}/{len(sel)}", str(wrong)]
+            hidden = len(every) - len(sel)  # hidden boxes reported `ok` at another box's pattern
+            posed = f"{len(good) + wrong}/{len(sel)}"
+            if name.startswith("shelf-"):
+                posed += f" (ok {sum(1 for r in sel if r['posed'] and r.get('assigned') == 'ok')})"
+            cells = [name, method, posed, f"{wrong} + {hidden} hidden" if hidden else str(wrong)]
             for f in ("xy", "angle"):
                 err = np.array([r[f] for r in good], float)
                 bound = np.array([r[f"{f}_95"] for r in good], float)
@@ -331,7 +356,7 @@ def reliability_png(rows: list[dict[str, object]], sets: list[str], path: str) -
         lo, hi = np.inf, 0.0
         for name in sets:
             good = [r for r in rows if r["set"] == name and r["method"] == "pinhole" and r["posed"]]
-            good = [r for r in good if not r["wrong_side"]]
+            good = [r for r in good if not r["wrong_side"] and r.get("visible", True)]
             if len(good) < 50:
                 continue
             err = np.array([r[f] for r in good], float)

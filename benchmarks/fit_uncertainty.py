@@ -36,7 +36,16 @@ from scipy.optimize import minimize
 
 from app.pose import uncertainty as U
 
-PINHOLE_FITTED = ("stat_scale", "bias_px", "bias_power", "floor_px", "angle_scale", "angle_floor_px")
+PINHOLE_FITTED = (
+    "stat_scale",
+    "bias_px",
+    "bias_power",
+    "floor_px",
+    "angle_scale",
+    "angle_floor_px",
+    "size_xy",
+    "skew_angle",
+)
 THESIS_FITTED = ("perspective_scale", "angle_scale", "angle_pixel")
 MODULE = Path(U.__file__)
 
@@ -59,7 +68,7 @@ class Pinhole:
         ev = [r["evidence"] for r in self.rows]
 
         def g(k: str) -> np.ndarray:
-            return np.array([e[k] for e in ev], float)
+            return np.array([e.get(k, 0.0) for e in ev], float)  # records older than a figure: 0
 
         self.set = np.array([r["set"] for r in self.rows])
         self.xy = np.array([r["xy"] for r in self.rows])
@@ -73,6 +82,16 @@ class Pinhole:
             g("pattern_px"),
         )
         self.long = (np.arange(4)[None, :] - roll[:, None]) % 2 == 0
+        self.size_error, self.skew, self.lever = g("size_error"), g("skew_rad"), g("lever")
+        # A height's error moves P's x, y (`bounds`' lever term): its sigma where it was measured,
+        # the snap's 95 % bound where it was snapped.
+        self.h_sigma = np.array(
+            [
+                float(r.get("height_sigma") or 0.0) if r.get("support") == "measured" else 0.0
+                for r in self.rows
+            ]
+        )
+        self.h_95 = np.array([float(r.get("snap_95") or 0.0) for r in self.rows])
 
     def bounds(
         self, c: U.PinholeConstants, profiles: int = 24, span: float = 0.7
@@ -88,15 +107,21 @@ class Pinhole:
         var_angle = 1 / np.maximum(info, 1e-30)
         bias = c.bias_px * (self.spread / np.maximum(self.ppx / 22.0, 1e-6)) ** c.bias_power * self.unit
         floor = c.floor_px * self.unit
-        var_along = var_along + bias**2 + floor**2
-        var_across = var_across + floor**2
+        shape = c.size_xy * self.size_error * self.length
+        var_along = var_along + bias**2 + floor**2 + shape**2
+        var_across = var_across + floor**2 + shape**2
         length = np.maximum(self.length, 1e-9)
         var_angle = (
             c.angle_scale**2 * var_angle
             + (c.angle_bias * np.hypot(bias, floor) / length) ** 2
             + (c.angle_floor_px * self.unit / length) ** 2
+            + (c.skew_angle * self.skew) ** 2
         )
-        return radius95(np.sqrt(var_along), np.sqrt(var_across)), np.degrees(U.Z95 * np.sqrt(var_angle))
+        xy = np.hypot(
+            radius95(np.sqrt(var_along), np.sqrt(var_across)),
+            self.lever * np.hypot(U.Z95 * self.h_sigma, self.h_95),
+        )
+        return xy, np.degrees(U.Z95 * np.sqrt(var_angle))
 
     def module_bounds(self, c: U.PinholeConstants) -> tuple[np.ndarray, np.ndarray]:
         xy, ang = [], []
@@ -105,7 +130,19 @@ class Pinhole:
                 **{k: tuple(v) if isinstance(v, list) else v for k, v in r["evidence"].items()}
             )
             a, b, angle = U.pinhole_sigmas(e, c=c)
-            xy.append(U.radius_95(a, b))
+            hs = float(r.get("height_sigma") or 0.0) if r.get("support") == "measured" else 0.0
+            u = U.bounds(
+                a,
+                b,
+                angle,
+                unit_px=e.unit_px,
+                pattern_px=e.pattern_px,
+                calibration=U.CalibrationQuality(),
+                height_sigma=hs,
+                height_95=float(r.get("snap_95") or 0.0),
+                lever=e.lever,
+            )
+            xy.append(u.xy_95)
             ang.append(math.degrees(U.Z95 * angle))
         return np.array(xy), np.array(ang)
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -11,8 +13,10 @@ from app.pose.dims import Dims
 from app.pose.estimate import detection_to_pose, estimate_poses
 from app.pose.uncertainty import (
     CalibrationQuality,
+    EdgeEvidence,
     bounds,
     calibration_quality,
+    pinhole_sigmas,
     radius_95,
     snapped_height_95,
 )
@@ -107,6 +111,29 @@ def test_a_sure_snap_adds_nothing_to_z_and_a_doubtful_one_its_alternative():
     # ... and the snap's bound enters z_95 beside the calibration's share.
     u = bounds(0.01, 0.02, 1e-4, unit_px=0.5, pattern_px=100, calibration=CalibrationQuality(), height_95=4.0)
     assert u.z_95 == pytest.approx(4.0)
+
+
+def test_a_height_error_widens_xy_by_its_lever():
+    # A face 400 mm from the camera's foot, 800 mm under the camera: 0.5 mm of x, y per mm of height.
+    base = dict(unit_px=0.5, pattern_px=100, calibration=CalibrationQuality())
+    known = bounds(0.01, 0.01, 1e-4, **base, lever=0.5)
+    assert known.xy_95 == pytest.approx(bounds(0.01, 0.01, 1e-4, **base).xy_95)  # no height error: none
+    measured = bounds(0.01, 0.01, 1e-4, **base, height_sigma=2.0, lever=0.5)
+    assert measured.xy_95 == pytest.approx(np.hypot(known.xy_95, 0.5 * 1.96 * 2.0), rel=1e-4)
+    snapped = bounds(0.01, 0.01, 1e-4, **base, height_95=30.0, lever=0.5)  # a doubtful snap: 30 mm
+    assert snapped.xy_95 > 15.0
+    assert bounds(0.01, 0.01, 1e-4, **base, height_95=30.0, lever=0.0).xy_95 == pytest.approx(known.xy_95)
+
+
+def test_a_distorted_outline_widens_xy_and_yaw():
+    ev = EdgeEvidence(
+        (0.05,) * 4, (20,) * 4, (100.0, 10.0, 100.0, 10.0), (80.0, 22.0, 80.0, 22.0), 0, 60.0, 0.7, 0.6, 85.0
+    )
+    a, b, angle = pinhole_sigmas(ev)
+    a2, b2, angle2 = pinhole_sigmas(replace(ev, size_error=0.05))
+    assert a2 > a and b2 > b and angle2 == angle
+    a3, b3, angle3 = pinhole_sigmas(replace(ev, skew_rad=np.radians(5.0)))
+    assert angle3 > 1.5 * angle and (a3, b3) == (a, b)
 
 
 def test_radius_95_between_one_axis_and_a_circle():

@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Callable, Sequence
@@ -397,6 +398,15 @@ def _pose_pinhole(
             edges.blur_px,
             pattern_px,
             at_best.length,
+        )
+        scaling = calibration.plane_scaling(_FIT_PLANE_Z, _FIT_PLANE_Z)
+        if cam_z is not None and scaling is not None:
+            above = max(cam_z - (best.support + best_h), 1e-9)
+            lever = math.dist(at_best.centre, scaling[:2]) / above  # P's x, y per unit of height error
+        else:
+            lever = 0.0
+        evidence = dataclasses.replace(
+            evidence, size_error=best.size_error, skew_rad=math.radians(rect.skew_deg), lever=lever
         )
         # A height snapped to a feasible support is taken as known; one reported as measured has its sigma.
         h_sigma = (best.z_sigma or 0.0) if best.support_kind == "measured" else 0.0

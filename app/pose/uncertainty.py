@@ -85,6 +85,14 @@ class EdgeEvidence:
     # the four are independent readings of the yaw, so their disagreement shows what the residuals'
     # RMS misses (a bent or shifted stretch of a side, a speck the trim kept)
     slopes: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    # the outline against the standard (issue 11's shelves): its size's relative error at the height
+    # it was put at, and the skew of its opposite sides (radians). Near 0 on a clean outline; a label,
+    # tape or glare in a blurred frame bends a side, which the residuals do not show but these do.
+    size_error: float = 0.0
+    skew_rad: float = 0.0
+    # how far P's x, y moves per unit of error of the up face's height: its distance from the camera's
+    # foot point over the camera's height above the face (a plane scales about that point)
+    lever: float = 0.0
 
     def effective_points(self, profiles_per_side: int, span: float) -> np.ndarray:
         """Independent points per side: one per correlation length (a blur width or a pixel, whichever
@@ -111,6 +119,8 @@ class PinholeConstants:
     angle_scale: float = 0.6657
     angle_bias: float = 0.0  # the edge bias's effect on the yaw, per (bias / pattern length) (fit: none)
     angle_floor_px: float = 0.01577  # what the edges do not show of the yaw: pixels at the pattern's ends
+    size_xy: float = 0.1  # the centre's sigma per size error, in pattern lengths
+    skew_angle: float = 0.3  # the yaw's sigma per radian of skew
 
 
 @dataclass(frozen=True)
@@ -212,13 +222,15 @@ def pinhole_sigmas(
     # pattern, not across it. What the edges cannot show at all (the floor) goes both ways.
     bias = c.bias_px * (ev.spread_px / max(frame_px, 1e-6)) ** c.bias_power * ev.unit_px
     floor = c.floor_px * ev.unit_px
-    var_along += bias**2 + floor**2
-    var_across += floor**2
+    shape = c.size_xy * ev.size_error * ev.length  # a side bent or stretched (issue 11's shelves)
+    var_along += bias**2 + floor**2 + shape**2
+    var_across += floor**2 + shape**2
     length = max(ev.length, 1e-9)
     var_angle = (
         c.angle_scale**2 * var_angle
         + (c.angle_bias * math.hypot(bias, floor) / length) ** 2
         + (c.angle_floor_px * ev.unit_px / length) ** 2
+        + (c.skew_angle * ev.skew_rad) ** 2
     )
     return math.sqrt(var_along), math.sqrt(var_across), math.sqrt(var_angle)
 
@@ -243,18 +255,21 @@ def bounds(
     calibration: CalibrationQuality,
     height_sigma: float = 0.0,
     height_95: float = 0.0,
+    lever: float = 0.0,
 ) -> PoseUncertainty:
     """The 95 % bounds from the vision's sigmas, the calibration's error at this pixel size and, for a
     face whose height was measured rather than known, that height's sigma (plane units); for one
-    snapped to a support, the snap's own 95 % bound `height_95` (`snapped_height_95`)."""
+    snapped to a support, the snap's own 95 % bound `height_95` (`snapped_height_95`). A height's
+    error also moves P's x, y, by `lever` per unit (`EdgeEvidence.lever`), which `xy_95` adds."""
     cal = calibration.sigma_px * unit_px
     a = math.hypot(sigma_along, cal)
     b = math.hypot(sigma_across, cal)
     # The calibration moves the pattern's two ends independently by `cal`: a turn of cal·√2 / length.
     angle = math.hypot(sigma_angle_rad, calibration.sigma_px * math.sqrt(2) / max(pattern_px, 1e-9))
     z = math.hypot(cal, height_sigma)
+    xy = math.hypot(radius_95(a, b), lever * math.hypot(Z95 * height_sigma, height_95))
     return PoseUncertainty(
-        xy_95=radius_95(a, b), z_95=math.hypot(Z95 * z, height_95), angle_95_deg=math.degrees(Z95 * angle)
+        xy_95=xy, z_95=math.hypot(Z95 * z, height_95), angle_95_deg=math.degrees(Z95 * angle)
     )
 
 
@@ -314,6 +329,7 @@ def pinhole_uncertainty(
         calibration=calibration_quality(calibration),
         height_sigma=height_sigma,
         height_95=height_95,
+        lever=ev.lever,
     )
 
 
