@@ -206,7 +206,7 @@ def shelf_frame(name: str, seed: int) -> list[dict[str, object]]:
                 z_95=d.uncertainty.z_95,
                 support=d.quality.get("support"),
                 height_sigma=d.quality.get("height_sigma"),
-                snap_95=d.fits[0].snap_95,  # the uncertainty is the best fit's (as_detection keeps it)
+                snap_95=choice.fit.snap_95,  # as_detection gives the chosen fit's own uncertainty
                 best_fit=choice.fit is d.fits[0],
                 quality={k: d.quality.get(k) for k in QUALITY_KEPT},
                 evidence=asdict(d.evidence) if isinstance(d.evidence, EdgeEvidence) else None,

@@ -132,6 +132,9 @@ def as_detection(choice: Choice, dims: Dims) -> Detection:
         dims=dims,
         dims_index=fit.dims_index,
         quality=quality,
+        # the fit's own bounds where the pose core gave each fit its own (the pinhole method)
+        uncertainty=fit.uncertainty if fit.uncertainty is not None else det.uncertainty,
+        evidence=fit.evidence if fit.evidence is not None else det.evidence,
     )
 
 

@@ -113,6 +113,8 @@ class Fit:
     z_sigma: float | None = None
     snap_95: float = 0.0  # a snapped support: how far (95 %) the true one may be (uncertainty.py)
     widened: bool = False  # listed only because the outline is distorted (_distorted_size_fits)
+    uncertainty: PoseUncertainty | None = None  # this fit's 95 % bounds (pinhole method)
+    evidence: object | None = None  # what they were computed from
 
     def quality(self) -> dict[str, object]:
         return {
@@ -377,6 +379,30 @@ def _pose_pinhole(
         fit.size_error = size_error(at_h.length, at_h.width, cell_size(dims, side))
         fit.P = np.array([at_h.centre[0], at_h.centre[1], fit.support + h / 2.0])
         fit.R = rotation_for(side, math.radians(phi))
+        # Each fit's own bounds: another box's fit puts the face at another height (another scale,
+        # another height error), and the service may report it once continuity picks it.
+        fit.evidence = pinhole_evidence(
+            plane,
+            at_h.kept,
+            at_h.u,
+            roll,
+            e,
+            at_h.length / max(rect.length, 1e-12),
+            edges.blur_px,
+            pattern_px,
+            at_h.length,
+        )
+        scaling = calibration.plane_scaling(_FIT_PLANE_Z, _FIT_PLANE_Z)
+        lever = 0.0
+        if cam_z is not None and scaling is not None:
+            # P's x, y per unit of height error: a plane scales about the camera's foot point.
+            lever = math.dist(at_h.centre, scaling[:2]) / max(cam_z - (fit.support + h), 1e-9)
+        fit.evidence = dataclasses.replace(
+            fit.evidence, size_error=fit.size_error, skew_rad=math.radians(rect.skew_deg), lever=lever
+        )
+        # A height snapped to a feasible support is taken as known; one reported as measured has its sigma.
+        h_sigma = (fit.z_sigma or 0.0) if fit.support_kind == "measured" else 0.0
+        fit.uncertainty = pinhole_uncertainty(fit.evidence, calibration, h_sigma, fit.snap_95)
         out.append(fit)
     if not out:
         return "outline not found to sub-pixel"
@@ -384,33 +410,7 @@ def _pose_pinhole(
     assert best.P is not None and best.R is not None
     theta, delta = split_direction(best.phi_deg)
     quality.update(best.quality())
-    best_h = up_height(dims_list[best.dims_index], side)
-    at_best = _rectangle_at(best.support + best_h, rect, edges, calibration, roll, pattern_px)
-    uncertainty, evidence = None, None
-    if at_best is not None:
-        evidence = pinhole_evidence(
-            plane,
-            at_best.kept,
-            at_best.u,
-            roll,
-            e,
-            at_best.length / max(rect.length, 1e-12),
-            edges.blur_px,
-            pattern_px,
-            at_best.length,
-        )
-        scaling = calibration.plane_scaling(_FIT_PLANE_Z, _FIT_PLANE_Z)
-        if cam_z is not None and scaling is not None:
-            above = max(cam_z - (best.support + best_h), 1e-9)
-            lever = math.dist(at_best.centre, scaling[:2]) / above  # P's x, y per unit of height error
-        else:
-            lever = 0.0
-        evidence = dataclasses.replace(
-            evidence, size_error=best.size_error, skew_rad=math.radians(rect.skew_deg), lever=lever
-        )
-        # A height snapped to a feasible support is taken as known; one reported as measured has its sigma.
-        h_sigma = (best.z_sigma or 0.0) if best.support_kind == "measured" else 0.0
-        uncertainty = pinhole_uncertainty(evidence, calibration, h_sigma, best.snap_95)
+    uncertainty, evidence = best.uncertainty, best.evidence
     return Detection(
         side,
         best.P,
