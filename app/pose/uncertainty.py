@@ -112,25 +112,25 @@ class PinholeConstants:
 
     corr_blurs: float = 0.005116  # a correlation length along a side, in blur sigmas (fit: ~none)
     min_spread_px: float = 0.5
-    stat_scale: float = 1.471  # the edge-fit sigma's scale: neighbouring profiles share pixels
-    bias_px: float = 0.1025  # the edge bias, pixels, at a blur as wide as the frame
-    bias_power: float = 1.174  # how fast it grows with blur / frame width
-    floor_px: float = 0.006920  # what the edges do not show at all, pixels
-    angle_scale: float = 0.6657
+    stat_scale: float = 0.8998  # the edge-fit sigma's scale: neighbouring profiles share pixels
+    bias_px: float = 0.05206  # the edge bias, pixels, at a blur as wide as the frame
+    bias_power: float = 0.8229  # how fast it grows with blur / frame width
+    floor_px: float = 0.005123  # what the edges do not show at all, pixels
+    angle_scale: float = 0.9074
     angle_bias: float = 0.0  # the edge bias's effect on the yaw, per (bias / pattern length) (fit: none)
-    angle_floor_px: float = 0.01577  # what the edges do not show of the yaw: pixels at the pattern's ends
-    size_xy: float = 0.1  # the centre's sigma per size error, in pattern lengths
-    skew_angle: float = 0.3  # the yaw's sigma per radian of skew
+    angle_floor_px: float = 0.01016  # what the edges do not show of the yaw: pixels at the pattern's ends
+    size_xy: float = 0.1134  # the centre's sigma per size error, in pattern lengths
+    skew_angle: float = 0.1416  # the yaw's sigma per radian of skew
 
 
 @dataclass(frozen=True)
 class ThesisConstants:
     """Fitted like `PinholeConstants`, on the same training seeds."""
 
-    perspective_scale: float = 0.9233  # the measured perspective bias, one sigma in its units
+    perspective_scale: float = 0.929  # the measured perspective bias, one sigma in its units
     pixel_scale: float = 0.0  # the blob's pixel staircase, pixels (fit: none)
-    angle_scale: float = 0.2028
-    angle_pixel: float = 0.05620  # pixels at the pattern's ends
+    angle_scale: float = 0.2034
+    angle_pixel: float = 0.05605  # pixels at the pattern's ends
 
 
 PINHOLE = PinholeConstants()
