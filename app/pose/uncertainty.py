@@ -1,6 +1,6 @@
 """95 % bounds of a pose, from the measurement that made it (SPEC §11 `uncertainty`).
 
-Three error sources, each a one-sigma figure per axis on the plane of the up face, added in quadrature:
+The error sources, each a one-sigma figure per axis on the plane of the up face, added in quadrature:
 
 - **the edge fit**: the sub-pixel edge points scatter about the fitted rectangle's sides; a side's
   offset is known to its scatter over the square root of its points. Neighbouring profiles see the
@@ -11,6 +11,12 @@ Three error sources, each a one-sigma figure per axis on the plane of the up fac
   about twice the blur (the frame next to the always-black cell of small patterns, README "one known
   bias"). It does not scatter, so no residual shows it; it grows with the blur relative to the
   frame's width and is counted in pixels on the plane.
+- **the outline's shape** (issue 11's shelves): a label, tape or glare merged into a blurred frame
+  bends or stretches a side in a way the residuals do not show, but the pattern's size error at its
+  height and the skew of its opposite sides do; they widen the centre's and the yaw's sigmas.
+- **the height**: a face whose height was measured, or snapped to a support that may be another,
+  has its x, y moved too (a plane scales about the camera's foot point), by `EdgeEvidence.lever` per
+  unit of height error; `xy_95` adds it.
 - **the calibration**: the calibration's re-projection RMS and, where the file has them, the
   standard deviations of the principal point (pixels), turned into plane units by the pixel's size on
   the plane at the pattern. The synthetic camera's exact calibration contributes nothing.
@@ -107,8 +113,9 @@ class PinholeConstants:
     """The model's constants. The defaults are fitted on the pose core with issue 11's thin-frame bias
     correction (Nelder-Mead in log space, minimising per set and per bound (xy, yaw) the squared gap
     between a smoothed coverage and 0.95 plus 0.002 x log(sharpness)², from several starts) to
-    bench_uncertainty's training records of seeds 900000..900299 (320x240, 640x480, harsh) and
-    900000..900149 (1920x1080); its README figures are from the held-out seeds 200000 and on."""
+    bench_uncertainty's training records of seeds 900000..900299 (320x240, 640x480, 1920x1080, harsh)
+    and 900000..900149 (the three shelf sets); its README figures are from the held-out seeds 200000
+    and on."""
 
     corr_blurs: float = 0.005116  # a correlation length along a side, in blur sigmas (fit: ~none)
     min_spread_px: float = 0.5
