@@ -411,14 +411,18 @@ def test_dashboard_in_chromium_follows_the_demo_and_survives_a_dropped_websocket
         # A box appears where its pose says: the centre of its footprint on screen is P through the
         # view's transform, the footprint has the area of the face it rests on and is turned by R.
         def box_matches_rest() -> dict[str, Any] | None:
-            box = page.evaluate(BOX_JS, None)
+            # The box and its bounds in one look at the page (one JS task: one drawing of it), and
+            # only when REST has the same frame's pose: a re-pose of a still box may give the same
+            # P with other bounds, and the page may draw a newer frame between two looks.
+            box = page.evaluate(f"(epc) => {{ const box = ({BOX_JS})(epc); return box && "
+                                f"{{...box, bounds: ({BOUNDS_JS})(box.epc)}}; }}", None)
             if box is None:
                 return None
             pose = http.get(f"/pose/{box['epc']}").json()
-            if pose["status"] != "ok" or pose["P"] is None:
-                return None
-            if abs(pose["P"][0] - box["px"]) > 1e-6 or abs(pose["P"][1] - box["py"]) > 1e-6:
+            if pose["status"] != "ok" or pose["P"] is None or str(pose["frame"]) != box["frame"]:
                 return None  # the pose changed between the two looks; look again
+            if abs(pose["P"][0] - box["px"]) > 1e-6 or abs(pose["P"][1] - box["py"]) > 1e-6:
+                return None
             return {**box, "pose": pose}
 
         found = _until(box_matches_rest, 90, "no present box on the page matched GET /pose/{epc}")
@@ -435,7 +439,7 @@ def test_dashboard_in_chromium_follows_the_demo_and_survives_a_dropped_websocket
         if pose.get("urn"):
             assert pose["urn"] in found["text"]
         # The 95 % bounds: a circle of radius xy_95 about the centre, a wedge of angle_95_deg.
-        bounds = page.evaluate(BOUNDS_JS, found["epc"])
+        bounds = found["bounds"]
         assert bounds is not None, "no xy_95 circle around the box's centre"
         unc = pose["uncertainty"]
         assert bounds["r"] == pytest.approx(unc["xy_95"]) and bounds["xy95"] == pytest.approx(unc["xy_95"])

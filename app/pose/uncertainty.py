@@ -1,6 +1,6 @@
 """95 % bounds of a pose, from the measurement that made it (SPEC §11 `uncertainty`).
 
-Three error sources, each a one-sigma figure per axis on the plane of the up face, added in quadrature:
+The error sources, each a one-sigma figure per axis on the plane of the up face, added in quadrature:
 
 - **the edge fit**: the sub-pixel edge points scatter about the fitted rectangle's sides; a side's
   offset is known to its scatter over the square root of its points. Neighbouring profiles see the
@@ -11,6 +11,12 @@ Three error sources, each a one-sigma figure per axis on the plane of the up fac
   about twice the blur (the frame next to the always-black cell of small patterns, README "one known
   bias"). It does not scatter, so no residual shows it; it grows with the blur relative to the
   frame's width and is counted in pixels on the plane.
+- **the outline's shape** (issue 11's shelves): a label, tape or glare merged into a blurred frame
+  bends or stretches a side in a way the residuals do not show, but the pattern's size error at its
+  height and the skew of its opposite sides do; they widen the centre's and the yaw's sigmas.
+- **the height**: a face whose height was measured, or snapped to a support that may be another,
+  has its x, y moved too (a plane scales about the camera's foot point), by `EdgeEvidence.lever` per
+  unit of height error; `xy_95` adds it.
 - **the calibration**: the calibration's re-projection RMS and, where the file has them, the
   standard deviations of the principal point (pixels), turned into plane units by the pixel's size on
   the plane at the pattern. The synthetic camera's exact calibration contributes nothing.
@@ -85,6 +91,14 @@ class EdgeEvidence:
     # the four are independent readings of the yaw, so their disagreement shows what the residuals'
     # RMS misses (a bent or shifted stretch of a side, a speck the trim kept)
     slopes: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    # the outline against the standard (issue 11's shelves): its size's relative error at the height
+    # it was put at, and the skew of its opposite sides (radians). Near 0 on a clean outline; a label,
+    # tape or glare in a blurred frame bends a side, which the residuals do not show but these do.
+    size_error: float = 0.0
+    skew_rad: float = 0.0
+    # how far P's x, y moves per unit of error of the up face's height: its distance from the camera's
+    # foot point over the camera's height above the face (a plane scales about that point)
+    lever: float = 0.0
 
     def effective_points(self, profiles_per_side: int, span: float) -> np.ndarray:
         """Independent points per side: one per correlation length (a blur width or a pixel, whichever
@@ -99,28 +113,31 @@ class PinholeConstants:
     """The model's constants. The defaults are fitted on the pose core with issue 11's thin-frame bias
     correction (Nelder-Mead in log space, minimising per set and per bound (xy, yaw) the squared gap
     between a smoothed coverage and 0.95 plus 0.002 x log(sharpness)², from several starts) to
-    bench_uncertainty's training records of seeds 900000..900299 (320x240, 640x480, harsh) and
-    900000..900149 (1920x1080); its README figures are from the held-out seeds 200000 and on."""
+    bench_uncertainty's training records of seeds 900000..900299 (320x240, 640x480, 1920x1080, harsh)
+    and 900000..900149 (the three shelf sets); its README figures are from the held-out seeds 200000
+    and on."""
 
     corr_blurs: float = 0.005116  # a correlation length along a side, in blur sigmas (fit: ~none)
     min_spread_px: float = 0.5
-    stat_scale: float = 1.471  # the edge-fit sigma's scale: neighbouring profiles share pixels
-    bias_px: float = 0.1025  # the edge bias, pixels, at a blur as wide as the frame
-    bias_power: float = 1.174  # how fast it grows with blur / frame width
-    floor_px: float = 0.006920  # what the edges do not show at all, pixels
-    angle_scale: float = 0.6657
+    stat_scale: float = 0.8998  # the edge-fit sigma's scale: neighbouring profiles share pixels
+    bias_px: float = 0.05206  # the edge bias, pixels, at a blur as wide as the frame
+    bias_power: float = 0.8229  # how fast it grows with blur / frame width
+    floor_px: float = 0.005123  # what the edges do not show at all, pixels
+    angle_scale: float = 0.9074
     angle_bias: float = 0.0  # the edge bias's effect on the yaw, per (bias / pattern length) (fit: none)
-    angle_floor_px: float = 0.01577  # what the edges do not show of the yaw: pixels at the pattern's ends
+    angle_floor_px: float = 0.01016  # what the edges do not show of the yaw: pixels at the pattern's ends
+    size_xy: float = 0.1134  # the centre's sigma per size error, in pattern lengths
+    skew_angle: float = 0.1416  # the yaw's sigma per radian of skew
 
 
 @dataclass(frozen=True)
 class ThesisConstants:
     """Fitted like `PinholeConstants`, on the same training seeds."""
 
-    perspective_scale: float = 0.9233  # the measured perspective bias, one sigma in its units
+    perspective_scale: float = 0.929  # the measured perspective bias, one sigma in its units
     pixel_scale: float = 0.0  # the blob's pixel staircase, pixels (fit: none)
-    angle_scale: float = 0.2028
-    angle_pixel: float = 0.05620  # pixels at the pattern's ends
+    angle_scale: float = 0.2034
+    angle_pixel: float = 0.05605  # pixels at the pattern's ends
 
 
 PINHOLE = PinholeConstants()
@@ -213,13 +230,15 @@ def pinhole_sigmas(
     # pattern, not across it. What the edges cannot show at all (the floor) goes both ways.
     bias = c.bias_px * (ev.spread_px / max(frame_px, 1e-6)) ** c.bias_power * ev.unit_px
     floor = c.floor_px * ev.unit_px
-    var_along += bias**2 + floor**2
-    var_across += floor**2
+    shape = c.size_xy * ev.size_error * ev.length  # a side bent or stretched (issue 11's shelves)
+    var_along += bias**2 + floor**2 + shape**2
+    var_across += floor**2 + shape**2
     length = max(ev.length, 1e-9)
     var_angle = (
         c.angle_scale**2 * var_angle
         + (c.angle_bias * math.hypot(bias, floor) / length) ** 2
         + (c.angle_floor_px * ev.unit_px / length) ** 2
+        + (c.skew_angle * ev.skew_rad) ** 2
     )
     return math.sqrt(var_along), math.sqrt(var_across), math.sqrt(var_angle)
 
@@ -244,18 +263,21 @@ def bounds(
     calibration: CalibrationQuality,
     height_sigma: float = 0.0,
     height_95: float = 0.0,
+    lever: float = 0.0,
 ) -> PoseUncertainty:
     """The 95 % bounds from the vision's sigmas, the calibration's error at this pixel size and, for a
     face whose height was measured rather than known, that height's sigma (plane units); for one
-    snapped to a support, the snap's own 95 % bound `height_95` (`snapped_height_95`)."""
+    snapped to a support, the snap's own 95 % bound `height_95` (`snapped_height_95`). A height's
+    error also moves P's x, y, by `lever` per unit (`EdgeEvidence.lever`), which `xy_95` adds."""
     cal = calibration.sigma_px * unit_px
     a = math.hypot(sigma_along, cal)
     b = math.hypot(sigma_across, cal)
     # The calibration moves the pattern's two ends independently by `cal`: a turn of cal·√2 / length.
     angle = math.hypot(sigma_angle_rad, calibration.sigma_px * math.sqrt(2) / max(pattern_px, 1e-9))
     z = math.hypot(cal, height_sigma)
+    xy = math.hypot(radius_95(a, b), lever * math.hypot(Z95 * height_sigma, height_95))
     return PoseUncertainty(
-        xy_95=radius_95(a, b), z_95=math.hypot(Z95 * z, height_95), angle_95_deg=math.degrees(Z95 * angle)
+        xy_95=xy, z_95=math.hypot(Z95 * z, height_95), angle_95_deg=math.degrees(Z95 * angle)
     )
 
 
@@ -335,6 +357,7 @@ def pinhole_uncertainty(
         calibration=calibration_quality(calibration),
         height_sigma=height_sigma,
         height_95=height_95,
+        lever=ev.lever,
     )
 
 
