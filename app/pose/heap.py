@@ -20,9 +20,10 @@ glibc (musl, macOS): nothing is changed.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import logging
 import threading
+
+from app.libc import glibc_function
 
 log = logging.getLogger(__name__)
 
@@ -47,15 +48,10 @@ def keep_frame_buffers() -> bool:
 
 
 def _set_thresholds() -> bool:
-    name = ctypes.util.find_library("c")
-    if name is None:
-        return False
-    try:
-        mallopt = ctypes.CDLL(name).mallopt
-    except (OSError, AttributeError):  # not glibc
+    mallopt = glibc_function("mallopt", [ctypes.c_int, ctypes.c_int], ctypes.c_int)
+    if mallopt is None:
         log.debug("no glibc mallopt here: the C heap keeps its own thresholds")
         return False
-    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     ok = mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD) == 1 and mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD) == 1
     log.debug("C heap: blocks under %d MB kept between frames: %s", MMAP_THRESHOLD >> 20, ok)
-    return ok
+    return bool(ok)

@@ -22,11 +22,12 @@ from __future__ import annotations
 
 import asyncio
 import ctypes
-import ctypes.util
 import gc
 import logging
 import os
 from collections.abc import Callable
+
+from app.libc import glibc_function
 
 log = logging.getLogger(__name__)
 
@@ -48,14 +49,7 @@ def freeze_startup_objects() -> bool:
 
 
 def _malloc_trim() -> Callable[[int], int] | None:
-    name = ctypes.util.find_library("c")
-    if name is None:
-        return None
-    try:
-        trim = ctypes.CDLL(name).malloc_trim
-    except (OSError, AttributeError):  # not glibc
-        return None
-    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    trim: Callable[[int], int] | None = glibc_function("malloc_trim", [ctypes.c_size_t], ctypes.c_int)
     return trim
 
 
