@@ -365,6 +365,7 @@ def _pose_pinhole(
     if not fits:
         return f"side {side}: size fits none of the boxes at a feasible height (not a box's up face)"
     out: list[Fit] = []
+    scaling = calibration.plane_scaling(_FIT_PLANE_Z, _FIT_PLANE_Z)  # the camera's foot, for the lever
     for fit in fits:
         dims = dims_list[fit.dims_index]
         h = up_height(dims, side)
@@ -395,7 +396,6 @@ def _pose_pinhole(
             pattern_px,
             at_h.length,
         )
-        scaling = calibration.plane_scaling(_FIT_PLANE_Z, _FIT_PLANE_Z)
         lever = 0.0
         if cam_z is not None and scaling is not None:
             # P's x, y per unit of height error: a plane scales about the camera's foot point.
@@ -576,14 +576,7 @@ def _fits_by_size(
         z_sigma = max((cam_z - z_meas) * rel_sigma, 1e-9)
         tol = SUPPORT_SIGMAS * z_sigma
         support_meas = z_meas - h
-        # The few feasible supports within tol, likeliest first (fewer boxes under it: likelier); a
-        # stack of a few boxes has dozens, picked out on their arrays.
-        sup = supports[i]
-        gap = np.abs(support_meas - support_arrays(sup)[0])
-        within = np.flatnonzero(gap <= tol).tolist()
-        near = sorted(
-            (float(gap[j]) / z_sigma + DEPTH_PENALTY * sup[j][1], sup[j][0], sup[j][1]) for j in within
-        )
+        near = _supports_within(supports[i], support_meas, z_sigma, tol)
         best = near[0] if near else None
         if (
             bias_px > 0
@@ -622,6 +615,19 @@ def _fits_by_size(
     return fits
 
 
+def _supports_within(
+    supports: Sequence[tuple[float, int]], support_meas: float, z_sigma: float, tol: float
+) -> list[tuple[float, float, int]]:
+    """(score, Z, boxes under) of the feasible supports within `tol` of the measured one, likeliest
+    first: the distance in sigmas plus DEPTH_PENALTY per box under it (fewer boxes: likelier). A
+    stack of a few boxes has dozens of supports, picked out on their arrays."""
+    gap = np.abs(support_meas - support_arrays(supports)[0])
+    return sorted(
+        (float(gap[j]) / z_sigma + DEPTH_PENALTY * supports[j][1], supports[j][0], supports[j][1])
+        for j in np.flatnonzero(gap <= tol).tolist()
+    )
+
+
 def _distorted_size_fits(
     fits: list[Fit],
     dims_list: Sequence[Dims],
@@ -652,11 +658,7 @@ def _distorted_size_fits(
         z_meas = cam_z * (1.0 - scale)
         z_sigma = max((cam_z - z_meas) * wide, 1e-9)
         support_meas = z_meas - up_height(dims, side)
-        near = sorted(
-            (abs(support_meas - z) / z_sigma + DEPTH_PENALTY * depth, z, depth)
-            for z, depth in supports[i]
-            if abs(support_meas - z) <= SUPPORT_SIGMAS * z_sigma
-        )
+        near = _supports_within(supports[i], support_meas, z_sigma, SUPPORT_SIGMAS * z_sigma)
         if near:
             _, z, depth = near[0]
             fit = Fit(i, z, "surface" if depth == 0 else "stack", 0.0, None, None)
