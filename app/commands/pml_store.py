@@ -30,7 +30,7 @@ def _url(host: str, port: int) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from app.cli import CliError
-    from app.net import tcp_listener
+    from app.commands.serve import bind
 
     directory: Path = args.dir
     if not directory.is_dir():
@@ -44,10 +44,7 @@ def run(args: argparse.Namespace) -> int:
     from app.pml.store_server import create_store_app
 
     app = create_store_app(directory)
-    try:
-        sock = tcp_listener(args.host, args.port)
-    except OSError as exc:
-        raise CliError(f"cannot listen on {args.host}:{args.port}: {exc.strerror or exc}") from exc
+    sock = bind(args.host, args.port)
     # Listening before the URL is printed: whoever reads the line can connect at once, and the
     # kernel queues the connection until uvicorn starts accepting.
     sock.listen(2048)
