@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import re
 import signal
 from collections.abc import Iterator
 from pathlib import Path
@@ -176,6 +177,9 @@ async def test_retained_poses_and_status_reach_a_late_subscriber_and_the_fleet_v
                 body = (await c.get(f"/pose/{st.epc}")).json()
                 assert body["station"] == name and body["P"] == posed[name]["P"]
             assert (await c.get("/readyz")).status_code == 200
+            metrics = (await c.get("/metrics")).text
+            assert re.search(r"^rfid_pose_fleet_messages_received_total [1-9]", metrics, re.M)
+            assert re.search(r"^rfid_pose_event_loop_lag_seconds_count [1-9]", metrics, re.M)
             views = {s["station"]: s for s in (await c.get("/stations")).json()}
             assert {n: (v["state"], v["poses"], v["present"]) for n, v in views.items()} == {
                 n: ("online", 1, 1) for n in stations

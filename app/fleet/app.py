@@ -5,6 +5,7 @@ but by `station`."""
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import logging
 import time
@@ -94,11 +95,17 @@ def create_fleet_app(settings: Settings, *, subscribe_qos: int = 0, max_epcs: in
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         hub.start()
         await subscriber.start()
+        # The fleet is one event loop taking every station's messages: a loop that falls behind shows
+        # here first (rfid_pose_event_loop_lag_seconds), as on a station.
+        lag = asyncio.create_task(metrics_.watch_loop_lag(), name="loop lag")
         log.info("fleet view: stations under %s/ on %s", settings.mqtt.topic_prefix, subscriber.broker.where)
         memory.freeze_startup_objects()  # as a station does: full collections skip what start-up made
         try:
             yield
         finally:
+            lag.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await lag
             await subscriber.stop()
             await hub.close()
             log.info("fleet view stopped")
