@@ -55,6 +55,7 @@ from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
 from app.pose.estimate import analyse_frame
 from app.pose.uncertainty import (
+    Z95,
     CalibrationQuality,
     EdgeEvidence,
     ThesisEvidence,
@@ -291,10 +292,21 @@ def _height_from_image(row: dict[str, object]) -> bool:
     return row.get("support") in ("stack", "measured")
 
 
+def gaussian_floor(bounds: np.ndarray, draws: int = 64) -> float:
+    """The sharpness (median bound ÷ median error) that these yaw bounds would have if each were exactly
+    right: every pose's error drawn from a normal whose 95 % bound it is (sigma = bound / 1.96). For
+    a one-axis error that is 1.96 / 0.674 = 2.91 when all bounds are equal and more the more they
+    differ (3.06 when their log has a standard deviation of 0.5): what no calibrated bound can beat."""
+    rng = np.random.default_rng(0)
+    errors = np.abs(rng.standard_normal((draws, len(bounds)))) * (bounds / Z95)
+    return float(np.median(bounds) / np.median(errors))
+
+
 def summarise(rows: list[dict[str, object]], sets: list[str]) -> list[str]:
     lines = [
         "| set | method | posed | wrong side | xy coverage | xy_95 med / err med (×) | angle coverage "
-        "| angle_95 med / err med (×) | z: height from the image | z coverage | z_95 med / err med (×) |",
+        "| angle_95 med / err med (×; floor) | z: height from the image | z coverage "
+        "| z_95 med / err med (×) |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name in sets:
@@ -319,9 +331,10 @@ def summarise(rows: list[dict[str, object]], sets: list[str]) -> list[str]:
                 cov = 100 * float(np.mean(err <= bound))
                 unit = "mm" if f == "xy" else "°"
                 med_b, med_e = float(np.median(bound)), float(np.median(err))
+                floor = f"; {gaussian_floor(bound):.2f}" if f == "angle" else ""
                 cells += [
                     f"{cov:.1f} %",
-                    f"{med_b:.4f} / {med_e:.4f} {unit} ({med_b / max(med_e, 1e-12):.2f})",
+                    f"{med_b:.4f} / {med_e:.4f} {unit} ({med_b / max(med_e, 1e-12):.2f}{floor})",
                 ]
             measured = [r for r in good if _height_from_image(r)]
             kinds = {k: sum(1 for r in measured if r.get("support") == k) for k in ("stack", "measured")}
