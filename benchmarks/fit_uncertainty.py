@@ -6,7 +6,8 @@ or written, the copy is checked against the module's own `pinhole_sigmas` / `the
 record, so a change of the model that is not made here too stops the fit instead of fitting something
 else.
 
-Objective, per set and per bound (xy, yaw), summed: (smoothed coverage - 0.95)² + λ · log(sharpness)²
+Objective, per set and per bound (xy, yaw), summed: w · (smoothed coverage - 0.95)² + λ · log(sharpness)²,
+w = `--under` (1.6) where the coverage is below 95 % and 1 above
 (coverage smoothed by a logistic of log(bound / error), width 0.08, so that Nelder-Mead sees a slope);
 Nelder-Mead in log space from several starts, the best kept. Constants the fit drives to nothing stay
 at their floor. `--write` puts the fitted values into the dataclass defaults of
@@ -45,6 +46,7 @@ PINHOLE_FITTED = (
     "angle_floor_px",
     "size_xy",
     "skew_angle",
+    "size_angle",
 )
 THESIS_FITTED = ("perspective_scale", "angle_scale", "angle_pixel")
 MODULE = Path(U.__file__)
@@ -116,6 +118,7 @@ class Pinhole:
             + (c.angle_bias * np.hypot(bias, floor) / length) ** 2
             + (c.angle_floor_px * self.unit / length) ** 2
             + (c.skew_angle * self.skew) ** 2
+            + (c.size_angle * self.size_error) ** 2
         )
         xy = np.hypot(
             radius95(np.sqrt(var_along), np.sqrt(var_across)),
@@ -172,7 +175,7 @@ class Thesis:
         return np.array(xy), np.array(ang)
 
 
-def objective(model, make, lam: float, tau: float = 0.08):
+def objective(model, make, lam: float, under: float, tau: float = 0.08):
     sets = sorted(set(model.set))
 
     def f(x: np.ndarray) -> float:
@@ -183,17 +186,19 @@ def objective(model, make, lam: float, tau: float = 0.08):
             for err, b in ((model.xy[k], xb[k]), (model.angle[k], ab[k])):
                 b = np.maximum(b, 1e-12)
                 cov = np.mean(1 / (1 + np.exp(-np.log(b / np.maximum(err, 1e-12)) / tau)))
-                loss += (cov - 0.95) ** 2 + lam * math.log(np.median(b) / max(np.median(err), 1e-12)) ** 2
+                weight = under if cov < 0.95 else 1.0
+                sharp = np.median(b) / max(np.median(err), 1e-12)
+                loss += weight * (cov - 0.95) ** 2 + lam * math.log(sharp) ** 2
         return float(loss)
 
     return f
 
 
-def fit(model, base, names: tuple[str, ...], lam: float, starts: int, seed: int):
+def fit(model, base, names: tuple[str, ...], lam: float, under: float, starts: int, seed: int):
     def make(x: np.ndarray):
         return replace(base, **{n: float(np.exp(v)) for n, v in zip(names, x, strict=True)})
 
-    f = objective(model, make, lam)
+    f = objective(model, make, lam, under)
     x0 = np.log([max(getattr(base, n), 1e-3) for n in names])
     rng = np.random.default_rng(seed)
     best = None
@@ -252,6 +257,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("records", help="bench_uncertainty --records files, comma-separated")
     ap.add_argument("--lam", type=float, default=0.002, help="weight of log(sharpness)² against coverage")
+    ap.add_argument(
+        "--under",
+        type=float,
+        default=1.6,
+        help="weight of a coverage below 95 %% against one above: a bound too tight misleads a robot more",
+    )
     ap.add_argument("--starts", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0, help="of the random starts")
     ap.add_argument("--write", action="store_true", help="write the fitted constants into the module")
@@ -267,14 +278,14 @@ def main() -> None:
     report(pin, U.PINHOLE, "pinhole")
     if the.rows:
         report(the, U.THESIS, "thesis ")
-    cp = fit(pin, U.PINHOLE, PINHOLE_FITTED, args.lam, args.starts, args.seed)
+    cp = fit(pin, U.PINHOLE, PINHOLE_FITTED, args.lam, args.under, args.starts, args.seed)
     print("fitted:")
     report(pin, cp, "pinhole")
     values = {f.name: getattr(cp, f.name) for f in fields(cp) if f.name in PINHOLE_FITTED}
     print("  PinholeConstants:", {k: round(v, 5) for k, v in values.items()})
     tvalues: dict[str, float] = {}
     if the.rows:
-        ct = fit(the, U.THESIS, THESIS_FITTED, args.lam, args.starts, args.seed)
+        ct = fit(the, U.THESIS, THESIS_FITTED, args.lam, args.under, args.starts, args.seed)
         report(the, ct, "thesis ")
         tvalues = {f.name: getattr(ct, f.name) for f in fields(ct) if f.name in THESIS_FITTED}
         print("  ThesisConstants:", {k: round(v, 5) for k, v in tvalues.items()})

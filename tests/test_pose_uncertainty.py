@@ -131,7 +131,7 @@ def test_a_distorted_outline_widens_xy_and_yaw():
     )
     a, b, angle = pinhole_sigmas(ev)
     a2, b2, angle2 = pinhole_sigmas(replace(ev, size_error=0.05))
-    assert a2 > a and b2 > b and angle2 == angle
+    assert a2 > a and b2 > b and angle2 > angle  # a stretched side tilts the fitted line too
     a3, b3, angle3 = pinhole_sigmas(replace(ev, skew_rad=np.radians(5.0)))
     assert angle3 > 1.5 * angle and (a3, b3) == (a, b)
 

@@ -112,32 +112,34 @@ class EdgeEvidence:
 class PinholeConstants:
     """The model's constants. The defaults are fitted on the pose core with issue 11's thin-frame bias
     correction (Nelder-Mead in log space, minimising per set and per bound (xy, yaw) the squared gap
-    between a smoothed coverage and 0.95 plus 0.002 x log(sharpness)², from several starts) to
+    between a smoothed coverage and 0.95, weighted 1.6 where the coverage is short of 0.95, plus
+    0.002 x log(sharpness)², from several starts) to
     bench_uncertainty's training records of seeds 900000..900299 (320x240, 640x480, 1920x1080, harsh)
     and 900000..900149 (the three shelf sets); its README figures are from the held-out seeds 200000
     and on."""
 
     corr_blurs: float = 0.005116  # a correlation length along a side, in blur sigmas (fit: ~none)
     min_spread_px: float = 0.5
-    stat_scale: float = 0.8998  # the edge-fit sigma's scale: neighbouring profiles share pixels
-    bias_px: float = 0.05206  # the edge bias, pixels, at a blur as wide as the frame
-    bias_power: float = 0.8229  # how fast it grows with blur / frame width
-    floor_px: float = 0.005123  # what the edges do not show at all, pixels
-    angle_scale: float = 0.9074
+    stat_scale: float = 1.054  # the edge-fit sigma's scale: neighbouring profiles share pixels
+    bias_px: float = 0.05076  # the edge bias, pixels, at a blur as wide as the frame
+    bias_power: float = 0.812  # how fast it grows with blur / frame width
+    floor_px: float = 0.004496  # what the edges do not show at all, pixels
+    angle_scale: float = 0.705
     angle_bias: float = 0.0  # the edge bias's effect on the yaw, per (bias / pattern length) (fit: none)
-    angle_floor_px: float = 0.01016  # what the edges do not show of the yaw: pixels at the pattern's ends
-    size_xy: float = 0.1134  # the centre's sigma per size error, in pattern lengths
-    skew_angle: float = 0.1416  # the yaw's sigma per radian of skew
+    angle_floor_px: float = 0.01632  # what the edges do not show of the yaw: pixels at the pattern's ends
+    size_xy: float = 0.1175  # the centre's sigma per size error, in pattern lengths
+    skew_angle: float = 0.05639  # the yaw's sigma per radian of skew
+    size_angle: float = 0.1711  # the yaw's sigma (radians) per size error: a stretched side tilts its line
 
 
 @dataclass(frozen=True)
 class ThesisConstants:
     """Fitted like `PinholeConstants`, on the same training seeds."""
 
-    perspective_scale: float = 0.929  # the measured perspective bias, one sigma in its units
+    perspective_scale: float = 0.9781  # the measured perspective bias, one sigma in its units
     pixel_scale: float = 0.0  # the blob's pixel staircase, pixels (fit: none)
-    angle_scale: float = 0.2034
-    angle_pixel: float = 0.05605  # pixels at the pattern's ends
+    angle_scale: float = 0.1993
+    angle_pixel: float = 0.06193  # pixels at the pattern's ends
 
 
 PINHOLE = PinholeConstants()
@@ -239,6 +241,7 @@ def pinhole_sigmas(
         + (c.angle_bias * math.hypot(bias, floor) / length) ** 2
         + (c.angle_floor_px * ev.unit_px / length) ** 2
         + (c.skew_angle * ev.skew_rad) ** 2
+        + (c.size_angle * ev.size_error) ** 2
     )
     return math.sqrt(var_along), math.sqrt(var_across), math.sqrt(var_angle)
 
