@@ -48,7 +48,7 @@ PINHOLE_FITTED = (
     "skew_angle",
     "size_angle",
 )
-THESIS_FITTED = ("perspective_scale", "angle_scale", "angle_pixel")
+THESIS_FITTED = ("perspective_scale", "pixel_scale", "angle_scale", "angle_pixel")
 MODULE = Path(U.__file__)
 
 
@@ -199,7 +199,9 @@ def fit(model, base, names: tuple[str, ...], lam: float, under: float, starts: i
         return replace(base, **{n: float(np.exp(v)) for n, v in zip(names, x, strict=True)})
 
     f = objective(model, make, lam, under)
-    x0 = np.log([max(getattr(base, n), 1e-3) for n in names])
+    # A constant at 0 starts at 0.1: from 1e-3 the simplex's first steps (a few per cent in log space)
+    # never reach a value that changes a bound, so the fit would leave it at nothing.
+    x0 = np.log([getattr(base, n) if getattr(base, n) > 1e-3 else 0.1 for n in names])
     rng = np.random.default_rng(seed)
     best = None
     for k in range(starts):

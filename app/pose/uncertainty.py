@@ -136,10 +136,10 @@ class PinholeConstants:
 class ThesisConstants:
     """Fitted like `PinholeConstants`, on the same training seeds."""
 
-    perspective_scale: float = 0.9781  # the measured perspective bias, one sigma in its units
-    pixel_scale: float = 0.0  # the blob's pixel staircase, pixels (fit: none)
+    perspective_scale: float = 0.4876  # the measured perspective bias, one sigma in its units
+    pixel_scale: float = 0.1012  # the blob's pixel staircase, pixels
     angle_scale: float = 0.1993
-    angle_pixel: float = 0.06193  # pixels at the pattern's ends
+    angle_pixel: float = 0.06192  # pixels at the pattern's ends
 
 
 PINHOLE = PinholeConstants()
