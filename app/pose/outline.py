@@ -154,9 +154,14 @@ def edge_points(window: Window, quad: np.ndarray, slack: float = 0.5) -> EdgePoi
     normals = frames[:, 2:3]  # 4 x 1 x 2, for every profile of the side
     offsets, between, between_sq = _profile_offsets(max(_EDGE_REACH, slack + _EDGE_REACH_BEYOND_SLACK))
     # Samples x profiles: numpy reduces along the first axis of a C-ordered array several times faster
-    # than along the last, and every reduction below runs across the samples of each profile.
-    grid = (feet + offsets[..., None] * normals).reshape(len(offsets), 4 * k, 2)
-    vals = cv2.remap(window.image, grid, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    # than along the last, and every reduction below runs across the samples of each profile. The x
+    # and y maps are made apart (remap takes them so, with the same result): broadcast with x, y as
+    # the last axis, numpy's inner loop would run over two numbers at a time, which made the grid a
+    # third of this function's time at 320x240.
+    shape = (len(offsets), 4 * k)
+    grid_x = (feet[..., 0] + offsets * normals[..., 0]).reshape(shape)
+    grid_y = (feet[..., 1] + offsets * normals[..., 1]).reshape(shape)
+    vals = cv2.remap(window.image, grid_x, grid_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     k_black, k_white = 2 * k, int(4 * k * 0.9)
     black = float(np.partition(vals[-1], k_black)[k_black])
     white = float(np.partition(vals.max(axis=0), k_white)[k_white])
