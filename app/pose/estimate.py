@@ -620,12 +620,22 @@ def _supports_within(
 ) -> list[tuple[float, float, int]]:
     """(score, Z, boxes under) of the feasible supports within `tol` of the measured one, likeliest
     first: the distance in sigmas plus DEPTH_PENALTY per box under it (fewer boxes: likelier). A
-    stack of a few boxes has dozens of supports, picked out on their arrays."""
+    stack of a few boxes has dozens of supports, picked out on their arrays; a handful (one box
+    given: the surface alone) costs less in Python floats, with the same arithmetic."""
+    if len(supports) <= _FEW_SUPPORTS:
+        return sorted(
+            (abs(support_meas - z) / z_sigma + DEPTH_PENALTY * depth, z, depth)
+            for z, depth in supports
+            if abs(support_meas - z) <= tol
+        )
     gap = np.abs(support_meas - support_arrays(supports)[0])
     return sorted(
         (float(gap[j]) / z_sigma + DEPTH_PENALTY * supports[j][1], supports[j][0], supports[j][1])
         for j in np.flatnonzero(gap <= tol).tolist()
     )
+
+
+_FEW_SUPPORTS = 8  # below this many, a loop over Python floats beats numpy's per-call cost
 
 
 def _distorted_size_fits(
