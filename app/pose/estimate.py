@@ -12,7 +12,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import itertools
 import math
@@ -383,6 +382,10 @@ def _pose_pinhole(
         fit.size_error = size_error(at_h.length, at_h.width, cell_size(dims, side))
         fit.P = np.array([at_h.centre[0], at_h.centre[1], fit.support + h / 2.0])
         fit.R = rotation_for(side, math.radians(phi))
+        lever = 0.0
+        if cam_z is not None and scaling is not None:
+            # P's x, y per unit of height error: a plane scales about the camera's foot point.
+            lever = math.dist(at_h.centre, scaling[:2]) / max(cam_z - (fit.support + h), 1e-9)
         # Each fit's own bounds: another box's fit puts the face at another height (another scale,
         # another height error), and the service may report it once continuity picks it.
         fit.evidence = pinhole_evidence(
@@ -395,13 +398,9 @@ def _pose_pinhole(
             edges.blur_px,
             pattern_px,
             at_h.length,
-        )
-        lever = 0.0
-        if cam_z is not None and scaling is not None:
-            # P's x, y per unit of height error: a plane scales about the camera's foot point.
-            lever = math.dist(at_h.centre, scaling[:2]) / max(cam_z - (fit.support + h), 1e-9)
-        fit.evidence = dataclasses.replace(
-            fit.evidence, size_error=fit.size_error, skew_rad=math.radians(rect.skew_deg), lever=lever
+            size_error=fit.size_error,
+            skew_rad=math.radians(rect.skew_deg),
+            lever=lever,
         )
         # A height snapped to a feasible support is taken as known; one reported as measured has its sigma.
         h_sigma = (fit.z_sigma or 0.0) if fit.support_kind == "measured" else 0.0

@@ -168,10 +168,15 @@ def pinhole_evidence(
     spread_px: float | None,
     pattern_px: float,
     length: float,
+    *,
+    size_error: float = 0.0,
+    skew_rad: float = 0.0,
+    lever: float = 0.0,
 ) -> EdgeEvidence:
     """The fit's residuals per side from the edge points on the fit plane (4 x K x 2), the points it
     kept (4 x K), its direction u and which sides are long; `scale` takes fit-plane units to the up
-    face's plane, `length` is the rectangle's long side there."""
+    face's plane, `length` is the rectangle's long side there; the outline's shape and the height's
+    lever as `EdgeEvidence` has them."""
     ux, uy = u
     across, along = (-uy, ux), (ux, uy)
     # Per side, from its weighted sums (a line fit's four numpy calls): the scatter of its points
@@ -203,6 +208,9 @@ def pinhole_evidence(
         float(spread_px) if spread_px is not None else PINHOLE.min_spread_px,
         float(pattern_px),
         tuple(float(v) for v in slope_l),  # type: ignore[arg-type]
+        size_error,
+        skew_rad,
+        lever,
     )
 
 
