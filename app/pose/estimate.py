@@ -854,9 +854,10 @@ def _analyse_shelf(
     fit_dims = [dims_list[i] for i in unique]
     supports = [_supports_cached(tuple(dims_list), i) for i in unique]
     threshold = otsu_threshold(grey)
-    # The expected cell sizes cost a few back-projections when the calibration is new to the cache; a
-    # frame whose boxes the global pass finds on a clean binary never needs them.
-    sizes = functools.cache(lambda: _cell_sizes(calibration, tuple(fit_dims), supports))
+    # The expected cell sizes cost a few back-projections when the calibration is new to their cache;
+    # a frame whose boxes the global pass finds on a clean binary never needs them (a partial, not a
+    # functools.cache: wrapping a function costs a one-box frame more than the cache lookups it saves).
+    sizes = functools.partial(_cell_sizes, calibration, tuple(fit_dims), supports)
     # Both passes judge components on their statistics before tracing any (linear in the pixels on
     # any content): a frame-wide contour hierarchy costs seconds on a noise frame.
     binary = binarize(grey, threshold)
