@@ -26,7 +26,14 @@ from app.models import DimsModel, Pose, PoseCandidate, PoseQuality, PoseUncertai
 from app.pose.blurred import InferredRectangle, blurred_candidates, fit_rectangle_one_short_side
 from app.pose.calibration import Calibration, CalibrationError
 from app.pose.dims import Dims
-from app.pose.isolate import expected_cell_px, find_candidates_bounded, is_noise, local_binary, noise_mask
+from app.pose.isolate import (
+    expected_cell_px,
+    few_edges,
+    find_candidates_bounded,
+    is_noise,
+    local_binary,
+    noise_mask,
+)
 from app.pose.outline import (
     EdgePoints,
     Rectangle,
@@ -863,7 +870,7 @@ def _analyse_shelf(
     binary = binarize(grey, threshold)
     # Noise (high gain at night, a hostile upload) is blanked before any contour work, in this pass
     # and the local ones: what is left costs what a clean frame does.
-    clean = _few_edges(binary)
+    clean = few_edges(binary)
     keep = None if clean else noise_mask(binary)
     if keep is not None:
         binary = cv2.bitwise_and(binary, keep)
@@ -872,7 +879,7 @@ def _analyse_shelf(
     else:
         rejections_noise = []
     counts: list[int] = []
-    if clean or (keep is not None and _few_edges(binary)):
+    if clean or (keep is not None and few_edges(binary)):
         # A clean binary image (few edges) has few contours: one pass of border following is the
         # cheapest way to all of them, and its hierarchy stays small.
         candidates = find_candidates_fast(binary, options)
@@ -950,13 +957,6 @@ def _local_pass(
     if keep is not None:  # the noise tiles of the frame-wide pass stay blanked
         binary = cv2.bitwise_and(binary, keep)
     return binary, find_candidates_bounded(binary, cell_px, options, counts=counts)
-
-
-def _few_edges(binary: np.ndarray) -> bool:
-    """Whether under 2 % of horizontally adjacent pixel pairs differ (one linear pass over every
-    fourth row): a scene, not noise."""
-    rows = binary[::4]
-    return int(np.count_nonzero(rows[:, 1:] != rows[:, :-1])) < 0.02 * rows.size
 
 
 def _cell_sizes(
