@@ -12,7 +12,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import itertools
 import math
@@ -27,7 +26,14 @@ from app.models import DimsModel, Pose, PoseCandidate, PoseQuality, PoseUncertai
 from app.pose.blurred import InferredRectangle, blurred_candidates, fit_rectangle_one_short_side
 from app.pose.calibration import Calibration, CalibrationError
 from app.pose.dims import Dims
-from app.pose.isolate import expected_cell_px, find_candidates_bounded, is_noise, local_binary, noise_mask
+from app.pose.isolate import (
+    expected_cell_px,
+    few_edges,
+    find_candidates_bounded,
+    is_noise,
+    local_binary,
+    noise_mask,
+)
 from app.pose.outline import (
     EdgePoints,
     Rectangle,
@@ -383,6 +389,10 @@ def _pose_pinhole(
         fit.size_error = size_error(at_h.length, at_h.width, cell_size(dims, side))
         fit.P = np.array([at_h.centre[0], at_h.centre[1], fit.support + h / 2.0])
         fit.R = rotation_for(side, math.radians(phi))
+        lever = 0.0
+        if cam_z is not None and scaling is not None:
+            # P's x, y per unit of height error: a plane scales about the camera's foot point.
+            lever = math.dist(at_h.centre, scaling[:2]) / max(cam_z - (fit.support + h), 1e-9)
         # Each fit's own bounds: another box's fit puts the face at another height (another scale,
         # another height error), and the service may report it once continuity picks it.
         fit.evidence = pinhole_evidence(
@@ -395,13 +405,9 @@ def _pose_pinhole(
             edges.blur_px,
             pattern_px,
             at_h.length,
-        )
-        lever = 0.0
-        if cam_z is not None and scaling is not None:
-            # P's x, y per unit of height error: a plane scales about the camera's foot point.
-            lever = math.dist(at_h.centre, scaling[:2]) / max(cam_z - (fit.support + h), 1e-9)
-        fit.evidence = dataclasses.replace(
-            fit.evidence, size_error=fit.size_error, skew_rad=math.radians(rect.skew_deg), lever=lever
+            size_error=fit.size_error,
+            skew_rad=math.radians(rect.skew_deg),
+            lever=lever,
         )
         # A height snapped to a feasible support is taken as known; one reported as measured has its sigma.
         h_sigma = (fit.z_sigma or 0.0) if fit.support_kind == "measured" else 0.0
@@ -620,12 +626,22 @@ def _supports_within(
 ) -> list[tuple[float, float, int]]:
     """(score, Z, boxes under) of the feasible supports within `tol` of the measured one, likeliest
     first: the distance in sigmas plus DEPTH_PENALTY per box under it (fewer boxes: likelier). A
-    stack of a few boxes has dozens of supports, picked out on their arrays."""
+    stack of a few boxes has dozens of supports, picked out on their arrays; a handful (one box
+    given: the surface alone) costs less in Python floats, with the same arithmetic."""
+    if len(supports) <= _FEW_SUPPORTS:
+        return sorted(
+            (abs(support_meas - z) / z_sigma + DEPTH_PENALTY * depth, z, depth)
+            for z, depth in supports
+            if abs(support_meas - z) <= tol
+        )
     gap = np.abs(support_meas - support_arrays(supports)[0])
     return sorted(
         (float(gap[j]) / z_sigma + DEPTH_PENALTY * supports[j][1], supports[j][0], supports[j][1])
         for j in np.flatnonzero(gap <= tol).tolist()
     )
+
+
+_FEW_SUPPORTS = 8  # below this many, a loop over Python floats beats numpy's per-call cost
 
 
 def _distorted_size_fits(
@@ -845,15 +861,16 @@ def _analyse_shelf(
     fit_dims = [dims_list[i] for i in unique]
     supports = [_supports_cached(tuple(dims_list), i) for i in unique]
     threshold = otsu_threshold(grey)
-    # The expected cell sizes cost a few back-projections when the calibration is new to the cache; a
-    # frame whose boxes the global pass finds on a clean binary never needs them.
-    sizes = functools.cache(lambda: _cell_sizes(calibration, tuple(fit_dims), supports))
+    # The expected cell sizes cost a few back-projections when the calibration is new to their cache;
+    # a frame whose boxes the global pass finds on a clean binary never needs them (a partial, not a
+    # functools.cache: wrapping a function costs a one-box frame more than the cache lookups it saves).
+    sizes = functools.partial(_cell_sizes, calibration, tuple(fit_dims), supports)
     # Both passes judge components on their statistics before tracing any (linear in the pixels on
     # any content): a frame-wide contour hierarchy costs seconds on a noise frame.
     binary = binarize(grey, threshold)
     # Noise (high gain at night, a hostile upload) is blanked before any contour work, in this pass
     # and the local ones: what is left costs what a clean frame does.
-    clean = _few_edges(binary)
+    clean = few_edges(binary)
     keep = None if clean else noise_mask(binary)
     if keep is not None:
         binary = cv2.bitwise_and(binary, keep)
@@ -862,7 +879,7 @@ def _analyse_shelf(
     else:
         rejections_noise = []
     counts: list[int] = []
-    if clean or (keep is not None and _few_edges(binary)):
+    if clean or (keep is not None and few_edges(binary)):
         # A clean binary image (few edges) has few contours: one pass of border following is the
         # cheapest way to all of them, and its hierarchy stays small.
         candidates = find_candidates_fast(binary, options)
@@ -940,13 +957,6 @@ def _local_pass(
     if keep is not None:  # the noise tiles of the frame-wide pass stay blanked
         binary = cv2.bitwise_and(binary, keep)
     return binary, find_candidates_bounded(binary, cell_px, options, counts=counts)
-
-
-def _few_edges(binary: np.ndarray) -> bool:
-    """Whether under 2 % of horizontally adjacent pixel pairs differ (one linear pass over every
-    fourth row): a scene, not noise."""
-    rows = binary[::4]
-    return int(np.count_nonzero(rows[:, 1:] != rows[:, :-1])) < 0.02 * rows.size
 
 
 def _cell_sizes(

@@ -170,10 +170,15 @@ def pinhole_evidence(
     spread_px: float | None,
     pattern_px: float,
     length: float,
+    *,
+    size_error: float = 0.0,
+    skew_rad: float = 0.0,
+    lever: float = 0.0,
 ) -> EdgeEvidence:
     """The fit's residuals per side from the edge points on the fit plane (4 x K x 2), the points it
     kept (4 x K), its direction u and which sides are long; `scale` takes fit-plane units to the up
-    face's plane, `length` is the rectangle's long side there."""
+    face's plane, `length` is the rectangle's long side there; the outline's shape and the height's
+    lever as `EdgeEvidence` has them."""
     ux, uy = u
     across, along = (-uy, ux), (ux, uy)
     # Per side, from its weighted sums (a line fit's four numpy calls): the scatter of its points
@@ -205,6 +210,9 @@ def pinhole_evidence(
         float(spread_px) if spread_px is not None else PINHOLE.min_spread_px,
         float(pattern_px),
         tuple(float(v) for v in slope_l),  # type: ignore[arg-type]
+        size_error,
+        skew_rad,
+        lever,
     )
 
 
@@ -316,6 +324,10 @@ def snapped_height_95(
     is a guess and this says so."""
     if sigma <= 0 or not supports:
         return 0.0
+    if len(supports) == 1:
+        # One box given, nothing to stack on: the surface holds all of the posterior. The arrays'
+        # dozen numpy calls cost a one-box frame 14 µs per pattern for this same figure.
+        return abs(supports[0][0] - chosen)
     z, depth = support_arrays(supports)
     log_w = -0.5 * ((measured - z) / sigma) ** 2 - depth_penalty * depth
     w = np.exp(log_w - log_w.max())
