@@ -181,7 +181,10 @@ async def test_detect_with_several_boxes_gives_one_entry_per_box():
         r = await client.post(
             "/detect",
             files={"image": ("s.png", png), "calibration": ("c.json", calib, "application/json")},
-            data={"box": [f"{THESIS_EPC}=300,120,200", "110,160,220", "220,160,110", "50,40,30"]},
+            # Not 50 x 40 x 30: the 300 x 200 x 120 box on its 200 mm side on that box on its 40 mm side
+            # is 240 mm high, where the pair's box would show the big box's pattern at exactly its size
+            # (460 mm up): by dimensions alone two boxes unseen, or those two under a stack, tie.
+            data={"box": [f"{THESIS_EPC}=300,120,200", "110,160,220", "220,160,110", "50,30,20"]},
         )
         bad = await client.post(
             "/detect", files={"image": ("s.png", png)}, data={"box": "1,2", "length": "3"}

@@ -220,6 +220,62 @@ def test_a_harsh_shelf_never_gives_a_box_another_box_s_pattern(seed):
     assert len(posed) >= len(visible) - 1
 
 
+def _own_or_not_ok(scene: Scene, decided, size: tuple[int, int]) -> None:
+    """No box `ok` at another box's pattern or on another side."""
+    for i, (box, a) in enumerate(zip(scene.boxes, decided, strict=True)):
+        if a.status != "ok":
+            continue
+        top = box.P + np.array([0.0, 0.0, box.h / 2])
+        uv = scene.camera.project(top[None])[0]
+        det = a.choice.detection
+        assert np.hypot(*(np.array(det.image_px) - uv)) < 0.02 * size[0], f"box {i}: another box's pattern"
+        assert det.side == box.side_up, f"box {i}: wrong side"
+
+
+@pytest.mark.parametrize(("seed", "box", "owner"), [(1_200_239, 1, 2), (1_200_016, 4, 5), (1_200_540, 2, 4)])
+def test_a_box_whose_pattern_is_not_seen_does_not_take_another_s(seed, box, owner):
+    # Held-out shelves of bench_uncertainty (rendered as it renders them, at 1x). 1_200_239 and
+    # 1_200_016: the base of a stack, its top covered, fitted the top box's pattern on the surface
+    # (0.6 and 0.8 sigmas) better than the top box on it (0.3 and 0.2 sigmas, plus a box under it),
+    # the top box's fit was dropped and the base reported `ok` there. 1_200_540: box 2's pattern is
+    # not posed and box 4's fits box 2 at 0.01 sigmas, box 4 itself at 1.1: box 2 was `ok` at box 4's
+    # place. Now each such pattern is a candidate of both boxes.
+    scene = shelf_scene(seed, VGA)
+    image = render(scene, supersample=1)
+    cal = calibration_from_dict(scene.camera.calibration_doc())
+    dims = [Dims(*b.dims) for b in scene.boxes]
+    analysis = analyse_frame(image, cal, dims)
+    decided = assign_by_dimensions(analysis.detections, dims)
+    _own_or_not_ok(scene, decided, VGA)
+    (theirs,) = matches(scene, analysis, owner)
+    assert decided[box].status == decided[owner].status == "ambiguous"
+    assert [c.detection for c in decided[box].candidates] == [theirs]
+    assert any(c.detection is theirs for c in decided[owner].candidates)
+
+
+def test_the_hidden_base_of_a_stack_is_not_given_the_top_box_s_pattern():
+    # The top box's pattern, at 150 + 100 mm, has the size the base's own side-1 pattern would have
+    # on the surface (27.3 mm cells 950 mm from the camera, 24.4 mm cells 850 mm from it): by its
+    # size it is either box's, and only one of them shows a pattern. The other box stands apart.
+    base = Box((300.0, 220.0, 150.0), 1, 20.0, 450.0, 320.0)
+    top = Box((268.4, 180.0, 100.0), 1, 60.0, 452.0, 322.0, support=150.0)
+    other = Box((220.0, 170.0, 90.0), 5, 40.0, 160.0, 180.0)
+    scene = Scene(camera(), [base, top, other], Look(), seed=21)
+    assert not fully_visible(scene, 0) and fully_visible(scene, 1)
+    _, _, analysis = analyse(scene)
+    dims = [Dims(*b.dims) for b in scene.boxes]
+    (det,) = matches(scene, analysis, 1)
+    decided = assign_by_dimensions(analysis.detections, dims)
+    _own_or_not_ok(scene, decided, VGA)
+    assert decided[0].status == decided[1].status == "ambiguous"
+    assert [c.detection for c in decided[0].candidates] == [det]
+    assert [c.detection for c in decided[1].candidates] == [det]
+    on_base = decided[1].candidates[0].fit
+    assert on_base.support_kind == "stack" and on_base.support == pytest.approx(150.0)
+    assert np.linalg.norm(on_base.P - top.P) < 1.0
+    assert decided[2].status == "ok"
+
+
 # --- stacks ----------------------------------------------------------------------------------------
 
 

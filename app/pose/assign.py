@@ -1,14 +1,30 @@
 """Which posed pattern belongs to which given box, by dimensions alone (SPEC §12, cue 1).
 
 Pure: detections (each with the boxes it may be the up face of, `Detection.fits`) and the boxes in the
-field go in, one decision per box comes out, in the boxes' order. The rules of one still image:
+field go in, one decision per box comes out, in the boxes' order.
 
-- a box is `ok` when exactly one pattern fits its dimensions, that pattern fits no box of other
-  dimensions, and it is the only box of those dimensions;
-- otherwise, when patterns fit it, it is `ambiguous` with every such pattern as a candidate (boxes of
-  equal dimensions get the same candidates): never a guess;
-- a box no pattern fits is `not_in_view` (patterns were read, none of its size) or `no_pattern`
-  (no pattern was read at all).
+A pattern's size tells which boxes it may be, each at a feasible support; a better fit does not rule
+out a worse one within the size's uncertainty. The base of a stack, its top covered, fits the top
+box's pattern on the surface about as well as the top box fits it on the base: whichever box the
+pattern is, the other shows none. So the frame's patterns are weighed together, as *readings*: each
+pattern one box's up face at one of its fits (the pose core's `unlikely` ones included); each box
+showing at most one pattern (boxes of equal dimensions: as many as there are of them); a box under a
+stack showing none, so that a fit on a stack needs given boxes under it (one or two, whose heights
+add up to its support) that show no pattern themselves; a fit at a measured height may stand on any
+such stack within its tolerance, or on something not given. The readings allowed are those that give as
+many patterns to boxes as any reading can, within READING_MARGIN of the likeliest (`fit_cost`; a box
+neither seen nor under a stack costs what a box under a stack does). Then:
+
+- a box is `ok` when exactly one pattern fits its dimensions (not `unlikely`), that pattern fits no
+  box of other dimensions (likewise), it is the only box of those dimensions, and every allowed
+  reading gives it that pattern;
+- otherwise, when patterns fit it or an allowed reading gives it one, it is `ambiguous` with each of
+  them as a candidate (boxes of equal dimensions get the same candidates): never a guess;
+- a box with neither is `not_in_view` (patterns were read, none of its size) or `no_pattern` (no
+  pattern was read at all).
+
+The readings only ever take an `ok` away: a pattern that may be a box's only because every other box
+it fits shows a pattern of its own stays ambiguous (it may be an untagged box's).
 
 The service's shelf policy may resolve what is ambiguous here with its weaker cues (continuity,
 arrival, antenna zones); this module is the first step it shares with `rfid-pose detect`.
@@ -16,13 +32,29 @@ arrival, antenna zones); this module is the first step it shares with `rfid-pose
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
 
 from app.models import Pose
 from app.pose.dims import Dims
-from app.pose.estimate import Detection, Fit
+from app.pose.estimate import DEPTH_PENALTY, MAX_STACK, SUPPORT_SIGMAS, Detection, Fit
+from app.pose.pattern import up_height
+
+# Readings are enumerated pattern by pattern; past this many steps (dozens of boxes and patterns with
+# many fits each: a hostile upload, never a shelf) every box a pattern fits is called ambiguous.
+MAX_STEPS = 20_000
+# Readings whose cost (`fit_cost`, summed) is within this of the likeliest reading's are allowed: the
+# evidence does not tell them apart (up to e^1.5, 4.5 times less likely). On 600 shelf frames of
+# bench_uncertainty (seeds 300000..300199 of each set, 2,103 visible up faces) 1.0, 1.5 and 2.0 all
+# left no box `ok` at another box's pattern, with 962, 956 and 935 visible boxes `ok` (999 before):
+# 1.0 had left one when a measured height was not yet weighed on the stacks near it (harsh frames,
+# whose heights' sigmas run short), so this keeps half as much again.
+READING_MARGIN = 1.5
+# A fit at a measured height (no feasible support within its tolerance, or two that tie under blur):
+# the size puts it on something, given or not, as one box under it.
+MEASURED_COST = DEPTH_PENALTY
 
 
 @dataclass(frozen=True)
@@ -48,18 +80,84 @@ def group_of(dims_list: Sequence[Dims]) -> list[int]:
     return [next(j for j in range(i + 1) if dims_list[j] == dims_list[i]) for i in range(len(dims_list))]
 
 
-def assign_by_dimensions(detections: Sequence[Detection], dims_list: Sequence[Dims]) -> list[Assignment]:
-    """One `Assignment` per box of `dims_list`, in order (see the module docstring). The detections'
-    `fits` must index into `dims_list` (as `analyse_frame(image, calibration, dims_list)` makes them)."""
+def stacks(
+    dims_list: Sequence[Dims], box: int, max_stack: int = MAX_STACK
+) -> list[tuple[float, dict[int, int]]]:
+    """(Z of the top, boxes under by group of `group_of`) of every stack that box `box` may stand on:
+    one to `max_stack` given boxes other than `box` itself, each on any of its faces, each way once."""
     groups = group_of(dims_list)
-    members: dict[int, int] = {}
-    for g in groups:
-        members[g] = members.get(g, 0) + 1
-    # For each group, the patterns that fit it, with that fit; for each pattern, the groups it fits.
-    fitting: dict[int, list[Choice]] = {g: [] for g in members}
-    fits_groups: list[set[int]] = []
+    free: dict[int, int] = {}
+    for j, g in enumerate(groups):
+        if j != box:
+            free[g] = free.get(g, 0) + 1
+    heights = {g: sorted({dims_list[g].length, dims_list[g].width, dims_list[g].height}) for g in free}
+    found: dict[tuple[float, tuple[tuple[int, int], ...]], None] = {}
+
+    def walk(z: float, first: int, used: dict[int, int], depth: int) -> None:
+        if depth:
+            found[(round(z, 6), tuple(sorted(used.items())))] = None
+        if depth == max_stack:
+            return
+        for g in sorted(free):
+            if g < first or used.get(g, 0) >= free[g]:
+                continue
+            used[g] = used.get(g, 0) + 1
+            for h in heights[g]:
+                walk(z + h, g, used, depth + 1)
+            used[g] -= 1
+            if not used[g]:
+                del used[g]
+
+    walk(0.0, 0, {}, 0)
+    return [(z, dict(under)) for z, under in sorted(found)]
+
+
+def stacks_under(
+    dims_list: Sequence[Dims], box: int, support: float, max_stack: int = MAX_STACK
+) -> list[dict[int, int]]:
+    """Each way (group -> boxes) the given boxes may stand under box `box` when it rests at Z =
+    `support` (see `stacks`)."""
+    tol = 1e-6 * max(1.0, abs(support))
+    return [under for z, under in stacks(dims_list, box, max_stack) if abs(z - support) <= tol]
+
+
+def fit_cost(fit: Fit, side: int, dims: Dims, depth: int) -> float:
+    """How unlikely a fit is, as a negative log-likelihood: half the squared distance in sigmas of the
+    measured height from the support (a normal error), plus DEPTH_PENALTY per box under it; a fit at
+    its measured height costs MEASURED_COST."""
+    if fit.support_kind == "measured" or fit.z_measured is None or not fit.z_sigma:
+        return MEASURED_COST
+    gap = (fit.z_measured - up_height(dims, side) - fit.support) / fit.z_sigma
+    return 0.5 * gap * gap + DEPTH_PENALTY * depth
+
+
+@dataclass(frozen=True)
+class _Option:
+    """One way a pattern may be a box's: its group, the fit, the boxes under it (group -> count)."""
+
+    group: int
+    choice: Choice
+    under: dict[int, int]
+    cost: float
+
+
+@dataclass
+class _Reading:
+    count: int  # patterns given to boxes
+    cost: float
+    given: dict[int, tuple[int, ...]]  # group -> its patterns
+    taken: dict[int, _Option]  # pattern -> how
+
+
+def _options(
+    detections: Sequence[Detection], dims_list: Sequence[Dims], groups: Sequence[int]
+) -> list[list[_Option]]:
+    """Per pattern, each way it may be a box's: one fit per group (its likeliest), a stack fit once
+    per way the given boxes can make its support."""
+    out: list[list[_Option]] = []
     for det in detections:
         seen: set[int] = set()
+        opts: list[_Option] = []
         for fit in det.fits:
             if not 0 <= fit.dims_index < len(groups):
                 continue
@@ -67,43 +165,139 @@ def assign_by_dimensions(detections: Sequence[Detection], dims_list: Sequence[Di
             if g in seen:
                 continue
             seen.add(g)
-            fitting[g].append(Choice(det, fit))
-        fits_groups.append(seen)
-    index_of = {id(det): k for k, det in enumerate(detections)}
+            dims = dims_list[fit.dims_index]
+            choice = Choice(det, fit)
+            if fit.support_kind == "stack":
+                for under in stacks_under(dims_list, fit.dims_index, fit.support):
+                    opts.append(_Option(g, choice, under, fit_cost(fit, det.side, dims, sum(under.values()))))
+            elif fit.support_kind == "measured":
+                # On something not given, or on one of the stacks within its tolerance (two of them
+                # tie under blur, or its sigma runs short): the boxes under such a stack show nothing.
+                opts.append(_Option(g, choice, {}, MEASURED_COST))
+                if fit.z_sigma:
+                    tol = SUPPORT_SIGMAS * fit.z_sigma
+                    for z, under in stacks(dims_list, fit.dims_index):
+                        if abs(z - fit.support) <= tol:
+                            gap = (fit.support - z) / fit.z_sigma
+                            cost = 0.5 * gap * gap + DEPTH_PENALTY * sum(under.values())
+                            opts.append(_Option(g, choice, under, cost))
+            else:
+                opts.append(_Option(g, choice, {}, fit_cost(fit, det.side, dims, 0)))
+        out.append(sorted(opts, key=lambda o: o.cost))
+    return out
+
+
+def _read(options: Sequence[Sequence[_Option]], members: dict[int, int]) -> list[_Reading] | None:
+    """The readings the evidence allows (see the module docstring): of those that give as many
+    patterns to boxes as any can, the ones within READING_MARGIN of the likeliest. A box that neither
+    shows a pattern nor stands under a stack costs DEPTH_PENALTY: out of sight, as a box under another
+    is. None past MAX_STEPS."""
+    boxes = sum(members.values())
+    used = dict.fromkeys(members, 0)  # boxes of each group showing a pattern or under a stack
+    mine: dict[int, list[int]] = {g: [] for g in members}
+    taken: dict[int, _Option] = {}
+    leaves: list[_Reading] = []
+    best = [-1, math.inf]  # the most patterns given to boxes in a reading so far, its least cost
+    steps = [0]
+
+    def walk(k: int, count: int, cost: float) -> bool:
+        steps[0] += 1
+        if steps[0] > MAX_STEPS:
+            return False
+        most = count + len(options) - k
+        if most < best[0] or (most == best[0] and cost > best[1] + READING_MARGIN):
+            return True  # costs only add up: this branch can do no better
+        if k == len(options):
+            cost += DEPTH_PENALTY * (boxes - sum(used.values()))
+            if count > best[0] or cost < best[1]:
+                best[0], best[1] = count, min(cost, best[1]) if count == best[0] else cost
+                # only the readings still allowed are kept
+                leaves[:] = [r for r in leaves if r.count == count and r.cost <= best[1] + READING_MARGIN]
+            if cost <= best[1] + READING_MARGIN:
+                leaves.append(_Reading(count, cost, {g: tuple(v) for g, v in mine.items()}, dict(taken)))
+            return True
+        for opt in options[k]:
+            need = dict(opt.under)
+            need[opt.group] = need.get(opt.group, 0) + 1
+            if any(used[h] + n > members[h] for h, n in need.items()):
+                continue
+            for h, n in need.items():
+                used[h] += n
+            mine[opt.group].append(k)
+            taken[k] = opt
+            ok = walk(k + 1, count + 1, cost + opt.cost)
+            del taken[k]
+            mine[opt.group].pop()
+            for h, n in need.items():
+                used[h] -= n
+            if not ok:
+                return False
+        return walk(k + 1, count, cost)
+
+    if not walk(0, 0, 0.0):
+        return None
+    return [r for r in leaves if r.count == best[0] and r.cost <= best[1] + READING_MARGIN]
+
+
+def assign_by_dimensions(detections: Sequence[Detection], dims_list: Sequence[Dims]) -> list[Assignment]:
+    """One `Assignment` per box of `dims_list`, in order (see the module docstring). The detections'
+    `fits` must index into `dims_list` (as `analyse_frame(image, calibration, dims_list)` makes them)."""
+    groups = group_of(dims_list)
+    members: dict[int, int] = {}
+    for g in groups:
+        members[g] = members.get(g, 0) + 1
+    options = _options(detections, dims_list, groups)
+    # The patterns that fit each group about as well as any box (not `unlikely`), and the groups each
+    # such pattern fits.
+    fitting: dict[int, dict[int, Choice]] = {g: {} for g in members}
+    likely_groups: list[set[int]] = []
+    for k, opts in enumerate(options):
+        likely = {o.group for o in opts if not o.choice.fit.unlikely}
+        for o in opts:
+            if o.group in likely:
+                fitting[o.group].setdefault(k, o.choice)
+        likely_groups.append(likely)
+    readings = _read(options, members)
     out: list[Assignment] = []
     for i, dims in enumerate(dims_list):
         g = groups[i]
-        choices = fitting[g]
         size = f"{dims.length:g} x {dims.width:g} x {dims.height:g}"
-        if not choices:
-            if detections:
-                out.append(
-                    Assignment(
-                        "not_in_view",
-                        detail=f"{len(detections)} pattern(s) read, none of a {size} box's size "
-                        "(occluded, outside the view, or its up face has no pattern)",
-                    )
+        ways = {r.given[g] for r in readings} if readings is not None else {()}
+        mine = dict(fitting[g])
+        for r in readings or ():
+            for k in r.given[g]:
+                mine.setdefault(k, r.taken[k].choice)
+        if not mine:
+            if not detections:
+                detail = f"no pattern read in the image (looked for a {size} box)"
+                out.append(Assignment("no_pattern", detail=detail))
+                continue
+            detail = f"{len(detections)} pattern(s) read, none of a {size} box's size"
+            out.append(
+                Assignment(
+                    "not_in_view",
+                    detail=detail + " (occluded, outside the view, or its up face has no pattern)",
                 )
-            else:
-                out.append(
-                    Assignment("no_pattern", detail=f"no pattern read in the image (looked for a {size} box)")
-                )
+            )
             continue
-        if len(choices) == 1 and members[g] == 1 and fits_groups[index_of[id(choices[0].detection)]] == {g}:
-            out.append(Assignment("ok", choice=choices[0]))
-            continue
+        if members[g] == 1 and len(mine) == 1:
+            (k,) = mine
+            if likely_groups[k] == {g} and ways == {(k,)}:
+                out.append(Assignment("ok", choice=mine[k]))
+                continue
         reasons = []
+        if readings is None:
+            reasons.append("too many patterns and boxes to weigh every reading")
         if members[g] > 1:
             reasons.append(f"{members[g]} boxes of {size} given")
-        if len(choices) > 1:
-            reasons.append(f"{len(choices)} patterns fit {size}")
-        others = {h for c in choices for h in fits_groups[index_of[id(c.detection)]]} - {g}
-        if others:
-            reasons.append("a pattern fits other given boxes' dimensions too")
+        if len(mine) > 1:
+            reasons.append(f"{len(mine)} patterns fit {size}")
+        if any(len({o.group for o in options[k]}) > 1 for k in mine) or () in ways:
+            reasons.append("a pattern fits other given boxes too (one hidden, under a stack or out of sight)")
         out.append(
             Assignment(
                 "ambiguous",
-                candidates=list(choices),
+                candidates=[mine[k] for k in sorted(mine)],
                 detail="; ".join(reasons) + ": dimensions alone cannot tell which is which",
             )
         )

@@ -90,7 +90,7 @@ SUPPORT_MARGIN = 1.0
 SUPPORT_SIGMAS = 3.0  # a feasible support this many standard uncertainties from the measured one snaps
 EDGE_BIAS_PX = 0.3  # per side: the blur bias of a thin white frame, which no averaging removes
 DEPTH_PENALTY = 2.0  # a fit's score: its distance in standard uncertainties, plus this per box under it
-FIT_MARGIN = 1.0  # fits scoring more than this above the best one are dropped
+FIT_MARGIN = 1.0  # fits scoring more than this above the best one are listed as `unlikely`
 MAX_STACK = 2  # boxes under a box, at most, when feasible supports are enumerated
 # A height above the surface (a stack snap, or a height neither the surface nor a stack explains,
 # reported as measured) is taken from a clean outline only: a label, tape or glare merged into a
@@ -116,6 +116,9 @@ class Fit:
     z_sigma: float | None = None
     snap_95: float = 0.0  # a snapped support: how far (95 %) the true one may be (uncertainty.py)
     widened: bool = False  # listed only because the outline is distorted (_distorted_size_fits)
+    # Scored more than FIT_MARGIN above the best fit (another box fits better, or only on a stack):
+    # not enough to call the pattern that box's, but the evidence does not rule it out either.
+    unlikely: bool = False
     uncertainty: PoseUncertainty | None = None  # this fit's 95 % bounds (pinhole method)
     evidence: object | None = None  # what they were computed from
 
@@ -562,7 +565,7 @@ def _fits_by_size(
         rel_sigma = math.hypot(2.0 * side_sigma, 4.0 * bias_px) / sum_px
         shrink = 1.0 - 4.0 * BLUR_BIAS_MEAN * bias_px / sum_px
     fits: list[Fit] = []
-    measured_best: Fit | None = None
+    measured: list[Fit] = []
     # An unknown support (a pallet, a box not given) is believed up to the height of a pile of every
     # given box on its longest edge: any pattern's size is explained by *some* height, the wrong
     # box's pattern included.
@@ -599,17 +602,26 @@ def _fits_by_size(
         elif tol < support_meas <= max_support + tol and clean and z_meas < cam_z:
             fit = Fit(i, support_meas, "measured", 0.0, None, None)
             fit.score, fit.z_measured, fit.z_sigma = 1e6, z_meas, z_sigma
-            if measured_best is None:
-                measured_best = fit
+            measured.append(fit)
     fits.sort(key=lambda f: f.score)
     # Stack heights lie close together when many boxes are given, so a pattern may fit other boxes on
-    # some stack by chance: only fits about as likely as the best one stay (SPEC §12 wants every
-    # plausible box listed, not every arithmetically possible one).
-    fits = [f for f in fits if f.score <= fits[0].score + FIT_MARGIN]
-    if not fits and measured_best is not None:
-        fits = [measured_best]
+    # some stack by chance; yet a fit within the size's uncertainty is not ruled out by a better one
+    # (the base of a stack, its top covered, fits the top box's pattern on the surface as well as the
+    # top box does on it, less a box's DEPTH_PENALTY). Fits well above the best stay, marked: the
+    # assignment weighs them against the frame's other patterns (`app.pose.assign`).
+    for f in fits:
+        f.unlikely = f.score > fits[0].score + FIT_MARGIN
+    if not fits:
+        # No feasible support explains the size for any box: each box it fits at a measured height
+        # may own it alike (the first is the headline, as before).
+        fits = measured
     if fits and not clean:
-        fits += _distorted_size_fits(fits, dims_list, side, cam_z, supports, rect, aspect_err, rel_sigma)
+        # A box the distorted outline may be is listed widened, as likely as the best fit, in place of
+        # its unlikely fit.
+        likely = [f for f in fits if not f.unlikely]
+        widened = _distorted_size_fits(likely, dims_list, side, cam_z, supports, rect, aspect_err, rel_sigma)
+        wide = {f.dims_index for f in widened}
+        fits = likely + widened + [f for f in fits if f.unlikely and f.dims_index not in wide]
     if not fits:
         quality["height_sigma"] = None
     return fits
@@ -880,11 +892,15 @@ def _analyse_shelf(
     for stage in ("local", "local, smallest cell", "blurred"):
         # A pattern that a box's size explains only at a measured height, and that is likelier some
         # other box's, does not stand in for it (a blurred size fits several boxes that way), nor
-        # does one that a distorted outline only may be.
+        # does one that a distorted outline only may be, or that another box fits far better: the
+        # passes go on looking for the box's own pattern, as they did before such fits were listed.
         found = {
             i: sum(
                 any(
-                    f.dims_index == i and not f.widened and (f is d.fits[0] or f.support_kind != "measured")
+                    f.dims_index == i
+                    and not f.widened
+                    and not f.unlikely
+                    and (f is d.fits[0] or f.support_kind != "measured")
                     for f in d.fits
                 )
                 for d in _distinct(detections)

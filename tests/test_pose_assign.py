@@ -1,0 +1,188 @@
+"""The assignment by dimensions on plain detections (SPEC §12): a pattern that the evidence cannot give
+to one box alone is a candidate of each box it may be, never one box's `ok`."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from app.pose import assign
+from app.pose.assign import assign_by_dimensions, stacks, stacks_under
+from app.pose.dims import Dims
+from app.pose.estimate import DEPTH_PENALTY, FIT_MARGIN, Detection, Fit
+from app.pose.pattern import up_height
+
+SIDE = 1  # every pattern here is a side-1 face: its box's up face is at support + H
+SIGMA = 5.0  # the measured height's standard uncertainty (mm)
+BASE = Dims(320.0, 200.0, 150.0)
+TOP = Dims(200.0, 150.0, 100.0)
+OTHER = Dims(260.0, 180.0, 120.0)
+
+
+def fit(dims_list: list[Dims], i: int, gap: float, support: float = 0.0) -> Fit:
+    """Box i's fit, its face measured `gap` sigmas above support + its height, scored as the pose core
+    scores it (the gap plus DEPTH_PENALTY per box under it)."""
+    kind = "surface" if support == 0.0 else "stack"
+    f = Fit(i, support, kind, 0.0, np.zeros(3), np.eye(3))
+    f.z_measured = support + up_height(dims_list[i], SIDE) + gap * SIGMA
+    f.z_sigma = SIGMA
+    f.score = abs(gap) + (0.0 if support == 0.0 else DEPTH_PENALTY)
+    return f
+
+
+def det(*fits: Fit, at: float = 0.0) -> Detection:
+    ordered = sorted(fits, key=lambda f: f.score)
+    for f in ordered:
+        f.unlikely = f.score > ordered[0].score + FIT_MARGIN
+    best = ordered[0]
+    return Detection(
+        SIDE, np.zeros(3), np.eye(3), 0.0, 0.0, 0.0, (at, 0.0), Dims(3.0, 2.0, 1.0), best.dims_index,
+        "pinhole", {}, ordered,
+    )  # fmt: skip
+
+
+def statuses(decided: list[assign.Assignment]) -> list[str]:
+    return [a.status for a in decided]
+
+
+def test_the_base_of_a_stack_does_not_take_the_top_box_s_pattern():
+    # The top box's pattern at 250 mm: as the base's up face on the surface (its height 150 mm plus
+    # 0.2 sigma) it fits better than as the top box on the base (0.3 sigma, plus a box under it), and
+    # the pose core lists the stack as unlikely. Only one of them shows a pattern, which it is the
+    # size cannot tell: a candidate of each, not the base's.
+    boxes = [BASE, TOP]
+    p = det(fit(boxes, 0, 0.2), fit(boxes, 1, 0.3, BASE.height))
+    assert p.fits[1].unlikely
+    base, top = assign_by_dimensions([p], boxes)
+    assert statuses([base, top]) == ["ambiguous", "ambiguous"]
+    assert [c.detection for c in base.candidates] == [c.detection for c in top.candidates] == [p]
+    assert top.candidates[0].fit.support == BASE.height
+    assert "under a stack" in (base.detail or "")
+
+
+def test_a_top_box_seen_elsewhere_leaves_the_pattern_to_the_base():
+    # The same pattern, and the top box's own pattern elsewhere (it fits only the top box): it cannot
+    # stand on the base at the first pattern's place as well, so the first is the base's.
+    boxes = [BASE, TOP]
+    p = det(fit(boxes, 0, 0.2), fit(boxes, 1, 0.3, BASE.height))
+    q = det(fit(boxes, 1, 0.1), at=100.0)
+    base, top = assign_by_dimensions([p, q], boxes)
+    assert base.status == "ok" and base.choice is not None and base.choice.detection is p
+    assert top.status == "ok" and top.choice is not None and top.choice.detection is q
+
+
+def test_a_stack_needs_its_boxes_under_it_free_of_patterns():
+    # p fits OTHER on the surface, and TOP on the base only if the base shows no pattern: it does (r).
+    boxes = [OTHER, BASE, TOP]
+    p = det(fit(boxes, 0, 0.1), fit(boxes, 2, 0.0, BASE.height))
+    r = det(fit(boxes, 1, 0.0), at=200.0)
+    other, base, top = assign_by_dimensions([p, r], boxes)
+    assert other.status == "ok" and other.choice is not None and other.choice.detection is p
+    assert base.status == "ok" and top.status == "not_in_view"
+    # Without r the base may be under TOP, and p is either box's.
+    other, base, top = assign_by_dimensions([p], boxes)
+    assert statuses([other, base, top]) == ["ambiguous", "not_in_view", "ambiguous"]
+
+
+def test_a_visible_box_s_pattern_fitting_an_unseen_box_about_as_well_is_ambiguous():
+    # Both on the surface, at 0.0 and 1.1 sigmas: the pose core lists the second as unlikely (its
+    # FIT_MARGIN), yet a normal error makes it only 1.8 times less likely, and that box shows nothing.
+    boxes = [BASE, OTHER]
+    p = det(fit(boxes, 0, 0.0), fit(boxes, 1, 1.1))
+    assert p.fits[1].unlikely
+    a, b = assign_by_dimensions([p], boxes)
+    assert statuses([a, b]) == ["ambiguous", "ambiguous"]
+    assert a.candidates[0].fit.dims_index == 0 and b.candidates[0].fit.dims_index == 1
+
+
+@pytest.mark.parametrize(("share", "expected"), [(0.9, "ambiguous"), (1.1, "ok")])
+def test_how_much_better_a_fit_must_be_to_stand_alone(share, expected):
+    # Box 0 fits at 0 sigmas, box 1 (seen nowhere else) at `gap`: under a normal error that reading
+    # is e^(gap^2 / 2) times less likely, allowed within READING_MARGIN (1.73 sigmas at 1.5).
+    gap = share * math.sqrt(2.0 * assign.READING_MARGIN)
+    boxes = [BASE, OTHER]
+    p = det(fit(boxes, 0, 0.0), fit(boxes, 1, gap))
+    assert p.fits[1].unlikely
+    a, b = assign_by_dimensions([p], boxes)
+    assert a.status == expected
+    assert b.status == ("ambiguous" if expected == "ambiguous" else "not_in_view")
+
+
+def test_a_top_box_at_its_measured_height_still_makes_the_base_ambiguous():
+    # Under heavy blur the top box's height may miss the base's top by more than its tolerance: the
+    # pose core reports it measured (here 25 mm above it), the base on the surface at 1.5 sigmas.
+    boxes = [BASE, TOP]
+    on_top = fit(boxes, 1, 0.0, BASE.height + 25.0)
+    on_top.support_kind, on_top.score = "measured", 1e6
+    p = det(fit(boxes, 0, 1.5), on_top)
+    base, top = assign_by_dimensions([p], boxes)
+    assert statuses([base, top]) == ["ambiguous", "ambiguous"]
+    assert top.candidates[0].fit.support_kind == "measured"
+
+
+def test_a_measured_height_near_a_stack_hides_the_boxes_of_that_stack():
+    # 8 mm (1.6 sigmas) above the base's top: within the tolerance, but the pose core reported it
+    # measured (two supports tied under blur, say). Standing on the base it hides the base, so that
+    # reading is as likely as the base's own on the surface, where the top box is nowhere.
+    boxes = [BASE, TOP]
+    on_top = fit(boxes, 1, 0.0, BASE.height + 8.0)
+    on_top.support_kind, on_top.score = "measured", 3.6
+    p = det(fit(boxes, 0, 0.0), on_top)
+    base, top = assign_by_dimensions([p], boxes)
+    assert statuses([base, top]) == ["ambiguous", "ambiguous"]
+    # 20 mm above it, beyond the tolerance: on something not given, and the base on the surface is
+    # likelier by more than READING_MARGIN.
+    on_top.support = BASE.height + 20.0
+    on_top.z_measured = on_top.support + up_height(TOP, SIDE)
+    base, top = assign_by_dimensions([p], boxes)
+    assert statuses([base, top]) == ["ok", "not_in_view"]
+
+
+def test_a_support_only_one_box_stacked_on_itself_would_make_is_no_reading():
+    # TOP at twice the base's height: feasible_supports lists it (a stack of two of the other boxes,
+    # the base counted twice), but there is one base; with two bases it is a reading.
+    boxes = [BASE, TOP]
+    p = det(fit(boxes, 0, 0.0), fit(boxes, 1, 0.0, 2 * BASE.height))
+    base, top = assign_by_dimensions([p], boxes)
+    assert base.status == "ok" and top.status == "not_in_view"
+    assert stacks_under(boxes, 1, 2 * BASE.height) == []
+    assert stacks_under([BASE, BASE, TOP], 2, 2 * BASE.height) == [{0: 2}]
+
+
+def test_stacks_lists_every_pile_of_one_or_two_other_boxes():
+    a, b = Dims(300.0, 200.0, 100.0), Dims(150.0, 120.0, 80.0)
+    piles = stacks([a, b, b], 0)
+    assert (80.0, {1: 1}) in piles and (160.0, {1: 2}) in piles and (270.0, {1: 2}) in piles
+    assert all(under.get(0, 0) == 0 for _, under in piles)  # not on itself
+    assert len(piles) == 3 + 6  # one b on any of 3 faces; two b's: 6 pairs of faces
+    assert stacks([a], 0) == []
+
+
+def test_stacks_under_lists_each_way_the_other_boxes_make_a_support():
+    a, b, c = Dims(300.0, 200.0, 100.0), Dims(150.0, 120.0, 80.0), Dims(180.0, 120.0, 70.0)
+    boxes = [a, b, c]
+    assert stacks_under(boxes, 0, 120.0) == [{1: 1}, {2: 1}]  # b or c on its 120 mm edge
+    assert stacks_under(boxes, 0, 150.0) == [{1: 1}, {1: 1, 2: 1}]  # b on its end, or b (80) + c (70)
+    assert stacks_under(boxes, 1, 170.0) == [{0: 1, 2: 1}]  # a (100) under c (70)
+    assert stacks_under(boxes, 0, 99.0) == []
+    assert stacks_under(boxes, 0, 0.0) == []
+
+
+def test_equal_boxes_stay_ambiguous_with_the_same_candidates():
+    boxes = [BASE, BASE, TOP]
+    p, q = det(fit(boxes, 0, 0.1)), det(fit(boxes, 0, -0.2), at=50.0)
+    first, second, top = assign_by_dimensions([p, q], boxes)
+    assert first.status == second.status == "ambiguous"
+    assert [c.detection for c in first.candidates] == [c.detection for c in second.candidates] == [p, q]
+    assert top.status == "not_in_view"
+
+
+def test_too_many_readings_to_weigh_are_ambiguous_never_a_guess(monkeypatch):
+    boxes = [BASE, OTHER]
+    p = det(fit(boxes, 0, 0.0))
+    assert statuses(assign_by_dimensions([p], boxes)) == ["ok", "not_in_view"]
+    monkeypatch.setattr(assign, "MAX_STEPS", 1)
+    a, b = assign_by_dimensions([p], boxes)
+    assert a.status == "ambiguous" and "too many" in (a.detail or "") and b.status == "not_in_view"
