@@ -110,13 +110,18 @@ def test_how_much_better_a_fit_must_be_to_stand_alone(share, expected):
     assert b.status == ("ambiguous" if expected == "ambiguous" else "not_in_view")
 
 
+def measured_on_base(boxes, above: float, score: float):
+    """The top box's fit at a measured height `above` mm over the base's top."""
+    on_top = fit(boxes, 1, 0.0, BASE.height + above)
+    on_top.support_kind, on_top.score = "measured", score
+    return on_top
+
+
 def test_a_top_box_at_its_measured_height_still_makes_the_base_ambiguous():
     # Under heavy blur the top box's height may miss the base's top by more than its tolerance: the
     # pose core reports it measured (here 25 mm above it), the base on the surface at 1.5 sigmas.
     boxes = [BASE, TOP]
-    on_top = fit(boxes, 1, 0.0, BASE.height + 25.0)
-    on_top.support_kind, on_top.score = "measured", 1e6
-    p = det(fit(boxes, 0, 1.5), on_top)
+    p = det(fit(boxes, 0, 1.5), measured_on_base(boxes, 25.0, 1e6))
     base, top = assign_by_dimensions([p], boxes)
     assert statuses([base, top]) == ["ambiguous", "ambiguous"]
     assert top.candidates[0].fit.support_kind == "measured"
@@ -127,8 +132,7 @@ def test_a_measured_height_near_a_stack_hides_the_boxes_of_that_stack():
     # measured (two supports tied under blur, say). Standing on the base it hides the base, so that
     # reading is as likely as the base's own on the surface, where the top box is nowhere.
     boxes = [BASE, TOP]
-    on_top = fit(boxes, 1, 0.0, BASE.height + 8.0)
-    on_top.support_kind, on_top.score = "measured", 3.6
+    on_top = measured_on_base(boxes, 8.0, 3.6)
     p = det(fit(boxes, 0, 0.0), on_top)
     base, top = assign_by_dimensions([p], boxes)
     assert statuses([base, top]) == ["ambiguous", "ambiguous"]
