@@ -20,6 +20,7 @@ from app.pose.dims import Dims
 from app.pose.estimate import Detection, Fit, analyse_frame, feasible_supports
 from app.pose.isolate import MAX_TRACED
 from app.pose.rotation import rotation_angle_deg
+from app.shelf_policy import ShelfPolicy
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -274,6 +275,31 @@ def test_the_hidden_base_of_a_stack_is_not_given_the_top_box_s_pattern():
     assert on_base.support_kind == "stack" and on_base.support == pytest.approx(150.0)
     assert np.linalg.norm(on_base.P - top.P) < 1.0
     assert decided[2].status == "ok"
+
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="the service's shelf policy takes each pattern's likeliest box (Detection.dims_index), not "
+    "the assignment's readings (issue 11): a hidden base still takes its top box's pattern there",
+)
+def test_the_shelf_policy_does_not_give_a_hidden_base_its_top_box_s_pattern():
+    # The scene of the test above, as the service sees it: three tagged boxes present, the frame
+    # analysed for their sizes (one entry per size, as ShelfPolicy.dims_list gives them), then
+    # ShelfPolicy.decide. The base's up face is covered, so no pattern is its own.
+    base = Box((300.0, 220.0, 150.0), 1, 20.0, 450.0, 320.0)
+    top = Box((268.4, 180.0, 100.0), 1, 60.0, 452.0, 322.0, support=150.0)
+    other = Box((220.0, 170.0, 90.0), 5, 40.0, 160.0, 180.0)
+    scene = Scene(camera(), [base, top, other], Look(), seed=21)
+    policy = ShelfPolicy()
+    epcs = ("BASE", "TOP", "OTHER")
+    for epc, box in zip(epcs, scene.boxes, strict=True):
+        policy.arrived(epc, 1)
+        policy.set_dims(epc, Dims(*box.dims))
+    dims_list = policy.dims_list()
+    _, _, analysis = analyse(scene, dims_list)
+    decisions = policy.decide(dims_list, analysis.detections)
+    assert decisions["BASE"].kind != "pose"
 
 
 # --- stacks ----------------------------------------------------------------------------------------
