@@ -6,7 +6,10 @@ the box dimensions it fits); returns one decision per present EPC: `pose` (this 
 (these candidate patterns, no guess) or `not_in_view` (no pattern of its dimensions is free for it).
 
 The rules, strongest cue first, applied per *size group* (the present EPCs of equal dimensions and
-the patterns that fit those dimensions; a pattern fits one size only, the pose core picks it):
+the patterns that may be a box of those dimensions: the sizes the frame's readings allow each
+pattern, `app.pose.assign.possible_sizes`, or its likeliest size alone). A pattern that two present
+sizes may own (the covered base of a stack fits its top box's pattern too) is a candidate in both
+groups and no rule gives it away; while one is in a group, only continuity decides there:
 
 1. **dimensions**: one EPC of a size and one pattern of that size belong together.
 2. **continuity**: a pattern where an EPC's last pose was (same side up, within `continuity_distance`
@@ -35,6 +38,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
@@ -193,22 +197,42 @@ class ShelfPolicy:
 
     # -- the decision ---------------------------------------------------------------------------------
 
-    def decide(self, dims_list: Sequence[Dims], patterns: Sequence[PatternLike]) -> dict[str, Decision]:
+    def size_counts(self, dims_list: Sequence[Dims]) -> list[int]:
+        """Present EPCs of each size of `dims_list` (for `app.pose.assign.possible_sizes`)."""
+        keys = [size_key(d) for d in dims_list]
+        sizes = [size_key(s.dims) for s in self._epcs.values() if s.dims is not None]
+        return [sizes.count(k) for k in keys]
+
+    def decide(
+        self,
+        dims_list: Sequence[Dims],
+        patterns: Sequence[PatternLike],
+        sizes: Sequence[set[int]] | None = None,
+    ) -> dict[str, Decision]:
         """One decision per present EPC whose size is in `dims_list` (the list the frame was analysed
-        with; each pattern's `dims_index` points into it). Updates the tracks of the EPCs posed."""
+        with; each pattern's `dims_index` points into it). `sizes`, per pattern, the sizes (indices
+        into `dims_list`) the frame's readings allow it to be (`app.pose.assign.possible_sizes`;
+        default: its `dims_index` alone): a pattern of two present sizes is a candidate of both and
+        no rule gives it to either (the covered base of a stack fits its top box's pattern too).
+        Updates the tracks of the EPCs posed."""
         keys = [size_key(d) for d in dims_list]
         wanted = set(keys)
         groups: dict[tuple[float, float, float], tuple[list[str], list[int]]] = {}
         for epc, state in self._epcs.items():
             if state.dims is not None and size_key(state.dims) in wanted:
                 groups.setdefault(size_key(state.dims), ([], []))[0].append(epc)
+        shared: set[int] = set()
         for i, pat in enumerate(patterns):
-            if 0 <= pat.dims_index < len(keys) and keys[pat.dims_index] in groups:
-                groups[keys[pat.dims_index]][1].append(i)
+            of = sizes[i] if sizes is not None else {pat.dims_index}
+            mine = {keys[j] for j in of if 0 <= j < len(keys) and keys[j] in groups}
+            for key in mine:
+                groups[key][1].append(i)
+            if len(mine) > 1:
+                shared.add(i)
         decisions: dict[str, Decision] = {}
         seen_ghosts: set[str] = set()
         for size, (epcs, pats) in groups.items():
-            decisions.update(self._decide_group(size, epcs, pats, patterns, seen_ghosts))
+            decisions.update(self._decide_group(size, epcs, pats, patterns, seen_ghosts, shared))
         # A ghost whose pattern is no longer where it was (in a frame searched for its size): the box
         # is gone, and so is its claim. Ghosts of sizes not searched for wait (bounded in number).
         for epc in [g for g, t in self.ghosts.items() if t.size in groups and g not in seen_ghosts]:
@@ -250,9 +274,15 @@ class ShelfPolicy:
         pats: list[int],
         patterns: Sequence[PatternLike],
         seen_ghosts: set[str],
+        shared: AbstractSet[int] = frozenset(),
     ) -> dict[str, Decision]:
         out: dict[str, Decision] = {}
-        if len(epcs) == 1 and len(pats) == 1:
+        # A pattern another present size may own too is only ever a candidate: no rule below may give
+        # it away, and while one is in the group neither the dimensions nor the elimination rule is
+        # sound (the box of this size may be the one it belongs to, or hidden).
+        held = [i for i in pats if i in shared]
+        pats = [i for i in pats if i not in shared]
+        if len(epcs) == 1 and len(pats) == 1 and not held:
             out[epcs[0]] = Decision(epcs[0], "pose", pats[0], rule="dimensions")
             # A ghost of this size still sitting on that pattern would have claimed it; one box and
             # one pattern is the strongest cue, so the ghost is dropped rather than the box left out.
@@ -282,7 +312,7 @@ class ShelfPolicy:
                 free.remove(hits[0])
                 seen_ghosts.add(ghost)
         # 3. elimination: one EPC and one pattern left.
-        if len(left) == 1 and len(free) == 1:
+        if len(left) == 1 and len(free) == 1 and not held:
             epc = left[0]
             rule: Rule = "arrival" if epc not in self.tracks else "moved"
             out[epc] = Decision(epc, "pose", free[0], rule=rule)
@@ -306,7 +336,7 @@ class ShelfPolicy:
                 if i in possible[o]:
                     possible[o].remove(i)
 
-        changed = True
+        changed = not held
         while changed and possible:
             changed = False
             equal = len(possible) == len(free)
@@ -324,6 +354,8 @@ class ShelfPolicy:
                     take(owners[0], i)
                     changed = True
                     break
+        for epc in possible:
+            possible[epc] = sorted(possible[epc] + held)
         for epc, cands in possible.items():
             if not cands:
                 why = (
@@ -341,6 +373,12 @@ class ShelfPolicy:
                     detail=(
                         f"{n} EPC(s) of these dimensions and {len(cands)} pattern(s) that may be this "
                         "one's; no cue (continuity, arrival, zone) decides"
+                        + (
+                            f"; {len(held)} of them may be a box of another present size (one hidden, "
+                            "under a stack or out of sight)"
+                            if held
+                            else ""
+                        )
                     ),
                 )
         return out

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from shelf_render import Box, Camera, Look, Scene, fully_visible, render, shelf_scene
 
-from app.pose.assign import assign_by_dimensions
+from app.pose.assign import assign_by_dimensions, possible_sizes
 from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
 from app.pose.estimate import Detection, Fit, analyse_frame, feasible_supports
@@ -278,15 +278,11 @@ def test_the_hidden_base_of_a_stack_is_not_given_the_top_box_s_pattern():
 
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the service's shelf policy takes each pattern's likeliest box (Detection.dims_index), not "
-    "the assignment's readings (issue 11): a hidden base still takes its top box's pattern there",
-)
 def test_the_shelf_policy_does_not_give_a_hidden_base_its_top_box_s_pattern():
     # The scene of the test above, as the service sees it: three tagged boxes present, the frame
-    # analysed for their sizes (one entry per size, as ShelfPolicy.dims_list gives them), then
-    # ShelfPolicy.decide. The base's up face is covered, so no pattern is its own.
+    # analysed for their sizes (one entry per size, as ShelfPolicy.dims_list gives them), the sizes
+    # each pattern may be by the frame's readings, then ShelfPolicy.decide. The base's up face is
+    # covered, so no pattern is its own.
     base = Box((300.0, 220.0, 150.0), 1, 20.0, 450.0, 320.0)
     top = Box((268.4, 180.0, 100.0), 1, 60.0, 452.0, 322.0, support=150.0)
     other = Box((220.0, 170.0, 90.0), 5, 40.0, 160.0, 180.0)
@@ -298,8 +294,20 @@ def test_the_shelf_policy_does_not_give_a_hidden_base_its_top_box_s_pattern():
         policy.set_dims(epc, Dims(*box.dims))
     dims_list = policy.dims_list()
     _, _, analysis = analyse(scene, dims_list)
-    decisions = policy.decide(dims_list, analysis.detections)
-    assert decisions["BASE"].kind != "pose"
+    sizes = possible_sizes(analysis.detections, dims_list, policy.size_counts(dims_list))
+    decisions = policy.decide(dims_list, analysis.detections, sizes)
+    # The top box's pattern may be either box's: a candidate of both, posed for neither.
+    (det,) = matches(scene, analysis, 1)
+    k = analysis.detections.index(det)
+    assert [decisions[e].kind for e in epcs] == ["ambiguous", "ambiguous", "pose"]
+    assert decisions["BASE"].candidates == decisions["TOP"].candidates == (k,)
+    assert "another present size" in (decisions["BASE"].detail or "")
+    # Without the readings (each pattern its likeliest box alone), the base took it.
+    old = ShelfPolicy()
+    for epc, box in zip(epcs, scene.boxes, strict=True):
+        old.arrived(epc, 1)
+        old.set_dims(epc, Dims(*box.dims))
+    assert old.decide(dims_list, analysis.detections)["BASE"].kind == "pose"
 
 
 # --- stacks ----------------------------------------------------------------------------------------

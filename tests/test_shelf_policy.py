@@ -305,3 +305,32 @@ def test_zones_never_give_a_wrong_pose(shelf, rnd):
     keys = [(a, s) for a, _, s, _ in shelf]
     if all(v for *_, v in shelf) and all(a != 3 for a, *_ in shelf) and len(set(keys)) == len(keys):
         assert all(dec.kind == "pose" for dec in d.values())
+
+
+def test_a_pattern_two_present_sizes_may_own_is_a_candidate_of_both_and_posed_for_neither():
+    # A box of size B on a box of size A covers it; the one pattern in view may be either's.
+    p = policy()
+    arrive(p, "A1", A)
+    arrive(p, "B1", B)
+    d = p.decide([A, B], [Pat(100, 100)], sizes=[{0, 1}])
+    assert kinds(d) == {"A1": "ambiguous", "B1": "ambiguous"}
+    assert d["A1"].candidates == d["B1"].candidates == (0,)
+    # Without the readings' verdict the pattern is its likeliest size's, and that box takes it.
+    p2 = policy()
+    arrive(p2, "A1", A)
+    arrive(p2, "B1", B)
+    assert p2.decide([A, B], [Pat(100, 100)])["A1"].kind == "pose"
+
+
+def test_continuity_still_decides_beside_a_shared_pattern_and_never_gives_the_shared_one():
+    p = policy()
+    arrive(p, "A1", A)
+    arrive(p, "B1", B)
+    own = Pat(300, 100)
+    # A1 posed at its own pattern first (alone of its size then), then a second box of A arrives.
+    assert p.decide([A, B], [own, Pat(500, 300, dims_index=1)], sizes=[{0}, {1}])["A1"].kind == "pose"
+    arrive(p, "A2", A)
+    d = p.decide([A, B], [own, Pat(100, 100)], sizes=[{0}, {0, 1}])
+    assert d["A1"].kind == "pose" and d["A1"].rule == "continuity" and d["A1"].pattern == 0
+    assert d["A2"].kind == "ambiguous" and d["A2"].candidates == (1,)
+    assert d["B1"].kind == "ambiguous" and d["B1"].candidates == (1,)

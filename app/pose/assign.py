@@ -380,3 +380,35 @@ def box_poses(
             )
         )
     return out
+
+
+def possible_sizes(
+    detections: Sequence[Detection], sizes: Sequence[Dims], counts: Sequence[int]
+) -> list[set[int]]:
+    """Per detection, the sizes (indices into `sizes`, one entry per size, as the frame was analysed
+    with them) whose boxes it may be by the frame's readings, with `counts[j]` boxes of size `j` in
+    the field: each size whose box `assign_by_dimensions` makes `ok` at it or lists it as a
+    candidate of. For the service's shelf policy, which groups its EPCs by size: a detection listed
+    for two sizes is neither one's by dimensions alone (the covered base of a stack, say)."""
+    from dataclasses import replace
+
+    first: dict[int, int] = {}  # size -> its first box in the list of boxes
+    boxes: list[Dims] = []
+    size_of_box: list[int] = []
+    for j, (dims, n) in enumerate(zip(sizes, counts, strict=True)):
+        if n > 0:
+            first[j] = len(boxes)
+        boxes += [dims] * n
+        size_of_box += [j] * n
+    remapped = [
+        replace(
+            det, fits=[replace(f, dims_index=first[f.dims_index]) for f in det.fits if f.dims_index in first]
+        )
+        for det in detections
+    ]
+    index = {id(det): k for k, det in enumerate(remapped)}
+    out: list[set[int]] = [set() for _ in detections]
+    for b, a in enumerate(assign_by_dimensions(remapped, boxes)):
+        for c in [a.choice] if a.choice is not None else a.candidates:
+            out[index[id(c.detection)]].add(size_of_box[b])
+    return out

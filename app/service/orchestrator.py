@@ -34,6 +34,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from app.models import DimsModel, Pose, PoseCandidate, PoseStatus
+from app.pose.assign import possible_sizes
 from app.pose.dims import Dims
 from app.service.hub import Hub
 from app.service.metrics import ServiceMetrics
@@ -699,7 +700,12 @@ class Orchestrator:
             return
         self._failing.pop(("camera", "*"), None)
         self._failing.pop(("core", "*"), None)
-        decisions = self.shelf.decide(dims_list, analysis.detections)
+        # Which sizes each pattern may be, by the frame's readings (app.pose.assign): a few ms, up to
+        # tens with many boxes, so in the pose workers too.
+        sizes = await asyncio.get_running_loop().run_in_executor(
+            self.executor, possible_sizes, analysis.detections, dims_list, self.shelf.size_counts(dims_list)
+        )
+        decisions = self.shelf.decide(dims_list, analysis.detections, sizes)
         posed = [e for e, d in decisions.items() if d.kind == "pose"]
         self.last_frame = (frame, analysis, posed[0] if len(posed) == 1 else None)
         for epc, decision in decisions.items():
