@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
@@ -274,7 +273,7 @@ class ShelfPolicy:
         pats: list[int],
         patterns: Sequence[PatternLike],
         seen_ghosts: set[str],
-        shared: AbstractSet[int] = frozenset(),
+        shared: set[int],
     ) -> dict[str, Decision]:
         out: dict[str, Decision] = {}
         # A pattern another present size may own too is only ever a candidate: no rule below may give

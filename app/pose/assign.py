@@ -34,12 +34,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime
 
 from app.models import Pose
 from app.pose.dims import Dims
-from app.pose.estimate import DEPTH_PENALTY, MAX_STACK, SUPPORT_SIGMAS, Detection, Fit
+from app.pose.estimate import DEPTH_PENALTY, MAX_STACK, SUPPORT_SIGMAS, Detection, Fit, split_direction
 from app.pose.pattern import up_height
 
 # Readings are enumerated pattern by pattern; past this many steps (dozens of boxes and patterns with
@@ -307,10 +307,6 @@ def assign_by_dimensions(detections: Sequence[Detection], dims_list: Sequence[Di
 def as_detection(choice: Choice, dims: Dims) -> Detection:
     """The choice's detection with the fields of its chosen fit (the box's position, rotation, read
     direction and support): what `detection_to_pose` turns into a Pose."""
-    from dataclasses import replace
-
-    from app.pose.estimate import split_direction
-
     det, fit = choice.detection, choice.fit
     theta, delta = split_direction(fit.phi_deg)
     quality = dict(det.quality)
@@ -390,8 +386,6 @@ def possible_sizes(
     the field: each size whose box `assign_by_dimensions` makes `ok` at it or lists it as a
     candidate of. For the service's shelf policy, which groups its EPCs by size: a detection listed
     for two sizes is neither one's by dimensions alone (the covered base of a stack, say)."""
-    from dataclasses import replace
-
     first: dict[int, int] = {}  # size -> its first box in the list of boxes
     boxes: list[Dims] = []
     size_of_box: list[int] = []

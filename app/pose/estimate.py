@@ -633,6 +633,9 @@ def _fits_by_size(
     return fits
 
 
+_FEW_SUPPORTS = 8  # below this many, a loop over Python floats beats numpy's per-call cost
+
+
 def _supports_within(
     supports: Sequence[tuple[float, int]], support_meas: float, z_sigma: float, tol: float
 ) -> list[tuple[float, float, int]]:
@@ -651,9 +654,6 @@ def _supports_within(
         (float(gap[j]) / z_sigma + DEPTH_PENALTY * supports[j][1], supports[j][0], supports[j][1])
         for j in np.flatnonzero(gap <= tol).tolist()
     )
-
-
-_FEW_SUPPORTS = 8  # below this many, a loop over Python floats beats numpy's per-call cost
 
 
 def _distorted_size_fits(
