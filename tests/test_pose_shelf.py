@@ -254,14 +254,20 @@ def test_a_box_whose_pattern_is_not_seen_does_not_take_another_s(seed, box, owne
     assert any(c.detection is theirs for c in decided[owner].candidates)
 
 
-def test_the_hidden_base_of_a_stack_is_not_given_the_top_box_s_pattern():
-    # The top box's pattern, at 150 + 100 mm, has the size the base's own side-1 pattern would have
-    # on the surface (27.3 mm cells 950 mm from the camera, 24.4 mm cells 850 mm from it): by its
-    # size it is either box's, and only one of them shows a pattern. The other box stands apart.
+def hidden_base_scene() -> Scene:
+    """A base whose up face the box on it covers, and a box apart. The top box's pattern, at 150 +
+    100 mm, has the size the base's own side-1 pattern would have on the surface (27.3 mm cells 950 mm
+    from the camera, 24.4 mm cells 850 mm from it): by its size it is either box's."""
     base = Box((300.0, 220.0, 150.0), 1, 20.0, 450.0, 320.0)
     top = Box((268.4, 180.0, 100.0), 1, 60.0, 452.0, 322.0, support=150.0)
     other = Box((220.0, 170.0, 90.0), 5, 40.0, 160.0, 180.0)
-    scene = Scene(camera(), [base, top, other], Look(), seed=21)
+    return Scene(camera(), [base, top, other], Look(), seed=21)
+
+
+def test_the_hidden_base_of_a_stack_is_not_given_the_top_box_s_pattern():
+    # Only one of the base and the top box shows a pattern (hidden_base_scene).
+    scene = hidden_base_scene()
+    top = scene.boxes[1]
     assert not fully_visible(scene, 0) and fully_visible(scene, 1)
     _, _, analysis = analyse(scene)
     dims = [Dims(*b.dims) for b in scene.boxes]
@@ -283,15 +289,17 @@ def test_the_shelf_policy_does_not_give_a_hidden_base_its_top_box_s_pattern():
     # analysed for their sizes (one entry per size, as ShelfPolicy.dims_list gives them), the sizes
     # each pattern may be by the frame's readings, then ShelfPolicy.decide. The base's up face is
     # covered, so no pattern is its own.
-    base = Box((300.0, 220.0, 150.0), 1, 20.0, 450.0, 320.0)
-    top = Box((268.4, 180.0, 100.0), 1, 60.0, 452.0, 322.0, support=150.0)
-    other = Box((220.0, 170.0, 90.0), 5, 40.0, 160.0, 180.0)
-    scene = Scene(camera(), [base, top, other], Look(), seed=21)
-    policy = ShelfPolicy()
+    scene = hidden_base_scene()
     epcs = ("BASE", "TOP", "OTHER")
-    for epc, box in zip(epcs, scene.boxes, strict=True):
-        policy.arrived(epc, 1)
-        policy.set_dims(epc, Dims(*box.dims))
+
+    def present() -> ShelfPolicy:
+        policy = ShelfPolicy()
+        for epc, box in zip(epcs, scene.boxes, strict=True):
+            policy.arrived(epc, 1)
+            policy.set_dims(epc, Dims(*box.dims))
+        return policy
+
+    policy = present()
     dims_list = policy.dims_list()
     _, _, analysis = analyse(scene, dims_list)
     sizes = possible_sizes(analysis.detections, dims_list, policy.size_counts(dims_list))
@@ -303,11 +311,7 @@ def test_the_shelf_policy_does_not_give_a_hidden_base_its_top_box_s_pattern():
     assert decisions["BASE"].candidates == decisions["TOP"].candidates == (k,)
     assert "another present size" in (decisions["BASE"].detail or "")
     # Without the readings (each pattern its likeliest box alone), the base took it.
-    old = ShelfPolicy()
-    for epc, box in zip(epcs, scene.boxes, strict=True):
-        old.arrived(epc, 1)
-        old.set_dims(epc, Dims(*box.dims))
-    assert old.decide(dims_list, analysis.detections)["BASE"].kind == "pose"
+    assert present().decide(dims_list, analysis.detections)["BASE"].kind == "pose"
 
 
 # --- stacks ----------------------------------------------------------------------------------------
