@@ -25,6 +25,7 @@ import numpy as np
 from app.models import DimsModel, Pose, PoseCandidate, PoseQuality, PoseUncertainty
 from app.pose.blurred import InferredRectangle, blurred_candidates, fit_rectangle_one_short_side
 from app.pose.calibration import Calibration, CalibrationError
+from app.pose.cell_model import read_blurred
 from app.pose.dims import Dims
 from app.pose.isolate import (
     expected_cell_px,
@@ -38,6 +39,7 @@ from app.pose.outline import (
     EdgePoints,
     Rectangle,
     Window,
+    blur_from_spread,
     edge_points,
     fit_rectangle,
     initial_quad,
@@ -260,18 +262,20 @@ def read_cells(
     level: float,
     contrast: float,
     cell_px: float,
-) -> tuple[CellRead, tuple[float, float]]:
+) -> tuple[CellRead, tuple[float, float], np.ndarray]:
     """Read the cells of the pattern that is `rect` on the plane Z = z: each cell at its place in the
     standard, sampled at its centre and its 8 neighbours (9.8), a quarter of a cell away, or one pixel
     away when a cell is under 4 pixels wide, so that the samples stay clear of the blurred cell
-    borders. Also returns where the pattern's centre is in the raw image."""
+    borders. Also returns where the pattern's centre is in the raw image, and the samples (5 x 9, a
+    row per cell) for `app.pose.cell_model`."""
     spread = min(0.25, 1.0 / max(cell_px, 1e-6))
     model = rect.model_to_plane(PATTERN_LONG_CELLS, PATTERN_SHORT_CELLS)
     raw = calibration.plane_to_raw(_cell_sample_points(spread), z, pre=model)
     at = (raw[:_CELL_SAMPLES] - (window.x0, window.y0)).astype(np.float32).reshape(1, -1, 2)
     vals = cv2.remap(window.image, at, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     cx, cy = raw[_CELL_SAMPLES].tolist()
-    return classify_cells(vals.reshape(5, -1), level, contrast), (cx, cy)
+    samples = vals.reshape(5, -1)
+    return classify_cells(samples, level, contrast), (cx, cy), samples
 
 
 def _rectangle_at(
@@ -319,17 +323,22 @@ def _pose_pinhole(
     if rect is None:
         return "outline not found to sub-pixel"
     black, white = edges.black, edges.white
-    read, centre_px = read_cells(
-        window,
-        rect,
-        calibration,
-        _FIT_PLANE_Z,
-        (black + white) / 2,
-        white - black,
-        pattern_px / PATTERN_LONG_CELLS,
+    cell_px = pattern_px / PATTERN_LONG_CELLS
+    read, centre_px, samples = read_cells(
+        window, rect, calibration, _FIT_PLANE_Z, (black + white) / 2, white - black, cell_px
     )
     oriented = read.oriented()
     side = side_from_bits(oriented[0]) if oriented else None
+    if (oriented is None or side is None) and isinstance(rect, InferredRectangle):
+        # Blur may have mixed a cell that the blurred model of the standard still reads; only where the
+        # frame was blurred past its pattern's frame (the rectangle inferred from its long sides). On
+        # harsh renders every such read that was right was one of these, and a mixed cell of an outline
+        # found whole was as often a label's text or a face at a slant.
+        modelled = _read_blurred(read, samples, edges, cell_px)
+        if modelled is not None:
+            read = modelled
+            oriented = read.oriented()
+            side = side_from_bits(oriented[0]) if oriented else None
     if oriented is None or side is None:
         return f"cells unreadable {read.bits}"
     bits, reversed_, margins = oriented
@@ -439,6 +448,28 @@ def _pose_pinhole(
         uncertainty,
         evidence,
     )
+
+
+def _read_blurred(read: CellRead, samples: np.ndarray, edges: EdgePoints, cell_px: float) -> CellRead | None:
+    """The mixed cells of a read whose end cells are decided (and differ) as `app.pose.cell_model`
+    reads them from the same samples; None when it cannot, or when its reading contradicts any cell
+    the samples decided. The decided cells still say which pattern this is and which way it reads:
+    a label's text or a face seen at a slant, which the model may fit as well, leaves its end cells
+    mixed or the model's reading at odds with them. A cell decided by the model has a margin of 0
+    (`quality.cell_margins`)."""
+    first, last = read.bits[0], read.bits[-1]
+    if first is None or last is None or first == last:
+        return None
+    spread = min(0.25, 1.0 / max(cell_px, 1e-6))
+    got = read_blurred(
+        samples, blur_from_spread(edges.blur_px), cell_px, spread, edges.black, edges.white - edges.black
+    )
+    if got is None or any(b is not None and b != g for b, g in zip(read.bits, got.bits, strict=True)):
+        return None
+    lows, highs = samples.min(axis=1).tolist(), samples.max(axis=1).tolist()
+    margins = tuple(m if b == g else 0.0 for m, b, g in zip(read.margins, read.bits, got.bits, strict=True))
+    levels = tuple(lo if g != 0 else hi for lo, hi, g in zip(lows, highs, got.bits, strict=True))
+    return CellRead(got.bits, margins, levels)
 
 
 def _without_thin_frame_bias(

@@ -1,0 +1,199 @@
+"""Reading a pattern's cells when blur has mixed them: the samples against a blurred model of each side.
+
+The thesis' reading (SPEC §4 step 6, `app.pose.estimate.classify_cells`) calls a cell 1 when all
+nine of its samples are above the level, 0 when all are below, else invalid. Under heavy blur (harsh
+light, a soft lens) a white cell between two black ones never rises above the level at the samples
+next to its neighbours, and a frame that is plainly readable by eye is dropped as unreadable.
+
+Here the same 45 samples are compared with what each of the twelve readings (six sides, two
+directions) would give them: the standard's layout (SPEC §3: paper 5.5c x 1.5c, black cells of c,
+cardboard around) blurred by the edges' measured Gaussian blur, with the paper and ink levels fitted by
+least squares and the cardboard at the level the edge profiles measured outside the frame. The best
+reading is taken only when it fits the samples to within the noise and every other reading fits them
+clearly worse (`MIN_MARGIN`, in units of the best fit's own residual variance): a wrong side is never
+reported, an unreadable pattern stays unreadable. Pure: arrays in, a reading or None out.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.pose.pattern import CELL_OFFSETS, FRAME_CELLS, PATTERN_LONG_CELLS, PATTERN_SHORT_CELLS, side_bits
+
+# Another reading must leave at least this many times the best fit's residual variance of squared
+# residual more, and the best fit must be this close. The variance includes the model's own misfit
+# (perspective, JPEG, the outline's error), so the margin is set on renders, not from a chi-square
+# table: on harsh shelves (tests/shelf_render.py, seeds 50000-50099, 52000-52299, 53000-53299) the
+# 119 right readings had margins of 31, 98 and 135 up to 5,000 and a residual RMS of at most 0.073
+# of the contrast; the four wrong ones margins of 0.3-10 or an RMS of 0.14-0.22.
+MIN_MARGIN = 50.0
+MAX_RMS = 0.08  # the best fit's residual RMS, as a share of its paper-to-ink contrast
+# The fitted paper-to-ink contrast, at least this share of the edges' paper-to-surround one (right
+# readings: 1.7 and more; a label's grey text, 0.1-0.7).
+MIN_CONTRAST = 1.5
+_NEIGHBOURS = [(a, b) for a in (-1, 0, 1) for b in (-1, 0, 1)]  # as app.pose.estimate samples them
+# The twelve readings, as the cells' colours along the pattern's fitted direction u (cell at -2c
+# first): each side forward (bit 0 first) and reversed.
+READINGS: tuple[tuple[int, tuple[int, ...], bool], ...] = tuple(
+    (side, bits if not rev else bits[::-1], rev)
+    for side in range(1, 7)
+    for bits in [side_bits(side)]
+    for rev in (False, True)
+)
+# Nuisances, over which each reading takes its best fit: where the samples sit along the pattern
+# (the outline is read before its thin frame's blur bias is known, `app.pose.estimate`, and at the
+# black end that bias moves it by up to a quarter of a cell), how wide the blur is (the fall spread
+# gives it to about a fifth), and how long the pattern is (a blurred-away end leaves its length
+# inferred from its width, `app.pose.blurred`).
+SHIFTS = tuple(np.round(np.arange(-0.4, 0.401, 0.05), 3).tolist())  # cells, along u
+BLUR_FACTORS = (0.8, 1.0, 1.25, 1.5)
+SCALES = (0.92, 1.0, 1.08)
+
+
+@dataclass(frozen=True)
+class ModelRead:
+    """The reading the samples fit best: cells' colours along u, its side, whether it runs against u,
+    how much worse the next best fits (squared residual over the best fit's residual variance), and
+    the best fit's residual RMS as a share of its contrast, and that paper-to-ink contrast as a share
+    of the edges' paper-to-surround one."""
+
+    bits: tuple[int, ...]
+    side: int
+    reversed: bool
+    margin: float
+    rms: float
+    contrast: float
+
+
+def _erf(z: np.ndarray) -> np.ndarray:
+    """The error function to 1.5e-7 (Abramowitz and Stegun 7.1.26), on whole arrays."""
+    a = np.abs(z)
+    t = 1.0 / (1.0 + 0.3275911 * a)
+    poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))))
+    return np.sign(z) * (1.0 - poly * np.exp(-a * a))
+
+
+def _interval(x: np.ndarray, lo: float, hi: float, sigma: np.ndarray) -> np.ndarray:
+    """How much of [lo, hi] a Gaussian of `sigma` about each x covers."""
+    s = sigma * math.sqrt(2.0)
+    return 0.5 * (_erf((hi - x) / s) - _erf((lo - x) / s))
+
+
+@dataclass(frozen=True)
+class _Design:
+    """The model's layout for one blur and sample spacing, over every nuisance n: each sample's share
+    of the paper (frame and cells alike) and of each cell (`basis`, N x 6 x 45); a reading's ink is
+    the sum of its black cells' shares, its paper the rest (`_COLUMNS`), so that what a least-squares
+    fit needs of all twelve readings follows from these six rows."""
+
+    basis: np.ndarray  # N x 6 x 45
+    inverse: np.ndarray  # R x N x 2 x 2: the normal equations' inverses (0 where singular)
+    design_card: np.ndarray  # R x N x 2: each reading's columns against the cardboard's share
+    card_card: np.ndarray  # N: the cardboard's share against itself
+    singular: np.ndarray  # R x N: layouts that cannot tell ink from paper
+
+
+# Per reading, its (ink, paper) columns as combinations of the six basis rows (paper, cell 0..4).
+_COLUMNS = np.array(
+    [[[0.0, 1.0]] + [[1.0, -1.0] if bit == 0 else [0.0, 0.0] for bit in bits] for _, bits, _ in READINGS]
+)  # R x 6 x 2
+_COLUMNS_FLAT = np.ascontiguousarray(_COLUMNS.transpose(1, 0, 2).reshape(6, -1))  # 6 x (R·2)
+_CACHE: OrderedDict[tuple[float, float], _Design] = OrderedDict()
+_CACHE_SIZE = 32  # layouts kept, the least recently used dropped: about 0.5 MB each
+
+
+def _design(sigma_cells: float, spread: float) -> _Design:
+    """The model's layout for a blur of `sigma_cells` and the samples `spread` cells about each
+    cell's centre, over every nuisance; cached by both rounded (a blur to 1/32 of a cell): the
+    patterns of one camera share a few."""
+    key = (round(sigma_cells * 32) / 32, round(spread * 64) / 64)
+    hit = _CACHE.get(key)
+    if hit is not None:
+        _CACHE.move_to_end(key)
+        return hit
+    sigma0, step = max(key[0], 1e-3), key[1]
+    x0 = np.array([c + a * step for c in CELL_OFFSETS for a, _ in _NEIGHBOURS])
+    y0 = np.array([b * step for _ in CELL_OFFSETS for _, b in _NEIGHBOURS])
+    half_l, half_s = PATTERN_LONG_CELLS / 2, PATTERN_SHORT_CELLS / 2
+    inner = half_s - FRAME_CELLS
+    shift, factor, scale = (
+        np.array(v, float).ravel() for v in np.meshgrid(SHIFTS, BLUR_FACTORS, SCALES, indexing="ij")
+    )
+    sigma = (sigma0 * factor)[:, None]  # N x 1
+    x = x0[None, :] / scale[:, None] + shift[:, None]  # N x 45
+    y = np.broadcast_to(y0, x.shape)
+    paper_all = _interval(x, -half_l, half_l, sigma) * _interval(y, -half_s, half_s, sigma)
+    across = _interval(y, -inner, inner, sigma)
+    cells = [_interval(x, c - 0.5, c + 0.5, sigma) * across for c in CELL_OFFSETS]
+    basis = np.stack([paper_all, *cells], axis=1)
+    card = 1.0 - paper_all
+    gram = basis @ basis.transpose(0, 2, 1)  # N x 6 x 6
+    cols = _COLUMNS[:, None]  # R x 1 x 6 x 2
+    xtx = cols.transpose(0, 1, 3, 2) @ gram[None] @ cols  # R x N x 2 x 2
+    det = xtx[..., 0, 0] * xtx[..., 1, 1] - xtx[..., 0, 1] * xtx[..., 1, 0]
+    ok = np.abs(det) > 1e-12  # a layout that cannot tell ink from paper fits nothing
+    inverse = np.stack(
+        [
+            np.stack([xtx[..., 1, 1], -xtx[..., 0, 1]], axis=-1),
+            np.stack([-xtx[..., 1, 0], xtx[..., 0, 0]], axis=-1),
+        ],
+        axis=-2,
+    ) / np.where(ok, det, 1.0)[..., None, None]
+    inverse[~ok] = 0.0
+    hit = _Design(
+        basis,
+        inverse,
+        ((basis @ card[:, :, None])[:, :, 0] @ _COLUMNS_FLAT).reshape(-1, len(READINGS), 2).swapaxes(0, 1),
+        (card * card).sum(axis=1),
+        ~ok,
+    )
+    _CACHE[key] = hit
+    if len(_CACHE) > _CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return hit
+
+
+def read_blurred(
+    samples: np.ndarray, blur_px: float, cell_px: float, spread: float, surround: float, edge_contrast: float
+) -> ModelRead | None:
+    """The reading of a pattern's 45 cell samples (5 cells x 9, as `app.pose.estimate.read_cells`
+    takes them, `spread` cells apart) under a Gaussian blur of `blur_px` pixels with cells of
+    `cell_px`; `surround` is the level outside the frame and `edge_contrast` the paper's rise above
+    it, as the edge profiles measured them. None unless one reading fits clearly best."""
+    if cell_px <= 0 or blur_px <= 0:
+        return None
+    d = _design(blur_px / cell_px, spread)
+    v = np.asarray(samples, float).reshape(-1)  # 45
+    k = float(surround)
+    # Per reading and nuisance, least squares of (ink, paper) on the samples less the cardboard's part:
+    # X'y from the six basis rows' products with the samples, the residual y'y - b'X'y.
+    by = d.basis @ v  # N x 6
+    xty = (by @ _COLUMNS_FLAT).reshape(-1, len(READINGS), 2).transpose(1, 0, 2) - k * d.design_card
+    inv = d.inverse
+    c0 = inv[..., 0, 0] * xty[..., 0] + inv[..., 0, 1] * xty[..., 1]
+    c1 = inv[..., 1, 0] * xty[..., 0] + inv[..., 1, 1] * xty[..., 1]
+    card_v = float(v.sum()) - by[:, 0]  # the cardboard's share is 1 less the paper's
+    yy = float(v @ v) - 2.0 * k * card_v + k * k * d.card_card  # N
+    rss_all = np.maximum(yy[None, :] - c0 * xty[..., 0] - c1 * xty[..., 1], 0.0)  # R x N
+    rss_all[d.singular] = np.inf
+    at = rss_all.argmin(axis=1)
+    rss = rss_all[np.arange(len(READINGS)), at]
+    order = np.argsort(rss)
+    best, second = int(order[0]), int(order[1])
+    ink, paper = c0, c1
+    contrast = float(paper[best, at[best]] - ink[best, at[best]])
+    share = contrast / max(edge_contrast, 1e-6)
+    if contrast <= 1e-6 or share < MIN_CONTRAST:
+        return None
+    dof = v.size - 2
+    variance = max(float(rss[best]) / dof, (0.01 * contrast) ** 2)
+    rms = math.sqrt(float(rss[best]) / dof) / contrast
+    margin = (float(rss[second]) - float(rss[best])) / variance
+    if rms > MAX_RMS or margin < MIN_MARGIN:
+        return None
+    side, bits, rev = READINGS[best]
+    return ModelRead(bits, side, rev, margin, rms, share)

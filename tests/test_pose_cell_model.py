@@ -1,0 +1,171 @@
+"""The blurred-cell reader (app.pose.cell_model): samples of patterns drawn here from SPEC §3's literal
+geometry (5 cells of c, a frame of c/4, bit 0 white at -2c, bit 4 black at +2c), blurred by OpenCV,
+then sampled where app.pose.estimate samples the cells; and one harsh shelf render where the thesis'
+reading leaves a cell mixed."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from app.pose.calibration import calibration_from_dict
+from app.pose.cell_model import read_blurred
+from app.pose.dims import Dims
+from app.pose.estimate import _read_blurred, analyse_frame, classify_cells
+from app.pose.outline import EdgePoints
+from app.pose.rotation import rotation_angle_deg
+from app.pose.vision import CellRead
+
+sys.path.insert(0, str(Path(__file__).parent))
+import shelf_render  # noqa: E402
+
+PX = 40  # raster pixels per cell
+MARGIN_CELLS = 2  # cardboard around the pattern, in cells
+
+
+def side_bits(side: int) -> tuple[int, ...]:
+    return (1, (side >> 2) & 1, (side >> 1) & 1, side & 1, 0)  # SPEC §3, eq. 7.1
+
+
+def raster(side: int, reversed_: bool, paper: float, ink: float, card: float) -> np.ndarray:
+    """The pattern along +x (bit 0 at the left unless reversed), cardboard around it."""
+    w, h = int((5.5 + 2 * MARGIN_CELLS) * PX), int((1.5 + 2 * MARGIN_CELLS) * PX)
+    img = np.full((h, w), card, np.float32)
+    x0, y0 = MARGIN_CELLS * PX, MARGIN_CELLS * PX
+    img[y0 : y0 + int(1.5 * PX), x0 : x0 + int(5.5 * PX)] = paper
+    bits = side_bits(side)[::-1] if reversed_ else side_bits(side)
+    for k, bit in enumerate(bits):
+        if bit == 0:
+            cx = x0 + PX // 4 + k * PX
+            img[y0 + PX // 4 : y0 + PX // 4 + PX, cx : cx + PX] = ink
+    return img
+
+
+def samples(img: np.ndarray, spread: float, shift: float = 0.0) -> np.ndarray:
+    """The 5 x 9 samples at each cell's centre and its 8 neighbours `spread` cells away (along x
+    first, as app.pose.estimate takes them), the whole grid moved `shift` cells along x."""
+    h, w = img.shape
+    cx, cy = (w - 1) / 2, (h - 1) / 2
+    pts = [
+        (cx + ((k - 2) + a * spread + shift) * PX, cy + b * spread * PX)
+        for k in range(5)
+        for a in (-1, 0, 1)
+        for b in (-1, 0, 1)
+    ]
+    xy = np.array(pts, np.float32).reshape(1, -1, 2)
+    return cv2.remap(img, xy, None, cv2.INTER_LINEAR).reshape(5, 9).astype(float)
+
+
+def blurred(img: np.ndarray, sigma_cells: float) -> np.ndarray:
+    return cv2.GaussianBlur(img, (0, 0), sigma_cells * PX)
+
+
+@pytest.mark.parametrize("side", range(1, 7))
+@pytest.mark.parametrize("reversed_", [False, True])
+def test_reads_every_side_both_ways_under_heavy_blur(side: int, reversed_: bool) -> None:
+    img = blurred(raster(side, reversed_, paper=200, ink=40, card=120), 0.3)
+    got = read_blurred(samples(img, 0.15, shift=0.2), 0.3 * 8.0, 8.0, 0.15, 120, 80)
+    assert got is not None
+    assert (got.side, got.reversed) == (side, reversed_)
+
+
+def test_the_blur_it_reads_through_mixes_cells_for_the_thesis_rule() -> None:
+    """The regime of the test above: at a blur of 0.3 cells, shifted by 0.2, the all-or-nothing rule
+    at the pipeline's level (half-way from the surround to the paper, `_pose_pinhole`) leaves a cell
+    of most sides mixed or misread."""
+    mixed = 0
+    for side in range(1, 7):
+        s = samples(blurred(raster(side, False, 200, 40, 120), 0.3), 0.15, shift=0.2)
+        read = classify_cells(s, 160.0, 80.0)
+        mixed += read.bits != side_bits(side)
+    assert mixed >= 4
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    side=st.integers(1, 6),
+    reversed_=st.booleans(),
+    sigma=st.floats(0.05, 0.6),
+    shift=st.floats(-0.3, 0.3),
+    paper=st.floats(120, 240),
+    ink=st.floats(5, 80),
+    card_share=st.floats(0.2, 0.8),
+    noise=st.floats(0.0, 20.0),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_never_a_wrong_reading(
+    side: int,
+    reversed_: bool,
+    sigma: float,
+    shift: float,
+    paper: float,
+    ink: float,
+    card_share: float,
+    noise: float,
+    seed: int,
+) -> None:
+    """Whatever the blur (up to 0.6 cells), shift, levels and noise (up to 20 grey levels): the right
+    side and direction, or nothing."""
+    card = ink + card_share * (paper - ink)
+    s = samples(blurred(raster(side, reversed_, paper, ink, card), sigma), 0.15, shift)
+    s += np.random.default_rng(seed).normal(0.0, noise, s.shape)
+    got = read_blurred(s, sigma * 8.0, 8.0, 0.15, card, paper - card)
+    if got is not None:
+        assert (got.side, got.reversed) == (side, reversed_)
+
+
+def test_no_pattern_no_reading() -> None:
+    rng = np.random.default_rng(3)
+    assert read_blurred(np.full((5, 9), 150.0), 1.5, 8.0, 0.15, 100, 60) is None  # flat paper
+    assert read_blurred(rng.uniform(40, 200, (5, 9)), 1.5, 8.0, 0.15, 100, 60) is None  # noise
+    # A label's grey text: stripes of a tenth of the paper-to-surround contrast.
+    text = 200.0 - 10.0 * (np.arange(45).reshape(5, 9) % 2)
+    assert read_blurred(text, 1.5, 8.0, 0.15, 100, 100) is None
+
+
+def _edges(black: float, white: float, blur_px: float) -> EdgePoints:
+    return EdgePoints(np.zeros((4, 2, 2)), np.ones((4, 2), bool), black, white, [1.0] * 4, blur_px)
+
+
+def test_only_mixed_cells_between_decided_ends_are_resolved() -> None:
+    """Side 5 forward, (1, 1, 0, 1, 0) along u, with bit 1 mixed: resolved. The end cells undecided,
+    or a decided cell the model reads otherwise: nothing (a label's text or a face at a slant leaves
+    its ends mixed or its decided cells at odds with any pattern)."""
+    img = blurred(raster(5, False, 200, 40, 120), 0.3)
+    s = samples(img, 0.15, shift=0.2)
+    # spread 1.1 px measures a blur of about 0.3 cells of 8 px (outline.blur_from_spread)
+    edges = _edges(120.0, 200.0, 1.7)
+    one_mixed = CellRead((1, None, 0, 1, 0), (0.3, 0.0, 0.3, 0.3, 0.3), ())
+    got = _read_blurred(one_mixed, s, edges, 8.0)
+    assert got is not None and got.bits == (1, 1, 0, 1, 0)
+    assert got.margins[1] == 0.0 and got.margins[0] == 0.3
+    assert _read_blurred(CellRead((None, None, 0, 1, 0), (0.0,) * 5, ()), s, edges, 8.0) is None
+    assert _read_blurred(CellRead((1, None, 1, 1, 0), (0.0,) * 5, ()), s, edges, 8.0) is None
+    assert _read_blurred(CellRead((1, None, 0, 1, 1), (0.0,) * 5, ()), s, edges, 8.0) is None
+
+
+def test_a_harsh_shelf_pattern_the_thesis_rule_leaves_mixed_is_posed() -> None:
+    """tests/shelf_render seed 51000 (harsh): box 3's pattern (side 5), blurred past its frame, reads
+    (0, None, 0, 1, 1) by the all-or-nothing rule; the model resolves the isolated white cell."""
+    scene = shelf_render.shelf_scene(51000, (640, 480), harsh=True)
+    image = shelf_render.render(scene)
+    cal = calibration_from_dict(scene.camera.calibration_doc())
+    dims = [Dims(*b.dims) for b in scene.boxes]
+    analysis = analyse_frame(image, cal, dims)
+    box = scene.boxes[3]
+    assert box.side_up == 5 and shelf_render.fully_visible(scene, 3)
+    uv = scene.camera.project((box.P + np.array([0.0, 0.0, box.h / 2]))[None])[0]
+    near = [d for d in analysis.detections if math.dist(d.image_px, uv) < 10]
+    assert [d.side for d in near] == [5]
+    det = near[0]
+    assert 0.0 in det.quality["cell_margins"]  # one cell decided by the model
+    fit = next(f for f in det.fits if dims[f.dims_index] == dims[3])
+    assert float(np.linalg.norm(fit.P - box.P)) < 3.0
+    assert rotation_angle_deg(fit.R, box.R) < 2.0
