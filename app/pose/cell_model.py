@@ -86,22 +86,19 @@ def _interval(x: np.ndarray, lo: float, hi: float, sigma: np.ndarray) -> np.ndar
 @dataclass(frozen=True)
 class _Design:
     """The model's layout for one blur and sample spacing, over every nuisance n: each sample's share
-    of the paper (frame and cells alike) and of each cell (`basis`, N x 6 x 45); a reading's ink is
-    the sum of its black cells' shares, its paper the rest (`_COLUMNS`), so that what a least-squares
-    fit needs of all twelve readings follows from these six rows."""
+    of the paper (frame and cells alike) and of each cell (`basis`, N x 6 x 45). A reading's ink is
+    the sum of its black cells' shares and its paper the rest, so that every least-squares fit of the
+    twelve readings follows from these six rows (N x R arrays below: per nuisance and reading)."""
 
     basis: np.ndarray  # N x 6 x 45
-    inverse: np.ndarray  # R x N x 2 x 2: the normal equations' inverses (0 where singular)
-    design_card: np.ndarray  # R x N x 2: each reading's columns against the cardboard's share
+    inverse: tuple[np.ndarray, np.ndarray, np.ndarray]  # the normal equations' inverse (ii, ip, pp)
+    singular: np.ndarray  # layouts that cannot tell ink from paper
+    ink_card: np.ndarray  # each reading's ink against the cardboard's share
+    paper_card: np.ndarray  # ... its paper against it
     card_card: np.ndarray  # N: the cardboard's share against itself
-    singular: np.ndarray  # R x N: layouts that cannot tell ink from paper
 
 
-# Per reading, its (ink, paper) columns as combinations of the six basis rows (paper, cell 0..4).
-_COLUMNS = np.array(
-    [[[0.0, 1.0]] + [[1.0, -1.0] if bit == 0 else [0.0, 0.0] for bit in bits] for _, bits, _ in READINGS]
-)  # R x 6 x 2
-_COLUMNS_FLAT = np.ascontiguousarray(_COLUMNS.transpose(1, 0, 2).reshape(6, -1))  # 6 x (R·2)
+_BLACK = np.array([[bit == 0 for bit in bits] for _, bits, _ in READINGS], float).T  # 5 x R
 _CACHE: OrderedDict[tuple[float, float], _Design] = OrderedDict()
 _CACHE_SIZE = 32  # layouts kept, the least recently used dropped: about 0.5 MB each
 
@@ -116,40 +113,45 @@ def _design(sigma_cells: float, spread: float) -> _Design:
         _CACHE.move_to_end(key)
         return hit
     sigma0, step = max(key[0], 1e-3), key[1]
-    x0 = np.array([c + a * step for c in CELL_OFFSETS for a, _ in _NEIGHBOURS])
-    y0 = np.array([b * step for _ in CELL_OFFSETS for _, b in _NEIGHBOURS])
     half_l, half_s = PATTERN_LONG_CELLS / 2, PATTERN_SHORT_CELLS / 2
     inner = half_s - FRAME_CELLS
     shift, factor, scale = (
         np.array(v, float).ravel() for v in np.meshgrid(SHIFTS, BLUR_FACTORS, SCALES, indexing="ij")
     )
     sigma = (sigma0 * factor)[:, None]  # N x 1
-    x = x0[None, :] / scale[:, None] + shift[:, None]  # N x 45
-    y = np.broadcast_to(y0, x.shape)
-    paper_all = _interval(x, -half_l, half_l, sigma) * _interval(y, -half_s, half_s, sigma)
+    # The layout is a product of a profile along the pattern and one across it, and the samples a
+    # grid of 15 places along by 3 across: each profile is evaluated on its own axis only.
+    along = np.array([c + a * step for c in CELL_OFFSETS for a in (-1, 0, 1)])[None, :] / scale[:, None]
+    x = along + shift[:, None]  # N x 15
+    y = np.array([-step, 0.0, step])[None, :]  # 1 x 3
+
+    def grid(xs: np.ndarray, ys: np.ndarray) -> np.ndarray:  # N x 15, N x 3 -> N x 45, as sampled
+        return (xs[:, :, None] * ys[:, None, :]).reshape(len(xs), -1)
+
+    paper_all = grid(_interval(x, -half_l, half_l, sigma), _interval(y, -half_s, half_s, sigma))
     across = _interval(y, -inner, inner, sigma)
-    cells = [_interval(x, c - 0.5, c + 0.5, sigma) * across for c in CELL_OFFSETS]
+    cells = [grid(_interval(x, c - 0.5, c + 0.5, sigma), across) for c in CELL_OFFSETS]
     basis = np.stack([paper_all, *cells], axis=1)
     card = 1.0 - paper_all
     gram = basis @ basis.transpose(0, 2, 1)  # N x 6 x 6
-    cols = _COLUMNS[:, None]  # R x 1 x 6 x 2
-    xtx = cols.transpose(0, 1, 3, 2) @ gram[None] @ cols  # R x N x 2 x 2
-    det = xtx[..., 0, 0] * xtx[..., 1, 1] - xtx[..., 0, 1] * xtx[..., 1, 0]
-    ok = np.abs(det) > 1e-12  # a layout that cannot tell ink from paper fits nothing
-    inverse = np.stack(
-        [
-            np.stack([xtx[..., 1, 1], -xtx[..., 0, 1]], axis=-1),
-            np.stack([-xtx[..., 1, 0], xtx[..., 0, 0]], axis=-1),
-        ],
-        axis=-2,
-    ) / np.where(ok, det, 1.0)[..., None, None]
-    inverse[~ok] = 0.0
+    n = len(basis)
+    # Per reading, ink·ink = B'·G_cells·B, ink·paper_all = B'·g, with B its black cells.
+    ink_ink = gram[:, 1:, 1:].reshape(n, 25) @ np.einsum("kr,lr->klr", _BLACK, _BLACK).reshape(25, -1)
+    ink_all = gram[:, 0, 1:] @ _BLACK
+    ink_paper = ink_all - ink_ink
+    paper_paper = gram[:, 0, 0][:, None] - 2.0 * ink_all + ink_ink
+    det = ink_ink * paper_paper - ink_paper * ink_paper
+    singular = np.abs(det) <= 1e-12
+    det = np.where(singular, 1.0, det)
+    by_card = (basis @ card[:, :, None])[:, :, 0]  # N x 6
+    ink_card = by_card[:, 1:] @ _BLACK
     hit = _Design(
         basis,
-        inverse,
-        ((basis @ card[:, :, None])[:, :, 0] @ _COLUMNS_FLAT).reshape(-1, len(READINGS), 2).swapaxes(0, 1),
+        (paper_paper / det, -ink_paper / det, ink_ink / det),
+        singular,
+        ink_card,
+        by_card[:, :1] - ink_card,
         (card * card).sum(axis=1),
-        ~ok,
     )
     _CACHE[key] = hit
     if len(_CACHE) > _CACHE_SIZE:
@@ -169,23 +171,24 @@ def read_blurred(
     d = _design(blur_px / cell_px, spread)
     v = np.asarray(samples, float).reshape(-1)  # 45
     k = float(surround)
-    # Per reading and nuisance, least squares of (ink, paper) on the samples less the cardboard's part:
-    # X'y from the six basis rows' products with the samples, the residual y'y - b'X'y.
+    # Per nuisance and reading, least squares of (ink, paper) on the samples less the cardboard's
+    # part: X'y from the six basis rows' products with the samples, the residual y'y - b'X'y.
     by = d.basis @ v  # N x 6
-    xty = (by @ _COLUMNS_FLAT).reshape(-1, len(READINGS), 2).transpose(1, 0, 2) - k * d.design_card
-    inv = d.inverse
-    c0 = inv[..., 0, 0] * xty[..., 0] + inv[..., 0, 1] * xty[..., 1]
-    c1 = inv[..., 1, 0] * xty[..., 0] + inv[..., 1, 1] * xty[..., 1]
+    ink_v = by[:, 1:] @ _BLACK
+    x_ink = ink_v - k * d.ink_card
+    x_paper = by[:, :1] - ink_v - k * d.paper_card
+    inv_ii, inv_ip, inv_pp = d.inverse
+    ink = inv_ii * x_ink + inv_ip * x_paper
+    paper = inv_ip * x_ink + inv_pp * x_paper
     card_v = float(v.sum()) - by[:, 0]  # the cardboard's share is 1 less the paper's
-    yy = float(v @ v) - 2.0 * k * card_v + k * k * d.card_card  # N
-    rss_all = np.maximum(yy[None, :] - c0 * xty[..., 0] - c1 * xty[..., 1], 0.0)  # R x N
+    yy = (float(v @ v) - 2.0 * k * card_v + k * k * d.card_card)[:, None]
+    rss_all = np.maximum(yy - ink * x_ink - paper * x_paper, 0.0)  # N x R
     rss_all[d.singular] = np.inf
-    at = rss_all.argmin(axis=1)
-    rss = rss_all[np.arange(len(READINGS)), at]
+    at = rss_all.argmin(axis=0)
+    rss = rss_all[at, np.arange(len(READINGS))]
     order = np.argsort(rss)
     best, second = int(order[0]), int(order[1])
-    ink, paper = c0, c1
-    contrast = float(paper[best, at[best]] - ink[best, at[best]])
+    contrast = float(paper[at[best], best] - ink[at[best], best])
     share = contrast / max(edge_contrast, 1e-6)
     if contrast <= 1e-6 or share < MIN_CONTRAST:
         return None
