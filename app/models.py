@@ -36,7 +36,10 @@ class PoseQuality(BaseModel):
     pattern_px: float = Field(description="pattern's long side in image pixels")
     pattern_area_px: float = Field(description="area of the filled pattern blob in pixels")
     cell_margins: list[float] = Field(
-        description="per cell (bit 0..4), how far its samples sit from the threshold, 0..1 of the contrast"
+        description=(
+            "per cell (bit 0..4), how far its samples sit from the threshold, 0..1 of the contrast; 0 for"
+            " a cell whose samples blur mixed, read from a blurred model of the pattern"
+        )
     )
     size_error: float | None = Field(
         default=None, description="relative difference between the measured and the expected pattern size"
