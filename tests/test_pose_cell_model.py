@@ -24,7 +24,7 @@ from app.pose.rotation import rotation_angle_deg
 from app.pose.vision import CellRead
 
 sys.path.insert(0, str(Path(__file__).parent))
-import shelf_render  # noqa: E402
+import shelf_render
 
 PX = 40  # raster pixels per cell
 MARGIN_CELLS = 2  # cardboard around the pattern, in cells
