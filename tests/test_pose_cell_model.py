@@ -169,3 +169,38 @@ def test_a_harsh_shelf_pattern_the_thesis_rule_leaves_mixed_is_posed() -> None:
     fit = next(f for f in det.fits if dims[f.dims_index] == dims[3])
     assert float(np.linalg.norm(fit.P - box.P)) < 3.0
     assert rotation_angle_deg(fit.R, box.R) < 2.0
+
+
+def test_the_layout_cache_stays_bounded_under_threads() -> None:
+    """The service's pose and upload workers are threads: many blurs and sample spacings at once
+    (88 layouts) leave at most `_CACHE_SIZE` of them, and no reading is wrong."""
+    import threading
+
+    from app.pose import cell_model
+
+    img = blurred(raster(3, True, 200, 40, 120), 0.25)
+    spreads = [0.1 + 0.02 * i for i in range(8)]
+    by_spread = {sp: samples(img, sp, shift=0.1) for sp in spreads}
+    errors: list[BaseException] = []
+    read = [0]
+
+    def work(k: int) -> None:
+        try:
+            for j in range(88):
+                m = (k * 7 + j) % 88
+                sp, sigma = spreads[m % 8], 0.15 + (m // 8) / 32  # 8 spacings x 11 blurs
+                got = read_blurred(by_spread[sp], sigma * 8.0, 8.0, sp, 120, 80)
+                if got is not None:
+                    assert (got.side, got.reversed) == (3, True)
+                    read[0] += 1
+        except BaseException as exc:  # the main thread asserts on it
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    assert read[0] > 0
+    assert len(cell_model._CACHE) <= cell_model._CACHE_SIZE < 88

@@ -17,6 +17,7 @@ reported, an unreadable pattern stays unreadable. Pure: arrays in, a reading or 
 from __future__ import annotations
 
 import math
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -101,6 +102,7 @@ class _Design:
 _BLACK = np.array([[bit == 0 for bit in bits] for _, bits, _ in READINGS], float).T  # 5 x R
 _CACHE: OrderedDict[tuple[float, float], _Design] = OrderedDict()
 _CACHE_SIZE = 32  # layouts kept, the least recently used dropped: about 0.5 MB each
+_CACHE_LOCK = threading.Lock()
 
 
 def _design(sigma_cells: float, spread: float) -> _Design:
@@ -108,10 +110,11 @@ def _design(sigma_cells: float, spread: float) -> _Design:
     cell's centre, over every nuisance; cached by both rounded (a blur to 1/32 of a cell): the
     patterns of one camera share a few."""
     key = (round(sigma_cells * 32) / 32, round(spread * 64) / 64)
-    hit = _CACHE.get(key)
-    if hit is not None:
-        _CACHE.move_to_end(key)
-        return hit
+    with _CACHE_LOCK:  # the service's pose and upload workers are threads
+        hit = _CACHE.get(key)
+        if hit is not None:
+            _CACHE.move_to_end(key)
+            return hit
     sigma0, step = max(key[0], 1e-3), key[1]
     half_l, half_s = PATTERN_LONG_CELLS / 2, PATTERN_SHORT_CELLS / 2
     inner = half_s - FRAME_CELLS
@@ -153,9 +156,10 @@ def _design(sigma_cells: float, spread: float) -> _Design:
         by_card[:, :1] - ink_card,
         (card * card).sum(axis=1),
     )
-    _CACHE[key] = hit
-    if len(_CACHE) > _CACHE_SIZE:
-        _CACHE.popitem(last=False)
+    with _CACHE_LOCK:
+        _CACHE[key] = hit
+        while len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
     return hit
 
 
