@@ -9,9 +9,10 @@ Here the same 45 samples are compared with what each of the twelve readings (six
 directions) would give them: the standard's layout (SPEC §3: paper 5.5c x 1.5c, black cells of c,
 cardboard around) blurred by the edges' measured Gaussian blur, with the paper and ink levels fitted by
 least squares and the cardboard at the level the edge profiles measured outside the frame. The best
-reading is taken only when it fits the samples to within the noise and every other reading fits them
-clearly worse (`MIN_MARGIN`, in units of the best fit's own residual variance): a wrong side is never
-reported, an unreadable pattern stays unreadable. Pure: arrays in, a reading or None out.
+reading is taken only when it fits the samples closely and every other reading fits them clearly
+worse (`MIN_MARGIN`, in units of the best fit's own residual variance); otherwise the pattern stays
+unreadable. The thresholds were set on harsh renders so that no reading there was wrong, and checked
+on others (README "Cells that blur mixes"). Pure: arrays in, a reading or None out.
 """
 
 from __future__ import annotations

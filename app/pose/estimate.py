@@ -254,6 +254,12 @@ def _cell_sample_points(spread: float) -> np.ndarray:
     return pts
 
 
+def _sample_spread(cell_px: float) -> float:
+    """How far (cells) a cell's 8 neighbour samples sit from its centre: a quarter of a cell, or one
+    pixel when a cell is under 4 pixels wide."""
+    return min(0.25, 1.0 / max(cell_px, 1e-6))
+
+
 def read_cells(
     window: Window,
     rect: Rectangle,
@@ -268,7 +274,7 @@ def read_cells(
     away when a cell is under 4 pixels wide, so that the samples stay clear of the blurred cell
     borders. Also returns where the pattern's centre is in the raw image, and the samples (5 x 9, a
     row per cell) for `app.pose.cell_model`."""
-    spread = min(0.25, 1.0 / max(cell_px, 1e-6))
+    spread = _sample_spread(cell_px)
     model = rect.model_to_plane(PATTERN_LONG_CELLS, PATTERN_SHORT_CELLS)
     raw = calibration.plane_to_raw(_cell_sample_points(spread), z, pre=model)
     at = (raw[:_CELL_SAMPLES] - (window.x0, window.y0)).astype(np.float32).reshape(1, -1, 2)
@@ -460,9 +466,13 @@ def _read_blurred(read: CellRead, samples: np.ndarray, edges: EdgePoints, cell_p
     first, last = read.bits[0], read.bits[-1]
     if first is None or last is None or first == last:
         return None
-    spread = min(0.25, 1.0 / max(cell_px, 1e-6))
     got = read_blurred(
-        samples, blur_from_spread(edges.blur_px), cell_px, spread, edges.black, edges.white - edges.black
+        samples,
+        blur_from_spread(edges.blur_px),
+        cell_px,
+        _sample_spread(cell_px),
+        edges.black,
+        edges.white - edges.black,
     )
     if got is None or any(b is not None and b != g for b, g in zip(read.bits, got.bits, strict=True)):
         return None
