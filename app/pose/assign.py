@@ -117,8 +117,13 @@ def stacks_under(
 ) -> list[dict[int, int]]:
     """Each way (group -> boxes) the given boxes may stand under box `box` when it rests at Z =
     `support` (see `stacks`)."""
+    return _at(stacks(dims_list, box, max_stack), support)
+
+
+def _at(tops: Sequence[tuple[float, dict[int, int]]], support: float) -> list[dict[int, int]]:
+    """The stacks of `tops` (as `stacks` lists them) whose top is at Z = `support`."""
     tol = 1e-6 * max(1.0, abs(support))
-    return [under for z, under in stacks(dims_list, box, max_stack) if abs(z - support) <= tol]
+    return [under for z, under in tops if abs(z - support) <= tol]
 
 
 def fit_cost(fit: Fit, side: int, dims: Dims, depth: int) -> float:
@@ -155,6 +160,9 @@ def _options(
     """Per pattern, each way it may be a box's: one fit per group (its likeliest), a stack fit once
     per way the given boxes can make its support."""
     out: list[list[_Option]] = []
+    # The stacks each box may stand on, enumerated once a frame: every stack or measured fit of that
+    # box, of every pattern, is weighed against the same list.
+    tops: dict[int, list[tuple[float, dict[int, int]]]] = {}
     for det in detections:
         seen: set[int] = set()
         opts: list[_Option] = []
@@ -167,8 +175,10 @@ def _options(
             seen.add(g)
             dims = dims_list[fit.dims_index]
             choice = Choice(det, fit)
+            if fit.support_kind in ("stack", "measured") and fit.dims_index not in tops:
+                tops[fit.dims_index] = stacks(dims_list, fit.dims_index)
             if fit.support_kind == "stack":
-                for under in stacks_under(dims_list, fit.dims_index, fit.support):
+                for under in _at(tops[fit.dims_index], fit.support):
                     opts.append(_Option(g, choice, under, fit_cost(fit, det.side, dims, sum(under.values()))))
             elif fit.support_kind == "measured":
                 # On something not given, or on one of the stacks within its tolerance (two of them
@@ -176,7 +186,7 @@ def _options(
                 opts.append(_Option(g, choice, {}, MEASURED_COST))
                 if fit.z_sigma:
                     tol = SUPPORT_SIGMAS * fit.z_sigma
-                    for z, under in stacks(dims_list, fit.dims_index):
+                    for z, under in tops[fit.dims_index]:
                         if abs(z - fit.support) <= tol:
                             gap = (fit.support - z) / fit.z_sigma
                             cost = 0.5 * gap * gap + DEPTH_PENALTY * sum(under.values())
