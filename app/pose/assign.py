@@ -132,7 +132,13 @@ def fit_cost(fit: Fit, side: int, dims: Dims, depth: int) -> float:
     its measured height costs MEASURED_COST."""
     if fit.support_kind == "measured" or fit.z_measured is None or not fit.z_sigma:
         return MEASURED_COST
-    gap = (fit.z_measured - up_height(dims, side) - fit.support) / fit.z_sigma
+    return _height_cost(fit.z_measured - up_height(dims, side), fit.support, fit.z_sigma, depth)
+
+
+def _height_cost(measured: float, support: float, sigma: float, depth: int) -> float:
+    """Half the squared distance in sigmas of a measured support from a feasible one, plus
+    DEPTH_PENALTY per box under it (`fit_cost`)."""
+    gap = (measured - support) / sigma
     return 0.5 * gap * gap + DEPTH_PENALTY * depth
 
 
@@ -188,8 +194,7 @@ def _options(
                     tol = SUPPORT_SIGMAS * fit.z_sigma
                     for z, under in tops[fit.dims_index]:
                         if abs(z - fit.support) <= tol:
-                            gap = (fit.support - z) / fit.z_sigma
-                            cost = 0.5 * gap * gap + DEPTH_PENALTY * sum(under.values())
+                            cost = _height_cost(fit.support, z, fit.z_sigma, sum(under.values()))
                             opts.append(_Option(g, choice, under, cost))
             else:
                 opts.append(_Option(g, choice, {}, fit_cost(fit, det.side, dims, 0)))
