@@ -24,7 +24,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.pose.pattern import CELL_OFFSETS, FRAME_CELLS, PATTERN_LONG_CELLS, PATTERN_SHORT_CELLS, side_bits
+from app.pose.pattern import (
+    CELL_OFFSETS,
+    FRAME_CELLS,
+    PATTERN_LONG_CELLS,
+    PATTERN_SHORT_CELLS,
+    SAMPLE_STEPS,
+    side_bits,
+)
 
 # Another reading must leave at least this many times the best fit's residual variance of squared
 # residual more, and the best fit must be this close. The variance includes the model's own misfit
@@ -37,7 +44,6 @@ MAX_RMS = 0.08  # the best fit's residual RMS, as a share of its paper-to-ink co
 # The fitted paper-to-ink contrast, at least this share of the edges' paper-to-surround one (right
 # readings: 1.7 and more; a label's grey text, 0.1-0.7).
 MIN_CONTRAST = 1.5
-_NEIGHBOURS = [(a, b) for a in (-1, 0, 1) for b in (-1, 0, 1)]  # as app.pose.estimate samples them
 # The twelve readings, as the cells' colours along the pattern's fitted direction u (cell at -2c
 # first): each side forward (bit 0 first) and reversed.
 READINGS: tuple[tuple[int, tuple[int, ...], bool], ...] = tuple(
@@ -124,10 +130,11 @@ def _design(sigma_cells: float, spread: float) -> _Design:
     )
     sigma = (sigma0 * factor)[:, None]  # N x 1
     # The layout is a product of a profile along the pattern and one across it, and the samples a
-    # grid of 15 places along by 3 across: each profile is evaluated on its own axis only.
-    along = np.array([c + a * step for c in CELL_OFFSETS for a in (-1, 0, 1)])[None, :] / scale[:, None]
+    # grid of 15 places along by 3 across (`SAMPLE_STEPS`, along-major as the cells are sampled): each
+    # profile is evaluated on its own axis only.
+    along = np.array([c + a * step for c in CELL_OFFSETS for a in SAMPLE_STEPS])[None, :] / scale[:, None]
     x = along + shift[:, None]  # N x 15
-    y = np.array([-step, 0.0, step])[None, :]  # 1 x 3
+    y = np.array([b * step for b in SAMPLE_STEPS])[None, :]  # 1 x 3
 
     def grid(xs: np.ndarray, ys: np.ndarray) -> np.ndarray:  # N x 15, N x 3 -> N x 45, as sampled
         return (xs[:, :, None] * ys[:, None, :]).reshape(len(xs), -1)

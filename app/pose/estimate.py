@@ -49,6 +49,7 @@ from app.pose.pattern import (
     CELL_OFFSETS,
     PATTERN_LONG_CELLS,
     PATTERN_SHORT_CELLS,
+    SAMPLE_STEPS,
     cell_size,
     side_from_bits,
     up_height,
@@ -236,7 +237,7 @@ def classify_cells(vals: np.ndarray, level: float, contrast: float) -> CellRead:
 
 
 _CELL_CENTRES = np.stack([CELL_OFFSETS, np.zeros(5)], 1)[:, None, :]
-_NEIGHBOURS = np.array([(a, b) for a in (-1, 0, 1) for b in (-1, 0, 1)], float)[None, :, :]
+_NEIGHBOURS = np.array([(a, b) for a in SAMPLE_STEPS for b in SAMPLE_STEPS], float)[None, :, :]
 _SAMPLE_CACHE: dict[float, np.ndarray] = {}
 _CELL_SAMPLES = 45  # 5 cells x 9 samples
 

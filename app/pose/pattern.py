@@ -17,6 +17,9 @@ PATTERN_LONG_CELLS = 5.5  # outer long side, in cells
 PATTERN_SHORT_CELLS = 1.5  # outer short side, in cells
 FRAME_CELLS = 0.25  # frame width, in cells
 CELL_OFFSETS = np.array([-2.0, -1.0, 0.0, 1.0, 2.0])  # cell centres along the read direction, in cells
+# A cell is read at its centre and its 8 neighbours (9.8): these steps (of the sample spacing) along
+# the pattern and across it, along-major: the order app.pose.estimate samples them in.
+SAMPLE_STEPS = (-1.0, 0.0, 1.0)
 
 
 @dataclass(frozen=True, slots=True)
