@@ -16,10 +16,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from app.pose.calibration import calibration_from_dict
-from app.pose.cell_model import read_blurred
+from app.pose.cell_model import better_reading, read_blurred
 from app.pose.dims import Dims
 from app.pose.estimate import _read_blurred, analyse_frame, classify_cells
-from app.pose.outline import EdgePoints
+from app.pose.outline import EdgePoints, Window
 from app.pose.rotation import rotation_angle_deg
 from app.pose.vision import CellRead
 
@@ -169,6 +169,102 @@ def test_a_harsh_shelf_pattern_the_thesis_rule_leaves_mixed_is_posed() -> None:
     fit = next(f for f in det.fits if dims[f.dims_index] == dims[3])
     assert float(np.linalg.norm(fit.P - box.P)) < 3.0
     assert rotation_angle_deg(fit.R, box.R) < 2.0
+
+
+def test_a_white_cell_blurred_under_the_level_is_caught() -> None:
+    """Side 5 (1 1 0 1 0) at a blur of half a cell: all nine samples of bit 3, the white cell between
+    two black ones, fall under the pipeline's level, every cell is decided and the rule reads side 4
+    (1 1 0 0 0); the blurred layout of side 5 fits the same samples far better."""
+    s = samples(blurred(raster(5, False, 200, 40, 120), 0.5), 0.15)
+    read = classify_cells(s, 160.0, 80.0)
+    assert read.bits == (1, 1, 0, 0, 0)
+    got = better_reading(s, read.bits, 0.5 * 8.0, 8.0, 0.15, 120, 80)
+    assert got is not None and (got.side, got.reversed) == (5, False)
+    # A sample off the frame (NaN) gives no verdict at all.
+    s[0, 0] = math.nan
+    assert better_reading(s, read.bits, 0.5 * 8.0, 8.0, 0.15, 120, 80) is None
+    assert read_blurred(s, 0.5 * 8.0, 8.0, 0.15, 120, 80) is None
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    side=st.integers(1, 6),
+    reversed_=st.booleans(),
+    sigma=st.floats(0.05, 0.6),
+    shift=st.floats(-0.3, 0.3),
+    paper=st.floats(120, 240),
+    ink=st.floats(5, 80),
+    card_share=st.floats(0.2, 0.8),
+    noise=st.floats(0.0, 20.0),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_a_right_reading_is_never_overruled(
+    side: int,
+    reversed_: bool,
+    sigma: float,
+    shift: float,
+    paper: float,
+    ink: float,
+    card_share: float,
+    noise: float,
+    seed: int,
+) -> None:
+    """The check only ever rejects: given the true cells, no other reading fits better enough."""
+    card = ink + card_share * (paper - ink)
+    s = samples(blurred(raster(side, reversed_, paper, ink, card), sigma), 0.15, shift)
+    s += np.random.default_rng(seed).normal(0.0, noise, s.shape)
+    bits = side_bits(side)[::-1] if reversed_ else side_bits(side)
+    assert better_reading(s, bits, sigma * 8.0, 8.0, 0.15, card, paper - card) is None
+
+
+def _near(scene: shelf_render.Scene, index: int, detections: list) -> list:
+    box = scene.boxes[index]
+    uv = scene.camera.project((box.P + np.array([0.0, 0.0, box.h / 2]))[None])[0]
+    return [d for d in detections if math.dist(d.image_px, uv) < 0.02 * 640]
+
+
+@pytest.mark.parametrize(("seed", "index"), [(1_910_337, 4), (1_911_321, 0), (1_900_561, 0)])
+def test_harsh_shelf_misreads_of_the_top_as_the_left_are_rejected(seed: int, index: int) -> None:
+    """Harsh shelves (training seeds of bench_uncertainty, 1x supersampling) where every cell of a
+    top face's pattern (side 5) was decided and read as side 4: now not posed at all, and said why."""
+    scene = shelf_render.shelf_scene(seed, (640, 480), harsh=True)
+    analysis = analyse_frame(
+        shelf_render.render(scene, supersample=1),
+        calibration_from_dict(scene.camera.calibration_doc()),
+        [Dims(*b.dims) for b in scene.boxes],
+    )
+    assert scene.boxes[index].side_up == 5
+    assert all(d.side == 5 for d in _near(scene, index, analysis.detections))
+    assert any("fits the blurred samples far better" in r.reason for r in analysis.rejections)
+
+
+def test_cells_past_the_blob_are_read_from_the_frame() -> None:
+    """A harsh shelf (seed 1_910_728, 1x) whose blob held only the black half of a top face's
+    pattern: the rectangle inferred from its long sides reaches past the blob's window, whose border
+    read as black, and made the pattern side 4. The cells are sampled from the frame now: side 5."""
+    scene = shelf_render.shelf_scene(1_910_728, (640, 480), harsh=True)
+    dims = [Dims(*b.dims) for b in scene.boxes]
+    analysis = analyse_frame(
+        shelf_render.render(scene, supersample=1), calibration_from_dict(scene.camera.calibration_doc()), dims
+    )
+    near = _near(scene, 1, analysis.detections)
+    assert [d.side for d in near] == [5]
+    fit = next(f for f in near[0].fits if dims[f.dims_index] == dims[1])
+    assert float(np.linalg.norm(fit.P - scene.boxes[1].P)) < 3.0
+
+
+def test_a_window_grows_within_its_frame() -> None:
+    frame = np.arange(100 * 80, dtype=np.uint8).reshape(80, 100)
+    w = Window.around(frame, (40, 30, 10, 10), margin=2)
+    assert w.covering(np.array([[40.0, 31.0], [48.0, 38.0]])) is w
+    pts = np.array([[20.5, 31.0], [48.0, 79.5]])
+    grown = w.covering(pts)
+    h, wd = grown.image.shape
+    assert grown.x0 <= min(w.x0, 20) and grown.y0 <= w.y0
+    assert grown.x0 + wd >= w.x0 + w.image.shape[1] and grown.y0 + h == 80  # clipped to the frame
+    assert np.array_equal(grown.grey, frame[grown.y0 : grown.y0 + h, grown.x0 : grown.x0 + wd])
+    # Every point but the one on the frame's last row can be interpolated inside the grown window.
+    assert grown.covering(pts[:1]) is grown
 
 
 def test_the_layout_cache_stays_bounded_under_threads() -> None:

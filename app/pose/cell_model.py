@@ -44,6 +44,11 @@ MAX_RMS = 0.08  # the best fit's residual RMS, as a share of its paper-to-ink co
 # The fitted paper-to-ink contrast, at least this share of the edges' paper-to-surround one (right
 # readings: 1.7 and more; a label's grey text, 0.1-0.7).
 MIN_CONTRAST = 1.5
+# A reading whose every cell the level decided is rejected when another fits the samples better by
+# this many of the best fit's residual variances (`better_reading`). Set on harsh shelves' training
+# seeds (900000-900599, 910000-911499): the four such misreads there exceeded it by 55-207, and none
+# of 5,850 right readings (harsh and clean) had a close-fitting other reading better by even 10.
+MIN_EXCESS = 20.0
 # The twelve readings, as the cells' colours along the pattern's fitted direction u (cell at -2c
 # first): each side forward (bit 0 first) and reversed.
 READINGS: tuple[tuple[int, tuple[int, ...], bool], ...] = tuple(
@@ -171,17 +176,12 @@ def _design(sigma_cells: float, spread: float) -> _Design:
     return hit
 
 
-def read_blurred(
-    samples: np.ndarray, blur_px: float, cell_px: float, spread: float, surround: float, edge_contrast: float
-) -> ModelRead | None:
-    """The reading of a pattern's 45 cell samples (5 cells x 9, as `app.pose.estimate.read_cells`
-    takes them, `spread` cells apart) under a Gaussian blur of `blur_px` pixels with cells of
-    `cell_px`; `surround` is the level outside the frame and `edge_contrast` the paper's rise above
-    it, as the edge profiles measured them. None unless one reading fits clearly best."""
-    if cell_px <= 0 or blur_px <= 0:
-        return None
+def _fit_readings(
+    v: np.ndarray, blur_px: float, cell_px: float, spread: float, surround: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each reading's best squared residual over the nuisances and its fitted paper-to-ink contrast
+    there (two arrays of R), for 45 finite samples `v`."""
     d = _design(blur_px / cell_px, spread)
-    v = np.asarray(samples, float).reshape(-1)  # 45
     k = float(surround)
     # Per nuisance and reading, least squares of (ink, paper) on the samples less the cardboard's
     # part: X'y from the six basis rows' products with the samples, the residual y'y - b'X'y.
@@ -197,18 +197,82 @@ def read_blurred(
     rss_all = np.maximum(yy - ink * x_ink - paper * x_paper, 0.0)  # N x R
     rss_all[d.singular] = np.inf
     at = rss_all.argmin(axis=0)
-    rss = rss_all[at, np.arange(len(READINGS))]
+    columns = np.arange(len(READINGS))
+    return rss_all[at, columns], paper[at, columns] - ink[at, columns]
+
+
+def _samples(samples: np.ndarray, blur_px: float, cell_px: float) -> np.ndarray | None:
+    v = np.asarray(samples, float).reshape(-1)  # 45
+    # A sample off the frame (NaN) would make every fit's residual NaN, and NaN fails no threshold.
+    if cell_px <= 0 or blur_px <= 0 or not np.isfinite(v).all():
+        return None
+    return v
+
+
+_SAMPLES = 45  # 5 cells x 9
+
+
+def _variance(rss: float, contrast: float) -> float:
+    """The best fit's residual variance per sample, floored at 1 % of its contrast (an exact fit)."""
+    return max(rss / (_SAMPLES - 2), (0.01 * contrast) ** 2)
+
+
+def read_blurred(
+    samples: np.ndarray, blur_px: float, cell_px: float, spread: float, surround: float, edge_contrast: float
+) -> ModelRead | None:
+    """The reading of a pattern's 45 cell samples (5 cells x 9, as `app.pose.estimate.read_cells`
+    takes them, `spread` cells apart) under a Gaussian blur of `blur_px` pixels with cells of
+    `cell_px`; `surround` is the level outside the frame and `edge_contrast` the paper's rise above
+    it, as the edge profiles measured them. None unless one reading fits clearly best."""
+    v = _samples(samples, blur_px, cell_px)
+    if v is None:
+        return None
+    rss, contrasts = _fit_readings(v, blur_px, cell_px, spread, surround)
     order = np.argsort(rss)
     best, second = int(order[0]), int(order[1])
-    contrast = float(paper[at[best], best] - ink[at[best], best])
+    contrast = float(contrasts[best])
     share = contrast / max(edge_contrast, 1e-6)
     if contrast <= 1e-6 or share < MIN_CONTRAST:
         return None
-    dof = v.size - 2
-    variance = max(float(rss[best]) / dof, (0.01 * contrast) ** 2)
-    rms = math.sqrt(float(rss[best]) / dof) / contrast
-    margin = (float(rss[second]) - float(rss[best])) / variance
+    rms = math.sqrt(float(rss[best]) / (_SAMPLES - 2)) / contrast
+    margin = (float(rss[second]) - float(rss[best])) / _variance(float(rss[best]), contrast)
     if rms > MAX_RMS or margin < MIN_MARGIN:
         return None
     side, bits, rev = READINGS[best]
     return ModelRead(bits, side, rev, margin, rms, share)
+
+
+def better_reading(
+    samples: np.ndarray,
+    bits: tuple[int, ...],
+    blur_px: float,
+    cell_px: float,
+    spread: float,
+    surround: float,
+    edge_contrast: float,
+) -> ModelRead | None:
+    """Another reading that fits the samples closely (`MAX_RMS`, `MIN_CONTRAST`, as `read_blurred`
+    asks) and better than `bits` (the cells' colours along u, every cell decided) by at least
+    `MIN_EXCESS` of its residual variance; None when there is none. Blur can pull a white cell
+    between two black ones under the level at all nine of its samples, so that the thesis' rule
+    decides every cell and reads another side (on harsh shelves: the top, 1 1 0 1 0, as the left,
+    1 1 0 0 0); the blurred layout of the true side still fits those samples far better. The
+    returned reading's `margin` is that excess."""
+    v = _samples(samples, blur_px, cell_px)
+    if v is None:
+        return None
+    own = next((i for i, (_, b, _) in enumerate(READINGS) if b == tuple(bits)), None)
+    if own is None:
+        return None
+    rss, contrasts = _fit_readings(v, blur_px, cell_px, spread, surround)
+    best = int(np.argmin(rss))
+    contrast = float(contrasts[best])
+    if best == own or contrast <= 1e-6 or contrast / max(edge_contrast, 1e-6) < MIN_CONTRAST:
+        return None
+    variance = _variance(float(rss[best]), contrast)
+    rms = math.sqrt(float(rss[best]) / (_SAMPLES - 2)) / contrast
+    excess = (float(rss[own]) - float(rss[best])) / variance
+    if rms > MAX_RMS or excess < MIN_EXCESS:
+        return None
+    side, best_bits, rev = READINGS[best]
+    return ModelRead(best_bits, side, rev, excess, rms, contrast / max(edge_contrast, 1e-6))

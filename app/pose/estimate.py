@@ -25,7 +25,7 @@ import numpy as np
 from app.models import DimsModel, Pose, PoseCandidate, PoseQuality, PoseUncertainty
 from app.pose.blurred import InferredRectangle, blurred_candidates, fit_rectangle_one_short_side
 from app.pose.calibration import Calibration, CalibrationError
-from app.pose.cell_model import read_blurred
+from app.pose.cell_model import better_reading, read_blurred
 from app.pose.dims import Dims
 from app.pose.isolate import (
     expected_cell_px,
@@ -278,8 +278,12 @@ def read_cells(
     spread = _sample_spread(cell_px)
     model = rect.model_to_plane(PATTERN_LONG_CELLS, PATTERN_SHORT_CELLS)
     raw = calibration.plane_to_raw(_cell_sample_points(spread), z, pre=model)
+    window = window.covering(raw[:_CELL_SAMPLES])
     at = (raw[:_CELL_SAMPLES] - (window.x0, window.y0)).astype(np.float32).reshape(1, -1, 2)
-    vals = cv2.remap(window.image, at, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    # A sample off the frame is unknown (NaN: its cell is neither all white nor all black), not black.
+    vals = cv2.remap(
+        window.image, at, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=math.nan
+    )
     cx, cy = raw[_CELL_SAMPLES].tolist()
     samples = vals.reshape(5, -1)
     return classify_cells(samples, level, contrast), (cx, cy), samples
@@ -336,6 +340,7 @@ def _pose_pinhole(
     )
     oriented = read.oriented()
     side = side_from_bits(oriented[0]) if oriented else None
+    by_level = side is not None  # every cell decided by the level, not by the model below
     if (oriented is None or side is None) and isinstance(rect, InferredRectangle):
         # Blur may have mixed a cell that the blurred model of the standard still reads; only where the
         # frame was blurred past its pattern's frame (the rectangle inferred from its long sides). On
@@ -348,6 +353,11 @@ def _pose_pinhole(
             side = side_from_bits(oriented[0]) if oriented else None
     if oriented is None or side is None:
         return f"cells unreadable {read.bits}"
+    if by_level and edges.blur_px > BLURRED_PASS_FROM_PX:
+        # Blur can also pull a white cell under the level at all its samples: a read decided, and wrong.
+        other = _better_reading(read, samples, edges, cell_px)
+        if other is not None:
+            return f"side {side} by the level, but side {other} fits the blurred samples far better"
     bits, reversed_, margins = oriented
     rect = _without_thin_frame_bias(rect, plane, edges, read, bits, reversed_, roll, pattern_px)
     aspect_err = abs((rect.length / rect.width) / (PATTERN_LONG_CELLS / PATTERN_SHORT_CELLS) - 1)
@@ -481,6 +491,21 @@ def _read_blurred(read: CellRead, samples: np.ndarray, edges: EdgePoints, cell_p
     margins = tuple(m if b == g else 0.0 for m, b, g in zip(read.margins, read.bits, got.bits, strict=True))
     levels = tuple(lo if g != 0 else hi for lo, hi, g in zip(lows, highs, got.bits, strict=True))
     return CellRead(got.bits, margins, levels)
+
+
+def _better_reading(read: CellRead, samples: np.ndarray, edges: EdgePoints, cell_px: float) -> int | None:
+    """The side that `app.pose.cell_model.better_reading` finds in the samples of a read whose every
+    cell the level decided, where blur may have pulled a white cell under it; None when the read stands."""
+    got = better_reading(
+        samples,
+        tuple(b for b in read.bits if b is not None),
+        blur_from_spread(edges.blur_px),
+        cell_px,
+        _sample_spread(cell_px),
+        edges.black,
+        edges.white - edges.black,
+    )
+    return None if got is None else got.side
 
 
 def _without_thin_frame_bias(

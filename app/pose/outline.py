@@ -48,6 +48,7 @@ class Window:
     x0: int
     y0: int
     grey: np.ndarray  # the same window, uint8
+    frame: np.ndarray | None = None  # the whole frame (uint8) it was cut from, to grow it
 
     @classmethod
     def around(cls, grey: np.ndarray, bbox: tuple[int, int, int, int], margin: int) -> Window:
@@ -55,7 +56,23 @@ class Window:
         x0, y0 = max(x - margin, 0), max(y - margin, 0)
         x1, y1 = min(x + w + margin, grey.shape[1]), min(y + h + margin, grey.shape[0])
         window = grey[y0:y1, x0:x1]
-        return cls(window.astype(np.float32), x0, y0, window)
+        return cls(window.astype(np.float32), x0, y0, window, grey)
+
+    def covering(self, points: np.ndarray, margin: int = 2) -> Window:
+        """This window, or one grown within the frame to hold `points` (raw pixels, N x 2): a
+        rectangle inferred from its long sides (`app.pose.blurred`) or fitted beyond a blob that held
+        part of its pattern reaches past the blob's window, and a sample there must read the frame,
+        not the window's border."""
+        lo = points.min(axis=0).tolist()
+        hi = points.max(axis=0).tolist()
+        h, w = self.image.shape
+        if self.frame is None or (
+            lo[0] >= self.x0 and lo[1] >= self.y0 and hi[0] <= self.x0 + w - 2 and hi[1] <= self.y0 + h - 2
+        ):
+            return self
+        x0, y0 = min(self.x0, math.floor(lo[0])), min(self.y0, math.floor(lo[1]))
+        x1, y1 = max(self.x0 + w, math.ceil(hi[0]) + 1), max(self.y0 + h, math.ceil(hi[1]) + 1)
+        return Window.around(self.frame, (x0, y0, x1 - x0, y1 - y0), margin)
 
 
 def initial_quad(cand: Candidate) -> tuple[np.ndarray, float]:
