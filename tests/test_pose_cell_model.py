@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from app.pose.calibration import calibration_from_dict
 from app.pose.cell_model import better_reading, read_blurred
 from app.pose.dims import Dims
-from app.pose.estimate import _read_blurred, analyse_frame, classify_cells
+from app.pose.estimate import _off_own_levels, _read_blurred, analyse_frame, classify_cells
 from app.pose.outline import EdgePoints, Window
 from app.pose.rotation import rotation_angle_deg
 from app.pose.vision import CellRead
@@ -236,6 +236,35 @@ def test_harsh_shelf_misreads_of_the_top_as_the_left_are_rejected(seed: int, ind
     assert scene.boxes[index].side_up == 5
     assert all(d.side == 5 for d in _near(scene, index, analysis.detections))
     assert any("fits the blurred samples far better" in r.reason for r in analysis.rejections)
+
+
+def test_a_cell_at_the_cardboard_s_grey_is_neither_ink_nor_paper() -> None:
+    """The level lies half-way from the surround to the paper: on light cardboard (150) a cell at
+    cardboard grey reads black at the level (175) though it is far lighter than the ink (40)."""
+    paper, ink, card = 200.0, 40.0, 150.0
+    s = np.array([[paper] * 9, [paper] * 9, [ink] * 9, [paper] * 9, [ink] * 9])
+    read = classify_cells(s, (card + paper) / 2, paper - card)
+    assert read.bits == (1, 1, 0, 1, 0) and not _off_own_levels(read, s)
+    s[3] = card + 5.0  # the white cell between the two black ones, blurred down to the cardboard
+    read = classify_cells(s, (card + paper) / 2, paper - card)
+    assert read.bits == (1, 1, 0, 0, 0) and _off_own_levels(read, s)
+    s[3] = (ink + paper) / 2 - 10.0  # darker than half-way to the ink: black, as far as it can tell
+    assert not _off_own_levels(classify_cells(s, (card + paper) / 2, paper - card), s)
+
+
+@pytest.mark.parametrize(("seed", "index"), [(1_300_395, 1), (1_301_961, 1)])
+def test_harsh_shelf_cells_across_their_own_mid_level_are_rejected(seed: int, index: int) -> None:
+    """Harsh shelves (bench_uncertainty's sweep seeds 300000.., 1x) where the level decided every cell
+    and misread one, at the cardboard's grey: side 3 as 2, side 5 as 4. Now not posed, and said why."""
+    scene = shelf_render.shelf_scene(seed, (640, 480), harsh=True)
+    analysis = analyse_frame(
+        shelf_render.render(scene, supersample=1),
+        calibration_from_dict(scene.camera.calibration_doc()),
+        [Dims(*b.dims) for b in scene.boxes],
+    )
+    side = scene.boxes[index].side_up
+    assert all(d.side == side for d in _near(scene, index, analysis.detections))
+    assert any("its own ink-to-paper mid-level" in r.reason for r in analysis.rejections)
 
 
 def test_cells_past_the_blob_are_read_from_the_frame() -> None:

@@ -354,7 +354,10 @@ def _pose_pinhole(
     if oriented is None or side is None:
         return f"cells unreadable {read.bits}"
     if by_level and edges.blur_px > BLURRED_PASS_FROM_PX:
-        # Blur can also pull a white cell under the level at all its samples: a read decided, and wrong.
+        # Blur can also decide every cell, and wrongly: a white cell pulled under the level at all its
+        # samples, or the samples slid off a black end blurred into the cardboard.
+        if _off_own_levels(read, samples):
+            return f"side {side} by the level, but a cell lies across its own ink-to-paper mid-level"
         other = _better_reading(read, samples, edges, cell_px)
         if other is not None:
             return f"side {side} by the level, but side {other} fits the blurred samples far better"
@@ -491,6 +494,21 @@ def _read_blurred(read: CellRead, samples: np.ndarray, edges: EdgePoints, cell_p
     margins = tuple(m if b == g else 0.0 for m, b, g in zip(read.margins, read.bits, got.bits, strict=True))
     levels = tuple(lo if g != 0 else hi for lo, hi, g in zip(lows, highs, got.bits, strict=True))
     return CellRead(got.bits, margins, levels)
+
+
+def _off_own_levels(read: CellRead, samples: np.ndarray) -> bool:
+    """Whether a cell the level called black is lighter at all nine samples than half-way between
+    the pattern's darkest and brightest cells (their medians), or one called white darker. The level
+    lies half-way from the surround to the paper; on light cardboard a cell at the cardboard's grey,
+    neither ink nor paper (a white cell that blur pulled down between black ones, the samples slid off
+    a black end blurred into the cardboard), passes for black."""
+    medians = np.median(samples, axis=1)
+    mid = 0.5 * (float(medians.min()) + float(medians.max()))
+    lows, highs = samples.min(axis=1).tolist(), samples.max(axis=1).tolist()
+    return any(
+        (bit == 0 and lo > mid) or (bit == 1 and hi <= mid)
+        for bit, lo, hi in zip(read.bits, lows, highs, strict=True)
+    )
 
 
 def _better_reading(read: CellRead, samples: np.ndarray, edges: EdgePoints, cell_px: float) -> int | None:
