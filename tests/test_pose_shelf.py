@@ -254,6 +254,22 @@ def test_a_box_whose_pattern_is_not_seen_does_not_take_another_s(seed, box, owne
     assert any(c.detection is theirs for c in decided[owner].candidates)
 
 
+def test_a_blob_whose_size_says_nothing_is_no_box_s_pattern():
+    # bench_uncertainty's harsh sweep seed 300847 (1x): a blob 16 px long beside box 0's pattern read
+    # as side 4, its length inferred from a width of a few pixels; its size put it 1.3 m below the
+    # floor, give or take 0.6 m, and so fitted box 0 on the surface within 3 sigmas: box 0 was `ok`
+    # there, 58 mm from its place, on the wrong side. A fit 54 % off the standard's size at its height
+    # is no fit.
+    scene = shelf_scene(1_300_847, VGA, harsh=True)
+    image = render(scene, supersample=1)
+    cal = calibration_from_dict(scene.camera.calibration_doc())
+    dims = [Dims(*b.dims) for b in scene.boxes]
+    analysis = analyse_frame(image, cal, dims)
+    _own_or_not_ok(scene, assign_by_dimensions(analysis.detections, dims), VGA)
+    assert any("size off by" in r.reason for r in analysis.rejections)
+    assert all(f.size_error <= 0.3 for d in analysis.detections for f in d.fits)
+
+
 def hidden_base_scene() -> Scene:
     """A base whose up face the box on it covers, and a box apart. The top box's pattern, at 150 +
     100 mm, has the size the base's own side-1 pattern would have on the surface (27.3 mm cells 950 mm
@@ -281,7 +297,6 @@ def test_the_hidden_base_of_a_stack_is_not_given_the_top_box_s_pattern():
     assert on_base.support_kind == "stack" and on_base.support == pytest.approx(150.0)
     assert np.linalg.norm(on_base.P - top.P) < 1.0
     assert decided[2].status == "ok"
-
 
 
 def test_the_shelf_policy_does_not_give_a_hidden_base_its_top_box_s_pattern():

@@ -82,6 +82,10 @@ METHODS = ("pinhole", "thesis")
 # A pattern whose size on its supposed plane differs from the standard by more than this is not the up
 # face of that box: usually another face's pattern seen at a slant, or a box of other dimensions.
 MAX_SIZE_ERROR = 0.2
+# The same at the height a fit puts the face (snapped, or measured with its sigma): a size known so
+# loosely that a support 3 sigmas off still explains it (a blob a few pixels wide whose length is
+# inferred from its width) says nothing of which box it is, yet would fit every one on the surface.
+MAX_SNAPPED_SIZE_ERROR = 1.5 * MAX_SIZE_ERROR
 # Opposite sides of a pattern on a level face are parallel on its plane to a fraction of a degree;
 # a vertical face's pattern back-projected onto a level plane converges toward the camera's foot point.
 MAX_SKEW_DEG = 7.0
@@ -403,6 +407,7 @@ def _pose_pinhole(
     if not fits:
         return f"side {side}: size fits none of the boxes at a feasible height (not a box's up face)"
     out: list[Fit] = []
+    off_size: list[float] = []
     scaling = calibration.plane_scaling(_FIT_PLANE_Z, _FIT_PLANE_Z)  # the camera's foot, for the lever
     for fit in fits:
         dims = dims_list[fit.dims_index]
@@ -419,6 +424,9 @@ def _pose_pinhole(
         phi = math.degrees(math.atan2(uy, ux)) % 360.0
         fit.phi_deg = phi
         fit.size_error = size_error(at_h.length, at_h.width, cell_size(dims, side))
+        if fit.size_error > MAX_SNAPPED_SIZE_ERROR:
+            off_size.append(fit.size_error)
+            continue
         fit.P = np.array([at_h.centre[0], at_h.centre[1], fit.support + h / 2.0])
         fit.R = rotation_for(side, math.radians(phi))
         lever = 0.0
@@ -445,6 +453,8 @@ def _pose_pinhole(
         h_sigma = (fit.z_sigma or 0.0) if fit.support_kind == "measured" else 0.0
         fit.uncertainty = pinhole_uncertainty(fit.evidence, calibration, h_sigma, fit.snap_95)
         out.append(fit)
+    if not out and off_size:
+        return f"side {side}: size off by {min(off_size):.0%} at every fitting height (not a box's up face)"
     if not out:
         return "outline not found to sub-pixel"
     best = out[0]
@@ -834,7 +844,7 @@ def _pose_thesis(
             best = (i, float(err), pl)
     assert best is not None
     idx, size_err, pl = best
-    if size_err > MAX_SIZE_ERROR * 1.5:
+    if size_err > MAX_SNAPPED_SIZE_ERROR:
         return f"side {side}: size off by {size_err:.0%} (not this box's up face)"
     dims = dims_list[idx]
     axis = pl[2] - pl[1]
