@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -88,8 +89,33 @@ def test_the_blur_it_reads_through_mixes_cells_for_the_thesis_rule() -> None:
     assert mixed >= 4
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(
+@dataclass(frozen=True)
+class Render:
+    """One pattern drawn, blurred (`sigma` cells), sampled `shift` cells off and made noisy."""
+
+    side: int
+    reversed_: bool
+    sigma: float
+    shift: float
+    paper: float
+    ink: float
+    card_share: float  # the cardboard's grey, as a share of the way from the ink to the paper
+    noise: float
+    seed: int
+
+    @property
+    def card(self) -> float:
+        return self.ink + self.card_share * (self.paper - self.ink)
+
+    def samples(self) -> np.ndarray:
+        img = raster(self.side, self.reversed_, self.paper, self.ink, self.card)
+        s = samples(blurred(img, self.sigma), 0.15, self.shift)
+        return s + np.random.default_rng(self.seed).normal(0.0, self.noise, s.shape)
+
+
+# Blur up to 0.6 cells, any shift within 0.3 cells, levels and noise up to 20 grey levels.
+RENDERS = st.builds(
+    Render,
     side=st.integers(1, 6),
     reversed_=st.booleans(),
     sigma=st.floats(0.05, 0.6),
@@ -100,25 +126,15 @@ def test_the_blur_it_reads_through_mixes_cells_for_the_thesis_rule() -> None:
     noise=st.floats(0.0, 20.0),
     seed=st.integers(0, 2**31 - 1),
 )
-def test_never_a_wrong_reading(
-    side: int,
-    reversed_: bool,
-    sigma: float,
-    shift: float,
-    paper: float,
-    ink: float,
-    card_share: float,
-    noise: float,
-    seed: int,
-) -> None:
-    """Whatever the blur (up to 0.6 cells), shift, levels and noise (up to 20 grey levels): the right
-    side and direction, or nothing."""
-    card = ink + card_share * (paper - ink)
-    s = samples(blurred(raster(side, reversed_, paper, ink, card), sigma), 0.15, shift)
-    s += np.random.default_rng(seed).normal(0.0, noise, s.shape)
-    got = read_blurred(s, sigma * 8.0, 8.0, 0.15, card, paper - card)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(r=RENDERS)
+def test_never_a_wrong_reading(r: Render) -> None:
+    """Whatever the render: the right side and direction, or nothing."""
+    got = read_blurred(r.samples(), r.sigma * 8.0, 8.0, 0.15, r.card, r.paper - r.card)
     if got is not None:
-        assert (got.side, got.reversed) == (side, reversed_)
+        assert (got.side, got.reversed) == (r.side, r.reversed_)
 
 
 def test_no_pattern_no_reading() -> None:
@@ -187,34 +203,11 @@ def test_a_white_cell_blurred_under_the_level_is_caught() -> None:
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(
-    side=st.integers(1, 6),
-    reversed_=st.booleans(),
-    sigma=st.floats(0.05, 0.6),
-    shift=st.floats(-0.3, 0.3),
-    paper=st.floats(120, 240),
-    ink=st.floats(5, 80),
-    card_share=st.floats(0.2, 0.8),
-    noise=st.floats(0.0, 20.0),
-    seed=st.integers(0, 2**31 - 1),
-)
-def test_a_right_reading_is_never_overruled(
-    side: int,
-    reversed_: bool,
-    sigma: float,
-    shift: float,
-    paper: float,
-    ink: float,
-    card_share: float,
-    noise: float,
-    seed: int,
-) -> None:
+@given(r=RENDERS)
+def test_a_right_reading_is_never_overruled(r: Render) -> None:
     """The check only ever rejects: given the true cells, no other reading fits better enough."""
-    card = ink + card_share * (paper - ink)
-    s = samples(blurred(raster(side, reversed_, paper, ink, card), sigma), 0.15, shift)
-    s += np.random.default_rng(seed).normal(0.0, noise, s.shape)
-    bits = side_bits(side)[::-1] if reversed_ else side_bits(side)
-    assert better_reading(s, bits, sigma * 8.0, 8.0, 0.15, card, paper - card) is None
+    bits = side_bits(r.side)[::-1] if r.reversed_ else side_bits(r.side)
+    assert better_reading(r.samples(), bits, r.sigma * 8.0, 8.0, 0.15, r.card, r.paper - r.card) is None
 
 
 def _near(scene: shelf_render.Scene, index: int, detections: list) -> list:
