@@ -279,6 +279,7 @@ def test_a_window_grows_within_its_frame() -> None:
     frame = np.arange(100 * 80, dtype=np.uint8).reshape(80, 100)
     w = Window.around(frame, (40, 30, 10, 10), margin=2)
     assert w.covering(np.array([[40.0, 31.0], [48.0, 38.0]])) is w
+    assert w.covering(np.array([[math.nan, 31.0], [48.0, 1e12]])) is w  # no point to hold
     pts = np.array([[20.5, 31.0], [48.0, 79.5]])
     grown = w.covering(pts)
     h, wd = grown.image.shape

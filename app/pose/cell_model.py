@@ -47,7 +47,8 @@ MIN_CONTRAST = 1.5
 # A reading whose every cell the level decided is rejected when another fits the samples better by
 # this many of the best fit's residual variances (`better_reading`). Set on harsh shelves' training
 # seeds (900000-900599, 910000-911499): the four such misreads there exceeded it by 55-207, and none
-# of 5,850 right readings (harsh and clean) had a close-fitting other reading better by even 10.
+# of the 5,853 right readings there (nor of 994 on clean shelves) had a close-fitting other reading
+# better by even 10.
 MIN_EXCESS = 20.0
 # The twelve readings, as the cells' colours along the pattern's fitted direction u (cell at -2c
 # first): each side forward (bit 0 first) and reversed.

@@ -66,7 +66,7 @@ class Window:
         lo = points.min(axis=0).tolist()
         hi = points.max(axis=0).tolist()
         h, w = self.image.shape
-        if self.frame is None or (
+        if self.frame is None or not np.isfinite(lo + hi).all() or (
             lo[0] >= self.x0 and lo[1] >= self.y0 and hi[0] <= self.x0 + w - 2 and hi[1] <= self.y0 + h - 2
         ):
             return self
