@@ -512,9 +512,10 @@ def _off_own_levels(read: CellRead, samples: np.ndarray) -> bool:
     lies half-way from the surround to the paper; on light cardboard a cell at the cardboard's grey,
     neither ink nor paper (a white cell that blur pulled down between black ones, the samples slid off
     a black end blurred into the cardboard), passes for black."""
-    medians = np.median(samples, axis=1)
-    mid = 0.5 * (float(medians.min()) + float(medians.max()))
-    lows, highs = samples.min(axis=1).tolist(), samples.max(axis=1).tolist()
+    ordered = np.sort(samples, axis=1)  # nine a row: np.median costs eight times as much here
+    medians = ordered[:, ordered.shape[1] // 2].tolist()
+    mid = 0.5 * (min(medians) + max(medians))
+    lows, highs = ordered[:, 0].tolist(), ordered[:, -1].tolist()
     return any(
         (bit == 0 and lo > mid) or (bit == 1 and hi <= mid)
         for bit, lo, hi in zip(read.bits, lows, highs, strict=True)
