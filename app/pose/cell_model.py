@@ -218,6 +218,16 @@ def _variance(rss: float, contrast: float) -> float:
     return max(rss / (_SAMPLES - 2), (0.01 * contrast) ** 2)
 
 
+def _close_fit(rss: float, contrast: float, edge_contrast: float) -> tuple[float, float] | None:
+    """(residual RMS as a share of the fit's paper-to-ink contrast, that contrast as a share of the
+    edges' one) for a fit close enough to take (`MAX_RMS`, `MIN_CONTRAST`); else None."""
+    share = contrast / max(edge_contrast, 1e-6)
+    if contrast <= 1e-6 or share < MIN_CONTRAST:
+        return None
+    rms = math.sqrt(rss / (_SAMPLES - 2)) / contrast
+    return None if rms > MAX_RMS else (rms, share)
+
+
 def read_blurred(
     samples: np.ndarray, blur_px: float, cell_px: float, spread: float, surround: float, edge_contrast: float
 ) -> ModelRead | None:
@@ -232,15 +242,14 @@ def read_blurred(
     order = np.argsort(rss)
     best, second = int(order[0]), int(order[1])
     contrast = float(contrasts[best])
-    share = contrast / max(edge_contrast, 1e-6)
-    if contrast <= 1e-6 or share < MIN_CONTRAST:
+    close = _close_fit(float(rss[best]), contrast, edge_contrast)
+    if close is None:
         return None
-    rms = math.sqrt(float(rss[best]) / (_SAMPLES - 2)) / contrast
     margin = (float(rss[second]) - float(rss[best])) / _variance(float(rss[best]), contrast)
-    if rms > MAX_RMS or margin < MIN_MARGIN:
+    if margin < MIN_MARGIN:
         return None
     side, bits, rev = READINGS[best]
-    return ModelRead(bits, side, rev, margin, rms, share)
+    return ModelRead(bits, side, rev, margin, *close)
 
 
 def better_reading(
@@ -268,12 +277,11 @@ def better_reading(
     rss, contrasts = _fit_readings(v, blur_px, cell_px, spread, surround)
     best = int(np.argmin(rss))
     contrast = float(contrasts[best])
-    if best == own or contrast <= 1e-6 or contrast / max(edge_contrast, 1e-6) < MIN_CONTRAST:
+    close = None if best == own else _close_fit(float(rss[best]), contrast, edge_contrast)
+    if close is None:
         return None
-    variance = _variance(float(rss[best]), contrast)
-    rms = math.sqrt(float(rss[best]) / (_SAMPLES - 2)) / contrast
-    excess = (float(rss[own]) - float(rss[best])) / variance
-    if rms > MAX_RMS or excess < MIN_EXCESS:
+    excess = (float(rss[own]) - float(rss[best])) / _variance(float(rss[best]), contrast)
+    if excess < MIN_EXCESS:
         return None
     side, best_bits, rev = READINGS[best]
-    return ModelRead(best_bits, side, rev, excess, rms, contrast / max(edge_contrast, 1e-6))
+    return ModelRead(best_bits, side, rev, excess, *close)

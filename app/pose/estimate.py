@@ -490,14 +490,7 @@ def _read_blurred(read: CellRead, samples: np.ndarray, edges: EdgePoints, cell_p
     first, last = read.bits[0], read.bits[-1]
     if first is None or last is None or first == last:
         return None
-    got = read_blurred(
-        samples,
-        blur_from_spread(edges.blur_px),
-        cell_px,
-        _sample_spread(cell_px),
-        edges.black,
-        edges.white - edges.black,
-    )
+    got = read_blurred(samples, *_model_view(edges, cell_px))
     if got is None or any(b is not None and b != g for b, g in zip(read.bits, got.bits, strict=True)):
         return None
     lows, highs = samples.min(axis=1).tolist(), samples.max(axis=1).tolist()
@@ -525,16 +518,21 @@ def _off_own_levels(read: CellRead, samples: np.ndarray) -> bool:
 def _better_reading(read: CellRead, samples: np.ndarray, edges: EdgePoints, cell_px: float) -> int | None:
     """The side that `app.pose.cell_model.better_reading` finds in the samples of a read whose every
     cell the level decided, where blur may have pulled a white cell under it; None when the read stands."""
-    got = better_reading(
-        samples,
-        tuple(b for b in read.bits if b is not None),
+    got = better_reading(samples, tuple(b for b in read.bits if b is not None), *_model_view(edges, cell_px))
+    return None if got is None else got.side
+
+
+def _model_view(edges: EdgePoints, cell_px: float) -> tuple[float, float, float, float, float]:
+    """What `app.pose.cell_model` needs besides the samples: the blur, the cell size, the samples'
+    spacing, and the surround's level and the paper's rise above it, as the edge profiles measured
+    them."""
+    return (
         blur_from_spread(edges.blur_px),
         cell_px,
         _sample_spread(cell_px),
         edges.black,
         edges.white - edges.black,
     )
-    return None if got is None else got.side
 
 
 def _without_thin_frame_bias(
