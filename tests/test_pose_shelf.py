@@ -346,6 +346,26 @@ def test_stacked_box_height_snaps_to_the_top_of_the_box_under_it():
     assert flat.quality["support"] == "surface" and flat.P[2] == pytest.approx(110.0)
 
 
+@pytest.mark.parametrize(("seed", "box"), [(1_900_122, 5), (1_900_138, 3), (1_900_285, 2)])
+def test_a_stretched_outline_does_not_lift_a_stacked_box_onto_a_higher_stack(seed, box):
+    # Training shelves of bench_uncertainty (1x): a label or tape touching the white frame stretched
+    # the outline (aspect error 3.8-4.2 %), its size read about 1 % large, and the face 11-14 mm
+    # higher than it is; the box snapped to a stack 5-14 mm above its own. The size is now taken
+    # smaller by STRETCH_PER_ASPECT of the aspect error on a sharp image.
+    scene = shelf_scene(seed, VGA)
+    image = render(scene, supersample=1)
+    cal = calibration_from_dict(scene.camera.calibration_doc())
+    dims = [Dims(*b.dims) for b in scene.boxes]
+    analysis = analyse_frame(image, cal, dims)
+    truth = scene.boxes[box]
+    (det,) = matches(scene, analysis, box)
+    assert det.side == truth.side_up and float(det.quality["aspect_error"]) > 0.03
+    (fit,) = [f for f in det.fits if dims[f.dims_index] == dims[box]][:1]
+    face = float(truth.P[2] + truth.h / 2)
+    assert fit.support_kind == "stack" and fit.support == pytest.approx(face - truth.h, abs=1e-3)
+    assert fit.z_measured is not None and abs(fit.z_measured - face) < 4.0
+
+
 def test_a_box_on_something_unknown_is_reported_at_its_measured_height():
     # On a 70 mm pallet that is not one of the given boxes: neither the surface nor a stack.
     box = Box((240.0, 180.0, 120.0), 1, 30.0, 450.0, 320.0, support=70.0)

@@ -102,6 +102,14 @@ BLURRED_PASS_FROM_PX = 0.75
 SUPPORT_MARGIN = 1.0
 SUPPORT_SIGMAS = 3.0  # a feasible support this many standard uncertainties from the measured one snaps
 EDGE_BIAS_PX = 0.3  # per side: the blur bias of a thin white frame, which no averaging removes
+# On a sharp image a label or tape touching the white frame extends the outline on one side: the
+# pattern's size (length plus width) then reads larger by about this share of its aspect error, and
+# its face that much nearer the camera. Measured on training shelves (seeds 1900000-1900299, 640x480,
+# 993 visible up faces): the height's error over aspect error x distance has a median of 0.32-0.34 at
+# aspect errors of 0.5-6 % (quartiles 0.22-0.44), where a side stretched alone would give 0.21 (the
+# width) to 0.79 (the length). Under heavy blur the size's error does not follow the aspect (its own
+# blur bias dominates, `_blur_bias_px`), so it is not applied there.
+STRETCH_PER_ASPECT = 0.3
 DEPTH_PENALTY = 2.0  # a fit's score: its distance in standard uncertainties, plus this per box under it
 FIT_MARGIN = 1.0  # fits scoring more than this above the best one are listed as `unlikely`
 MAX_STACK = 2  # boxes under a box, at most, when feasible supports are enumerated
@@ -664,6 +672,8 @@ def _fits_by_size(
     elif bias_px > 0:
         rel_sigma = math.hypot(2.0 * side_sigma, 4.0 * bias_px) / sum_px
         shrink = 1.0 - 4.0 * BLUR_BIAS_MEAN * bias_px / sum_px
+    else:
+        shrink = 1.0 / (1.0 + STRETCH_PER_ASPECT * aspect_err)
     fits: list[Fit] = []
     measured: list[Fit] = []
     # An unknown support (a pallet, a box not given) is believed up to the height of a pile of every
