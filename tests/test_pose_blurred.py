@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from shelf_render import Box, Look, Scene, fully_visible, shelf_scene
+from shelf_render import Box, Look, Scene, fully_visible, render, shelf_scene
 from test_pose_shelf import analyse, camera, matches
 
 from app.pose.blurred import (
@@ -21,8 +21,18 @@ from app.pose.blurred import (
     fit_rectangle_one_short_side,
     paper_or_ink,
 )
+from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
-from app.pose.estimate import _cell_sizes, _supports_cached
+from app.pose.estimate import (
+    BLUR_BIAS_FROM_PX,
+    BLUR_SHIFT_KNOTS,
+    INFERRED_BLUR_SHIFT_PX,
+    _blur_bias_px,
+    _blur_shift_px,
+    _cell_sizes,
+    _supports_cached,
+    analyse_frame,
+)
 from app.pose.isolate import find_candidates_bounded, local_binary
 from app.pose.outline import fit_rectangle
 from app.pose.rotation import rotation_angle_deg
@@ -161,6 +171,41 @@ def test_a_blurred_height_never_snaps_to_the_wrong_support(seed):
             else:
                 assert fit.support == pytest.approx(box.support, abs=1e-6), (i, fit.support_kind)
     assert stacked >= 1  # each of these seeds has a stacked box posed (it was snapped wrong before)
+
+
+def test_the_blurred_outline_s_mean_shift_follows_its_knots():
+    assert _blur_shift_px(BLUR_BIAS_FROM_PX) == _blur_bias_px(BLUR_BIAS_FROM_PX) == 0.0  # sharp: none
+    assert _blur_shift_px(0.5, inferred=True) == 0.0
+    for x, y in BLUR_SHIFT_KNOTS:
+        if x > BLUR_BIAS_FROM_PX:
+            assert _blur_shift_px(x) == pytest.approx(y)
+    (x0, y0), (x1, y1) = BLUR_SHIFT_KNOTS[-2:]
+    assert _blur_shift_px((x0 + x1) / 2) == pytest.approx((y0 + y1) / 2)
+    assert _blur_shift_px(3.0) == BLUR_SHIFT_KNOTS[-1][1]  # flat beyond the last knot
+    assert _blur_shift_px(1.1, inferred=True) == _blur_shift_px(2.0, inferred=True) == INFERRED_BLUR_SHIFT_PX
+
+
+# Training shelves of bench_uncertainty (harsh, 1x). Each is the top of a stack whose frame at the
+# black end the blur wiped out (its length inferred from its width), its sides 0.5-0.6 px outward,
+# twice the 0.3 px then taken off: its face measured 34-49 mm high, and with a sigma of some
+# 80 mm the surface (no box under it) scored best, so the box was snapped there, 101-117 mm below
+# its place. Now its height is measured within a few mm and, the surface and its own stack within a
+# sigma of each other, reported as measured.
+@pytest.mark.parametrize(("seed", "box"), [(1_900_059, 4), (1_900_584, 4), (1_900_254, 5)])
+def test_a_stack_top_whose_length_the_blur_hid_is_not_dropped_to_the_surface(seed, box):
+    scene = shelf_scene(seed, (640, 480), harsh=True)
+    image = render(scene, supersample=1)
+    cal = calibration_from_dict(scene.camera.calibration_doc())
+    dims = [Dims(*b.dims) for b in scene.boxes]
+    analysis = analyse_frame(image, cal, dims)
+    truth = scene.boxes[box]
+    (det,) = matches(scene, analysis, box, tol_px=12.8)
+    assert det.side == truth.side_up and truth.support > 0
+    assert min(det.quality["edge_points"]) < 3  # a short side unseen: the rectangle was inferred
+    (fit,) = [f for f in det.fits if dims[f.dims_index] == dims[box]][:1]
+    face = float(truth.P[2] + truth.h / 2)
+    assert fit.z_measured is not None and abs(fit.z_measured - face) < 10.0
+    assert fit.support_kind == "measured" or fit.support == pytest.approx(truth.support, abs=1e-6)
 
 
 def test_labels_and_tape_alone_under_heavy_blur_are_not_patterns():

@@ -259,14 +259,14 @@ def test_a_blob_whose_size_says_nothing_is_no_box_s_pattern():
     # as side 4, its length inferred from a width of a few pixels; its size put it 1.3 m below the
     # floor, give or take 0.6 m, and so fitted box 0 on the surface within 3 sigmas: box 0 was `ok`
     # there, 58 mm from its place, on the wrong side. A fit 54 % off the standard's size at its height
-    # is no fit.
+    # is no fit (or, its size taken smaller by the blurred outline's mean shift, no fit at all).
     scene = shelf_scene(1_300_847, VGA, harsh=True)
     image = render(scene, supersample=1)
     cal = calibration_from_dict(scene.camera.calibration_doc())
     dims = [Dims(*b.dims) for b in scene.boxes]
     analysis = analyse_frame(image, cal, dims)
     _own_or_not_ok(scene, assign_by_dimensions(analysis.detections, dims), VGA)
-    assert any("size off by" in r.reason for r in analysis.rejections)
+    assert any("size off by" in r.reason or "size fits none" in r.reason for r in analysis.rejections)
     assert all(f.size_error <= 0.3 for d in analysis.detections for f in d.fits)
 
 

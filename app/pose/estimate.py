@@ -94,7 +94,15 @@ MAX_SKEW_DEG = 7.0
 BLUR_BIAS_FROM_PX = 0.85
 BLUR_BIAS_PER_PX = 3.0
 BLUR_BIAS_MAX_PX = 0.5
-BLUR_BIAS_MEAN = 0.6  # the bias's mean outward shift, as a share of its uncertainty
+# The outline's mean outward shift per side (pixels) at a fall spread: (spread, shift) knots, linear
+# between them and flat beyond. Measured on training shelves (seeds 1900000-1900599 harsh, 1900000-
+# 1900299 at 640x480: the size against the truth's, per visible up face): nil on a sharp image,
+# 0.21-0.23 px from a spread of 0.88 to 1.12, then less (the thin frame's correction, sized from the
+# same spread, takes more off), -0.33 px at 1.46. A rectangle whose length was inferred from its
+# width (the frame at the black end blurred away) sits 0.51-0.63 px outward at every spread it
+# occurs at (0.9-1.25).
+BLUR_SHIFT_KNOTS = ((0.84, 0.0), (0.88, 0.21), (1.12, 0.20), (1.46, -0.33))
+INFERRED_BLUR_SHIFT_PX = 0.57
 # The paper-or-ink pass runs where the posed patterns' edges spread wider than this (pixels): at a
 # render blur of 0.9 px (a spread of 0.78) a 2 px frame beside a black cell already breaks.
 BLURRED_PASS_FROM_PX = 0.75
@@ -659,19 +667,18 @@ def _fits_by_size(
     sum_px = (rect.length + rect.width) * px_per_unit
     rel_sigma = 2.0 * side_sigma / sum_px
     # Under heavy blur the thin frame's bias is only partly corrected, and what is left moves every
-    # side outward alike: four offsets that add up, not average out (`_blur_bias_px`).
-    # That bias is outward on average (BLUR_BIAS_MEAN of its uncertainty): the size is taken that
-    # much smaller, so that a stack above the truth does not win by it.
+    # side alike: four offsets that add up, not average out (`_blur_bias_px`). Its mean
+    # (`_blur_shift_px`) is taken off the size, so that a stack above the truth does not win by it.
     bias_px = _blur_bias_px(spread_px)
     shrink = 1.0
     if isinstance(rect, InferredRectangle):
         # Its length is the width times 5.5 / 1.5: the size rests on the two long sides alone.
         width_px = rect.width * px_per_unit
         rel_sigma = math.hypot(math.sqrt(2.0) * side_sigma, 2.0 * bias_px) / width_px
-        shrink = 1.0 - 2.0 * BLUR_BIAS_MEAN * bias_px / width_px
+        shrink = 1.0 - 2.0 * _blur_shift_px(spread_px, inferred=True) / width_px
     elif bias_px > 0:
         rel_sigma = math.hypot(2.0 * side_sigma, 4.0 * bias_px) / sum_px
-        shrink = 1.0 - 4.0 * BLUR_BIAS_MEAN * bias_px / sum_px
+        shrink = 1.0 - 4.0 * _blur_shift_px(spread_px) / sum_px
     else:
         shrink = 1.0 / (1.0 + STRETCH_PER_ASPECT * aspect_err)
     fits: list[Fit] = []
@@ -691,16 +698,13 @@ def _fits_by_size(
         support_meas = z_meas - h
         near = _supports_within(supports[i], support_meas, z_sigma, tol)
         best = near[0] if near else None
-        if (
-            bias_px > 0
-            and best is not None
-            and best[2] > 0
-            and len(near) > 1
-            and near[1][0] < best[0] + SUPPORT_MARGIN
-        ):
-            # Two supports about as likely, the best a stack, and the size blurred (its bias only
-            # roughly known): snapping to either would be a guess; the height is reported as
-            # measured, with its uncertainty. On a sharp image the size's sigma is its error's.
+        if bias_px > 0 and best is not None and len(near) > 1 and near[1][0] < best[0] + SUPPORT_MARGIN:
+            # Two supports about as likely and the size blurred (its bias only roughly known):
+            # snapping to either would be a guess; the height is reported as measured, with its
+            # uncertainty. The surface first is no exception: its prior (no box under it) is what
+            # made it first (on harsh training shelves, seeds 1900000-1900599, 8 of the 10 snaps to
+            # the surface with a stack within a sigma of it were wrong, by 101-159 mm).
+            # On a sharp image the size's sigma is its error's.
             fit = Fit(i, support_meas, "measured", 0.0, None, None)
             fit.score, fit.z_measured, fit.z_sigma = best[0], z_meas, z_sigma
             fits.append(fit)
@@ -799,6 +803,22 @@ def _distorted_size_fits(
             fit.widened = True
             more.append(fit)
     return more
+
+
+def _blur_shift_px(spread_px: float, inferred: bool = False) -> float:
+    """The outline's mean outward shift per side (pixels) under blur (BLUR_SHIFT_KNOTS): nil up to
+    BLUR_BIAS_FROM_PX, where `_blur_bias_px` is nil too."""
+    if spread_px <= BLUR_BIAS_FROM_PX:
+        return 0.0
+    if inferred:
+        return INFERRED_BLUR_SHIFT_PX
+    knots = BLUR_SHIFT_KNOTS
+    if spread_px >= knots[-1][0]:
+        return knots[-1][1]
+    for (x0, y0), (x1, y1) in itertools.pairwise(knots):
+        if spread_px < x1:
+            return y0 + (y1 - y0) * max(0.0, spread_px - x0) / (x1 - x0)
+    return knots[-1][1]
 
 
 def _blur_bias_px(spread_px: float) -> float:
