@@ -233,14 +233,19 @@ def _own_or_not_ok(scene: Scene, decided, size: tuple[int, int]) -> None:
         assert det.side == box.side_up, f"box {i}: wrong side"
 
 
-@pytest.mark.parametrize(("seed", "box", "owner"), [(1_200_239, 1, 2), (1_200_016, 4, 5), (1_200_540, 2, 4)])
+@pytest.mark.parametrize(
+    ("seed", "box", "owner"), [(1_200_239, 1, 2), (1_200_016, 4, 5), (1_200_540, 2, 4), (1_301_032, 1, 2)]
+)
 def test_a_box_whose_pattern_is_not_seen_does_not_take_another_s(seed, box, owner):
     # Held-out shelves of bench_uncertainty (rendered as it renders them, at 1x). 1_200_239 and
     # 1_200_016: the base of a stack, its top covered, fitted the top box's pattern on the surface
     # (0.6 and 0.8 sigmas) better than the top box on it (0.3 and 0.2 sigmas, plus a box under it),
     # the top box's fit was dropped and the base reported `ok` there. 1_200_540: box 2's pattern is
     # not posed and box 4's fits box 2 at 0.01 sigmas, box 4 itself at 1.1: box 2 was `ok` at box 4's
-    # place. Now each such pattern is a candidate of both boxes.
+    # place. 1_301_032 (bench_uncertainty's clean sweep): box 1, its top covered by box 2, fits box
+    # 2's pattern on the surface; box 2's likeliest support was a stack of box 0 (which shows its
+    # own pattern), 1.3 mm from box 1's top, so no reading put box 2 there and box 1 was `ok`. Now
+    # each such pattern is a candidate of both boxes.
     scene = shelf_scene(seed, VGA)
     image = render(scene, supersample=1)
     cal = calibration_from_dict(scene.camera.calibration_doc())

@@ -164,7 +164,7 @@ def _options(
     detections: Sequence[Detection], dims_list: Sequence[Dims], groups: Sequence[int]
 ) -> list[list[_Option]]:
     """Per pattern, each way it may be a box's: one fit per group (its likeliest), a stack fit once
-    per way the given boxes can make its support."""
+    per way the given boxes can make its support or another support within its tolerance."""
     out: list[list[_Option]] = []
     # The stacks each box may stand on, enumerated once a frame: every stack or measured fit of that
     # box, of every pattern, is weighed against the same list.
@@ -186,6 +186,17 @@ def _options(
             if fit.support_kind == "stack":
                 for under in _at(tops[fit.dims_index], fit.support):
                     opts.append(_Option(g, choice, under, fit_cost(fit, det.side, dims, sum(under.values()))))
+                if fit.z_measured is not None and fit.z_sigma:
+                    # The other stacks within the size's tolerance too: the pose core snapped to the
+                    # likeliest height, but which boxes stand under it is the reading's to weigh. The
+                    # likeliest may be made only of boxes that show patterns of their own, a stack a
+                    # millimetre away of the box hidden under this one.
+                    measured = fit.z_measured - up_height(dims, det.side)
+                    tol = SUPPORT_SIGMAS * fit.z_sigma
+                    for z, under in tops[fit.dims_index]:
+                        if abs(z - measured) <= tol and abs(z - fit.support) > 1e-6 * max(1.0, z):
+                            cost = _height_cost(measured, z, fit.z_sigma, sum(under.values()))
+                            opts.append(_Option(g, choice, under, cost))
             elif fit.support_kind == "measured":
                 # On something not given, or on one of the stacks within its tolerance (two of them
                 # tie under blur, or its sigma runs short): the boxes under such a stack show nothing.
