@@ -208,6 +208,21 @@ def test_a_stack_top_whose_length_the_blur_hid_is_not_dropped_to_the_surface(see
     assert fit.support_kind == "measured" or fit.support == pytest.approx(truth.support, abs=1e-6)
 
 
+@pytest.mark.parametrize(("seed", "box"), [(51022, 4), (51039, 3)])
+def test_the_passes_go_on_while_a_box_has_no_pattern_of_its_own(seed, box):
+    # bench_pose's harsh shelves: the global pass posed a pattern whose blurred size fits three of
+    # the boxes, and the passes stopped, each box counted as found by some pattern that fits it;
+    # this box's own pattern, which only the local pass finds, was never looked for. A pattern now
+    # counts for the box its likeliest fit is, one box each.
+    scene = shelf_scene(seed, (640, 480), harsh=True)
+    _, _, analysis = analyse(scene)
+    truth = scene.boxes[box]
+    (det,) = matches(scene, analysis, box, tol_px=12.8)
+    assert det.side == truth.side_up
+    dims = [Dims(*b.dims) for b in scene.boxes]
+    assert any(dims[f.dims_index] == dims[box] for f in det.fits)
+
+
 def test_labels_and_tape_alone_under_heavy_blur_are_not_patterns():
     boxes = [
         Box((300.0, 220.0, 150.0), 1, 20.0, 250.0, 220.0, label=True, tape=True, pattern=False),

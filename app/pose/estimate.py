@@ -1035,20 +1035,7 @@ def _analyse_shelf(
         # other box's, does not stand in for it (a blurred size fits several boxes that way), nor
         # does one that a distorted outline only may be, or that another box fits far better: the
         # passes go on looking for the box's own pattern, as they did before such fits were listed.
-        found = {
-            i: sum(
-                any(
-                    f.dims_index == i
-                    and not f.widened
-                    and not f.unlikely
-                    and (f is d.fits[0] or f.support_kind != "measured")
-                    for f in d.fits
-                )
-                for d in _distinct(detections)
-            )
-            for i in unique
-        }
-        if all(found[i] >= wanted[i] for i in unique):
+        if _each_box_has_its_own(detections, unique, wanted):
             break
         cell_px, on_surface = sizes()
         scale = math.sqrt(on_surface[0] * on_surface[1])
@@ -1076,6 +1063,30 @@ def _analyse_shelf(
         rejections += why
         traced += len(local)
     return FrameAnalysis(_distinct(detections), rejections, threshold, traced)
+
+
+def _each_box_has_its_own(detections: list[Detection], unique: list[int], wanted: dict[int, int]) -> bool:
+    """Whether the posed patterns can be shared out so that each given box (`wanted[i]` of box `i`'s
+    dimensions) has one of its own, each pattern going to the box its likeliest fit is: a pattern
+    that fits several boxes by its size counts for one of them only, so that a box whose own
+    pattern the passes have not found yet is not taken for found by another's (augmenting paths)."""
+    dets = _distinct(detections)
+    slots = [i for i in unique for _ in range(wanted[i])]
+    if len(slots) > len(dets):
+        return False
+    best = [d.fits[0].dims_index if d.fits else -1 for d in dets]
+    owner = [-1] * len(dets)  # pattern -> slot
+
+    def place(s: int, seen: set[int]) -> bool:
+        for j, b in enumerate(best):
+            if b == slots[s] and j not in seen:
+                seen.add(j)
+                if owner[j] < 0 or place(owner[j], seen):
+                    owner[j] = s
+                    return True
+        return False
+
+    return all(place(s, set()) for s in range(len(slots)))
 
 
 def _blurred(detections: list[Detection]) -> bool:
