@@ -15,6 +15,7 @@ from __future__ import annotations
 import functools
 import itertools
 import math
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -1031,10 +1032,9 @@ def _analyse_shelf(
     # for frames blurred past their patterns' frames: paper or ink against the cardboard, one solid
     # blob per pattern (no holes to count; the pose judges it, `app.pose.blurred`).
     for stage in ("local", "local, smallest cell", "blurred"):
-        # A pattern that a box's size explains only at a measured height, and that is likelier some
-        # other box's, does not stand in for it (a blurred size fits several boxes that way), nor
-        # does one that a distorted outline only may be, or that another box fits far better: the
-        # passes go on looking for the box's own pattern, as they did before such fits were listed.
+        # A pattern counts for one box only, the one its likeliest fit is: a blurred or distorted
+        # size fits several boxes, and a box that another box's pattern merely fits has not been
+        # found; the passes go on looking for its own pattern.
         if _each_box_has_its_own(detections, unique, wanted):
             break
         cell_px, on_surface = sizes()
@@ -1066,27 +1066,11 @@ def _analyse_shelf(
 
 
 def _each_box_has_its_own(detections: list[Detection], unique: list[int], wanted: dict[int, int]) -> bool:
-    """Whether the posed patterns can be shared out so that each given box (`wanted[i]` of box `i`'s
-    dimensions) has one of its own, each pattern going to the box its likeliest fit is: a pattern
-    that fits several boxes by its size counts for one of them only, so that a box whose own
-    pattern the passes have not found yet is not taken for found by another's (augmenting paths)."""
-    dets = _distinct(detections)
-    slots = [i for i in unique for _ in range(wanted[i])]
-    if len(slots) > len(dets):
-        return False
-    best = [d.fits[0].dims_index if d.fits else -1 for d in dets]
-    owner = [-1] * len(dets)  # pattern -> slot
-
-    def place(s: int, seen: set[int]) -> bool:
-        for j, b in enumerate(best):
-            if b == slots[s] and j not in seen:
-                seen.add(j)
-                if owner[j] < 0 or place(owner[j], seen):
-                    owner[j] = s
-                    return True
-        return False
-
-    return all(place(s, set()) for s in range(len(slots)))
+    """Whether each given box (`wanted[i]` of box `i`'s dimensions) has a posed pattern of its own,
+    each pattern counted for the box its likeliest fit is and no other (one that fits three boxes by
+    its blurred size is one box's, not three)."""
+    best = Counter(d.fits[0].dims_index for d in _distinct(detections) if d.fits)
+    return all(best[i] >= wanted[i] for i in unique)
 
 
 def _blurred(detections: list[Detection]) -> bool:
