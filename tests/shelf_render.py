@@ -468,6 +468,9 @@ def _warp_face(img: np.ndarray, f: Face, k: np.ndarray, r_wc: np.ndarray, t: np.
     hs = shift @ hmat
     size = (x1 - x0, y1 - y0)
     warped = cv2.warpPerspective(f.texture, hs, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    # A face seen almost edge-on maps a pixel of its bounding box beyond its horizon, where the warp
+    # has no value (NaN); outside the face's mask, where that pixel lies, it must leave the image as is.
+    np.nan_to_num(warped, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
     mask = np.zeros((size[1], size[0]), np.float32)
     cv2.fillConvexPoly(mask, np.round((proj - (x0, y0)) * 16).astype(np.int32), 1.0, cv2.LINE_AA, 4)
     region = img[y0:y1, x0:x1]

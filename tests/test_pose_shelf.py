@@ -160,6 +160,16 @@ def test_other_faces_at_a_slant_are_never_reported():
         assert_posed(scene, analysis)
 
 
+def test_the_renderer_leaves_no_pixel_undefined():
+    # bench_uncertainty's clean sweep seed 301503: a face seen almost edge-on mapped one pixel of its
+    # bounding box beyond its horizon; the warp gave NaN there, which the mask's zero kept (NaN x 0),
+    # and the cast to uint8 left undefined.
+    scene = shelf_scene(1_301_503, VGA)
+    with np.errstate(invalid="raise"):
+        image = render(scene, supersample=1)
+    assert image.dtype == np.uint8 and image.shape == (480, 640, 3)
+
+
 @pytest.mark.parametrize("shelf", ["metal", "wood"])
 def test_shelf_texture_alone_gives_nothing(shelf):
     scene = Scene(camera(), [], Look(shelf=shelf, noise=4.0, jpeg=70), seed=2)
