@@ -228,6 +228,22 @@ def _close_fit(rss: float, contrast: float, edge_contrast: float) -> tuple[float
     return None if rms > MAX_RMS else (rms, share)
 
 
+def _taken(
+    rss: np.ndarray, contrasts: np.ndarray, best: int, rival: int, edge_contrast: float, minimum: float
+) -> ModelRead | None:
+    """Reading `best` (of `_fit_readings`' arrays) when it fits closely (`_close_fit`) and better
+    than reading `rival` by at least `minimum` of its residual variance (its `margin`); else None."""
+    contrast = float(contrasts[best])
+    close = _close_fit(float(rss[best]), contrast, edge_contrast)
+    if close is None:
+        return None
+    margin = (float(rss[rival]) - float(rss[best])) / _variance(float(rss[best]), contrast)
+    if margin < minimum:
+        return None
+    side, bits, rev = READINGS[best]
+    return ModelRead(bits, side, rev, margin, *close)
+
+
 def read_blurred(
     samples: np.ndarray, blur_px: float, cell_px: float, spread: float, surround: float, edge_contrast: float
 ) -> ModelRead | None:
@@ -240,16 +256,7 @@ def read_blurred(
         return None
     rss, contrasts = _fit_readings(v, blur_px, cell_px, spread, surround)
     order = np.argsort(rss)
-    best, second = int(order[0]), int(order[1])
-    contrast = float(contrasts[best])
-    close = _close_fit(float(rss[best]), contrast, edge_contrast)
-    if close is None:
-        return None
-    margin = (float(rss[second]) - float(rss[best])) / _variance(float(rss[best]), contrast)
-    if margin < MIN_MARGIN:
-        return None
-    side, bits, rev = READINGS[best]
-    return ModelRead(bits, side, rev, margin, *close)
+    return _taken(rss, contrasts, int(order[0]), int(order[1]), edge_contrast, MIN_MARGIN)
 
 
 def better_reading(
@@ -276,12 +283,4 @@ def better_reading(
         return None
     rss, contrasts = _fit_readings(v, blur_px, cell_px, spread, surround)
     best = int(np.argmin(rss))
-    contrast = float(contrasts[best])
-    close = None if best == own else _close_fit(float(rss[best]), contrast, edge_contrast)
-    if close is None:
-        return None
-    excess = (float(rss[own]) - float(rss[best])) / _variance(float(rss[best]), contrast)
-    if excess < MIN_EXCESS:
-        return None
-    side, best_bits, rev = READINGS[best]
-    return ModelRead(best_bits, side, rev, excess, *close)
+    return None if best == own else _taken(rss, contrasts, best, own, edge_contrast, MIN_EXCESS)

@@ -671,7 +671,6 @@ def _fits_by_size(
     # side alike: four offsets that add up, not average out (`_blur_bias_px`). Its mean
     # (`_blur_shift_px`) is taken off the size, so that a stack above the truth does not win by it.
     bias_px = _blur_bias_px(spread_px)
-    shrink = 1.0
     if isinstance(rect, InferredRectangle):
         # Its length is the width times 5.5 / 1.5: the size rests on the two long sides alone.
         width_px = rect.width * px_per_unit
