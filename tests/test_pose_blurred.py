@@ -141,6 +141,10 @@ def test_rectangle_from_one_short_side_matches_the_full_fit(cx, cy, angle, cell,
     assert rect.length == pytest.approx(full.length, abs=0.1)
     assert math.dist(rect.centre, full.centre) < 0.1
     assert rect.skew_deg < 1.0
+    # The seen short side lies half the length from the centre at its `seen_end` along u.
+    seen = pts[(gone + 2) % 4].mean(axis=0)
+    end = np.array(rect.centre) + rect.seen_end * (rect.length / 2) * np.array(rect.u)
+    assert math.dist(seen, end) < 0.1
     # Both short sides missing, or a long side: not this function's case.
     valid[(gone + 2) % 4] = False
     assert fit_rectangle_one_short_side(pts, valid, roll) is None
@@ -183,6 +187,26 @@ def test_the_blurred_outline_s_mean_shift_follows_its_knots():
     assert _blur_shift_px((x0 + x1) / 2) == pytest.approx((y0 + y1) / 2)
     assert _blur_shift_px(3.0) == BLUR_SHIFT_KNOTS[-1][1]  # flat beyond the last knot
     assert _blur_shift_px(1.1, inferred=True) == _blur_shift_px(2.0, inferred=True) == INFERRED_BLUR_SHIFT_PX
+
+
+# Fresh harsh sweep (seeds 1_300_000..): the length inferred from the width (5.5 / 1.5 of it) is
+# off with the width, which the thin frame biases by up to a tenth under this blur, and the centre
+# went with it, 6-7 mm along the pattern, on the right support. It is now half the box's own
+# pattern length from the seen short side.
+@pytest.mark.parametrize(("seed", "box"), [(1_300_348, 2), (1_302_825, 2), (1_300_870, 3), (1_300_374, 0)])
+def test_a_pattern_whose_black_end_the_blur_hid_is_centred_from_its_box_s_length(seed, box):
+    scene = shelf_scene(seed, (640, 480), harsh=True)
+    image = render(scene, supersample=1)
+    cal = calibration_from_dict(scene.camera.calibration_doc())
+    dims = [Dims(*b.dims) for b in scene.boxes]
+    analysis = analyse_frame(image, cal, dims)
+    truth = scene.boxes[box]
+    (det,) = matches(scene, analysis, box, tol_px=12.8)
+    assert det.side == truth.side_up and truth.support == 0
+    assert det.quality["aspect_error"] < 1e-9  # the rectangle was inferred from one short side
+    fit = fit_of(det, dims, box)
+    assert fit.support_kind == "surface"
+    assert math.dist(fit.P[:2], truth.P[:2]) < 1.5
 
 
 # Training shelves of bench_uncertainty (harsh, 1x). Each is the top of a stack whose frame at the

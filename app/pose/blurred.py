@@ -131,7 +131,10 @@ def close_bounded(binary: np.ndarray, size: int) -> np.ndarray:
 class InferredRectangle(Rectangle):
     """A rectangle one of whose short sides was not seen: placed from the other short side at the
     standard's length for the measured width (5.5 / 1.5 of it). Its length is no measurement, so the
-    pattern's size (its height) rests on the width alone."""
+    pattern's size (its height) rests on the width alone. `seen_end` is the side of the centre (+1 or
+    -1 along u) where the seen short side lies."""
+
+    seen_end: float = 1.0
 
 
 def fit_rectangle_one_short_side(
@@ -192,6 +195,7 @@ def fit_rectangle_one_short_side(
     skew = abs(dirs[0] - dirs[1]) % math.pi
     skew = math.degrees(min(skew, math.pi - skew))
     kept = valid.copy()
+    seen_end = 1.0 if float(u @ means[good]) > along else -1.0
     return InferredRectangle(
         (float(centre[0]), float(centre[1])),
         (float(u[0]), float(u[1])),
@@ -200,4 +204,5 @@ def fit_rectangle_one_short_side(
         kept,
         max(resid),
         skew,
+        seen_end,
     )

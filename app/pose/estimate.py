@@ -444,12 +444,15 @@ def _pose_pinhole(
         if fit.size_error > MAX_SNAPPED_SIZE_ERROR:
             off_size.append(fit.size_error)
             continue
-        fit.P = np.array([at_h.centre[0], at_h.centre[1], fit.support + h / 2.0])
+        centre = at_h.centre
+        if isinstance(rect, InferredRectangle):
+            centre = _from_seen_end(at_h, rect.seen_end, PATTERN_LONG_CELLS * cell_size(dims, side))
+        fit.P = np.array([centre[0], centre[1], fit.support + h / 2.0])
         fit.R = rotation_for(side, math.radians(phi))
         lever = 0.0
         if cam_z is not None and scaling is not None:
             # P's x, y per unit of height error: a plane scales about the camera's foot point.
-            lever = math.dist(at_h.centre, scaling[:2]) / max(cam_z - (fit.support + h), 1e-9)
+            lever = math.dist(centre, scaling[:2]) / max(cam_z - (fit.support + h), 1e-9)
         # Each fit's own bounds: another box's fit puts the face at another height (another scale,
         # another height error), and the service may report it once continuity picks it.
         fit.evidence = pinhole_evidence(
@@ -495,6 +498,17 @@ def _pose_pinhole(
         uncertainty,
         evidence,
     )
+
+
+def _from_seen_end(rect: Rectangle, seen_end: float, length: float) -> tuple[float, float]:
+    """The centre of an inferred rectangle (`InferredRectangle`, moved to a fit's plane) placed at
+    half the box's own pattern length from its seen short side. The inferred length is the width's
+    5.5 / 1.5: under the blur that wiped out one end the thin frame biases the width by up to a tenth
+    (on harsh shelves), which put the centre 3-7 mm off along the pattern; the fit's box says how
+    long its pattern is on that plane."""
+    ux, uy = rect.u
+    shift = seen_end * (rect.length - length) / 2
+    return rect.centre[0] + shift * ux, rect.centre[1] + shift * uy
 
 
 def _read_blurred(read: CellRead, samples: np.ndarray, edges: EdgePoints, cell_px: float) -> CellRead | None:
