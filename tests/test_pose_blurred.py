@@ -189,6 +189,26 @@ def test_the_blurred_outline_s_mean_shift_follows_its_knots():
     assert _blur_shift_px(1.1, inferred=True) == _blur_shift_px(2.0, inferred=True) == INFERRED_BLUR_SHIFT_PX
 
 
+# Fresh harsh sweep (seeds 1_300_000..): stacked boxes whose height from the outline's size was
+# 42, 72 and 78 mm off (the blur's bias on the thin frame, corrected only on average), reported as
+# measured or snapped to another stack. The cells' pitch (app.pose.cell_pitch) has no such bias.
+@pytest.mark.parametrize(("seed", "box"), [(1_300_042, 2), (1_300_050, 4), (1_300_182, 3)])
+def test_a_blurred_stack_top_s_height_comes_from_its_cells_pitch(seed, box):
+    scene = shelf_scene(seed, (640, 480), harsh=True)
+    image = render(scene, supersample=1)
+    cal = calibration_from_dict(scene.camera.calibration_doc())
+    dims = [Dims(*b.dims) for b in scene.boxes]
+    analysis = analyse_frame(image, cal, dims)
+    truth = scene.boxes[box]
+    (det,) = matches(scene, analysis, box, tol_px=12.8)
+    assert det.side == truth.side_up and truth.support > 0
+    assert det.evidence.spread_px > BLUR_BIAS_FROM_PX
+    fit = fit_of(det, dims, box)
+    face = float(truth.P[2] + truth.h / 2)
+    assert fit.z_measured is not None and abs(fit.z_measured - face) < 5.0
+    assert fit.support_kind == "stack" and fit.support == pytest.approx(truth.support, abs=1e-6)
+
+
 # Fresh harsh sweep (seeds 1_300_000..): the length inferred from the width (5.5 / 1.5 of it) is
 # off with the width, which the thin frame biases by up to a tenth under this blur, and the centre
 # went with it, 6-7 mm along the pattern, on the right support. It is now half the box's own

@@ -27,6 +27,7 @@ from app.models import DimsModel, Pose, PoseCandidate, PoseQuality, PoseUncertai
 from app.pose.blurred import InferredRectangle, blurred_candidates, fit_rectangle_one_short_side
 from app.pose.calibration import Calibration, CalibrationError
 from app.pose.cell_model import better_reading, read_blurred
+from app.pose.cell_pitch import CellPitch, cell_pitch
 from app.pose.dims import Dims
 from app.pose.isolate import (
     expected_cell_px,
@@ -402,6 +403,10 @@ def _pose_pinhole(
         "skew_deg": rect.skew_deg,
     }
     cam_z = _camera_height(calibration)
+    pitch = None
+    if cam_z is not None and supports is not None and edges.blur_px > BLUR_BIAS_FROM_PX:
+        # The outline's size is biased by the blur (`_blur_bias_px`); the cells' pitch is not.
+        pitch = cell_pitch(window, rect, calibration, _FIT_PLANE_Z, bits, reversed_, edges.blur_px)
     fits: list[Fit] | str
     if cam_z is None or supports is None:
         fits = _fits_on_surface(rect, edges, calibration, dims_list, side, roll, pattern_px)
@@ -418,6 +423,7 @@ def _pose_pinhole(
             aspect_err,
             quality,
             spread_px=edges.blur_px,
+            pitch=pitch,
         )
     if isinstance(fits, str):
         return fits
@@ -671,6 +677,7 @@ def _fits_by_size(
     aspect_err: float,
     quality: dict[str, object],
     spread_px: float = 0.0,
+    pitch: CellPitch | None = None,
 ) -> list[Fit]:
     """The up face's height from the pattern's size (its physical size follows from each box's
     dimensions, its size on the plane Z = 0 scales with the distance to the camera), snapped to the
@@ -695,6 +702,11 @@ def _fits_by_size(
         shrink = 1.0 - 4.0 * _blur_shift_px(spread_px) / sum_px
     else:
         shrink = 1.0 / (1.0 + STRETCH_PER_ASPECT * aspect_err)
+    size_on_plane = (rect.length + rect.width) * shrink
+    if pitch is not None:
+        # The cells' pitch under blur (`app.pose.cell_pitch`): no frame bias, and the length alone.
+        size_on_plane = pitch.length * (PATTERN_LONG_CELLS + PATTERN_SHORT_CELLS) / PATTERN_LONG_CELLS
+        rel_sigma = pitch.rel_sigma
     fits: list[Fit] = []
     measured: list[Fit] = []
     # An unknown support (a pallet, a box not given) is believed up to the height of a pile of every
@@ -705,7 +717,7 @@ def _fits_by_size(
     for i, dims in enumerate(dims_list):
         c = cell_size(dims, side)
         h = up_height(dims, side)
-        scale = (PATTERN_LONG_CELLS + PATTERN_SHORT_CELLS) * c / ((rect.length + rect.width) * shrink)
+        scale = (PATTERN_LONG_CELLS + PATTERN_SHORT_CELLS) * c / size_on_plane
         z_meas = cam_z * (1.0 - scale)
         z_sigma = max((cam_z - z_meas) * rel_sigma, 1e-9)
         tol = SUPPORT_SIGMAS * z_sigma
