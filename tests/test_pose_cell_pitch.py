@@ -26,7 +26,7 @@ CAL = CAMERA.to_calibration()
 SUPER = 8  # drawn this many times finer, then averaged down: the cells' borders fall between pixels
 
 
-def drawn(bits, centre, angle, c, blur, reversed_=False, paper=225.0, ink=40.0, board=120.0):
+def drawn(bits, centre, angle, c, blur, reversed_=False, paper=225.0, ink=40.0, board=120.0, noise=0.0):
     """A grey frame with one pattern on the plane Z = 0: bit 0 at the -u end (the +u end when
     `reversed_`), u at `angle`."""
     u = np.array([math.cos(angle), math.sin(angle)])
@@ -46,6 +46,7 @@ def drawn(bits, centre, angle, c, blur, reversed_=False, paper=225.0, ink=40.0, 
             cv2.fillPoly(big, [poly((-2.5 + k) * c, (-1.5 + k) * c, -0.5 * c, 0.5 * c)], ink)
     grey = cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA)
     grey = cv2.GaussianBlur(grey, (0, 0), blur)
+    grey += np.random.default_rng(7).normal(0.0, noise, grey.shape).astype(np.float32)
     return np.clip(np.round(grey), 0, 255).astype(np.uint8)
 
 
@@ -55,11 +56,25 @@ def outline(centre, angle, c, too_long):
     return Rectangle((float(centre[0]), float(centre[1])), u, 5.5 * c * too_long, 1.5 * c * too_long, kept)
 
 
+def pattern_px(centre, angle, c):
+    u = np.array([math.cos(angle), math.sin(angle)])
+    ends = CAL.plane_to_raw(np.array([centre - 2.75 * c * u, centre + 2.75 * c * u]), 0.0)
+    return float(np.hypot(*(ends[1] - ends[0])))
+
+
 def window_around(grey, centre, c):
     raw = CAL.plane_to_raw(np.array([centre]), 0.0)[0]
     half = int(4 * c / 0.65) + 8
     x, y = int(raw[0]) - half, int(raw[1]) - half
     return Window.around(grey, (x, y, 2 * half, 2 * half), margin=0)
+
+
+def pitch_of(grey, centre, angle, c, bits, *, too_long=1.0, off=0.0, reversed_=False, spread=1.0):
+    """cell_pitch of the pattern drawn at `centre`, from an outline `too_long` and `off` mm along u."""
+    shifted = centre + off * np.array([math.cos(angle), math.sin(angle)])
+    rect = outline(shifted, angle, c, too_long)
+    px = pattern_px(centre, angle, c) * too_long
+    return cell_pitch(window_around(grey, centre, c), rect, CAL, 0.0, bits, reversed_, spread, px)
 
 
 @settings(max_examples=40, deadline=None)
@@ -77,9 +92,9 @@ def test_the_pitch_gives_the_pattern_s_length_whatever_the_outline_s_bias(
 ):
     centre = np.array([205.0, 150.0])
     grey = drawn(SIDE_BITS[side], centre, angle, c, blur, reversed_)
-    shifted = centre + off * np.array([math.cos(angle), math.sin(angle)])
-    rect = outline(shifted, angle, c, too_long)
-    got = cell_pitch(window_around(grey, centre, c), rect, CAL, 0.0, SIDE_BITS[side], reversed_, blur)
+    got = pitch_of(
+        grey, centre, angle, c, SIDE_BITS[side], too_long=too_long, off=off, reversed_=reversed_, spread=blur
+    )
     assert got is not None
     # Under 1 % where the outline was off by up to 4 %: a fraction of a pixel over the pattern's 50-95
     # px (cells of 9 px under a blur of 2.2 px, a quarter of a cell, are the worst: 0.8 %).
@@ -93,10 +108,7 @@ def test_its_sigma_grows_with_the_blur_and_shrinks_with_the_cell():
     centre = np.array([205.0, 150.0])
 
     def sigma(c, blur):
-        grey = drawn(SIDE_BITS[5], centre, 0.3, c, blur)
-        got = cell_pitch(
-            window_around(grey, centre, c), outline(centre, 0.3, c, 1.0), CAL, 0.0, SIDE_BITS[5], False, blur
-        )
+        got = pitch_of(drawn(SIDE_BITS[5], centre, 0.3, c, blur), centre, 0.3, c, SIDE_BITS[5], spread=blur)
         assert got is not None
         return got.rel_sigma
 
@@ -109,24 +121,15 @@ def test_two_steps_count_for_less_than_four():
     centre = np.array([205.0, 150.0])
     got = {}
     for side in (4, 5):
-        grey = drawn(SIDE_BITS[side], centre, 0.3, 8.0, 1.5)
-        got[side] = cell_pitch(
-            window_around(grey, centre, 8.0),
-            outline(centre, 0.3, 8.0, 1.0),
-            CAL,
-            0.0,
-            SIDE_BITS[side],
-            False,
-            1.0,
-        )
+        got[side] = pitch_of(drawn(SIDE_BITS[side], centre, 0.3, 8.0, 1.5), centre, 0.3, 8.0, SIDE_BITS[side])
     assert got[4] is not None and got[5] is not None
     assert (got[4].steps, got[5].steps) == (2, 4)
     assert got[4].rel_sigma > got[5].rel_sigma
 
 
 def test_no_step_where_the_cells_should_change_is_no_pitch():
-    # A plain white bar (tape, a label's edge) read as a pattern: no fall where bit 1 turns black.
+    # A white bar black at its end only (tape over a pattern, a label's edge) taken for side 4: no fall
+    # where bit 2 turns black, only the sensor's noise.
     centre = np.array([205.0, 150.0])
-    grey = drawn((1, 1, 1, 1, 1), centre, 0.3, 8.0, 1.5)
-    rect = outline(centre, 0.3, 8.0, 1.0)
-    assert cell_pitch(window_around(grey, centre, 8.0), rect, CAL, 0.0, SIDE_BITS[4], False, 1.0) is None
+    grey = drawn((1, 1, 1, 1, 0), centre, 0.3, 8.0, 1.5, noise=3.0)
+    assert pitch_of(grey, centre, 0.3, 8.0, SIDE_BITS[4]) is None

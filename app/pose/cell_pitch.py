@@ -47,7 +47,7 @@ TAIL_SCALE = 1.3
 TWO_STEPS_SCALE = 1.2
 ACROSS_CELLS = (-0.25, 0.0, 0.25)  # the lines sampled, across the cells' middle
 SEARCH_CELLS = 0.6  # how far from where the outline puts a step it is looked for
-STEP_PX = 0.5  # sampling step along the pattern, pixels (at most a tenth of a cell)
+STEP_PX = 1.0  # sampling step along the pattern, pixels (at most a tenth of a cell)
 # A step's change of grey, as a share of the profile's range (ink to paper): between cells, and at the
 # outer end, where the cardboard beside it may be nearly as light as the paper.
 MIN_STEP = 0.3
@@ -87,46 +87,49 @@ def cell_pitch(
     bits: tuple[int, ...],
     reversed_: bool,
     spread_px: float,
+    pattern_px: float,
 ) -> CellPitch | None:
     """The pitch of the cells of the pattern read as `bits` (bit 0 first) on `rect`, a rectangle on
-    the plane Z = z whose u runs from bit 4 to bit 0 when `reversed_`; None when a step shows no
-    rise or fall where it should."""
+    the plane Z = z whose u runs from bit 4 to bit 0 when `reversed_`, about `pattern_px` pixels
+    long; None when a step shows no rise or fall where it should."""
     steps = _steps(bits)
-    model = rect.model_to_plane(PATTERN_LONG_CELLS, PATTERN_SHORT_CELLS)
-    ends = calibration.plane_to_raw(np.array([[_OUTER_END, 0.0], [-_OUTER_END, 0.0]]), z, pre=model)
-    cell_px = math.dist(ends[0].tolist(), ends[1].tolist()) / PATTERN_LONG_CELLS
+    cell_px = pattern_px / PATTERN_LONG_CELLS
     if cell_px < 2.0:
         return None
     step = min(STEP_PX / cell_px, 0.1)
-    lo = steps[0][0] - SEARCH_CELLS - 0.5
-    hi = steps[-1][0] + SEARCH_CELLS + 0.5
-    r = np.arange(lo, hi + step / 2, step)
-    x = -r if reversed_ else r
-    pts = np.concatenate([np.stack([x, np.full_like(x, y)], axis=1) for y in ACROSS_CELLS])
-    raw = calibration.plane_to_raw(pts, z, pre=model)
-    window = window.covering(raw)
-    at = (raw - (window.x0, window.y0)).astype(np.float32).reshape(1, -1, 2)
-    vals = cv2.remap(window.image, at, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    profile = vals.reshape(len(ACROSS_CELLS), -1).mean(axis=0)
-    rise = np.diff(profile)
+    r = np.arange(steps[0][0] - SEARCH_CELLS - 0.2, steps[-1][0] + SEARCH_CELLS + 0.2 + step / 2, step)
+    pts = np.empty((len(ACROSS_CELLS), len(r), 2))
+    pts[..., 0] = -r if reversed_ else r
+    pts[..., 1] = np.array(ACROSS_CELLS)[:, None]
+    model = rect.model_to_plane(PATTERN_LONG_CELLS, PATTERN_SHORT_CELLS)
+    raw = calibration.plane_to_raw(pts.reshape(-1, 2), z, pre=model)
+    if window.frame is not None:
+        # The samples reach past the blob's window (the outer end's surround): read the frame itself,
+        # whose 8-bit levels the three lines' mean smooths, rather than copy a larger window to floats.
+        image, at = window.frame, raw.astype(np.float32).reshape(1, -1, 2)
+    else:
+        image, at = window.image, (raw - (window.x0, window.y0)).astype(np.float32).reshape(1, -1, 2)
+    vals = cv2.remap(image, at, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    profile = vals.reshape(len(ACROSS_CELLS), -1).mean(axis=0, dtype=np.float64)
     mid = (r[:-1] + r[1:]) / 2
-    span = float(profile.max() - profile.min())
-    found = []
-    for k, (expected, sign) in enumerate(steps):
-        c = expected
-        for _ in range(_ROUNDS):
-            signed = np.where(np.abs(mid - c) <= SEARCH_CELLS, sign * rise, 0.0)
-            g = np.maximum(signed - _FLOOR * float(signed.max()), 0.0)
-            total = float(g.sum())
-            if total <= 0:
-                return None
-            c = float(mid @ g) / total
-        if float(signed.sum()) < (MIN_OUTER_STEP if k == 0 else MIN_STEP) * span:
-            return None  # no change of grey there worth the name: not this pattern's cells
-        found.append(c)
-    # Weighted least squares of the found positions (outline cells) on the standard's: p = a + s q.
+    # Every step at once, a row each: its rise or fall along the reading direction, sign-corrected.
     q = np.array([s for s, _ in steps])
-    p = np.array(found)
+    signed = np.array([sign for _, sign in steps])[:, None] * np.diff(profile)[None, :]
+    c = q.copy()
+    for _ in range(_ROUNDS):  # the window follows each step's centre
+        near = np.where(np.abs(mid[None, :] - c[:, None]) <= SEARCH_CELLS, signed, 0.0)
+        g = np.maximum(near - _FLOOR * near.max(axis=1, keepdims=True), 0.0)
+        total = g.sum(axis=1)
+        if not (total > 0).all():
+            return None
+        c = (g @ mid) / total
+    span = float(profile.max() - profile.min())
+    least = np.full(len(steps), MIN_STEP * span)
+    least[0] = MIN_OUTER_STEP * span
+    if (near.sum(axis=1) < least).any():
+        return None  # no change of grey there worth the name: not this pattern's cells
+    # Weighted least squares of the found positions (outline cells) on the standard's: p = a + s q.
+    p = c
     per_px = max(spread_px, 0.5) / cell_px  # a pixel per pixel of spread, in outline cells
     sigma = np.full(len(steps), STEP_SIGMA_PX * per_px)
     sigma[0] = OUTER_END_SIGMA_PX * per_px

@@ -406,7 +406,9 @@ def _pose_pinhole(
     pitch = None
     if cam_z is not None and supports is not None and edges.blur_px > BLUR_BIAS_FROM_PX:
         # The outline's size is biased by the blur (`_blur_bias_px`); the cells' pitch is not.
-        pitch = cell_pitch(window, rect, calibration, _FIT_PLANE_Z, bits, reversed_, edges.blur_px)
+        pitch = cell_pitch(
+            window, rect, calibration, _FIT_PLANE_Z, bits, reversed_, edges.blur_px, pattern_px
+        )
     fits: list[Fit] | str
     if cam_z is None or supports is None:
         fits = _fits_on_surface(rect, edges, calibration, dims_list, side, roll, pattern_px)
