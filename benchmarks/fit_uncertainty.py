@@ -10,7 +10,8 @@ Objective, per set and per bound (xy, yaw), summed: w · (smoothed coverage - 0.
 w = `--under` (1.6) where the coverage is below 95 % and 1 above
 (coverage smoothed by a logistic of log(bound / error), width 0.08, so that Nelder-Mead sees a slope);
 Nelder-Mead in log space from several starts, the best kept. Constants the fit drives to nothing stay
-at their floor. `--write` puts the fitted values into the dataclass defaults of
+at their floor. Then `one_end_angle` alone (`fit_one_end`): the yaw's widening where the rectangle was
+inferred from three sides. `--write` puts the fitted values into the dataclass defaults of
 app/pose/uncertainty.py (the one place they live) and prints the diff's lines.
 
 The whole refit, from nothing, on one command per step (the training seeds 900000.. are never the
@@ -84,6 +85,8 @@ class Pinhole:
             g("pattern_px"),
         )
         self.long = (np.arange(4)[None, :] - roll[:, None]) % 2 == 0
+        # a rectangle inferred from three sides: one short side without its points
+        self.one_end = np.where(self.long, np.inf, self.pts).min(1) < U.MIN_SIDE_POINTS
         self.size_error, self.skew, self.lever = g("size_error"), g("skew_rad"), g("lever")
         # A height's error moves P's x, y (`bounds`' lever term): its sigma where it was measured,
         # the snap's 95 % bound where it was snapped.
@@ -119,7 +122,7 @@ class Pinhole:
             + (c.angle_floor_px * self.unit / length) ** 2
             + (c.skew_angle * self.skew) ** 2
             + (c.size_angle * self.size_error) ** 2
-        )
+        ) * np.where(self.one_end, c.one_end_angle**2, 1.0)
         xy = np.hypot(
             radius95(np.sqrt(var_along), np.sqrt(var_across)),
             self.lever * np.hypot(U.Z95 * self.h_sigma, self.h_95),
@@ -214,6 +217,17 @@ def fit(model, base, names: tuple[str, ...], lam: float, under: float, starts: i
     return make(best.x)
 
 
+def fit_one_end(model: Pinhole, c: U.PinholeConstants) -> float:
+    """`one_end_angle`: the factor that puts 95 % of the inferred rectangles' yaw errors inside their
+    bound (the 95th percentile of error / bound among them, the other constants as fitted), never
+    below 1. Fitted apart: they are a few per cent of a set, which the per-set objective cannot see."""
+    k = model.one_end
+    if k.sum() < 20:
+        return c.one_end_angle
+    _, ab = model.bounds(replace(c, one_end_angle=1.0))
+    return max(1.0, float(np.quantile(model.angle[k] / ab[k], 0.95)))
+
+
 def report(model, c, label: str) -> None:
     xb, ab = model.bounds(c)
     for s in sorted(set(model.set)):
@@ -223,6 +237,13 @@ def report(model, c, label: str) -> None:
             f"sharp {np.median(xb[k]) / np.median(model.xy[k]):5.2f}  |  angle cov "
             f"{100 * np.mean(model.angle[k] <= ab[k]):5.1f} % "
             f"sharp {np.median(ab[k]) / np.median(model.angle[k]):5.2f}"
+        )
+    k = getattr(model, "one_end", None)  # the pinhole method's rectangles inferred from three sides
+    if k is not None and k.any():
+        print(
+            f"  {label} {'(three sides)':16s} n={int(k.sum()):5d}  angle cov "
+            f"{100 * np.mean(model.angle[k] <= ab[k]):5.1f} % sharp "
+            f"{np.median(ab[k]) / np.median(model.angle[k]):5.2f}  (every set's)"
         )
 
 
@@ -281,9 +302,10 @@ def main() -> None:
     if the.rows:
         report(the, U.THESIS, "thesis ")
     cp = fit(pin, U.PINHOLE, PINHOLE_FITTED, args.lam, args.under, args.starts, args.seed)
+    cp = replace(cp, one_end_angle=fit_one_end(pin, cp))
     print("fitted:")
     report(pin, cp, "pinhole")
-    values = {f.name: getattr(cp, f.name) for f in fields(cp) if f.name in PINHOLE_FITTED}
+    values = {f.name: getattr(cp, f.name) for f in fields(cp) if f.name in (*PINHOLE_FITTED, "one_end_angle")}
     print("  PinholeConstants:", {k: round(v, 5) for k, v in values.items()})
     tvalues: dict[str, float] = {}
     if the.rows:

@@ -12,6 +12,7 @@ from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
 from app.pose.estimate import detection_to_pose, estimate_poses
 from app.pose.uncertainty import (
+    PINHOLE,
     CalibrationQuality,
     EdgeEvidence,
     bounds,
@@ -134,6 +135,20 @@ def test_a_distorted_outline_widens_xy_and_yaw():
     assert a2 > a and b2 > b and angle2 > angle  # a stretched side tilts the fitted line too
     a3, b3, angle3 = pinhole_sigmas(replace(ev, skew_rad=np.radians(5.0)))
     assert angle3 > 1.5 * angle and (a3, b3) == (a, b)
+
+
+def test_a_rectangle_inferred_from_three_sides_widens_the_yaw_alone():
+    seen = EdgeEvidence(
+        (0.05,) * 4, (20,) * 4, (100.0, 10.0, 100.0, 10.0), (80.0, 22.0, 80.0, 22.0), 0, 60.0, 0.7, 1.6, 85.0
+    )
+    # side 3 (a short one: roll 0) without points, the blur having hidden the frame at bit 4's end
+    inferred = replace(seen, points=(20, 20, 20, 0), span_var=(100.0, 10.0, 100.0, 0.0))
+    a, b, angle = pinhole_sigmas(inferred)
+    a1, b1, angle1 = pinhole_sigmas(inferred, c=replace(PINHOLE, one_end_angle=1.0))
+    assert (a, b) == (a1, b1)
+    assert angle == pytest.approx(PINHOLE.one_end_angle * angle1) and PINHOLE.one_end_angle > 1.2
+    # a rectangle with every side seen keeps its yaw
+    assert pinhole_sigmas(seen)[2] == pinhole_sigmas(seen, c=replace(PINHOLE, one_end_angle=1.0))[2]
 
 
 def test_radius_95_between_one_axis_and_a_circle():

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from app.pose.isolate import find_candidates_bounded
-from app.pose.outline import Rectangle
+from app.pose.outline import MIN_SIDE_POINTS, Rectangle
 from app.pose.pattern import PATTERN_LONG_CELLS, PATTERN_SHORT_CELLS
 from app.pose.vision import Candidate, VisionOptions
 
@@ -150,9 +150,9 @@ def fit_rectangle_one_short_side(
     n = valid.sum(axis=1)
     long_sides = (roll % 4, (roll + 2) % 4)
     short_sides = ((roll + 1) % 4, (roll + 3) % 4)
-    if min(n[i] for i in long_sides) < 3:
+    if min(n[i] for i in long_sides) < MIN_SIDE_POINTS:
         return None
-    seen = [i for i in short_sides if n[i] >= 3]
+    seen = [i for i in short_sides if n[i] >= MIN_SIDE_POINTS]
     if len(seen) != 1:
         return None
     good = seen[0]

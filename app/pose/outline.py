@@ -34,6 +34,7 @@ _EDGE_SPAN = (0.15, 0.85)  # the part of each side that is profiled: blur rounds
 # A fall between two samples counts only above this fraction of the pattern's contrast: without it,
 # noise on the plateaus would pull every profile's centre of fall toward the middle of the profile.
 _NOISE_FLOOR = 0.015
+MIN_SIDE_POINTS = 3  # edge points a side needs for its line: fewer and the side is not seen
 _MIN_FALL = 0.25  # a profile whose total fall is below this fraction of the contrast crosses no edge
 _MIN_CONTRAST = 8.0  # grey levels between the surface and the white frame, below which there is no edge
 _SMALL_OUTLINE_PX = 200.0  # outline length below which the hull's slack is not worth measuring
@@ -353,7 +354,7 @@ def fit_rectangle(
     that cut into plane units. None with fewer than 3 points on a side."""
     w = valid.astype(np.float64)
     n, first, second = _side_sums(points, w)
-    if min(n) < 3:
+    if min(n) < MIN_SIDE_POINTS:
         return None
     means, ux, uy, worst_rms, skew = _rectangle_from_sums(n, first, second, roll)
     kept = valid
@@ -377,7 +378,7 @@ def fit_rectangle(
         keep = valid & (resid < cut + _TRIM_FLOOR_PX * px)
         if int(keep.sum()) < inliers.size:
             n, first, second = _side_sums(points, keep.astype(np.float64))
-            if min(n) < 3:
+            if min(n) < MIN_SIDE_POINTS:
                 return None
             means, ux, uy, worst_rms, skew = _rectangle_from_sums(n, first, second, roll)
             kept = keep

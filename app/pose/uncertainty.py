@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from app.models import PoseUncertainty
-from app.pose.outline import _side_sums
+from app.pose.outline import MIN_SIDE_POINTS, _side_sums
 
 # Quantiles of a normal distribution: two-sided 95 % for one axis.
 Z95 = 1.959964
@@ -130,6 +130,12 @@ class PinholeConstants:
     size_xy: float = 0.1175  # the centre's sigma per size error, in pattern lengths
     skew_angle: float = 0.05639  # the yaw's sigma per radian of skew
     size_angle: float = 0.1711  # the yaw's sigma (radians) per size error: a stretched side tilts its line
+    # The yaw's sigma is this much wider where the blur hid one short side and the rectangle was
+    # inferred from three (`app.pose.blurred.fit_rectangle_one_short_side`): the long sides' ends
+    # at the hidden one bend into the blur, which their residuals underrate. Fitted alone, after
+    # the rest (fit_uncertainty.py's `fit_one_end`), on the 458 inferred rectangles of the training
+    # shelf-harsh records, seeds 900000..901199: their yaw coverage 89.5 % -> 95.0 %.
+    one_end_angle: float = 1.426
 
 
 @dataclass(frozen=True)
@@ -251,6 +257,8 @@ def pinhole_sigmas(
         + (c.skew_angle * ev.skew_rad) ** 2
         + (c.size_angle * ev.size_error) ** 2
     )
+    if min(ev.points[(r + 1) % 4], ev.points[(r + 3) % 4]) < MIN_SIDE_POINTS:
+        var_angle *= c.one_end_angle * c.one_end_angle
     return math.sqrt(var_along), math.sqrt(var_across), math.sqrt(var_angle)
 
 
