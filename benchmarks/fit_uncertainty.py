@@ -106,7 +106,11 @@ class Pinhole:
         n_eff = np.maximum(self.pts * np.minimum(1.0, step / corr[:, None]), 2.0)
         s2 = (c.stat_scale * self.sig) ** 2
         var_off = s2 / n_eff
-        var_along = (var_off * ~self.long).sum(1) / 4
+        var_along = np.where(
+            self.one_end,  # the seen short side's offset alone (`pinhole_sigmas`)
+            (np.where(self.pts >= U.MIN_SIDE_POINTS, var_off, 0.0) * ~self.long).sum(1),
+            (var_off * ~self.long).sum(1) / 4,
+        )
         var_across = (var_off * self.long).sum(1) / 4
         info = (n_eff * self.span / np.maximum(s2, 1e-30)).sum(1)
         var_angle = 1 / np.maximum(info, 1e-30)

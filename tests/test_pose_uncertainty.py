@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -149,6 +150,20 @@ def test_a_rectangle_inferred_from_three_sides_widens_the_yaw_alone():
     assert angle == pytest.approx(PINHOLE.one_end_angle * angle1) and PINHOLE.one_end_angle > 1.2
     # a rectangle with every side seen keeps its yaw
     assert pinhole_sigmas(seen)[2] == pinhole_sigmas(seen, c=replace(PINHOLE, one_end_angle=1.0))[2]
+
+
+def test_a_rectangle_inferred_from_three_sides_is_placed_by_its_seen_short_side_alone():
+    # Centred half the box's pattern length from the seen short side: that side's offset error is the
+    # centre's, where a rectangle with both short sides seen averages the two (half the sigma).
+    ev = EdgeEvidence(
+        (0.05,) * 4, (20,) * 4, (100.0, 10.0, 100.0, 10.0), (80.0, 22.0, 80.0, 22.0), 0, 60.0, 0.7, 0.6, 85.0
+    )
+    no_floor = replace(PINHOLE, floor_px=0.0, bias_px=0.0)
+    a_seen, b_seen, _ = pinhole_sigmas(ev, c=no_floor)
+    for missing in (1, 3):
+        points = tuple(0 if i == missing else 20 for i in range(4))
+        a, b, _ = pinhole_sigmas(replace(ev, points=points), c=no_floor)
+        assert a == pytest.approx(math.sqrt(2.0) * a_seen) and b == pytest.approx(b_seen)
 
 
 def test_radius_95_between_one_axis_and_a_circle():

@@ -237,7 +237,14 @@ def pinhole_sigmas(
     scaled = [(c.stat_scale * v) * (c.stat_scale * v) for v in ev.resid_sigma]
     var_off = [v / n for v, n in zip(scaled, n_eff, strict=True)]  # each side's offset
     r = ev.roll
-    var_along = (var_off[(r + 1) % 4] + var_off[(r + 3) % 4]) / 4.0
+    short = (ev.points[(r + 1) % 4], ev.points[(r + 3) % 4])
+    one_end = min(short) < MIN_SIDE_POINTS
+    if one_end:
+        # Inferred from three sides: the centre is the seen short side's offset plus half the box's
+        # pattern length (`estimate._from_seen_end`), so that side's offset error is the centre's.
+        var_along = var_off[(r + 1) % 4] if short[0] >= MIN_SIDE_POINTS else var_off[(r + 3) % 4]
+    else:
+        var_along = (var_off[(r + 1) % 4] + var_off[(r + 3) % 4]) / 4.0
     var_across = (var_off[r % 4] + var_off[(r + 2) % 4]) / 4.0
     info = sum(n * sv / max(v, 1e-30) for n, sv, v in zip(n_eff, ev.span_var, scaled, strict=True))
     var_angle = 1.0 / max(info, 1e-30)
@@ -257,7 +264,7 @@ def pinhole_sigmas(
         + (c.skew_angle * ev.skew_rad) ** 2
         + (c.size_angle * ev.size_error) ** 2
     )
-    if min(ev.points[(r + 1) % 4], ev.points[(r + 3) % 4]) < MIN_SIDE_POINTS:
+    if one_end:
         var_angle *= c.one_end_angle * c.one_end_angle
     return math.sqrt(var_along), math.sqrt(var_across), math.sqrt(var_angle)
 
