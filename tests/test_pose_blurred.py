@@ -60,6 +60,17 @@ def fit_of(det, dims: list[Dims], i: int):
     return next(f for f in det.fits if dims[f.dims_index] == dims[i])
 
 
+def _harsh_shelf_box(seed: int, box: int):
+    """A harsh shelf of bench_uncertainty's (rendered at 1x, as there): its boxes' dimensions, box
+    `box`'s truth and the one detection at its up face."""
+    scene = shelf_scene(seed, (640, 480), harsh=True)
+    image = render(scene, supersample=1)
+    cal = calibration_from_dict(scene.camera.calibration_doc())
+    dims = [Dims(*b.dims) for b in scene.boxes]
+    (det,) = matches(scene, analyse_frame(image, cal, dims), box, tol_px=12.8)
+    return dims, scene.boxes[box], det
+
+
 def test_a_frame_the_blur_wiped_out_is_found_as_paper_and_ink():
     scene = Scene(camera(), BOXES, harsh_look(1.8), seed=5)
     image, cal, analysis = analyse(scene)
@@ -194,13 +205,7 @@ def test_the_blurred_outline_s_mean_shift_follows_its_knots():
 # measured or snapped to another stack. The cells' pitch (app.pose.cell_pitch) has no such bias.
 @pytest.mark.parametrize(("seed", "box"), [(1_300_042, 2), (1_300_050, 4), (1_300_182, 3)])
 def test_a_blurred_stack_top_s_height_comes_from_its_cells_pitch(seed, box):
-    scene = shelf_scene(seed, (640, 480), harsh=True)
-    image = render(scene, supersample=1)
-    cal = calibration_from_dict(scene.camera.calibration_doc())
-    dims = [Dims(*b.dims) for b in scene.boxes]
-    analysis = analyse_frame(image, cal, dims)
-    truth = scene.boxes[box]
-    (det,) = matches(scene, analysis, box, tol_px=12.8)
+    dims, truth, det = _harsh_shelf_box(seed, box)
     assert det.side == truth.side_up and truth.support > 0
     assert det.evidence.spread_px > BLUR_BIAS_FROM_PX
     fit = fit_of(det, dims, box)
@@ -215,13 +220,7 @@ def test_a_blurred_stack_top_s_height_comes_from_its_cells_pitch(seed, box):
 # pattern length from the seen short side.
 @pytest.mark.parametrize(("seed", "box"), [(1_300_348, 2), (1_302_825, 2), (1_300_870, 3), (1_300_374, 0)])
 def test_a_pattern_whose_black_end_the_blur_hid_is_centred_from_its_box_s_length(seed, box):
-    scene = shelf_scene(seed, (640, 480), harsh=True)
-    image = render(scene, supersample=1)
-    cal = calibration_from_dict(scene.camera.calibration_doc())
-    dims = [Dims(*b.dims) for b in scene.boxes]
-    analysis = analyse_frame(image, cal, dims)
-    truth = scene.boxes[box]
-    (det,) = matches(scene, analysis, box, tol_px=12.8)
+    dims, truth, det = _harsh_shelf_box(seed, box)
     assert det.side == truth.side_up and truth.support == 0
     assert det.quality["aspect_error"] < 1e-9  # the rectangle was inferred from one short side
     fit = fit_of(det, dims, box)
@@ -237,13 +236,7 @@ def test_a_pattern_whose_black_end_the_blur_hid_is_centred_from_its_box_s_length
 # sigma of each other, reported as measured.
 @pytest.mark.parametrize(("seed", "box"), [(1_900_059, 4), (1_900_584, 4), (1_900_254, 5)])
 def test_a_stack_top_whose_length_the_blur_hid_is_not_dropped_to_the_surface(seed, box):
-    scene = shelf_scene(seed, (640, 480), harsh=True)
-    image = render(scene, supersample=1)
-    cal = calibration_from_dict(scene.camera.calibration_doc())
-    dims = [Dims(*b.dims) for b in scene.boxes]
-    analysis = analyse_frame(image, cal, dims)
-    truth = scene.boxes[box]
-    (det,) = matches(scene, analysis, box, tol_px=12.8)
+    dims, truth, det = _harsh_shelf_box(seed, box)
     assert det.side == truth.side_up and truth.support > 0
     assert min(det.quality["edge_points"]) < 3  # a short side unseen: the rectangle was inferred
     (fit,) = [f for f in det.fits if dims[f.dims_index] == dims[box]][:1]
