@@ -46,8 +46,10 @@ PINHOLE_FITTED = (
     "angle_scale",
     "angle_floor_px",
     "size_xy",
+    "size_across",
     "skew_angle",
     "size_angle",
+    "cells_along",
 )
 THESIS_FITTED = ("perspective_scale", "pixel_scale", "angle_scale", "angle_pixel")
 MODULE = Path(U.__file__)
@@ -88,6 +90,7 @@ class Pinhole:
         # a rectangle inferred from three sides: one short side without its points
         self.one_end = np.where(self.long, np.inf, self.pts).min(1) < U.MIN_SIDE_POINTS
         self.size_error, self.skew, self.lever = g("size_error"), g("skew_rad"), g("lever")
+        self.cells_sigma = g("cells_sigma")
         # A height's error moves P's x, y (`bounds`' lever term): its sigma where it was measured,
         # the snap's 95 % bound where it was snapped.
         self.h_sigma = np.array(
@@ -117,8 +120,14 @@ class Pinhole:
         bias = c.bias_px * (self.spread / np.maximum(self.ppx / 22.0, 1e-6)) ** c.bias_power * self.unit
         floor = c.floor_px * self.unit
         shape = c.size_xy * self.size_error * self.length
+        shape_across = c.size_across * self.size_error * self.length
         var_along = var_along + bias**2 + floor**2 + shape**2
-        var_across = var_across + floor**2 + shape**2
+        # the cells' centre, where there is one, weighed with the outline's (`pinhole_sigmas`)
+        var_cells = (c.cells_along * self.cells_sigma) ** 2
+        var_along = np.where(
+            self.cells_sigma > 0, var_along * var_cells / np.maximum(var_along + var_cells, 1e-300), var_along
+        )
+        var_across = var_across + floor**2 + shape_across**2
         length = np.maximum(self.length, 1e-9)
         var_angle = (
             c.angle_scale**2 * var_angle

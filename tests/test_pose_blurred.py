@@ -228,6 +228,22 @@ def test_a_pattern_whose_black_end_the_blur_hid_is_centred_from_its_box_s_length
     assert math.dist(fit.P[:2], truth.P[:2]) < 1.5
 
 
+# Training shelves of bench_uncertainty (harsh, 1x): the outline's centre, its thin frame's bias
+# taken off on average, was 0.7-1.2 mm off along the pattern (toward or away from the black end, as
+# the bias left over went); the cells' steps have no frame beside them and place it within 0.1 mm,
+# and the two places weighed by their variances within 0.2 mm.
+@pytest.mark.parametrize(("seed", "box"), [(1_900_003, 1), (1_900_009, 3), (1_900_020, 1), (1_900_006, 3)])
+def test_a_blurred_pattern_is_centred_along_its_length_by_its_cells(seed, box):
+    dims, truth, det = _harsh_shelf_box(seed, box)
+    assert det.side == truth.side_up and det.evidence.spread_px > BLUR_BIAS_FROM_PX
+    fit = fit_of(det, dims, box)
+    assert fit.support == pytest.approx(truth.support, abs=1e-6)
+    phi = math.radians(det.phi_deg)
+    along = (fit.P[0] - truth.P[0]) * math.cos(phi) + (fit.P[1] - truth.P[1]) * math.sin(phi)
+    assert abs(along) < 0.2
+    assert 0 < fit.evidence.cells_sigma < 0.5  # the cells' centre's sigma (plane units of the face)
+
+
 # Training shelves of bench_uncertainty (harsh, 1x). Each is the top of a stack whose frame at the
 # black end the blur wiped out (its length inferred from its width), its sides 0.5-0.6 px outward,
 # twice the 0.3 px then taken off: its face measured 34-49 mm high, and with a sigma of some

@@ -1,6 +1,6 @@
-"""The pattern's length from its cells' pitch (app.pose.cell_pitch): blurred patterns drawn here from
-SPEC §3's literal geometry (a 5.5c x 1.5c white frame, cells of c at c/4 from its ends), measured
-from an outline made too long as the blur's bias makes it."""
+"""The pattern's length and centre from its cells' pitch (app.pose.cell_pitch): blurred patterns drawn
+here from SPEC §3's literal geometry (a 5.5c x 1.5c white frame, cells of c at c/4 from its ends),
+measured from an outline made too long and off centre as the blur's bias makes it."""
 
 from __future__ import annotations
 
@@ -35,7 +35,8 @@ def drawn(bits, centre, angle, c, blur, reversed_=False, paper=225.0, ink=40.0, 
 
     def poly(x0, x1, y0, y1):
         pts = np.array([centre + x * along + y * n for x, y in ((x0, y0), (x1, y0), (x1, y1), (x0, y1))])
-        raw = CAL.plane_to_raw(pts, 0.0) * SUPER
+        # Pixel k of the frame is the mean of fine pixels 8k..8k+7, centred at 8k + 3.5.
+        raw = (CAL.plane_to_raw(pts, 0.0) + 0.5) * SUPER - 0.5
         return np.round(raw).astype(np.int32)
 
     w, h = CAL.image_size
@@ -102,6 +103,10 @@ def test_the_pitch_gives_the_pattern_s_length_whatever_the_outline_s_bias(
     bits = SIDE_BITS[side]
     assert got.steps == 1 + sum(a != b for a, b in itertools.pairwise(bits))
     assert 0 < got.rel_sigma < 0.05
+    # The cells' centre, wherever the outline's is: the shift takes the outline's centre back to it,
+    # within a sixth of a pixel (0.1 mm on this plane); its sigma, a tenth of a mm to a few.
+    assert got.centre_shift == pytest.approx(-off, abs=0.1)
+    assert 0 < got.centre_sigma < 0.4
 
 
 def test_its_sigma_grows_with_the_blur_and_shrinks_with_the_cell():

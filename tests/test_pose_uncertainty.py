@@ -18,6 +18,7 @@ from app.pose.uncertainty import (
     EdgeEvidence,
     bounds,
     calibration_quality,
+    cells_weight,
     pinhole_sigmas,
     radius_95,
     snapped_height_95,
@@ -164,6 +165,20 @@ def test_a_rectangle_inferred_from_three_sides_is_placed_by_its_seen_short_side_
         points = tuple(0 if i == missing else 20 for i in range(4))
         a, b, _ = pinhole_sigmas(replace(ev, points=points), c=no_floor)
         assert a == pytest.approx(math.sqrt(2.0) * a_seen) and b == pytest.approx(b_seen)
+
+
+def test_the_cells_centre_narrows_the_sigma_along_the_pattern_alone():
+    # Under blur the cells' steps place the centre along the pattern too (app.pose.cell_pitch): two
+    # independent places, weighed by their variances.
+    ev = EdgeEvidence(
+        (0.2,) * 4, (20,) * 4, (100.0, 10.0, 100.0, 10.0), (80.0, 22.0, 80.0, 22.0), 0, 60.0, 0.7, 1.4, 85.0
+    )
+    a, b, angle = pinhole_sigmas(ev)
+    a2, b2, angle2 = pinhole_sigmas(replace(ev, cells_sigma=a / PINHOLE.cells_along))
+    assert a2 == pytest.approx(a / math.sqrt(2.0)) and (b2, angle2) == (b, angle)
+    assert cells_weight(ev) == 0.0
+    weights = [cells_weight(replace(ev, cells_sigma=s)) for s in (1e-4, 0.05, 0.5, 50.0)]
+    assert weights[0] > 0.99 and weights[-1] < 0.01 and weights == sorted(weights, reverse=True)
 
 
 def test_radius_95_between_one_axis_and_a_circle():

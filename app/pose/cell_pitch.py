@@ -16,6 +16,11 @@ its standard uncertainty (STEP_SIGMA_PX a step, OUTER_END_SIGMA_PX at the outer 
 the blur). Measured on harsh training shelves (seeds 1900000-1900299, 881 visible up faces): the
 heights from the pitch are off by 2.3 mm median and 6.8 mm at the 90th percentile, where those from
 the outline were off by 5.3 and 23.5 mm.
+
+The same fit places the pattern's centre along its length (the standard's centre, midway between
+the outer ends, lies at the intercept): on those faces 0.06 mm off median and 0.25 mm at the 95th
+percentile (on the plane Z = 0), where the outline's centre, pulled toward the black end by the thin
+frame there, was off by 0.27 and 0.80 mm (by 3.2 mm median where the black end was not seen at all).
 """
 
 from __future__ import annotations
@@ -61,11 +66,14 @@ _OUTER_END = -PATTERN_LONG_CELLS / 2  # the outer end beside bit 0, cells along 
 @dataclass(frozen=True)
 class CellPitch:
     """The pattern's length on the outline's plane from its cells' pitch, and that length's relative
-    standard uncertainty."""
+    standard uncertainty; where the cells put the pattern's centre, as a shift along the outline's u
+    from the outline's centre (plane units), and that shift's standard uncertainty."""
 
     length: float
     rel_sigma: float
     steps: int
+    centre_shift: float = 0.0
+    centre_sigma: float = 0.0
 
 
 def _steps(bits: tuple[int, ...]) -> list[tuple[float, float]]:
@@ -139,13 +147,25 @@ def cell_pitch(
     scale = float(w @ (qc * p)) / sqq  # outline cells per standard cell
     if not 0.5 < scale < 1.5:
         return None
-    rel = TAIL_SCALE / math.sqrt(sqq) / scale
+    w_sum = float(w.sum())
+    q_mean = float(w @ q) / w_sum
+    a = float(w @ p) / w_sum - scale * q_mean  # where the standard's centre (q = 0) lies
+    # The intercept's variance: the weighted mean's, plus the slope's carried from the steps' mean to
+    # q = 0 (cells of the outline).
+    var_a = 1.0 / w_sum + q_mean * q_mean / sqq
+    widen = TAIL_SCALE
     if len(steps) > 2:
         # Steps that disagree with one pitch more than their sigmas allow (a label's edge, tape, JPEG
         # blocks) widen it by their scatter (the Birge ratio).
-        a = float(w @ p) / float(w.sum()) - scale * float(w @ q) / float(w.sum())
         res = p - (a + scale * q)
-        rel *= max(1.0, math.sqrt(float(w @ (res * res)) / (len(steps) - 2)))
+        widen *= max(1.0, math.sqrt(float(w @ (res * res)) / (len(steps) - 2)))
     else:
-        rel *= TWO_STEPS_SCALE
-    return CellPitch(rect.length * scale, rel, len(steps))
+        widen *= TWO_STEPS_SCALE
+    cell = rect.length / PATTERN_LONG_CELLS  # an outline cell in plane units
+    return CellPitch(
+        rect.length * scale,
+        widen / math.sqrt(sqq) / scale,
+        len(steps),
+        (-a if reversed_ else a) * cell,
+        widen * math.sqrt(var_a) * cell,
+    )

@@ -59,6 +59,7 @@ from app.pose.pattern import (
 from app.pose.rotation import euler_xyz, euler_zyz, quaternion, rotation_for
 from app.pose.uncertainty import (
     SupportList,
+    cells_weight,
     pinhole_evidence,
     pinhole_uncertainty,
     snapped_height_95,
@@ -453,6 +454,7 @@ def _pose_pinhole(
             off_size.append(fit.size_error)
             continue
         centre = at_h.centre
+        to_face = at_h.length / max(rect.length, 1e-12)  # fit-plane units to the up face's
         if isinstance(rect, InferredRectangle):
             centre = _from_seen_end(at_h, rect.seen_end, PATTERN_LONG_CELLS * cell_size(dims, side))
         fit.P = np.array([centre[0], centre[1], fit.support + h / 2.0])
@@ -469,14 +471,26 @@ def _pose_pinhole(
             at_h.u,
             roll,
             e,
-            at_h.length / max(rect.length, 1e-12),
+            to_face,
             edges.blur_px,
             pattern_px,
             at_h.length,
             size_error=fit.size_error,
             skew_rad=math.radians(rect.skew_deg),
             lever=lever,
+            cells_sigma=pitch.centre_sigma * to_face if pitch is not None else 0.0,
         )
+        if pitch is not None:
+            # Under blur the outline's centre is pulled toward the black end (its thin frame's bias,
+            # corrected on average); the cells' steps are not (`app.pose.cell_pitch`). The centre
+            # along the pattern is the two places weighted by their variances.
+            cells_at = (
+                at_h.centre[0] + pitch.centre_shift * to_face * at_h.u[0],
+                at_h.centre[1] + pitch.centre_shift * to_face * at_h.u[1],
+            )
+            k = cells_weight(fit.evidence)
+            centre = (centre[0] + k * (cells_at[0] - centre[0]), centre[1] + k * (cells_at[1] - centre[1]))
+            fit.P = np.array([centre[0], centre[1], fit.P[2]])
         # A height snapped to a feasible support is taken as known; one reported as measured has its sigma.
         h_sigma = (fit.z_sigma or 0.0) if fit.support_kind == "measured" else 0.0
         fit.uncertainty = pinhole_uncertainty(fit.evidence, calibration, h_sigma, fit.snap_95)

@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -99,6 +99,9 @@ class EdgeEvidence:
     # how far P's x, y moves per unit of error of the up face's height: its distance from the camera's
     # foot point over the camera's height above the face (a plane scales about that point)
     lever: float = 0.0
+    # under heavy blur, the sigma of the centre along the pattern as the cells' steps place it
+    # (`app.pose.cell_pitch`), plane units of the up face; 0 where only the outline placed it
+    cells_sigma: float = 0.0
 
     def effective_points(self, profiles_per_side: int, span: float) -> np.ndarray:
         """Independent points per side: one per correlation length (a blur width or a pixel, whichever
@@ -115,27 +118,30 @@ class PinholeConstants:
     between a smoothed coverage and 0.95, weighted 1.6 where the coverage is short of 0.95, plus
     0.002 x log(sharpness)², from several starts) to
     bench_uncertainty's training records of seeds 900000..900299 (320x240, 640x480, 1920x1080, harsh)
-    and 900000..900149 (the three shelf sets); its README figures are from the held-out seeds 200000
-    and on."""
+    and 900000..900149 (the three shelf sets; shelf-harsh also 900300..901199), on the pose core of
+    2026-12-22 whose blurred patterns are centred along their length by their cells too
+    (`cells_weight`); its README figures are from the held-out seeds 200000 and on."""
 
     corr_blurs: float = 0.005116  # a correlation length along a side, in blur sigmas (fit: ~none)
     min_spread_px: float = 0.5
-    stat_scale: float = 1.054  # the edge-fit sigma's scale: neighbouring profiles share pixels
-    bias_px: float = 0.05076  # the edge bias, pixels, at a blur as wide as the frame
-    bias_power: float = 0.812  # how fast it grows with blur / frame width
-    floor_px: float = 0.004496  # what the edges do not show at all, pixels
-    angle_scale: float = 0.705
+    stat_scale: float = 1.046  # the edge-fit sigma's scale: neighbouring profiles share pixels
+    bias_px: float = 0.05692  # the edge bias, pixels, at a blur as wide as the frame
+    bias_power: float = 0.7926  # how fast it grows with blur / frame width
+    floor_px: float = 0.005199  # what the edges do not show at all, pixels
+    angle_scale: float = 0.7665
     angle_bias: float = 0.0  # the edge bias's effect on the yaw, per (bias / pattern length) (fit: none)
-    angle_floor_px: float = 0.01632  # what the edges do not show of the yaw: pixels at the pattern's ends
-    size_xy: float = 0.1175  # the centre's sigma per size error, in pattern lengths
-    skew_angle: float = 0.05639  # the yaw's sigma per radian of skew
-    size_angle: float = 0.1711  # the yaw's sigma (radians) per size error: a stretched side tilts its line
+    angle_floor_px: float = 0.01669  # what the edges do not show of the yaw: pixels at the pattern's ends
+    size_xy: float = 0.07109  # the centre's sigma along the pattern per size error, in pattern lengths
+    size_across: float = 0.05145  # and across it
+    skew_angle: float = 0.0551  # the yaw's sigma per radian of skew
+    size_angle: float = 0.135  # the yaw's sigma (radians) per size error: a stretched side tilts its line
     # The yaw's sigma is this much wider where the blur hid one short side and the rectangle was
     # inferred from three (`app.pose.blurred.fit_rectangle_one_short_side`): the long sides' ends
     # at the hidden one bend into the blur, which their residuals underrate. Fitted alone, after
     # the rest (fit_uncertainty.py's `fit_one_end`), on the 458 inferred rectangles of the training
     # shelf-harsh records, seeds 900000..901199: their yaw coverage 89.5 % -> 95.0 %.
-    one_end_angle: float = 1.426
+    one_end_angle: float = 1.683
+    cells_along: float = 0.9995  # the cells' centre's sigma (`EdgeEvidence.cells_sigma`), its scale
 
 
 @dataclass(frozen=True)
@@ -149,6 +155,13 @@ class ThesisConstants:
 
 
 PINHOLE = PinholeConstants()
+# The outline's own sigma along the pattern, as fitted when the outline alone placed the centre (the
+# constants of 2026-12-21, training seeds 900000..): what `cells_weight` weighs the cells' centre
+# against, at the pitch's own sigma. Kept apart from PINHOLE, which is fitted to poses placed with
+# these weights: a weight that moved with that fit would move the very poses it is fitted to.
+OUTLINE_ALONG = PinholeConstants(
+    stat_scale=1.054, bias_px=0.05076, bias_power=0.812, floor_px=0.004496, size_xy=0.1175, cells_along=1.0
+)
 THESIS = ThesisConstants()
 
 # The 95 % radius of a 2-D normal with sigmas (1, q), q = 0..1 in steps of 0.1: between 1.96 (one axis
@@ -180,11 +193,12 @@ def pinhole_evidence(
     size_error: float = 0.0,
     skew_rad: float = 0.0,
     lever: float = 0.0,
+    cells_sigma: float = 0.0,
 ) -> EdgeEvidence:
     """The fit's residuals per side from the edge points on the fit plane (4 x K x 2), the points it
     kept (4 x K), its direction u and which sides are long; `scale` takes fit-plane units to the up
     face's plane, `length` is the rectangle's long side there; the outline's shape and the height's
-    lever as `EdgeEvidence` has them."""
+    lever and the cells' centre's sigma as `EdgeEvidence` has them."""
     ux, uy = u
     across, along = (-uy, ux), (ux, uy)
     # Per side, from its weighted sums (a line fit's four numpy calls): the scatter of its points
@@ -219,6 +233,7 @@ def pinhole_evidence(
         size_error,
         skew_rad,
         lever,
+        cells_sigma,
     )
 
 
@@ -253,9 +268,14 @@ def pinhole_sigmas(
     # pattern, not across it. What the edges cannot show at all (the floor) goes both ways.
     bias = c.bias_px * (ev.spread_px / max(frame_px, 1e-6)) ** c.bias_power * ev.unit_px
     floor = c.floor_px * ev.unit_px
-    shape = c.size_xy * ev.size_error * ev.length  # a side bent or stretched (issue 11's shelves)
+    # a side bent or stretched (issue 11's shelves)
+    shape, shape_across = (k * ev.size_error * ev.length for k in (c.size_xy, c.size_across))
     var_along += bias**2 + floor**2 + shape**2
-    var_across += floor**2 + shape**2
+    var_across += floor**2 + shape_across**2
+    if ev.cells_sigma > 0:
+        # Two independent places along the pattern, the outline's and the cells' (`cells_weight`).
+        var_cells = (c.cells_along * ev.cells_sigma) ** 2
+        var_along = var_along * var_cells / (var_along + var_cells)
     length = max(ev.length, 1e-9)
     var_angle = (
         c.angle_scale**2 * var_angle
@@ -267,6 +287,17 @@ def pinhole_sigmas(
     if one_end:
         var_angle *= c.one_end_angle * c.one_end_angle
     return math.sqrt(var_along), math.sqrt(var_across), math.sqrt(var_angle)
+
+
+def cells_weight(ev: EdgeEvidence, c: PinholeConstants = OUTLINE_ALONG) -> float:
+    """The weight of the cells' centre along the pattern against the outline's, by their variances:
+    the outline's from its edges (`pinhole_sigmas` without the cells), the cells' from their steps'
+    fit. 0 without the cells' centre."""
+    if ev.cells_sigma <= 0:
+        return 0.0
+    var_outline = pinhole_sigmas(replace(ev, cells_sigma=0.0), c=c)[0] ** 2
+    var_cells = (c.cells_along * ev.cells_sigma) ** 2
+    return var_outline / (var_outline + var_cells)
 
 
 def thesis_sigmas(
