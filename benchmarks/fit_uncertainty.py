@@ -47,6 +47,7 @@ PINHOLE_FITTED = (
     "angle_floor_px",
     "size_xy",
     "size_across",
+    "size_cells",
     "skew_angle",
     "size_angle",
     "cells_along",
@@ -119,8 +120,9 @@ class Pinhole:
         var_angle = 1 / np.maximum(info, 1e-30)
         bias = c.bias_px * (self.spread / np.maximum(self.ppx / 22.0, 1e-6)) ** c.bias_power * self.unit
         floor = c.floor_px * self.unit
-        shape = c.size_xy * self.size_error * self.length
-        shape_across = c.size_across * self.size_error * self.length
+        blurred = np.where(self.cells_sigma > 0, c.size_cells, 1.0)
+        shape = c.size_xy * blurred * self.size_error * self.length
+        shape_across = c.size_across * blurred * self.size_error * self.length
         var_along = var_along + bias**2 + floor**2 + shape**2
         # the cells' centre, where there is one, weighed with the outline's (`pinhole_sigmas`)
         var_cells = (c.cells_along * self.cells_sigma) ** 2

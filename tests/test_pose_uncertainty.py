@@ -177,6 +177,13 @@ def test_the_cells_centre_narrows_the_sigma_along_the_pattern_alone():
     a2, b2, angle2 = pinhole_sigmas(replace(ev, cells_sigma=a / PINHOLE.cells_along))
     assert a2 == pytest.approx(a / math.sqrt(2.0)) and (b2, angle2) == (b, angle)
     assert cells_weight(ev) == 0.0
+    # Under that blur a size error is mostly the thin frame's bias, alike on every side: its term is
+    # scaled by size_cells where the cells placed the centre.
+    stretched = replace(ev, size_error=0.05)
+    b_outline = pinhole_sigmas(stretched)[1]
+    b_cells = pinhole_sigmas(replace(stretched, cells_sigma=0.05))[1]
+    b_unscaled = pinhole_sigmas(replace(stretched, cells_sigma=0.05), c=replace(PINHOLE, size_cells=1.0))[1]
+    assert b_unscaled == pytest.approx(b_outline) and (b_cells < b_outline) == (PINHOLE.size_cells < 1.0)
     weights = [cells_weight(replace(ev, cells_sigma=s)) for s in (1e-4, 0.05, 0.5, 50.0)]
     assert weights[0] > 0.99 and weights[-1] < 0.01 and weights == sorted(weights, reverse=True)
 

@@ -124,24 +124,27 @@ class PinholeConstants:
 
     corr_blurs: float = 0.005116  # a correlation length along a side, in blur sigmas (fit: ~none)
     min_spread_px: float = 0.5
-    stat_scale: float = 1.046  # the edge-fit sigma's scale: neighbouring profiles share pixels
-    bias_px: float = 0.05692  # the edge bias, pixels, at a blur as wide as the frame
-    bias_power: float = 0.7926  # how fast it grows with blur / frame width
-    floor_px: float = 0.005199  # what the edges do not show at all, pixels
-    angle_scale: float = 0.7665
+    stat_scale: float = 1.41  # the edge-fit sigma's scale: neighbouring profiles share pixels
+    bias_px: float = 0.05463  # the edge bias, pixels, at a blur as wide as the frame
+    bias_power: float = 0.7086  # how fast it grows with blur / frame width
+    floor_px: float = 0.0002257  # what the edges do not show at all, pixels
+    angle_scale: float = 0.6371
     angle_bias: float = 0.0  # the edge bias's effect on the yaw, per (bias / pattern length) (fit: none)
-    angle_floor_px: float = 0.01669  # what the edges do not show of the yaw: pixels at the pattern's ends
-    size_xy: float = 0.07109  # the centre's sigma along the pattern per size error, in pattern lengths
-    size_across: float = 0.05145  # and across it
-    skew_angle: float = 0.0551  # the yaw's sigma per radian of skew
-    size_angle: float = 0.135  # the yaw's sigma (radians) per size error: a stretched side tilts its line
+    angle_floor_px: float = 0.01482  # what the edges do not show of the yaw: pixels at the pattern's ends
+    size_xy: float = 0.008471  # the centre's sigma along the pattern per size error, in pattern lengths
+    size_across: float = 0.04446  # and across it
+    # Both, where the cells placed the centre (heavy blur): there the size's error is mostly the thin
+    # frame's blur bias, alike on every side, which moves the centre little.
+    size_cells: float = 0.7791
+    skew_angle: float = 0.0375  # the yaw's sigma per radian of skew
+    size_angle: float = 0.1321  # the yaw's sigma (radians) per size error: a stretched side tilts its line
     # The yaw's sigma is this much wider where the blur hid one short side and the rectangle was
     # inferred from three (`app.pose.blurred.fit_rectangle_one_short_side`): the long sides' ends
     # at the hidden one bend into the blur, which their residuals underrate. Fitted alone, after
     # the rest (fit_uncertainty.py's `fit_one_end`), on the 458 inferred rectangles of the training
     # shelf-harsh records, seeds 900000..901199: their yaw coverage 89.5 % -> 95.0 %.
-    one_end_angle: float = 1.683
-    cells_along: float = 0.9995  # the cells' centre's sigma (`EdgeEvidence.cells_sigma`), its scale
+    one_end_angle: float = 1.651
+    cells_along: float = 0.7674  # the cells' centre's sigma (`EdgeEvidence.cells_sigma`), its scale
 
 
 @dataclass(frozen=True)
@@ -269,7 +272,8 @@ def pinhole_sigmas(
     bias = c.bias_px * (ev.spread_px / max(frame_px, 1e-6)) ** c.bias_power * ev.unit_px
     floor = c.floor_px * ev.unit_px
     # a side bent or stretched (issue 11's shelves)
-    shape, shape_across = (k * ev.size_error * ev.length for k in (c.size_xy, c.size_across))
+    blurred = c.size_cells if ev.cells_sigma > 0 else 1.0
+    shape, shape_across = (k * blurred * ev.size_error * ev.length for k in (c.size_xy, c.size_across))
     var_along += bias**2 + floor**2 + shape**2
     var_across += floor**2 + shape_across**2
     if ev.cells_sigma > 0:
