@@ -141,8 +141,8 @@ class PinholeConstants:
     # The yaw's sigma is this much wider where the blur hid one short side and the rectangle was
     # inferred from three (`app.pose.blurred.fit_rectangle_one_short_side`): the long sides' ends
     # at the hidden one bend into the blur, which their residuals underrate. Fitted alone, after
-    # the rest (fit_uncertainty.py's `fit_one_end`), on the 458 inferred rectangles of the training
-    # shelf-harsh records, seeds 900000..901199: their yaw coverage 89.5 % -> 95.0 %.
+    # the rest (fit_uncertainty.py's `fit_one_end`), on the 397 inferred rectangles of the training
+    # shelf-harsh records, seeds 900000..901199: their yaw coverage 87.7 % -> 95.0 %.
     one_end_angle: float = 1.651
     cells_along: float = 0.7674  # the cells' centre's sigma (`EdgeEvidence.cells_sigma`), its scale
 
