@@ -304,7 +304,15 @@ def main() -> None:
     ap.add_argument("--starts", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0, help="of the random starts")
     ap.add_argument("--write", action="store_true", help="write the fitted constants into the module")
+    ap.add_argument(
+        "--methods",
+        default="pinhole,thesis",
+        help="which methods' constants to fit (the thesis method's bounds move no pose of the pinhole's)",
+    )
     args = ap.parse_args()
+    methods = set(args.methods.split(","))
+    if not methods <= {"pinhole", "thesis"}:
+        raise SystemExit(f"--methods: pinhole and/or thesis, not {args.methods!r}")
     rows = usable(
         [json.loads(line) for p in args.records.split(",") for line in open(p, encoding="utf-8")]  # noqa: SIM115
     )
@@ -316,20 +324,24 @@ def main() -> None:
     report(pin, U.PINHOLE, "pinhole")
     if the.rows:
         report(the, U.THESIS, "thesis ")
-    cp = fit(pin, U.PINHOLE, PINHOLE_FITTED, args.lam, args.under, args.starts, args.seed)
-    cp = replace(cp, one_end_angle=fit_one_end(pin, cp))
     print("fitted:")
-    report(pin, cp, "pinhole")
-    values = {f.name: getattr(cp, f.name) for f in fields(cp) if f.name in (*PINHOLE_FITTED, "one_end_angle")}
-    print("  PinholeConstants:", {k: round(v, 5) for k, v in values.items()})
+    values: dict[str, float] = {}
+    if "pinhole" in methods and pin.rows:
+        cp = fit(pin, U.PINHOLE, PINHOLE_FITTED, args.lam, args.under, args.starts, args.seed)
+        cp = replace(cp, one_end_angle=fit_one_end(pin, cp))
+        report(pin, cp, "pinhole")
+        kept = (*PINHOLE_FITTED, "one_end_angle")
+        values = {f.name: getattr(cp, f.name) for f in fields(cp) if f.name in kept}
+        print("  PinholeConstants:", {k: round(v, 5) for k, v in values.items()})
     tvalues: dict[str, float] = {}
-    if the.rows:
+    if "thesis" in methods and the.rows:
         ct = fit(the, U.THESIS, THESIS_FITTED, args.lam, args.under, args.starts, args.seed)
         report(the, ct, "thesis ")
         tvalues = {f.name: getattr(ct, f.name) for f in fields(ct) if f.name in THESIS_FITTED}
         print("  ThesisConstants:", {k: round(v, 5) for k, v in tvalues.items()})
     if args.write:
-        write_constants("PinholeConstants", values)
+        if values:
+            write_constants("PinholeConstants", values)
         if tvalues:
             write_constants("ThesisConstants", tvalues)
         print(f"written to {MODULE}")
