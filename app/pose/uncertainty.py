@@ -151,10 +151,10 @@ class PinholeConstants:
 class ThesisConstants:
     """Fitted like `PinholeConstants`, on the same training seeds."""
 
-    perspective_scale: float = 0.4876  # the measured perspective bias, one sigma in its units
-    pixel_scale: float = 0.1012  # the blob's pixel staircase, pixels
-    angle_scale: float = 0.1993
-    angle_pixel: float = 0.06192  # pixels at the pattern's ends
+    perspective_scale: float = 0.4904  # the measured perspective bias, one sigma in its units
+    pixel_scale: float = 0.09751  # the blob's pixel staircase, pixels
+    angle_scale: float = 0.2263
+    angle_pixel: float = 0.05628  # pixels at the pattern's ends
 
 
 PINHOLE = PinholeConstants()
