@@ -149,7 +149,9 @@ class PinholeConstants:
 
 @dataclass(frozen=True)
 class ThesisConstants:
-    """Fitted like `PinholeConstants`, on the same training seeds."""
+    """Fitted like `PinholeConstants`, on the one-box sets' training seeds 900000..901799 (1,800
+    frames per set, 90 cameras: with 15 the thesis yaw's coverage at 1920x1080 was 95 % in training
+    and 90 % held-out)."""
 
     perspective_scale: float = 0.4904  # the measured perspective bias, one sigma in its units
     pixel_scale: float = 0.09751  # the blob's pixel staircase, pixels
