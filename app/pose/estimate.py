@@ -456,8 +456,12 @@ def _pose_pinhole(
         centre = at_h.centre
         to_face = at_h.length / max(rect.length, 1e-12)  # fit-plane units to the up face's
         if isinstance(rect, InferredRectangle):
-            centre = _from_seen_end(at_h, rect.seen_end, PATTERN_LONG_CELLS * cell_size(dims, side))
-        fit.P = np.array([centre[0], centre[1], fit.support + h / 2.0])
+            # The inferred length is the width's 5.5 / 1.5: under the blur that wiped out one end the
+            # thin frame biases the width by up to a tenth (on harsh shelves), which put the centre
+            # 3-7 mm off along the pattern. Half the fit's box's own pattern length from the seen
+            # short side instead.
+            length = PATTERN_LONG_CELLS * cell_size(dims, side)
+            centre = _along(at_h, at_h.centre, rect.seen_end * (at_h.length - length) / 2)
         fit.R = rotation_for(side, math.radians(phi))
         lever = 0.0
         if cam_z is not None and scaling is not None:
@@ -484,13 +488,10 @@ def _pose_pinhole(
             # Under blur the outline's centre is pulled toward the black end (its thin frame's bias,
             # corrected on average); the cells' steps are not (`app.pose.cell_pitch`). The centre
             # along the pattern is the two places weighted by their variances.
-            cells_at = (
-                at_h.centre[0] + pitch.centre_shift * to_face * at_h.u[0],
-                at_h.centre[1] + pitch.centre_shift * to_face * at_h.u[1],
-            )
+            cells_at = _along(at_h, at_h.centre, pitch.centre_shift * to_face)
             k = cells_weight(fit.evidence)
             centre = (centre[0] + k * (cells_at[0] - centre[0]), centre[1] + k * (cells_at[1] - centre[1]))
-            fit.P = np.array([centre[0], centre[1], fit.P[2]])
+        fit.P = np.array([centre[0], centre[1], fit.support + h / 2.0])
         # A height snapped to a feasible support is taken as known; one reported as measured has its sigma.
         h_sigma = (fit.z_sigma or 0.0) if fit.support_kind == "measured" else 0.0
         fit.uncertainty = pinhole_uncertainty(fit.evidence, calibration, h_sigma, fit.snap_95)
@@ -522,15 +523,9 @@ def _pose_pinhole(
     )
 
 
-def _from_seen_end(rect: Rectangle, seen_end: float, length: float) -> tuple[float, float]:
-    """The centre of an inferred rectangle (`InferredRectangle`, moved to a fit's plane) placed at
-    half the box's own pattern length from its seen short side. The inferred length is the width's
-    5.5 / 1.5: under the blur that wiped out one end the thin frame biases the width by up to a tenth
-    (on harsh shelves), which put the centre 3-7 mm off along the pattern; the fit's box says how
-    long its pattern is on that plane."""
-    ux, uy = rect.u
-    shift = seen_end * (rect.length - length) / 2
-    return rect.centre[0] + shift * ux, rect.centre[1] + shift * uy
+def _along(rect: Rectangle, point: tuple[float, float], shift: float) -> tuple[float, float]:
+    """`point` moved `shift` along the rectangle's u."""
+    return point[0] + shift * rect.u[0], point[1] + shift * rect.u[1]
 
 
 def _read_blurred(read: CellRead, samples: np.ndarray, edges: EdgePoints, cell_px: float) -> CellRead | None:
@@ -681,6 +676,33 @@ def _fits_on_surface(
     return fits
 
 
+def _outline_size(
+    rect: Rectangle, kept: list[int], px_per_unit: float, aspect_err: float, spread_px: float, bias_px: float
+) -> tuple[float, float]:
+    """The pattern's length plus width on the outline's plane, its biases taken off, and that size's
+    relative sigma, from the outline alone."""
+    # Each side's offset is known to rms / sqrt(points), and no better than EDGE_BIAS_PX (the blur
+    # bias of thin frames); the length plus the width has four such offsets.
+    rms_px = rect.rms * px_per_unit
+    side_sigma = math.sqrt(rms_px * rms_px / max(min(kept), 1) + EDGE_BIAS_PX * EDGE_BIAS_PX)
+    sum_px = (rect.length + rect.width) * px_per_unit
+    # Under heavy blur the thin frame's bias is only partly corrected, and what is left moves every
+    # side alike: four offsets that add up, not average out (`_blur_bias_px`). Its mean
+    # (`_blur_shift_px`) is taken off the size, so that a stack above the truth does not win by it.
+    if isinstance(rect, InferredRectangle):
+        # Its length is the width times 5.5 / 1.5: the size rests on the two long sides alone.
+        width_px = rect.width * px_per_unit
+        rel_sigma = math.hypot(math.sqrt(2.0) * side_sigma, 2.0 * bias_px) / width_px
+        shrink = 1.0 - 2.0 * _blur_shift_px(spread_px, inferred=True) / width_px
+    elif bias_px > 0:
+        rel_sigma = math.hypot(2.0 * side_sigma, 4.0 * bias_px) / sum_px
+        shrink = 1.0 - 4.0 * _blur_shift_px(spread_px) / sum_px
+    else:
+        rel_sigma = 2.0 * side_sigma / sum_px
+        shrink = 1.0 / (1.0 + STRETCH_PER_ASPECT * aspect_err)
+    return (rect.length + rect.width) * shrink, rel_sigma
+
+
 def _fits_by_size(
     rect: Rectangle,
     calibration: Calibration,
@@ -698,31 +720,13 @@ def _fits_by_size(
     """The up face's height from the pattern's size (its physical size follows from each box's
     dimensions, its size on the plane Z = 0 scales with the distance to the camera), snapped to the
     nearest feasible support within the measurement's uncertainty (SPEC §12)."""
-    # Each side's offset is known to rms / sqrt(points), and no better than EDGE_BIAS_PX (the blur
-    # bias of thin frames); the length plus the width has four such offsets.
-    rms_px = rect.rms * px_per_unit
-    side_sigma = math.sqrt(rms_px * rms_px / max(min(kept), 1) + EDGE_BIAS_PX * EDGE_BIAS_PX)
-    sum_px = (rect.length + rect.width) * px_per_unit
-    rel_sigma = 2.0 * side_sigma / sum_px
-    # Under heavy blur the thin frame's bias is only partly corrected, and what is left moves every
-    # side alike: four offsets that add up, not average out (`_blur_bias_px`). Its mean
-    # (`_blur_shift_px`) is taken off the size, so that a stack above the truth does not win by it.
     bias_px = _blur_bias_px(spread_px)
-    if isinstance(rect, InferredRectangle):
-        # Its length is the width times 5.5 / 1.5: the size rests on the two long sides alone.
-        width_px = rect.width * px_per_unit
-        rel_sigma = math.hypot(math.sqrt(2.0) * side_sigma, 2.0 * bias_px) / width_px
-        shrink = 1.0 - 2.0 * _blur_shift_px(spread_px, inferred=True) / width_px
-    elif bias_px > 0:
-        rel_sigma = math.hypot(2.0 * side_sigma, 4.0 * bias_px) / sum_px
-        shrink = 1.0 - 4.0 * _blur_shift_px(spread_px) / sum_px
-    else:
-        shrink = 1.0 / (1.0 + STRETCH_PER_ASPECT * aspect_err)
-    size_on_plane = (rect.length + rect.width) * shrink
     if pitch is not None:
         # The cells' pitch under blur (`app.pose.cell_pitch`): no frame bias, and the length alone.
         size_on_plane = pitch.length * (PATTERN_LONG_CELLS + PATTERN_SHORT_CELLS) / PATTERN_LONG_CELLS
         rel_sigma = pitch.rel_sigma
+    else:
+        size_on_plane, rel_sigma = _outline_size(rect, kept, px_per_unit, aspect_err, spread_px, bias_px)
     fits: list[Fit] = []
     measured: list[Fit] = []
     # An unknown support (a pallet, a box not given) is believed up to the height of a pile of every

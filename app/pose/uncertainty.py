@@ -261,7 +261,7 @@ def pinhole_sigmas(
     one_end = min(short) < MIN_SIDE_POINTS
     if one_end:
         # Inferred from three sides: the centre is the seen short side's offset plus half the box's
-        # pattern length (`estimate._from_seen_end`), so that side's offset error is the centre's.
+        # pattern length (`estimate._pose_pinhole`), so that side's offset error is the centre's.
         var_along = var_off[(r + 1) % 4] if short[0] >= MIN_SIDE_POINTS else var_off[(r + 3) % 4]
     else:
         var_along = (var_off[(r + 1) % 4] + var_off[(r + 3) % 4]) / 4.0
