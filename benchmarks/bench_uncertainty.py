@@ -226,10 +226,11 @@ def rebound(row: dict[str, object]) -> dict[str, object]:
     if row["method"] == "pinhole":
         e = EdgeEvidence(**{k: tuple(v) if isinstance(v, list) else v for k, v in ev.items()})
         a, b, angle = pinhole_sigmas(e)
-        unit_px, pattern_px, lever = e.unit_px, e.pattern_px, e.lever
+        unit_px, pattern_px, lever, offset = e.unit_px, e.pattern_px, e.lever, 0.0
     else:
         t = ThesisEvidence(**ev)
-        a, b, angle = thesis_sigmas(t.perspective_bias, t.unit_px, t.length)
+        offset, a, angle = thesis_sigmas(t)
+        b = a
         unit_px, pattern_px, lever = t.unit_px, t.pattern_px, 0.0
     # A height measured rather than snapped to a support carries its sigma into z_95 (as the pose core).
     h_sigma = float(row.get("height_sigma") or 0.0) if row.get("support") == "measured" else 0.0  # type: ignore[arg-type]
@@ -259,6 +260,7 @@ def collect(
     """Every frame of every set, with `workers` processes; each frame's rows also appended to the JSON
     lines file `records` as they come (a long run that is stopped keeps what it did)."""
     # The sets take turns, a camera's block of frames at a time: a run stopped early has some of each.
+        offset=offset,
     count = {name: shelf_frames if name.startswith("shelf-") else frames for name in sets}
     jobs = [
         (name, seed + i, per_camera)

@@ -8,7 +8,8 @@ else.
 
 Objective, per set and per bound (xy, yaw), summed: w · (smoothed coverage - 0.95)² + λ · log(sharpness)²,
 w = `--under` (1.6) where the coverage is below 95 % and 1 above
-(coverage smoothed by a logistic of log(bound / error), width 0.08, so that Nelder-Mead sees a slope);
+(coverage smoothed by a logistic of log(bound / error), width 0.08, 0.02 for the thesis method
+(`THESIS_TAU`), so that Nelder-Mead sees a slope);
 Nelder-Mead in log space from several starts, the best kept. Constants the fit drives to nothing stay
 at their floor. Then `one_end_angle` alone (`fit_one_end`): the yaw's widening where the rectangle was
 inferred from three sides. `--write` puts the fitted values into the dataclass defaults of
@@ -52,7 +53,17 @@ PINHOLE_FITTED = (
     "size_angle",
     "cells_along",
 )
-THESIS_FITTED = ("perspective_scale", "pixel_scale", "angle_scale", "angle_pixel")
+THESIS_FITTED = (
+    "perspective_scale",
+    "perspective_rel",
+    "pixel_scale",
+    "pixel_power",
+    "contrast_power",
+    "angle_scale",
+    "angle_pixel",
+    "angle_power",
+    "angle_floor",
+)
 MODULE = Path(U.__file__)
 
 
@@ -60,6 +71,14 @@ def radius95(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     hi, lo = np.maximum(a, b), np.minimum(a, b)
     q = np.where(hi > 0, lo / np.maximum(hi, 1e-300), 0.0)
     return hi * np.interp(q * (len(U._R95) - 1), np.arange(len(U._R95)), U._R95)
+
+
+def offset_radius95(offset: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    k = offset / np.maximum(sigma, 1e-300)
+    top, tail = U._OFFSET_K[-1], U._OFFSET_R95[-1] - U._OFFSET_K[-1]
+    return np.where(
+        sigma > 0, sigma * np.where(k >= top, k + tail, np.interp(k, U._OFFSET_K, U._OFFSET_R95)), offset
+    )
 
 
 def usable(rows: list[dict]) -> list[dict]:
@@ -171,26 +190,43 @@ class Pinhole:
 class Thesis:
     def __init__(self, rows: list[dict]) -> None:
         self.rows = [r for r in rows if r["method"] == "thesis"]
-        ev = [r["evidence"] for r in self.rows]
+        self.ev = [U.ThesisEvidence(**r["evidence"]) for r in self.rows]
         self.set = np.array([r["set"] for r in self.rows])
         self.xy = np.array([r["xy"] for r in self.rows])
         self.angle = np.array([r["angle"] for r in self.rows])
-        self.pb = np.array([e["perspective_bias"] for e in ev], float)
-        self.unit = np.array([e["unit_px"] for e in ev], float)
-        self.length = np.array([e["length"] for e in ev], float)
+
+        def g(k: str) -> np.ndarray:
+            return np.array([getattr(e, k) for e in self.ev], float)
+
+        self.pb, self.unit, self.length = g("perspective_bias"), g("unit_px"), g("length")
+        self.pattern_px, self.contrast = g("pattern_px"), g("contrast")
 
     def bounds(self, c: U.ThesisConstants) -> tuple[np.ndarray, np.ndarray]:
-        s = np.hypot(c.perspective_scale * self.pb, c.pixel_scale * self.unit)
-        ang = np.hypot(c.angle_scale * self.pb, c.angle_pixel * self.unit) / np.maximum(self.length / 2, 1e-9)
-        return radius95(s, s), np.degrees(U.Z95 * ang)
+        size = 100.0 / np.maximum(self.pattern_px, 1e-9)
+        known = self.contrast > 0
+        contrast = (
+            np.where(known, U.CONTRAST_REF / np.where(known, self.contrast, 1.0), 1.0) ** c.contrast_power
+        )
+        staircase = c.pixel_scale * size**c.pixel_power * contrast * self.unit
+        sigma = np.hypot(staircase, c.perspective_rel * self.pb)
+        half = np.maximum(self.length / 2, 1e-9)
+        ends = c.angle_pixel * size**c.angle_power * contrast * self.unit
+        ang = np.hypot(np.hypot(ends, c.angle_scale * self.pb) / half, c.angle_floor)
+        return offset_radius95(c.perspective_scale * self.pb, sigma), np.degrees(U.Z95 * ang)
 
     def module_bounds(self, c: U.ThesisConstants) -> tuple[np.ndarray, np.ndarray]:
         xy, ang = [], []
-        for pb, unit, length in zip(self.pb, self.unit, self.length, strict=True):
-            a, b, angle = U.thesis_sigmas(float(pb), float(unit), float(length), c=c)
-            xy.append(U.radius_95(a, b))
+        for ev in self.ev:
+            offset, sigma, angle = U.thesis_sigmas(ev, c=c)
+            xy.append(U.offset_radius_95(offset, sigma))
             ang.append(math.degrees(U.Z95 * angle))
         return np.array(xy), np.array(ang)
+
+
+# The thesis method's centre errors sit close to their bound (an offset of known size, `thesis_sigmas`),
+# where a smoothing as wide as the pinhole's counts half of them out: on the training records of
+# 2026-12-22 a fit at 0.08 left the 1920x1080 xy coverage at 99.4 % (hard count), at 0.02 at 97.9 %.
+THESIS_TAU = 0.02
 
 
 def objective(model, make, lam: float, under: float, tau: float = 0.08):
@@ -212,11 +248,13 @@ def objective(model, make, lam: float, under: float, tau: float = 0.08):
     return f
 
 
-def fit(model, base, names: tuple[str, ...], lam: float, under: float, starts: int, seed: int):
+def fit(
+    model, base, names: tuple[str, ...], lam: float, under: float, starts: int, seed: int, tau: float = 0.08
+):
     def make(x: np.ndarray):
         return replace(base, **{n: float(np.exp(v)) for n, v in zip(names, x, strict=True)})
 
-    f = objective(model, make, lam, under)
+    f = objective(model, make, lam, under, tau)
     # A constant at 0 starts at 0.1: from 1e-3 the simplex's first steps (a few per cent in log space)
     # never reach a value that changes a bound, so the fit would leave it at nothing.
     x0 = np.log([getattr(base, n) if getattr(base, n) > 1e-3 else 0.1 for n in names])
@@ -335,7 +373,7 @@ def main() -> None:
         print("  PinholeConstants:", {k: round(v, 5) for k, v in values.items()})
     tvalues: dict[str, float] = {}
     if "thesis" in methods and the.rows:
-        ct = fit(the, U.THESIS, THESIS_FITTED, args.lam, args.under, args.starts, args.seed)
+        ct = fit(the, U.THESIS, THESIS_FITTED, args.lam, args.under, args.starts, args.seed, THESIS_TAU)
         report(the, ct, "thesis ")
         tvalues = {f.name: getattr(ct, f.name) for f in fields(ct) if f.name in THESIS_FITTED}
         print("  ThesisConstants:", {k: round(v, 5) for k, v in tvalues.items()})

@@ -13,15 +13,20 @@ from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
 from app.pose.estimate import detection_to_pose, estimate_poses
 from app.pose.uncertainty import (
+    CONTRAST_REF,
     PINHOLE,
+    THESIS,
     CalibrationQuality,
     EdgeEvidence,
+    ThesisEvidence,
     bounds,
     calibration_quality,
     cells_weight,
+    offset_radius_95,
     pinhole_sigmas,
     radius_95,
     snapped_height_95,
+    thesis_sigmas,
 )
 from app.sim.render import BoxPlacement, CameraModel, Photometry, render
 from app.trust import gate
@@ -194,6 +199,45 @@ def test_radius_95_between_one_axis_and_a_circle():
     rng = np.random.default_rng(0)
     xy = rng.normal(size=(200_000, 2)) * [1.0, 0.5]
     assert np.quantile(np.hypot(*xy.T), 0.95) == pytest.approx(radius_95(1.0, 0.5), rel=0.01)
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.4, 1.0, 2.5, 6.0, 11.9, 30.0])
+def test_offset_radius_95_is_the_quantile_of_a_normal_about_an_offset(offset):
+    rng = np.random.default_rng(1)
+    xy = rng.normal(size=(400_000, 2)) * 0.7 + [offset * 0.7, 0.0]
+    assert np.quantile(np.hypot(*xy.T), 0.95) == pytest.approx(offset_radius_95(offset * 0.7, 0.7), rel=0.005)
+    assert offset_radius_95(0.0, 1.0) == pytest.approx(radius_95(1.0, 1.0), rel=1e-3)
+    assert offset_radius_95(3.0, 0.0) == 3.0
+
+
+def _thesis_bounds(ev: ThesisEvidence) -> PoseUncertainty:
+    offset, sigma, angle = thesis_sigmas(ev)
+    return bounds(
+        sigma,
+        sigma,
+        angle,
+        unit_px=ev.unit_px,
+        pattern_px=ev.pattern_px,
+        calibration=CalibrationQuality(),
+        offset=offset,
+    )
+
+
+def test_thesis_bound_is_its_measured_perspective_bias_and_the_blob_s_staircase():
+    ev = ThesisEvidence(perspective_bias=0.3, unit_px=0.5, length=55.0, pattern_px=110.0, contrast=120.0)
+    assert thesis_sigmas(ev)[0] == pytest.approx(THESIS.perspective_scale * 0.3)
+    base = _thesis_bounds(ev)
+    assert base.xy_95 > THESIS.perspective_scale * 0.3  # never inside the bias
+    # wider with a larger bias, a coarser pixel on a smaller blob, a fainter blob
+    for worse in (
+        replace(ev, perspective_bias=0.6),
+        replace(ev, unit_px=1.0, pattern_px=55.0),
+        replace(ev, contrast=40.0),
+    ):
+        assert _thesis_bounds(worse).xy_95 > base.xy_95, worse
+        assert _thesis_bounds(worse).angle_95_deg >= base.angle_95_deg, worse
+    # records made before the contrast was kept: the staircase at the reference contrast
+    assert thesis_sigmas(replace(ev, contrast=0.0)) == thesis_sigmas(replace(ev, contrast=CONTRAST_REF))
 
 
 def test_thesis_method_bounds_wider_than_pinhole():

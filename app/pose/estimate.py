@@ -929,7 +929,7 @@ def _pose_thesis(
     theta, delta = split_direction(phi)
     h = up_height(dims, side)
     p, r = _combine(side, phi, pl[0], h)
-    unc, evidence = thesis_uncertainty(pl, cand.long_px, calibration, h)
+    unc, evidence = thesis_uncertainty(pl, cand.long_px, calibration, h, contrast=white - black)
     return Detection(
         side,
         p,

@@ -151,12 +151,21 @@ class PinholeConstants:
 class ThesisConstants:
     """Fitted like `PinholeConstants`, on the one-box sets' training seeds 900000..901799 (1,800
     frames per set, 90 cameras: with 15 the thesis yaw's coverage at 1920x1080 was 95 % in training
-    and 90 % held-out)."""
+    and 90 % held-out), by `fit_uncertainty.py --methods thesis` (2026-12-22, with the centre's
+    offset model and the blob's contrast)."""
 
-    perspective_scale: float = 0.4904  # the measured perspective bias, one sigma in its units
-    pixel_scale: float = 0.09751  # the blob's pixel staircase, pixels
-    angle_scale: float = 0.2263
-    angle_pixel: float = 0.05628  # pixels at the pattern's ends
+    # The centre's error is mostly the perspective bias itself, measured per pose (`perspective_bias`):
+    # an offset of known size (its direction is not known: the rectangle is the method's estimate), to
+    # within a share of it, plus the blob's pixel staircase about it (`thesis_sigmas`).
+    perspective_scale: float = 0.9702  # the offset, per unit of measured bias
+    perspective_rel: float = 0.02896  # the offset's own sigma, per unit of measured bias
+    pixel_scale: float = 0.06718  # the staircase's sigma per axis, pixels, at a 100-pixel pattern
+    pixel_power: float = 0.3063  # how it falls with the pattern's size in pixels
+    contrast_power: float = 0.5539  # and with the blob's contrast (grey levels, against CONTRAST_REF)
+    angle_scale: float = 0.1916  # the yaw's sigma per unit of measured bias, at the pattern's ends
+    angle_pixel: float = 0.04112  # pixels at the pattern's ends, at a 100-pixel pattern
+    angle_power: float = 0.6884
+    angle_floor: float = 0.0008239  # radians: what the method's yaw misses whatever the pixels
 
 
 PINHOLE = PinholeConstants()
@@ -182,6 +191,35 @@ def radius_95(sigma_a: float, sigma_b: float) -> float:
     x = (lo / hi) * (len(_R95) - 1)
     i = min(int(x), len(_R95) - 2)
     return hi * float(_R95[i] + (x - i) * (_R95[i + 1] - _R95[i]))
+
+
+def _offset_table(top: float = 12.0, step: float = 0.125) -> tuple[np.ndarray, np.ndarray]:
+    """The 95 % radius of a 2-D normal with unit sigma per axis about a point at distance k from the
+    origin (the Rice distribution's quantile), for k = 0, step, ..., top: by numerical integration of
+    its density x·exp(-(x² + k²) / 2)·I0(x·k), once at import (a few ms)."""
+    ks = np.arange(0.0, top + step / 2, step)
+    radii = []
+    for k in ks:
+        x = np.linspace(0.0, k + 9.0, 4000)
+        density = x * np.exp(-((x - k) ** 2) / 2) * np.i0(x * k) * np.exp(-x * k)  # I0 scaled: no overflow
+        cdf = np.concatenate([[0.0], np.cumsum((density[1:] + density[:-1]) / 2 * np.diff(x))])
+        radii.append(float(np.interp(0.95, cdf / cdf[-1], x)))
+    return ks, np.array(radii)
+
+
+_OFFSET_K, _OFFSET_R95 = _offset_table()
+
+
+def offset_radius_95(offset: float, sigma: float) -> float:
+    """The radius within which a 2-D normal with `sigma` per axis about a point `offset` from the
+    truth (in an unknown direction) falls 95 % of the time: 2.448 sigma at no offset, offset + 1.645
+    sigma far out (where the table ends, it goes on along that line)."""
+    if sigma <= 0:
+        return max(offset, 0.0)
+    k = offset / sigma
+    if k >= _OFFSET_K[-1]:
+        return sigma * (k + float(_OFFSET_R95[-1] - _OFFSET_K[-1]))
+    return sigma * float(np.interp(k, _OFFSET_K, _OFFSET_R95))
 
 
 def pinhole_evidence(
@@ -306,14 +344,23 @@ def cells_weight(ev: EdgeEvidence, c: PinholeConstants = OUTLINE_ALONG) -> float
     return var_outline / (var_outline + var_cells)
 
 
-def thesis_sigmas(
-    perspective_bias: float, unit_px: float, length: float, c: ThesisConstants = THESIS
-) -> tuple[float, float, float]:
-    """The thesis method's sigmas: its perspective bias (plane units, measured per pose) and its pixel
-    staircase; the yaw from the same at the pattern's ends."""
-    s = math.hypot(c.perspective_scale * perspective_bias, c.pixel_scale * unit_px)
-    angle = math.hypot(c.angle_scale * perspective_bias, c.angle_pixel * unit_px) / max(length / 2, 1e-9)
-    return s, s, angle
+# The grey-level contrast (white - black around the blob) that the thesis constants are relative to.
+CONTRAST_REF = 100.0
+
+
+def thesis_sigmas(ev: ThesisEvidence, c: ThesisConstants = THESIS) -> tuple[float, float, float]:
+    """The thesis method's (centre offset, sigma per axis about it, plane units; yaw sigma, radians).
+    The offset is its perspective bias (measured per pose, `perspective_bias`); the sigmas are its
+    blob's pixel staircase, finer on a larger and a more contrasted blob, and for the centre the
+    bias's own error; the yaw's from the same at the pattern's ends."""
+    size = (100.0 / max(ev.pattern_px, 1e-9)) ** c.pixel_power
+    contrast = (CONTRAST_REF / ev.contrast) ** c.contrast_power if ev.contrast > 0 else 1.0
+    staircase = c.pixel_scale * size * contrast * ev.unit_px
+    sigma = math.hypot(staircase, c.perspective_rel * ev.perspective_bias)
+    half = max(ev.length / 2, 1e-9)
+    ends = c.angle_pixel * (100.0 / max(ev.pattern_px, 1e-9)) ** c.angle_power * contrast * ev.unit_px
+    angle = math.hypot(math.hypot(ends, c.angle_scale * ev.perspective_bias) / half, c.angle_floor)
+    return c.perspective_scale * ev.perspective_bias, sigma, angle
 
 
 def bounds(
@@ -327,18 +374,22 @@ def bounds(
     height_sigma: float = 0.0,
     height_95: float = 0.0,
     lever: float = 0.0,
+    offset: float = 0.0,
 ) -> PoseUncertainty:
     """The 95 % bounds from the vision's sigmas, the calibration's error at this pixel size and, for a
     face whose height was measured rather than known, that height's sigma (plane units); for one
     snapped to a support, the snap's own 95 % bound `height_95` (`snapped_height_95`). A height's
-    error also moves P's x, y, by `lever` per unit (`EdgeEvidence.lever`), which `xy_95` adds."""
+    error also moves P's x, y, by `lever` per unit (`EdgeEvidence.lever`), which `xy_95` adds.
+    `offset` is a centre error of known size and unknown direction (the thesis method's perspective
+    bias): the sigmas then scatter about it."""
     cal = calibration.sigma_px * unit_px
     a = math.hypot(sigma_along, cal)
     b = math.hypot(sigma_across, cal)
     # The calibration moves the pattern's two ends independently by `cal`: a turn of cal·√2 / length.
     angle = math.hypot(sigma_angle_rad, calibration.sigma_px * math.sqrt(2) / max(pattern_px, 1e-9))
     z = math.hypot(cal, height_sigma)
-    xy = math.hypot(radius_95(a, b), lever * math.hypot(Z95 * height_sigma, height_95))
+    vision = radius_95(a, b) if offset <= 0 else offset_radius_95(offset, math.sqrt(a * b))
+    xy = math.hypot(vision, lever * math.hypot(Z95 * height_sigma, height_95))
     return PoseUncertainty(
         xy_95=xy, z_95=math.hypot(Z95 * z, height_95), angle_95_deg=math.degrees(Z95 * angle)
     )
@@ -434,13 +485,20 @@ class ThesisEvidence:
     unit_px: float
     length: float  # the pattern's long side on the plane
     pattern_px: float
+    contrast: float = 0.0  # grey levels, white - black around the blob (0: not known)
 
 
 def thesis_uncertainty(
-    plane_points: np.ndarray, long_px: float, calibration: Any, z: float, height_sigma: float = 0.0
+    plane_points: np.ndarray,
+    long_px: float,
+    calibration: Any,
+    z: float,
+    height_sigma: float = 0.0,
+    contrast: float = 0.0,
 ) -> tuple[PoseUncertainty, ThesisEvidence]:
     """The thesis method's bounds. `plane_points` are its centre and the two ends of each axis on the
-    plane Z = z (5 x 2, as `_pose_thesis` maps them), `long_px` the blob's length in pixels."""
+    plane Z = z (5 x 2, as `_pose_thesis` maps them), `long_px` the blob's length in pixels,
+    `contrast` its white - black in grey levels."""
     pl = np.asarray(plane_points, float)
     half_u = (pl[2] - pl[1]) / 2
     half_v = (pl[4] - pl[3]) / 2
@@ -450,12 +508,13 @@ def thesis_uncertainty(
         [pl[0] - half_u - half_v, pl[0] + half_u - half_v, pl[0] + half_u + half_v, pl[0] - half_u + half_v]
     )
     raw = calibration.plane_to_raw(np.vstack([corners, pl[:1]]), z)
-    ev = ThesisEvidence(perspective_bias(raw[:4], raw[4], unit_px), unit_px, length, long_px)
-    a, b, angle = thesis_sigmas(ev.perspective_bias, unit_px, length)
+    ev = ThesisEvidence(perspective_bias(raw[:4], raw[4], unit_px), unit_px, length, long_px, contrast)
+    offset, sigma, angle = thesis_sigmas(ev)
     unc = bounds(
-        a,
-        b,
+        sigma,
+        sigma,
         angle,
+        offset=offset,
         unit_px=unit_px,
         pattern_px=long_px,
         calibration=calibration_quality(calibration),
