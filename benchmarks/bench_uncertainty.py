@@ -11,7 +11,10 @@ Sets (one box per frame, the scenes of bench_pose: random box, side, angle, posi
   labels, tape, vignetting, light gradient, glare; harsh: heavy blur, low contrast, JPEG), posed as the
   service does (shelf core, then the assignment by dimensions), one row per box whose up face is fully
   visible (`--shelf-frames` frames: about 3.3 such boxes a frame): posed where the box is `ok`, or
-  `ambiguous` with its own pattern among the candidates (`posed` counts both, `ok` the first).
+  `ambiguous` with its own pattern among the candidates (`posed` counts both, `ok` the first);
+- `shelf-raised` (640x480): those shelves with every box standing on an untagged flat box or tray
+  20-65 mm tall (`shelf_render.plinth`), lower than any given box, so that no stack of them explains
+  it: the up faces' heights are measured (`quality.support` = `measured`), where `z_95` is checked.
 
 Per set and method: posed frames, coverage (the share of poses whose true error lies inside the bound:
 target 95 % ± 3 %) of `xy_95` (|ΔP| on the plane), `angle_95_deg` (the yaw φ) and `z_95` where the
@@ -26,7 +29,7 @@ The model's constants (app/pose/uncertainty.py) were fitted on `--seed 900000`; 
 README are from the held-out `--seed 200000` (a different seed range: other scenes, other noise).
 
     python benchmarks/bench_uncertainty.py [--frames 2000] [--shelf-frames 600]
-        [--sets 320x240,640x480,1920x1080,harsh,shelf-640x480,shelf-1920x1080,shelf-harsh]
+        [--sets 320x240,640x480,1920x1080,harsh,shelf-640x480,shelf-1920x1080,shelf-harsh,shelf-raised]
         [--seed 200000] [--workers 2] [--per-camera 20] [--png docs/img/uncertainty_reliability.png]
         [--records FILE.jsonl] [--from-records FILE.jsonl,…]
 
@@ -69,7 +72,16 @@ from app.sim.scenes import Scene, random_box, random_camera, random_photometry
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import shelf_render
 
-SETS = ("320x240", "640x480", "1920x1080", "harsh", "shelf-640x480", "shelf-1920x1080", "shelf-harsh")
+SETS = (
+    "320x240",
+    "640x480",
+    "1920x1080",
+    "harsh",
+    "shelf-640x480",
+    "shelf-1920x1080",
+    "shelf-harsh",
+    "shelf-raised",
+)
 # bench_pose's shelf seeds start at 50_000 + 1000 x its --seed; these sets add their own seed to this.
 SHELF_SEED0 = 1_000_000
 # The pose's raw figures kept in the records beside the evidence (for fitting and for looking into misses).
@@ -158,17 +170,21 @@ def shelf_frame(name: str, seed: int) -> list[dict[str, object]]:
     twice as much and the share of patterns posed is the same (135 of 138 fully visible at either on
     seeds 200000-200039 at 640x480); the yaw's median error is 0.028° at 2x against 0.037° at 1x,
     so 1x errs on the side of wider misses."""
-    res = "640x480" if name == "shelf-harsh" else name.removeprefix("shelf-")
+    res = "640x480" if name in ("shelf-harsh", "shelf-raised") else name.removeprefix("shelf-")
     w, h = (int(v) for v in res.split("x"))
-    scene = shelf_render.shelf_scene(SHELF_SEED0 + seed, (w, h), harsh=name == "shelf-harsh")
+    scene = shelf_render.shelf_scene(
+        SHELF_SEED0 + seed, (w, h), harsh=name == "shelf-harsh", raised=name == "shelf-raised"
+    )
     image = shelf_render.render(scene, supersample=1)
     calib = calibration_from_dict(scene.camera.calibration_doc())
-    dims = [Dims(*b.dims) for b in scene.boxes]
+    # The tagged boxes, as the reader would give them: the plinths of `shelf-raised` carry no tag.
+    tagged = [i for i, b in enumerate(scene.boxes) if b.pattern]
+    dims = [Dims(*scene.boxes[i].dims) for i in tagged]
     detections = analyse_frame(image, calib, dims).detections
     decided = assign_by_dimensions(detections, dims)
     rows: list[dict[str, object]] = []
-    for i, box in enumerate(scene.boxes):
-        a = decided[i]
+    for k, i in enumerate(tagged):
+        box, a = scene.boxes[i], decided[k]
         top = box.P + np.array([0.0, 0.0, box.h / 2])
         uv = scene.camera.project(top[None])[0]
 
@@ -194,7 +210,7 @@ def shelf_frame(name: str, seed: int) -> list[dict[str, object]]:
             "stacked": box.support > 0,
         }
         if choice is not None:
-            d = as_detection(choice, dims[i])
+            d = as_detection(choice, dims[k])
             dphi = (d.phi_deg - box.phi_deg + 180.0) % 360.0 - 180.0
             assert d.uncertainty is not None
             row.update(
@@ -244,6 +260,7 @@ def rebound(row: dict[str, object]) -> dict[str, object]:
         height_sigma=h_sigma,
         height_95=float(row.get("snap_95") or 0.0),  # type: ignore[arg-type]
         lever=lever,
+        offset=offset,
     )
     return {**row, "xy_95": u.xy_95, "angle_95": u.angle_95_deg, "z_95": u.z_95}
 
@@ -260,7 +277,6 @@ def collect(
     """Every frame of every set, with `workers` processes; each frame's rows also appended to the JSON
     lines file `records` as they come (a long run that is stopped keeps what it did)."""
     # The sets take turns, a camera's block of frames at a time: a run stopped early has some of each.
-        offset=offset,
     count = {name: shelf_frames if name.startswith("shelf-") else frames for name in sets}
     jobs = [
         (name, seed + i, per_camera)

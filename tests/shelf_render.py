@@ -525,10 +525,13 @@ def shelf_scene(
     stack: bool | None = None,
     harsh: bool = False,
     markers: bool = False,
+    raised: bool = False,
 ) -> Scene:
     """A random shelf: 2-5 cardboard boxes (a same-SKU pair, a stack, labels and tape at random),
     camera about 1.1 m up, tilted up to 12°; `harsh` adds heavy blur, low contrast, strong glare and
-    JPEG 50-70."""
+    JPEG 50-70. `raised` stands each box on an untagged flat box or tray (`plinth`), lower than any
+    box `random_dims` makes, so that no stack of the given boxes can be under it: its height can only
+    be measured."""
     rng = np.random.default_rng(seed)
     n = int(n_boxes if n_boxes is not None else rng.integers(2, 6))
     same = bool(rng.random() < 0.5) if same_sku is None else same_sku
@@ -569,6 +572,11 @@ def shelf_scene(
                 shade=float(rng.uniform(100, 170)),
             )
         )
+    plinths: list[Box] = []
+    if raised:
+        for box in boxes:
+            plinths.append(plinth(box, rng))
+            box.support = plinths[-1].h
     if stacked and n >= 2:
         base = boxes[-1]
         top_dims = random_dims(rng)
@@ -624,7 +632,30 @@ def shelf_scene(
         tilt_deg=float(rng.uniform(0, 12)),
         tilt_dir_deg=float(rng.uniform(0, 360)),
     )
-    return Scene(cam, boxes, look, seed, markers)
+    return Scene(cam, boxes + plinths, look, seed, markers)
+
+
+def plinth(box: Box, rng: np.random.Generator) -> Box:
+    """A plain cardboard box (no pattern, label or tape) under `box`, 20-65 mm tall (below the 70 mm
+    that `random_dims` starts at), its top 8-25 mm wider than the box's footprint on every side and
+    turned with it (its long side up, along φ)."""
+    fp = box.footprint()
+    edges = [fp[1] - fp[0], fp[2] - fp[1]]
+    along = max(edges, key=lambda e: float(np.hypot(*e)))
+    long_, short = (float(np.hypot(*e)) for e in sorted(edges, key=lambda e: -float(np.hypot(*e))))
+    grow = float(rng.uniform(16, 50))
+    length, width = long_ + grow, short + grow
+    height = float(rng.uniform(20, 65))
+    return Box(
+        (length, width, height),
+        1,  # the L x W face up, its long axis along φ (SPEC §5: side 1's z = (cos φ, sin φ, 0))
+        math.degrees(math.atan2(along[1], along[0])),
+        box.x,
+        box.y,
+        0.0,
+        shade=float(rng.uniform(100, 170)),
+        pattern=False,
+    )
 
 
 def fully_visible(scene: Scene, box_index: int, margin_px: float = 3.0) -> bool:
