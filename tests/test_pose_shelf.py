@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from shelf_render import Box, Camera, Look, Scene, fully_visible, render, shelf_scene
+from shelf_render import Box, Camera, Look, Scene, fully_visible, plinth, render, shelf_scene
 
 from app.pose.assign import assign_by_dimensions, possible_sizes
 from app.pose.calibration import calibration_from_dict
@@ -389,6 +389,28 @@ def test_a_box_on_something_unknown_is_reported_at_its_measured_height():
     (det,) = matches(scene, analysis, 0)
     assert det.quality["support"] == "measured"
     assert abs(det.P[2] - box.P[2]) < 3 * float(det.quality["height_sigma"]) + 0.5
+
+
+@pytest.mark.parametrize("size", [VGA, (1920, 1080)], ids=["640x480", "1920x1080"])
+@pytest.mark.parametrize(
+    ("tray", "side", "dims"),
+    [(28.0, 1, (240.0, 180.0, 120.0)), (45.0, 4, (200.0, 150.0, 100.0)), (62.0, 6, (220.0, 160.0, 90.0))],
+)
+def test_a_height_measured_on_an_untagged_tray_is_bounded_by_its_own_sigma(tray, side, dims, size):
+    # An untagged flat box under the box, drawn: the height is measured, and z_95 is the measurement's
+    # (EDGE_NOISE_PX), not the decisions' margin: 1.7-2.0 mm at 640x480 (it was 11-13 mm, for errors
+    # of 0.1-0.6 mm), 0.6 mm at 1920x1080.
+    box = Box(dims, side, 30.0, 450.0, 320.0, support=tray)
+    under = plinth(box, np.random.default_rng(1))
+    under.dims = (under.dims[0], under.dims[1], tray)
+    scene = Scene(camera(size), [box, under], Look(), seed=6)
+    _, _, analysis = analyse(scene, [Dims(*dims)])
+    (det,) = matches(scene, analysis, 0)
+    assert det.quality["support"] == "measured" and det.uncertainty is not None
+    err = abs(float(det.P[2] - box.P[2]))
+    assert err <= det.uncertainty.z_95 <= (2.5 if size == VGA else 1.0)
+    assert float(det.quality["height_sigma"]) < det.fits[0].z_sigma / 3  # the snap kept its margin
+    assert float(np.hypot(*(det.P[:2] - box.P[:2]))) <= det.uncertainty.xy_95
 
 
 def test_feasible_supports_are_stacks_of_the_other_boxes():

@@ -112,7 +112,18 @@ BLURRED_PASS_FROM_PX = 0.75
 # A stack whose score is within this of another support's is not told apart from it (see _fits_by_size).
 SUPPORT_MARGIN = 1.0
 SUPPORT_SIGMAS = 3.0  # a feasible support this many standard uncertainties from the measured one snaps
-EDGE_BIAS_PX = 0.3  # per side: the blur bias of a thin white frame, which no averaging removes
+# Per side, pixels: what no averaging of edge points removes. EDGE_BIAS_PX sets the margin of the
+# decisions on the size (the snap to a support, the assignment's costs): the thin frame's blur bias, a
+# glare spot or JPEG move a side by up to that much. EDGE_NOISE_PX sets the height's own sigma
+# (`Fit.height_sigma`: `quality.height_sigma`, and `z_95` where the height is measured), now that
+# `thin_frame_bias` takes the thin frame's bias off: on shelf renders (seeds 1950000-1950119, the up
+# faces' own fits) the heights' errors were 0.35-0.39 of the 0.3 px sigma at the 95th percentile
+# (z_95 15 mm for a 1 mm error), and 1.38 (1920x1080), 1.71 (on untagged trays) and 1.89 (640x480)
+# of the 0.05 px one, against 1.96 for a right sigma (the harsh shelf's sigma is its blur's, 1.53
+# either way). The decisions keep the wider margin: at 0.05 px a glare spot put one test face's
+# height 3.9 sigmas off, measured instead of snapped to the surface it stood on.
+EDGE_BIAS_PX = 0.3
+EDGE_NOISE_PX = 0.05
 # On a sharp image a label or tape touching the white frame extends the outline on one side: the
 # pattern's size (length plus width) then reads larger by about this share of its aspect error, and
 # its face that much nearer the camera. Measured on training shelves (seeds 1900000-1900299, 640x480,
@@ -145,7 +156,8 @@ class Fit:
     phi_deg: float = 0.0
     score: float = 0.0  # lower is likelier
     z_measured: float | None = None  # the up face's Z from the pattern's size
-    z_sigma: float | None = None
+    z_sigma: float | None = None  # the decisions' (EDGE_BIAS_PX)
+    height_sigma: float | None = None  # the measurement's own (EDGE_NOISE_PX): its bounds
     snap_95: float = 0.0  # a snapped support: how far (95 %) the true one may be (uncertainty.py)
     widened: bool = False  # listed only because the outline is distorted (_distorted_size_fits)
     # Scored more than FIT_MARGIN above the best fit (another box fits better, or only on a stack):
@@ -160,7 +172,7 @@ class Fit:
             "support": self.support_kind,
             "support_z": self.support,
             "height_measured": self.z_measured,
-            "height_sigma": self.z_sigma,
+            "height_sigma": self.height_sigma,
         }
 
 
@@ -493,7 +505,7 @@ def _pose_pinhole(
             centre = (centre[0] + k * (cells_at[0] - centre[0]), centre[1] + k * (cells_at[1] - centre[1]))
         fit.P = np.array([centre[0], centre[1], fit.support + h / 2.0])
         # A height snapped to a feasible support is taken as known; one reported as measured has its sigma.
-        h_sigma = (fit.z_sigma or 0.0) if fit.support_kind == "measured" else 0.0
+        h_sigma = (fit.height_sigma or 0.0) if fit.support_kind == "measured" else 0.0
         fit.uncertainty = pinhole_uncertainty(fit.evidence, calibration, h_sigma, fit.snap_95)
         out.append(fit)
     if not out and off_size:
@@ -677,14 +689,19 @@ def _fits_on_surface(
 
 
 def _outline_size(
-    rect: Rectangle, kept: list[int], px_per_unit: float, aspect_err: float, spread_px: float, bias_px: float
+    rect: Rectangle,
+    kept: list[int],
+    px_per_unit: float,
+    aspect_err: float,
+    spread_px: float,
+    bias_px: float,
+    floor_px: float = EDGE_BIAS_PX,
 ) -> tuple[float, float]:
     """The pattern's length plus width on the outline's plane, its biases taken off, and that size's
-    relative sigma, from the outline alone."""
-    # Each side's offset is known to rms / sqrt(points), and no better than EDGE_BIAS_PX (the blur
-    # bias of thin frames); the length plus the width has four such offsets.
+    relative sigma, from the outline alone, each side known no better than `floor_px`."""
+    # Each side's offset is known to rms / sqrt(points); the length plus the width has four.
     rms_px = rect.rms * px_per_unit
-    side_sigma = math.sqrt(rms_px * rms_px / max(min(kept), 1) + EDGE_BIAS_PX * EDGE_BIAS_PX)
+    side_sigma = math.sqrt(rms_px * rms_px / max(min(kept), 1) + floor_px * floor_px)
     sum_px = (rect.length + rect.width) * px_per_unit
     # Under heavy blur the thin frame's bias is only partly corrected, and what is left moves every
     # side alike: four offsets that add up, not average out (`_blur_bias_px`). Its mean
@@ -724,9 +741,10 @@ def _fits_by_size(
     if pitch is not None:
         # The cells' pitch under blur (`app.pose.cell_pitch`): no frame bias, and the length alone.
         size_on_plane = pitch.length * (PATTERN_LONG_CELLS + PATTERN_SHORT_CELLS) / PATTERN_LONG_CELLS
-        rel_sigma = pitch.rel_sigma
+        rel_sigma = rel_noise = pitch.rel_sigma
     else:
         size_on_plane, rel_sigma = _outline_size(rect, kept, px_per_unit, aspect_err, spread_px, bias_px)
+        rel_noise = _outline_size(rect, kept, px_per_unit, aspect_err, spread_px, bias_px, EDGE_NOISE_PX)[1]
     fits: list[Fit] = []
     measured: list[Fit] = []
     # An unknown support (a pallet, a box not given) is believed up to the height of a pile of every
@@ -740,6 +758,7 @@ def _fits_by_size(
         scale = (PATTERN_LONG_CELLS + PATTERN_SHORT_CELLS) * c / size_on_plane
         z_meas = cam_z * (1.0 - scale)
         z_sigma = max((cam_z - z_meas) * rel_sigma, 1e-9)
+        h_sigma = max((cam_z - z_meas) * rel_noise, 1e-9)
         tol = SUPPORT_SIGMAS * z_sigma
         support_meas = z_meas - h
         near = _supports_within(supports[i], support_meas, z_sigma, tol)
@@ -750,18 +769,17 @@ def _fits_by_size(
             # uncertainty. The surface first is no exception: its prior (no box under it) is what
             # made it first (on harsh training shelves, seeds 1900000-1900599, 8 of the 10 snaps to
             # the surface with a stack within a sigma of it were wrong, by 101-159 mm).
-            # On a sharp image the size's sigma is its error's.
             fit = Fit(i, support_meas, "measured", 0.0, None, None)
-            fit.score, fit.z_measured, fit.z_sigma = best[0], z_meas, z_sigma
+            fit.score, fit.z_measured, fit.z_sigma, fit.height_sigma = best[0], z_meas, z_sigma, h_sigma
             fits.append(fit)
         elif best is not None:
             fit = Fit(i, best[1], "surface" if best[2] == 0 else "stack", 0.0, None, None)
-            fit.score, fit.z_measured, fit.z_sigma = best[0], z_meas, z_sigma
+            fit.score, fit.z_measured, fit.z_sigma, fit.height_sigma = best[0], z_meas, z_sigma, h_sigma
             fit.snap_95 = snapped_height_95(support_meas, z_sigma, best[1], supports[i], DEPTH_PENALTY)
             fits.append(fit)
         elif tol < support_meas <= max_support + tol and clean and z_meas < cam_z:
             fit = Fit(i, support_meas, "measured", 0.0, None, None)
-            fit.score, fit.z_measured, fit.z_sigma = 1e6, z_meas, z_sigma
+            fit.score, fit.z_measured, fit.z_sigma, fit.height_sigma = 1e6, z_meas, z_sigma, h_sigma
             measured.append(fit)
     fits.sort(key=lambda f: f.score)
     # Stack heights lie close together when many boxes are given, so a pattern may fit other boxes on
@@ -844,7 +862,7 @@ def _distorted_size_fits(
         if near:
             _, z, depth = near[0]
             fit = Fit(i, z, "surface" if depth == 0 else "stack", 0.0, None, None)
-            fit.score, fit.z_measured, fit.z_sigma = score, z_meas, z_sigma
+            fit.score, fit.z_measured, fit.z_sigma, fit.height_sigma = score, z_meas, z_sigma, z_sigma
             fit.snap_95 = snapped_height_95(support_meas, z_sigma, z, supports[i], DEPTH_PENALTY)
             fit.widened = True
             more.append(fit)
