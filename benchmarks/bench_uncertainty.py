@@ -21,9 +21,11 @@ target 95 % ± 3 %) of `xy_95` (|ΔP| on the plane), `angle_95_deg` (the yaw φ)
 height is measured, and sharpness (median bound ÷ median true error: target ≤ 3). Poses with the wrong
 side (on a shelf: or another box's pattern) are counted apart (their error is not a measurement
 error; on a shelf also a box whose up face is hidden and that is `ok` all the same: "+ N hidden").
-`z_95` is checked where the height came from the image: snapped to a stack of the given
-boxes (exact when the snap is right) or measured. A reliability diagram (PNG): poses
-binned by their predicted bound, each bin's observed 95 % error quantile against its median bound.
+`z_95` is checked where the height is measured (`quality.support` = `measured`) and, apart, where
+it was snapped to a stack of the given boxes (exact when the snap is right: no error to bound, but a
+wrong snap must fall inside `z_95`); heights snapped to the surface are the PML's. A reliability
+diagram (PNG): poses binned by their predicted bound, each bin's observed 95 % error quantile against
+its median bound.
 
 The model's constants (app/pose/uncertainty.py) were fitted on `--seed 900000`; the figures in the
 README are from the held-out `--seed 200000` (a different seed range: other scenes, other noise).
@@ -304,12 +306,6 @@ def collect(
     return rows
 
 
-def _height_from_image(row: dict[str, object]) -> bool:
-    """The pose's height came from the image (snapped to a stack of the given boxes, or measured),
-    not from the PML with the box on the surface: where `z_95` is checked."""
-    return row.get("support") in ("stack", "measured")
-
-
 def gaussian_floor(bounds: np.ndarray, draws: int = 64) -> float:
     """The sharpness (median bound ÷ median error) that these yaw bounds would have if each were exactly
     right: every pose's error drawn from a normal whose 95 % bound it is (sigma = bound / 1.96). For
@@ -323,9 +319,9 @@ def gaussian_floor(bounds: np.ndarray, draws: int = 64) -> float:
 def summarise(rows: list[dict[str, object]], sets: list[str]) -> list[str]:
     lines = [
         "| set | method | posed | wrong side | xy coverage | xy_95 med / err med (×) | angle coverage "
-        "| angle_95 med / err med (×; floor) | z: height from the image | z coverage "
-        "| z_95 med / err med (×) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| angle_95 med / err med (×; floor) | z measured: poses: coverage | z_95 med / err med (×) "
+        "| z snapped to a stack: poses: coverage | z_95 med / err med (×) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name in sets:
         for method in METHODS:
@@ -354,23 +350,24 @@ def summarise(rows: list[dict[str, object]], sets: list[str]) -> list[str]:
                     f"{cov:.1f} %",
                     f"{med_b:.4f} / {med_e:.4f} {unit} ({med_b / max(med_e, 1e-12):.2f}{floor})",
                 ]
-            measured = [r for r in good if _height_from_image(r)]
-            kinds = {k: sum(1 for r in measured if r.get("support") == k) for k in ("stack", "measured")}
-            cells.append(f"{len(measured)} (stack {kinds['stack']}, measured {kinds['measured']})")
-            if measured:
-                z_err = np.array([r["z"] for r in measured], float)
-                z_b = np.array([r["z_95"] for r in measured], float)
+            snapped = [r for r in good if r.get("support") == "stack"]
+            measured = [r for r in good if r.get("support") == "measured"]
+            for kind in (measured, snapped):
+                if not kind:
+                    cells += ["0", "-"]
+                    continue
+                z_err = np.array([r["z"] for r in kind], float)
+                z_b = np.array([r["z_95"] for r in kind], float)
                 # A height snapped to a stack is exact when the snap is right (z_95 = the calibration's
                 # share, 0 here): 1e-6 absorbs the sum of box heights' rounding, nothing else.
-                cells.append(f"{100 * float(np.mean(z_err <= z_b + 1e-6)):.1f} %")
+                cov = f"{100 * float(np.mean(z_err <= z_b + 1e-6)):.1f} %"
+                cells.append(f"{len(kind)}: {cov}")
                 med_b, med_e = float(np.median(z_b)), float(np.median(z_err))
                 cells.append(
                     f"{med_b:.3f} / {med_e:.3f} mm ({med_b / med_e:.2f})"
                     if med_e > 1e-6
                     else f"{med_b:.3f} / {med_e:.3f} mm (most snaps right: error 0)"
                 )
-            else:
-                cells += ["-", "-"]
             lines.append("| " + " | ".join(cells) + " |")
     return lines
 
