@@ -8,7 +8,7 @@ else.
 
 Objective, per set and per bound (xy, yaw), summed: w · (smoothed coverage - 0.95)² + λ · log(sharpness)²,
 w = `--under` (1.6) where the coverage is below 95 % and 1 above
-(coverage smoothed by a logistic of log(bound / error), width 0.08, 0.02 for the thesis method
+(coverage smoothed by a logistic of log(bound / error), width 0.08, 0.02 for the thesis method's xy
 (`THESIS_TAU`), so that Nelder-Mead sees a slope);
 Nelder-Mead in log space from several starts, the best kept. Constants the fit drives to nothing stay
 at their floor. Then `one_end_angle` alone (`fit_one_end`): the yaw's widening where the rectangle was
@@ -223,13 +223,16 @@ class Thesis:
         return np.array(xy), np.array(ang)
 
 
-# The thesis method's centre errors sit close to their bound (an offset of known size, `thesis_sigmas`),
-# where a smoothing as wide as the pinhole's counts half of them out: on the training records of
-# 2026-12-22 a fit at 0.08 left the 1920x1080 xy coverage at 99.4 % (hard count), at 0.02 at 97.9 %.
-THESIS_TAU = 0.02
+# The width of the coverage's smoothing, for (xy, yaw). The thesis method's centre errors sit close
+# to their bound (an offset of known size, `thesis_sigmas`), where a smoothing as wide as the
+# pinhole's counts half of them out: on the training records of 2026-12-22 a fit at 0.08 left the
+# 1920x1080 xy coverage at 99.4 % (hard count), at 0.02 at 97.9 %. Its yaw keeps 0.08: at 0.02 the
+# yaw's training coverage came out at 93.7-94.5 % and its held-out at 91.6-93.8 %.
+TAU = (0.08, 0.08)
+THESIS_TAU = (0.02, 0.08)
 
 
-def objective(model, make, lam: float, under: float, tau: float = 0.08):
+def objective(model, make, lam: float, under: float, tau: tuple[float, float] = TAU):
     sets = sorted(set(model.set))
 
     def f(x: np.ndarray) -> float:
@@ -237,9 +240,9 @@ def objective(model, make, lam: float, under: float, tau: float = 0.08):
         loss = 0.0
         for s in sets:
             k = model.set == s
-            for err, b in ((model.xy[k], xb[k]), (model.angle[k], ab[k])):
+            for err, b, width in ((model.xy[k], xb[k], tau[0]), (model.angle[k], ab[k], tau[1])):
                 b = np.maximum(b, 1e-12)
-                cov = np.mean(1 / (1 + np.exp(-np.log(b / np.maximum(err, 1e-12)) / tau)))
+                cov = np.mean(1 / (1 + np.exp(-np.log(b / np.maximum(err, 1e-12)) / width)))
                 weight = under if cov < 0.95 else 1.0
                 sharp = np.median(b) / max(np.median(err), 1e-12)
                 loss += weight * (cov - 0.95) ** 2 + lam * math.log(sharp) ** 2
@@ -249,7 +252,14 @@ def objective(model, make, lam: float, under: float, tau: float = 0.08):
 
 
 def fit(
-    model, base, names: tuple[str, ...], lam: float, under: float, starts: int, seed: int, tau: float = 0.08
+    model,
+    base,
+    names: tuple[str, ...],
+    lam: float,
+    under: float,
+    starts: int,
+    seed: int,
+    tau: tuple[float, float] = TAU,
 ):
     def make(x: np.ndarray):
         return replace(base, **{n: float(np.exp(v)) for n, v in zip(names, x, strict=True)})

@@ -157,15 +157,15 @@ class ThesisConstants:
     # The centre's error is mostly the perspective bias itself, measured per pose (`perspective_bias`):
     # an offset of known size (its direction is not known: the rectangle is the method's estimate), to
     # within a share of it, plus the blob's pixel staircase about it (`thesis_sigmas`).
-    perspective_scale: float = 0.9702  # the offset, per unit of measured bias
-    perspective_rel: float = 0.02896  # the offset's own sigma, per unit of measured bias
-    pixel_scale: float = 0.06718  # the staircase's sigma per axis, pixels, at a 100-pixel pattern
-    pixel_power: float = 0.3063  # how it falls with the pattern's size in pixels
-    contrast_power: float = 0.5539  # and with the blob's contrast (grey levels, against CONTRAST_REF)
-    angle_scale: float = 0.1916  # the yaw's sigma per unit of measured bias, at the pattern's ends
-    angle_pixel: float = 0.04112  # pixels at the pattern's ends, at a 100-pixel pattern
-    angle_power: float = 0.6884
-    angle_floor: float = 0.0008239  # radians: what the method's yaw misses whatever the pixels
+    perspective_scale: float = 0.9622  # the offset, per unit of measured bias
+    perspective_rel: float = 0.04178  # the offset's own sigma, per unit of measured bias
+    pixel_scale: float = 0.06596  # the staircase's sigma per axis, pixels, at a 100-pixel pattern
+    pixel_power: float = 0.3898  # how it falls with the pattern's size in pixels
+    contrast_power: float = 0.6477  # and with the blob's contrast (grey levels, against CONTRAST_REF)
+    angle_scale: float = 0.1929  # the yaw's sigma per unit of measured bias, at the pattern's ends
+    angle_pixel: float = 0.0367  # pixels at the pattern's ends, at a 100-pixel pattern
+    angle_power: float = 0.8841
+    angle_floor: float = 0.0009359  # radians: what the method's yaw misses whatever the pixels
 
 
 PINHOLE = PinholeConstants()
