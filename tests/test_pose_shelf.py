@@ -413,6 +413,23 @@ def test_a_height_measured_on_an_untagged_tray_is_bounded_by_its_own_sigma(tray,
     assert float(np.hypot(*(det.P[:2] - box.P[:2]))) <= det.uncertainty.xy_95
 
 
+@pytest.mark.parametrize("seed", [1_200_024, 1_200_075, 1_200_088])
+def test_a_box_on_an_untagged_tray_does_not_lose_its_pattern_to_another_box(seed):
+    # Held-out shelves of bench_uncertainty's shelf-raised set (1x): every box on an untagged tray
+    # 20-65 mm tall. A box's own pattern, at its measured height, also fitted another box on the
+    # surface or a stack, and the measured fit was dropped whenever any box snapped: that other box
+    # was `ok` at this pattern (104 of 2,553 visible up faces). The measured fits are now kept,
+    # `unlikely`, so the readings weigh them.
+    scene = shelf_scene(seed, VGA, raised=True)
+    image = render(scene, supersample=1)
+    cal = calibration_from_dict(scene.camera.calibration_doc())
+    tagged = Scene(scene.camera, [b for b in scene.boxes if b.pattern], scene.look, scene.seed)
+    dims = [Dims(*b.dims) for b in tagged.boxes]
+    decided = assign_by_dimensions(analyse_frame(image, cal, dims).detections, dims)
+    assert len(dims) < len(scene.boxes)  # the trays are drawn, not given
+    _own_or_not_ok(tagged, decided, VGA)
+
+
 def test_feasible_supports_are_stacks_of_the_other_boxes():
     a, b = Dims(300.0, 200.0, 100.0), Dims(150.0, 120.0, 80.0)
     sup = dict(feasible_supports([a, b, b], 0))

@@ -793,6 +793,16 @@ def _fits_by_size(
         # No feasible support explains the size for any box: each box it fits at a measured height
         # may own it alike (the first is the headline, as before).
         fits = measured
+    else:
+        # A box on something not given (an untagged tray or pallet) fits its own pattern only at a
+        # measured height, while another box may fit it on the surface or a stack by chance: listed,
+        # unlikely, so that the assignment weighs it and does not give that other box this pattern
+        # (bench_uncertainty's shelf-raised set, seeds 200000-200749: 104 boxes `ok` at another box's
+        # pattern before; on 150 frames of each other shelf set, seeds 300000.., the same poses and
+        # one `ok` fewer, of 122 on the harsh shelf).
+        for f in measured:
+            f.unlikely = True
+        fits = fits + measured
     if fits and not clean:
         # A box the distorted outline may be is listed widened, as likely as the best fit, in place of
         # its unlikely fit.
