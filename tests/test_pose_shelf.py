@@ -398,8 +398,9 @@ def test_a_box_on_something_unknown_is_reported_at_its_measured_height():
 )
 def test_a_height_measured_on_an_untagged_tray_is_bounded_by_its_own_sigma(tray, side, dims, size):
     # An untagged flat box under the box, drawn: the height is measured, and z_95 is the measurement's
-    # (EDGE_NOISE_PX), not the decisions' margin: 1.7-2.0 mm at 640x480 (it was 11-13 mm, for errors
-    # of 0.1-0.6 mm), 0.6 mm at 1920x1080.
+    # (EDGE_NOISE_PX, STRETCH_DOUBT), not the decisions' margin: 0.85-2.5 mm at 640x480 (it was
+    # 11-13 mm, for errors of 0.1-0.6 mm; the widest where the outline is stretched and the error
+    # largest), 0.28 mm at 1920x1080.
     box = Box(dims, side, 30.0, 450.0, 320.0, support=tray)
     under = plinth(box, np.random.default_rng(1))
     under.dims = (under.dims[0], under.dims[1], tray)
@@ -408,7 +409,7 @@ def test_a_height_measured_on_an_untagged_tray_is_bounded_by_its_own_sigma(tray,
     (det,) = matches(scene, analysis, 0)
     assert det.quality["support"] == "measured" and det.uncertainty is not None
     err = abs(float(det.P[2] - box.P[2]))
-    assert err <= det.uncertainty.z_95 <= (2.5 if size == VGA else 1.0)
+    assert err <= det.uncertainty.z_95 <= (3.0 if size == VGA else 0.5)
     assert float(det.quality["height_sigma"]) < det.fits[0].z_sigma / 3  # the snap kept its margin
     assert float(np.hypot(*(det.P[:2] - box.P[:2]))) <= det.uncertainty.xy_95
 

@@ -114,16 +114,20 @@ SUPPORT_MARGIN = 1.0
 SUPPORT_SIGMAS = 3.0  # a feasible support this many standard uncertainties from the measured one snaps
 # Per side, pixels: what no averaging of edge points removes. EDGE_BIAS_PX sets the margin of the
 # decisions on the size (the snap to a support, the assignment's costs): the thin frame's blur bias, a
-# glare spot or JPEG move a side by up to that much. EDGE_NOISE_PX sets the height's own sigma
-# (`Fit.height_sigma`: `quality.height_sigma`, and `z_95` where the height is measured), now that
-# `thin_frame_bias` takes the thin frame's bias off: on shelf renders (seeds 1950000-1950119, the up
-# faces' own fits) the heights' errors were 0.35-0.39 of the 0.3 px sigma at the 95th percentile
-# (z_95 15 mm for a 1 mm error), and 1.38 (1920x1080), 1.71 (on untagged trays) and 1.89 (640x480)
-# of the 0.05 px one, against 1.96 for a right sigma (the harsh shelf's sigma is its blur's, 1.53
-# either way). The decisions keep the wider margin: at 0.05 px a glare spot put one test face's
-# height 3.9 sigmas off, measured instead of snapped to the surface it stood on.
+# glare spot or JPEG move a side by up to that much. EDGE_NOISE_PX and STRETCH_DOUBT set the height's
+# own sigma (`Fit.height_sigma`: `quality.height_sigma`, and `z_95` where the height is measured), now
+# that `thin_frame_bias` takes the thin frame's bias off: on shelf renders (seeds 1950000-1950119, the
+# up faces' own fits) the heights' errors were 0.35-0.39 of the 0.3 px sigma at the 95th percentile
+# (z_95 15 mm for a 1 mm error). On a sharp image the rest is mostly the stretch of a label or tape
+# touching the frame, corrected by STRETCH_PER_ASPECT on average only: on training shelves (seeds
+# 1900000.., 400 on untagged trays, 200 at 640x480, 100 at 1920x1080) the share of errors inside
+# 1.96 sigmas, and the median bound over the median error, were 94.0 % (4.28), 94.1 % (4.32) and
+# 93.0 % (6.32) with a floor of 0.05 px alone, 95.2 % (3.52), 95.6 % (3.74) and 99.3 % (3.74) with
+# 0.02 px and 0.28 of the aspect error. The decisions keep the wider margin: at 0.05 px a glare spot
+# put one test face's height 3.9 sigmas off, measured instead of snapped to the surface it stood on.
 EDGE_BIAS_PX = 0.3
-EDGE_NOISE_PX = 0.05
+EDGE_NOISE_PX = 0.02
+STRETCH_DOUBT = 0.28  # the size's relative sigma per unit of aspect error, on a sharp image
 # On a sharp image a label or tape touching the white frame extends the outline on one side: the
 # pattern's size (length plus width) then reads larger by about this share of its aspect error, and
 # its face that much nearer the camera. Measured on training shelves (seeds 1900000-1900299, 640x480,
@@ -696,9 +700,11 @@ def _outline_size(
     spread_px: float,
     bias_px: float,
     floor_px: float = EDGE_BIAS_PX,
+    stretch_doubt: float = 0.0,
 ) -> tuple[float, float]:
     """The pattern's length plus width on the outline's plane, its biases taken off, and that size's
-    relative sigma, from the outline alone, each side known no better than `floor_px`."""
+    relative sigma, from the outline alone, each side known no better than `floor_px` (on a sharp
+    image, and the stretch's correction to within `stretch_doubt` of the aspect error)."""
     # Each side's offset is known to rms / sqrt(points); the length plus the width has four.
     rms_px = rect.rms * px_per_unit
     side_sigma = math.sqrt(rms_px * rms_px / max(min(kept), 1) + floor_px * floor_px)
@@ -715,7 +721,7 @@ def _outline_size(
         rel_sigma = math.hypot(2.0 * side_sigma, 4.0 * bias_px) / sum_px
         shrink = 1.0 - 4.0 * _blur_shift_px(spread_px) / sum_px
     else:
-        rel_sigma = 2.0 * side_sigma / sum_px
+        rel_sigma = math.hypot(2.0 * side_sigma / sum_px, stretch_doubt * aspect_err)
         shrink = 1.0 / (1.0 + STRETCH_PER_ASPECT * aspect_err)
     return (rect.length + rect.width) * shrink, rel_sigma
 
@@ -744,7 +750,9 @@ def _fits_by_size(
         rel_sigma = rel_noise = pitch.rel_sigma
     else:
         size_on_plane, rel_sigma = _outline_size(rect, kept, px_per_unit, aspect_err, spread_px, bias_px)
-        rel_noise = _outline_size(rect, kept, px_per_unit, aspect_err, spread_px, bias_px, EDGE_NOISE_PX)[1]
+        rel_noise = _outline_size(
+            rect, kept, px_per_unit, aspect_err, spread_px, bias_px, EDGE_NOISE_PX, STRETCH_DOUBT
+        )[1]
     fits: list[Fit] = []
     measured: list[Fit] = []
     # An unknown support (a pallet, a box not given) is believed up to the height of a pile of every
