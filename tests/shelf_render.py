@@ -640,9 +640,8 @@ def plinth(box: Box, rng: np.random.Generator) -> Box:
     that `random_dims` starts at), its top 8-25 mm wider than the box's footprint on every side and
     turned with it (its long side up, along φ)."""
     fp = box.footprint()
-    edges = [fp[1] - fp[0], fp[2] - fp[1]]
-    along = max(edges, key=lambda e: float(np.hypot(*e)))
-    long_, short = (float(np.hypot(*e)) for e in sorted(edges, key=lambda e: -float(np.hypot(*e))))
+    along, across = sorted([fp[1] - fp[0], fp[2] - fp[1]], key=lambda e: -float(np.hypot(*e)))
+    long_, short = float(np.hypot(*along)), float(np.hypot(*across))
     grow = float(rng.uniform(16, 50))
     length, width = long_ + grow, short + grow
     height = float(rng.uniform(20, 65))
