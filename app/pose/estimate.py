@@ -693,37 +693,37 @@ def _fits_on_surface(
 
 
 def _outline_size(
-    rect: Rectangle,
-    kept: list[int],
-    px_per_unit: float,
-    aspect_err: float,
-    spread_px: float,
-    bias_px: float,
-    floor_px: float = EDGE_BIAS_PX,
-    stretch_doubt: float = 0.0,
-) -> tuple[float, float]:
+    rect: Rectangle, kept: list[int], px_per_unit: float, aspect_err: float, spread_px: float, bias_px: float
+) -> tuple[float, float, float]:
     """The pattern's length plus width on the outline's plane, its biases taken off, and that size's
-    relative sigma, from the outline alone, each side known no better than `floor_px` (on a sharp
-    image, and the stretch's correction to within `stretch_doubt` of the aspect error)."""
+    relative sigma from the outline alone: for the decisions (each side known no better than
+    EDGE_BIAS_PX), and the measurement's own (EDGE_NOISE_PX, and on a sharp image the stretch's
+    correction to within STRETCH_DOUBT of the aspect error)."""
     # Each side's offset is known to rms / sqrt(points); the length plus the width has four.
     rms_px = rect.rms * px_per_unit
-    side_sigma = math.sqrt(rms_px * rms_px / max(min(kept), 1) + floor_px * floor_px)
+    scatter = rms_px * rms_px / max(min(kept), 1)
     sum_px = (rect.length + rect.width) * px_per_unit
+    # Each side's sigma for the decisions, then the measurement's own.
+    sides = (
+        math.sqrt(scatter + EDGE_BIAS_PX * EDGE_BIAS_PX),
+        math.sqrt(scatter + EDGE_NOISE_PX * EDGE_NOISE_PX),
+    )
     # Under heavy blur the thin frame's bias is only partly corrected, and what is left moves every
     # side alike: four offsets that add up, not average out (`_blur_bias_px`). Its mean
     # (`_blur_shift_px`) is taken off the size, so that a stack above the truth does not win by it.
     if isinstance(rect, InferredRectangle):
         # Its length is the width times 5.5 / 1.5: the size rests on the two long sides alone.
         width_px = rect.width * px_per_unit
-        rel_sigma = math.hypot(math.sqrt(2.0) * side_sigma, 2.0 * bias_px) / width_px
+        rel = [math.hypot(math.sqrt(2.0) * side, 2.0 * bias_px) / width_px for side in sides]
         shrink = 1.0 - 2.0 * _blur_shift_px(spread_px, inferred=True) / width_px
     elif bias_px > 0:
-        rel_sigma = math.hypot(2.0 * side_sigma, 4.0 * bias_px) / sum_px
+        rel = [math.hypot(2.0 * side, 4.0 * bias_px) / sum_px for side in sides]
         shrink = 1.0 - 4.0 * _blur_shift_px(spread_px) / sum_px
     else:
-        rel_sigma = math.hypot(2.0 * side_sigma / sum_px, stretch_doubt * aspect_err)
+        doubts = (0.0, STRETCH_DOUBT * aspect_err)
+        rel = [math.hypot(2.0 * side / sum_px, d) for side, d in zip(sides, doubts, strict=True)]
         shrink = 1.0 / (1.0 + STRETCH_PER_ASPECT * aspect_err)
-    return (rect.length + rect.width) * shrink, rel_sigma
+    return (rect.length + rect.width) * shrink, rel[0], rel[1]
 
 
 def _fits_by_size(
@@ -749,10 +749,9 @@ def _fits_by_size(
         size_on_plane = pitch.length * (PATTERN_LONG_CELLS + PATTERN_SHORT_CELLS) / PATTERN_LONG_CELLS
         rel_sigma = rel_noise = pitch.rel_sigma
     else:
-        size_on_plane, rel_sigma = _outline_size(rect, kept, px_per_unit, aspect_err, spread_px, bias_px)
-        rel_noise = _outline_size(
-            rect, kept, px_per_unit, aspect_err, spread_px, bias_px, EDGE_NOISE_PX, STRETCH_DOUBT
-        )[1]
+        size_on_plane, rel_sigma, rel_noise = _outline_size(
+            rect, kept, px_per_unit, aspect_err, spread_px, bias_px
+        )
     fits: list[Fit] = []
     measured: list[Fit] = []
     # An unknown support (a pallet, a box not given) is believed up to the height of a pile of every
