@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from shelf_render import Box, Look, Scene, fully_visible, render, shelf_scene
-from test_pose_shelf import analyse, camera, matches
+from shelf_render import Box, Look, Scene, fully_visible, shelf_scene
+from test_pose_shelf import analyse, analyse_at_1x, camera, matches
 
 from app.pose.blurred import (
     MAX_CLOSE_PX,
@@ -21,7 +21,6 @@ from app.pose.blurred import (
     fit_rectangle_one_short_side,
     paper_or_ink,
 )
-from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
 from app.pose.estimate import (
     BLUR_BIAS_FROM_PX,
@@ -31,7 +30,6 @@ from app.pose.estimate import (
     _blur_shift_px,
     _cell_sizes,
     _supports_cached,
-    analyse_frame,
 )
 from app.pose.isolate import find_candidates_bounded, local_binary
 from app.pose.outline import fit_rectangle
@@ -63,11 +61,8 @@ def fit_of(det, dims: list[Dims], i: int):
 def _harsh_shelf_box(seed: int, box: int):
     """A harsh shelf of bench_uncertainty's (rendered at 1x, as there): its boxes' dimensions, box
     `box`'s truth and the one detection at its up face."""
-    scene = shelf_scene(seed, (640, 480), harsh=True)
-    image = render(scene, supersample=1)
-    cal = calibration_from_dict(scene.camera.calibration_doc())
-    dims = [Dims(*b.dims) for b in scene.boxes]
-    (det,) = matches(scene, analyse_frame(image, cal, dims), box, tol_px=12.8)
+    scene, dims, analysis = analyse_at_1x(shelf_scene(seed, (640, 480), harsh=True))
+    (det,) = matches(scene, analysis, box, tol_px=12.8)
     return dims, scene.boxes[box], det
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -44,6 +45,16 @@ def analyse(scene: Scene, dims: list[Dims] | None = None):
     cal = calibration_from_dict(scene.camera.calibration_doc())
     dims = dims if dims is not None else [Dims(*b.dims) for b in scene.boxes]
     return image, cal, analyse_frame(image, cal, dims)
+
+
+def analyse_at_1x(scene: Scene):
+    """A shelf as bench_uncertainty renders and poses it (1x supersampling): the scene with the boxes
+    a reader gives (the trays of a `raised` shelf carry no tag), their dimensions, the analysis."""
+    image = render(scene, supersample=1)
+    cal = calibration_from_dict(scene.camera.calibration_doc())
+    tagged = replace(scene, boxes=[b for b in scene.boxes if b.pattern])
+    dims = [Dims(*b.dims) for b in tagged.boxes]
+    return tagged, dims, analyse_frame(image, cal, dims)
 
 
 def matches(scene: Scene, analysis, box_index: int, tol_px: float = 8.0) -> list[Detection]:
@@ -209,11 +220,7 @@ def test_a_harsh_shelf_never_gives_a_box_another_box_s_pattern(seed):
     # skew of 5.7°), its size then fitted another box on a stack or at a measured height and not its
     # own box, and that other box was reported `ok` at this pattern's place. Such an outline now
     # snaps to no stack and its size's uncertainty includes its distortion.
-    scene = shelf_scene(seed, VGA, harsh=True)
-    image = render(scene, supersample=1)
-    cal = calibration_from_dict(scene.camera.calibration_doc())
-    dims = [Dims(*b.dims) for b in scene.boxes]
-    analysis = analyse_frame(image, cal, dims)
+    scene, dims, analysis = analyse_at_1x(shelf_scene(seed, VGA, harsh=True))
     decided = assign_by_dimensions(analysis.detections, dims)
     for i, (box, a) in enumerate(zip(scene.boxes, decided, strict=True)):
         if a.status != "ok":
@@ -256,11 +263,7 @@ def test_a_box_whose_pattern_is_not_seen_does_not_take_another_s(seed, box, owne
     # 2's pattern on the surface; box 2's likeliest support was a stack of box 0 (which shows its
     # own pattern), 1.3 mm from box 1's top, so no reading put box 2 there and box 1 was `ok`. Now
     # each such pattern is a candidate of both boxes.
-    scene = shelf_scene(seed, VGA)
-    image = render(scene, supersample=1)
-    cal = calibration_from_dict(scene.camera.calibration_doc())
-    dims = [Dims(*b.dims) for b in scene.boxes]
-    analysis = analyse_frame(image, cal, dims)
+    scene, dims, analysis = analyse_at_1x(shelf_scene(seed, VGA))
     decided = assign_by_dimensions(analysis.detections, dims)
     _own_or_not_ok(scene, decided, VGA)
     (theirs,) = matches(scene, analysis, owner)
@@ -275,11 +278,7 @@ def test_a_blob_whose_size_says_nothing_is_no_box_s_pattern():
     # floor, give or take 0.6 m, and so fitted box 0 on the surface within 3 sigmas: box 0 was `ok`
     # there, 58 mm from its place, on the wrong side. A fit 54 % off the standard's size at its height
     # is no fit (or, its size taken smaller by the blurred outline's mean shift, no fit at all).
-    scene = shelf_scene(1_300_847, VGA, harsh=True)
-    image = render(scene, supersample=1)
-    cal = calibration_from_dict(scene.camera.calibration_doc())
-    dims = [Dims(*b.dims) for b in scene.boxes]
-    analysis = analyse_frame(image, cal, dims)
+    scene, dims, analysis = analyse_at_1x(shelf_scene(1_300_847, VGA, harsh=True))
     _own_or_not_ok(scene, assign_by_dimensions(analysis.detections, dims), VGA)
     assert any("size off by" in r.reason or "size fits none" in r.reason for r in analysis.rejections)
     assert all(f.size_error <= 0.3 for d in analysis.detections for f in d.fits)
@@ -367,11 +366,7 @@ def test_a_stretched_outline_does_not_lift_a_stacked_box_onto_a_higher_stack(see
     # the outline (aspect error 3.8-4.2 %), its size read about 1 % large, and the face 11-14 mm
     # higher than it is; the box snapped to a stack 5-14 mm above its own. The size is now taken
     # smaller by STRETCH_PER_ASPECT of the aspect error on a sharp image.
-    scene = shelf_scene(seed, VGA)
-    image = render(scene, supersample=1)
-    cal = calibration_from_dict(scene.camera.calibration_doc())
-    dims = [Dims(*b.dims) for b in scene.boxes]
-    analysis = analyse_frame(image, cal, dims)
+    scene, dims, analysis = analyse_at_1x(shelf_scene(seed, VGA))
     truth = scene.boxes[box]
     (det,) = matches(scene, analysis, box)
     assert det.side == truth.side_up and float(det.quality["aspect_error"]) > 0.03
@@ -422,11 +417,8 @@ def test_a_box_on_an_untagged_tray_does_not_lose_its_pattern_to_another_box(seed
     # was `ok` at this pattern (104 of 2,553 visible up faces). The measured fits are now kept,
     # `unlikely`, so the readings weigh them.
     scene = shelf_scene(seed, VGA, raised=True)
-    image = render(scene, supersample=1)
-    cal = calibration_from_dict(scene.camera.calibration_doc())
-    tagged = Scene(scene.camera, [b for b in scene.boxes if b.pattern], scene.look, scene.seed)
-    dims = [Dims(*b.dims) for b in tagged.boxes]
-    decided = assign_by_dimensions(analyse_frame(image, cal, dims).detections, dims)
+    tagged, dims, analysis = analyse_at_1x(scene)
+    decided = assign_by_dimensions(analysis.detections, dims)
     assert len(dims) < len(scene.boxes)  # the trays are drawn, not given
     _own_or_not_ok(tagged, decided, VGA)
 
