@@ -199,19 +199,20 @@ class Thesis:
             return np.array([getattr(e, k) for e in self.ev], float)
 
         self.pb, self.unit, self.length = g("perspective_bias"), g("unit_px"), g("length")
-        self.pattern_px, self.contrast = g("pattern_px"), g("contrast")
+        # The ratios the constants' powers act on (`thesis_sigmas`), once: the fit evaluates thousands
+        # of constants on the same records. An unknown contrast (0) counts as the reference.
+        self.size = U.PATTERN_REF_PX / np.maximum(g("pattern_px"), 1e-9)
+        contrast = g("contrast")
+        known = contrast > 0
+        self.contrast = np.where(known, U.CONTRAST_REF / np.where(known, contrast, 1.0), 1.0)
+        self.half = np.maximum(self.length / 2, 1e-9)
 
     def bounds(self, c: U.ThesisConstants) -> tuple[np.ndarray, np.ndarray]:
-        size = 100.0 / np.maximum(self.pattern_px, 1e-9)
-        known = self.contrast > 0
-        contrast = (
-            np.where(known, U.CONTRAST_REF / np.where(known, self.contrast, 1.0), 1.0) ** c.contrast_power
-        )
-        staircase = c.pixel_scale * size**c.pixel_power * contrast * self.unit
+        contrast = self.contrast**c.contrast_power
+        staircase = c.pixel_scale * self.size**c.pixel_power * contrast * self.unit
         sigma = np.hypot(staircase, c.perspective_rel * self.pb)
-        half = np.maximum(self.length / 2, 1e-9)
-        ends = c.angle_pixel * size**c.angle_power * contrast * self.unit
-        ang = np.hypot(np.hypot(ends, c.angle_scale * self.pb) / half, c.angle_floor)
+        ends = c.angle_pixel * self.size**c.angle_power * contrast * self.unit
+        ang = np.hypot(np.hypot(ends, c.angle_scale * self.pb) / self.half, c.angle_floor)
         return offset_radius95(c.perspective_scale * self.pb, sigma), np.degrees(U.Z95 * ang)
 
     def module_bounds(self, c: U.ThesisConstants) -> tuple[np.ndarray, np.ndarray]:

@@ -344,8 +344,10 @@ def cells_weight(ev: EdgeEvidence, c: PinholeConstants = OUTLINE_ALONG) -> float
     return var_outline / (var_outline + var_cells)
 
 
-# The grey-level contrast (white - black around the blob) that the thesis constants are relative to.
+# The grey-level contrast (white - black around the blob) and the blob's length in pixels that the
+# thesis constants are relative to.
 CONTRAST_REF = 100.0
+PATTERN_REF_PX = 100.0
 
 
 def thesis_sigmas(ev: ThesisEvidence, c: ThesisConstants = THESIS) -> tuple[float, float, float]:
@@ -353,12 +355,12 @@ def thesis_sigmas(ev: ThesisEvidence, c: ThesisConstants = THESIS) -> tuple[floa
     The offset is its perspective bias (measured per pose, `perspective_bias`); the sigmas are its
     blob's pixel staircase, finer on a larger and a more contrasted blob, and for the centre the
     bias's own error; the yaw's from the same at the pattern's ends."""
-    size = (100.0 / max(ev.pattern_px, 1e-9)) ** c.pixel_power
+    size = PATTERN_REF_PX / max(ev.pattern_px, 1e-9)
     contrast = (CONTRAST_REF / ev.contrast) ** c.contrast_power if ev.contrast > 0 else 1.0
-    staircase = c.pixel_scale * size * contrast * ev.unit_px
+    staircase = c.pixel_scale * size**c.pixel_power * contrast * ev.unit_px
     sigma = math.hypot(staircase, c.perspective_rel * ev.perspective_bias)
     half = max(ev.length / 2, 1e-9)
-    ends = c.angle_pixel * (100.0 / max(ev.pattern_px, 1e-9)) ** c.angle_power * contrast * ev.unit_px
+    ends = c.angle_pixel * size**c.angle_power * contrast * ev.unit_px
     angle = math.hypot(math.hypot(ends, c.angle_scale * ev.perspective_bias) / half, c.angle_floor)
     return c.perspective_scale * ev.perspective_bias, sigma, angle
 
