@@ -796,20 +796,17 @@ def _fits_by_size(
     # assignment weighs them against the frame's other patterns (`app.pose.assign`).
     for f in fits:
         f.unlikely = f.score > fits[0].score + FIT_MARGIN
-    if not fits:
-        # No feasible support explains the size for any box: each box it fits at a measured height
-        # may own it alike (the first is the headline, as before).
-        fits = measured
-    else:
-        # A box on something not given (an untagged tray or pallet) fits its own pattern only at a
-        # measured height, while another box may fit it on the surface or a stack by chance: listed,
-        # unlikely, so that the assignment weighs it and does not give that other box this pattern
-        # (bench_uncertainty's shelf-raised set, seeds 200000-200749: 104 boxes `ok` at another box's
-        # pattern before; on 150 frames of each other shelf set, seeds 300000.., the same poses and
-        # one `ok` fewer, of 122 on the harsh shelf).
-        for f in measured:
-            f.unlikely = True
-        fits = fits + measured
+    # The fits at a measured height come last. Where no feasible support explains the size for any
+    # box, each box it fits so may own it alike (the first is the headline). Otherwise they are
+    # unlikely, yet listed: a box on something not given (an untagged tray or pallet) fits its own
+    # pattern only at a measured height, while another box may fit it on the surface or a stack by
+    # chance, and the assignment must weigh both so as not to give that other box this pattern
+    # (bench_uncertainty's shelf-raised set, seeds 200000-200749: 104 boxes `ok` at another box's
+    # pattern when they were dropped; on 150 frames of each other shelf set, seeds 300000.., the same
+    # poses and one `ok` fewer, of 122 on the harsh shelf).
+    for f in measured:
+        f.unlikely = bool(fits)
+    fits = fits + measured
     if fits and not clean:
         # A box the distorted outline may be is listed widened, as likely as the best fit, in place of
         # its unlikely fit.
