@@ -226,6 +226,8 @@ def shelf_frame(name: str, seed: int) -> list[dict[str, object]]:
                 support=d.quality.get("support"),
                 height_sigma=d.quality.get("height_sigma"),
                 snap_95=choice.fit.snap_95,  # as_detection gives the chosen fit's own uncertainty
+                P_z=float(d.P[2]),
+                support_true=float(box.support),
                 best_fit=choice.fit is d.fits[0],
                 quality={k: d.quality.get(k) for k in QUALITY_KEPT},
                 evidence=asdict(d.evidence) if isinstance(d.evidence, EdgeEvidence) else None,

@@ -423,6 +423,36 @@ def test_a_box_on_an_untagged_tray_does_not_lose_its_pattern_to_another_box(seed
     _own_or_not_ok(tagged, decided, VGA)
 
 
+@pytest.mark.parametrize(
+    ("seed", "box", "support"),
+    [
+        (1_200_002, 0, "measured"),
+        (1_200_005, 0, "measured"),
+        (1_200_009, 0, "surface"),
+        (1_200_016, 0, "surface"),
+    ],
+)
+def test_a_box_on_an_untagged_tray_is_measured_or_its_snap_bounded(seed, box, support):
+    # Held-out shelves of bench_uncertainty's shelf-raised set (1x). The tray put the face within the
+    # decisions' 0.3 px margin of a stack of given boxes (the first two) or of the surface (the last
+    # two), and it snapped there: 15-24 mm off in z, 2.4-8.9 mm in x, y, with z_95 0 and xy_95
+    # 0.12-0.24 mm. The measurement's own sigma puts that support 3 sigmas away or more: a stack far
+    # above the measured height is not taken (the face is measured), and a snap to the surface kept
+    # (nearer than the decisions' margin: a measured height there is not believed) is bounded to
+    # reach the measured one.
+    scene = shelf_scene(seed, VGA, raised=True)
+    tagged, _, analysis = analyse_at_1x(scene)
+    own = scene.boxes[box]
+    k = next(i for i, b in enumerate(tagged.boxes) if b is own)
+    (det,) = matches(tagged, analysis, k)
+    (fit,) = [f for f in det.fits if f.dims_index == k]
+    assert fit.support_kind == support and fit.P is not None and fit.uncertainty is not None
+    assert abs(float(fit.P[2] - own.P[2])) <= fit.uncertainty.z_95
+    assert float(np.hypot(*(fit.P[:2] - own.P[:2]))) <= fit.uncertainty.xy_95
+    if support == "measured":
+        assert abs(float(fit.P[2] - own.P[2])) < 2.0 and fit.uncertainty.z_95 < 10.0
+
+
 def test_feasible_supports_are_stacks_of_the_other_boxes():
     a, b = Dims(300.0, 200.0, 100.0), Dims(150.0, 120.0, 80.0)
     sup = dict(feasible_supports([a, b, b], 0))

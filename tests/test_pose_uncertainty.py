@@ -116,6 +116,11 @@ def test_a_sure_snap_adds_nothing_to_z_and_a_doubtful_one_its_alternative():
     assert snapped_height_95(101.0, 3.0, 100.0, supports, 2.0) == pytest.approx(4.0)
     # A sharper measurement settles it again.
     assert snapped_height_95(100.2, 0.5, 100.0, supports, 2.0) == 0.0
+    # A measurement of its own sigma 0.5 mm, 10 mm from the support it snapped to (the decisions'
+    # 3 mm sigma kept it): the box may rest on something not given, and the bound reaches the
+    # measured support and 1.96 of its sigmas beyond; within 3 own sigmas it adds nothing.
+    assert snapped_height_95(10.0, 3.0, 0.0, supports, 2.0, own_sigma=0.5) == pytest.approx(10.98, abs=0.01)
+    assert snapped_height_95(1.4, 3.0, 0.0, supports, 2.0, own_sigma=0.5) == 0.0
     # ... and the snap's bound enters z_95 beside the calibration's share.
     u = bounds(0.01, 0.02, 1e-4, unit_px=0.5, pattern_px=100, calibration=CalibrationQuality(), height_95=4.0)
     assert u.z_95 == pytest.approx(4.0)

@@ -58,6 +58,7 @@ from app.pose.pattern import (
 )
 from app.pose.rotation import euler_xyz, euler_zyz, quaternion, rotation_for
 from app.pose.uncertainty import (
+    NOT_GIVEN_SIGMAS,
     SupportList,
     cells_weight,
     pinhole_evidence,
@@ -770,6 +771,16 @@ def _fits_by_size(
         support_meas = z_meas - h
         near = _supports_within(supports[i], support_meas, z_sigma, tol)
         best = near[0] if near else None
+        plausible = tol < support_meas <= max_support + tol and clean and z_meas < cam_z
+        if best is not None and plausible and abs(support_meas - best[1]) > NOT_GIVEN_SIGMAS * h_sigma:
+            # Within the decisions' margin, yet further than a clean outline's own noise explains:
+            # what a box on an untagged tray shows when the tray is about as tall as some stack of
+            # given boxes (bench_uncertainty's shelf-raised set, training seeds 900000..: 147 stack
+            # snaps 8.7 mm off at the median, z_95 0). The height is measured instead. On the SPEC's
+            # shelves (the same seeds) 19 boxes went from ambiguous to `ok` at their own pattern (the
+            # other box's fit to it was such a snap) and one right stack snap of 226 was undone
+            # (measured 1.1 mm off).
+            best = None
         if bias_px > 0 and best is not None and len(near) > 1 and near[1][0] < best[0] + SUPPORT_MARGIN:
             # Two supports about as likely and the size blurred (its bias only roughly known):
             # snapping to either would be a guess; the height is reported as measured, with its
@@ -782,9 +793,11 @@ def _fits_by_size(
         elif best is not None:
             fit = Fit(i, best[1], "surface" if best[2] == 0 else "stack", 0.0, None, None)
             fit.score, fit.z_measured, fit.z_sigma, fit.height_sigma = best[0], z_meas, z_sigma, h_sigma
-            fit.snap_95 = snapped_height_95(support_meas, z_sigma, best[1], supports[i], DEPTH_PENALTY)
+            fit.snap_95 = snapped_height_95(
+                support_meas, z_sigma, best[1], supports[i], DEPTH_PENALTY, h_sigma
+            )
             fits.append(fit)
-        elif tol < support_meas <= max_support + tol and clean and z_meas < cam_z:
+        elif plausible:
             fit = Fit(i, support_meas, "measured", 0.0, None, None)
             fit.score, fit.z_measured, fit.z_sigma, fit.height_sigma = 1e6, z_meas, z_sigma, h_sigma
             measured.append(fit)

@@ -48,6 +48,11 @@ from app.pose.outline import MIN_SIDE_POINTS, _side_sums
 
 # Quantiles of a normal distribution: two-sided 95 % for one axis.
 Z95 = 1.959964
+# A snapped height's measurement this many of its own sigmas from the support it snapped to puts the
+# box on something not given (`snapped_height_95`). On training shelves (bench_uncertainty, seeds
+# 900000.., 300 frames a set) 1.2 %, 0 % and 0.2 % of the right snaps at 640x480, harsh and
+# 1920x1080 lie beyond 3 sigmas, and 66 % of the wrong ones on untagged trays (shelf-raised).
+NOT_GIVEN_SIGMAS = 3.0
 
 
 @dataclass(frozen=True)
@@ -416,7 +421,12 @@ def support_arrays(supports: Sequence[tuple[float, int]]) -> tuple[np.ndarray, n
 
 
 def snapped_height_95(
-    measured: float, sigma: float, chosen: float, supports: Sequence[tuple[float, int]], depth_penalty: float
+    measured: float,
+    sigma: float,
+    chosen: float,
+    supports: Sequence[tuple[float, int]],
+    depth_penalty: float,
+    own_sigma: float = 0.0,
 ) -> float:
     """How far (95 %) the true support may be from the one a measured height was snapped to.
 
@@ -426,7 +436,23 @@ def snapped_height_95(
     distance from `chosen` within which the supports hold 95 % of the posterior: 0 when the snap is
     sure (stack heights far apart against the measurement), a stack level when another one is about
     as likely. Stacks of many similar boxes put feasible heights millimetres apart: there a snap
-    is a guess and this says so."""
+    is a guess and this says so.
+
+    `sigma` is the decisions' (wide enough for a glare spot's or a label's bias); `own_sigma`, where
+    given, the measurement's own. A measured support more than NOT_GIVEN_SIGMAS of its own sigmas
+    from the chosen one is what a box on something not given (an untagged tray or pallet) shows:
+    the bound then reaches the measured support and its own 95 % beyond."""
+    wide = 0.0
+    gap = abs(measured - chosen)
+    if own_sigma > 0 and gap > NOT_GIVEN_SIGMAS * own_sigma:
+        wide = gap + Z95 * own_sigma
+    return max(wide, _supports_95(measured, sigma, chosen, supports, depth_penalty))
+
+
+def _supports_95(
+    measured: float, sigma: float, chosen: float, supports: Sequence[tuple[float, int]], depth_penalty: float
+) -> float:
+    """The part of `snapped_height_95` that the feasible supports' posterior gives."""
     if sigma <= 0 or not supports:
         return 0.0
     if len(supports) == 1:
