@@ -176,3 +176,31 @@ def test_boxes_with_a_dims_tie():
     res = render([dataclasses.replace(BoxPlacement(cube, 6, 10, 200, 150))], CAM, seed=1)
     dets = estimate_poses(res.image, CAM.to_calibration(), cube)
     assert [d.side for d in dets] == [6]
+
+
+def test_a_blob_found_at_half_size_maps_to_the_full_frame_s_pixels():
+    from app.pose.estimate import _at_full_size
+    from app.pose.vision import Candidate
+
+    small = Candidate((10, 20, 30, 8), np.array([[10, 20], [39, 20], [39, 27], [10, 27]], np.int32), 240.0,
+                      2, (24.5, 23.5), 0.1, 29.0, 7.0)
+    big = _at_full_size(small, 2)
+    assert big.bbox == (20, 40, 60, 16) and big.area == 960.0 and big.holes == 2 and big.shrunk == 2
+    # A small pixel's centre is its 2 x 2 block's: pixel 10 covers full pixels 20 and 21.
+    assert big.outline[0].tolist() == [20.5, 40.5] and big.centre == (49.5, 47.5)
+    assert (big.theta, big.long_px, big.short_px) == (0.1, 58.0, 14.0)
+    assert _at_full_size(small, 1) is small
+
+
+def test_the_quad_through_edge_points_is_the_rectangle_they_lie_on():
+    from app.pose.estimate import _quad_through
+    from app.pose.outline import EdgePoints
+
+    corners = np.array([[100.0, 50.0], [300.0, 60.0], [296.0, 140.0], [96.0, 130.0]])
+    t = np.linspace(0.15, 0.85, 24)
+    sides = np.stack([corners[i] + t[:, None] * (corners[(i + 1) % 4] - corners[i]) for i in range(4)])
+    valid = np.ones((4, 24), bool)
+    valid[2, :22] = False  # two points left on one side: too few for a line
+    edges = EdgePoints(sides, np.ones((4, 24), bool), 40.0, 200.0, [200.0, 80.0, 200.0, 80.0], 0.6)
+    assert np.allclose(_quad_through(edges), corners, atol=1e-3)
+    assert _quad_through(EdgePoints(sides, valid, 40.0, 200.0, [200.0, 80.0, 200.0, 80.0], 0.6)) is None

@@ -128,6 +128,45 @@ def test_full_hd_shelf():
     assert_posed(scene, analyse(scene)[2], pos_mm=0.5, rot_deg=0.5)
 
 
+@pytest.mark.parametrize("seed", [21, 22, 23])
+def test_a_full_hd_shelf_is_searched_at_half_size_and_posed_as_at_full_size(seed, monkeypatch):
+    # The blobs are looked for on the frame at half size (every cell >= 10 px); the pose reads the
+    # full frame from a quad refitted through its edge points there. Against the search at full size
+    # on the same frame: the same patterns, on the same sides, fitting the same boxes, the same
+    # assignment (two fits within a sigma of each other may swap places: seed 22's pattern on a
+    # stack, which boxes 3 and 5 fit alike), and each box's own pose no further from the truth.
+    from app.pose import estimate
+
+    scene = shelf_scene(seed, (1920, 1080))
+    image = render(scene)
+    cal = calibration_from_dict(scene.camera.calibration_doc())
+    dims = [Dims(*b.dims) for b in scene.boxes]
+    shrunk, real = [], estimate._half_size
+    monkeypatch.setattr(estimate, "_half_size", lambda g: shrunk.append(g.shape) or real(g))
+    half = analyse_frame(image, cal, dims)
+    assert shrunk == [(1080, 1920)]
+    monkeypatch.setattr(estimate, "HALF_SIZE_MIN_WIDTH", 10**9)
+    full = analyse_frame(image, cal, dims)
+    assert shrunk == [(1080, 1920)]  # not shrunk this time
+    assert len(half.detections) == len(full.detections) >= 2
+    for d in full.detections:
+        (twin,) = [h for h in half.detections if np.hypot(*np.subtract(h.image_px, d.image_px)) < 3.0]
+        assert twin.side == d.side
+        assert sorted(f.dims_index for f in twin.fits) == sorted(f.dims_index for f in d.fits)
+    statuses = [[a.status for a in assign_by_dimensions(x.detections, dims)] for x in (half, full)]
+    assert statuses[0] == statuses[1]
+    assert_posed(scene, half, pos_mm=0.5, rot_deg=0.5)
+    for i, box in enumerate(scene.boxes):
+        if not fully_visible(scene, i):
+            continue
+        err = []
+        for analysis in (half, full):
+            (det,) = matches(scene, analysis, i)
+            fit = next(f for f in det.fits if dims[f.dims_index] == dims[i])
+            err.append(float(np.linalg.norm(fit.P - box.P)))
+        assert err[0] <= err[1] + 0.05, err
+
+
 # --- rejections ------------------------------------------------------------------------------------
 
 

@@ -17,7 +17,7 @@ import itertools
 import math
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime
 
 import cv2
@@ -146,6 +146,12 @@ MAX_STACK = 2  # boxes under a box, at most, when feasible supports are enumerat
 # pattern on a stack of the wrong height, or gives it to another box, with all its cells read right.
 MEASURED_MAX_ASPECT_ERROR = 0.06
 MEASURED_MAX_SKEW_DEG = 3.0
+# The candidate search runs on the frame at half size when it is at least this wide and every cell the
+# given boxes can show is at least this many pixels: 5 px at half size, a white frame of 1.25 px,
+# larger than the cells of 320x240 frames that the search finds at full size (3-4 px). On
+# bench_pose's 1920x1080 shelves a frame then costs 11-13 ms instead of 21-24.
+HALF_SIZE_MIN_WIDTH = 1280
+HALF_SIZE_MIN_CELL_PX = 10.0
 
 
 @dataclass
@@ -355,6 +361,15 @@ def _pose_pinhole(
 ) -> Detection | str:
     quad, slack = initial_quad(cand)
     edges = edge_points(window, quad, slack)
+    if edges is not None and cand.shrunk > 1:
+        # A blob found at half size hugs its outline to a small pixel only: profiles placed from it
+        # put the yaw's median error at 0.0051 degrees and the position's p95 at 0.0079 mm where the
+        # full frame's blob gives 0.0038 and 0.0065 (one box at 1920x1080, 100 frames); placed again
+        # from the lines through their own edge points, 0.0042 and 0.0069, and on bench_pose's 300
+        # frames of seeds 100000.. the same as the full frame's (0.0042 / 0.0041, 0.0059 / 0.0060).
+        refined = _quad_through(edges)
+        if refined is not None:
+            edges = edge_points(window, refined, slack) or edges
     if edges is None:
         return "no edge around the blob"
     e = edges.side_px
@@ -1082,19 +1097,31 @@ def _analyse_shelf(
     """The pinhole method on a real shelf. First the frame's own threshold (Otsu) and one pass of
     border following: on a dark surround, or whenever every given box is found that way, that is all
     (the thesis bench's cost). Otherwise the local-contrast isolation of `app.pose.isolate` looks
-    again for the patterns the global threshold merged with their cardboard."""
+    again for the patterns the global threshold merged with their cardboard. On a large frame whose
+    cells are all large, the passes look on the frame at half size (HALF_SIZE_MIN_CELL_PX)."""
     # Fit each distinct box once; a repeated box still counts in the others' stacks.
     unique = [i for i, d in enumerate(dims_list) if d not in dims_list[:i]]
     fit_dims = [dims_list[i] for i in unique]
     supports = [_supports_cached(tuple(dims_list), i) for i in unique]
-    threshold = otsu_threshold(grey)
     # The expected cell sizes cost a few back-projections when the calibration is new to their cache;
     # a frame whose boxes the global pass finds on a clean binary never needs them (a partial, not a
     # functools.cache: wrapping a function costs a one-box frame more than the cache lookups it saves).
-    sizes = functools.partial(_cell_sizes, calibration, tuple(fit_dims), supports)
+    full_sizes = functools.partial(_cell_sizes, calibration, tuple(fit_dims), supports)
+    # Where every cell the given boxes can show spans many pixels, the blobs are looked for on the
+    # frame at half size, a quarter of the pixels for each pass; the pose reads the full frame.
+    k = 2 if grey.shape[1] >= HALF_SIZE_MIN_WIDTH and full_sizes()[0][0] >= HALF_SIZE_MIN_CELL_PX else 1
+    search = _half_size(grey) if k == 2 else grey
+    sizes: Callable[[], tuple[tuple[float, float], tuple[float, float]]] = full_sizes
+    if k == 2:
+        options = replace(options, min_area_px=options.min_area_px / 4, min_short_px=options.min_short_px / 2)
+
+        def sizes() -> tuple[tuple[float, float], tuple[float, float]]:
+            (a, b), (c, d) = full_sizes()
+            return (a / 2, b / 2), (c / 2, d / 2)
+    threshold = otsu_threshold(search)
     # Both passes judge components on their statistics before tracing any (linear in the pixels on
     # any content): a frame-wide contour hierarchy costs seconds on a noise frame.
-    binary = binarize(grey, threshold)
+    binary = binarize(search, threshold)
     # Noise (high gain at night, a hostile upload) is blanked before any contour work, in this pass
     # and the local ones: what is left costs what a clean frame does.
     clean = few_edges(binary)
@@ -1113,6 +1140,7 @@ def _analyse_shelf(
         counts.append(0)
     else:
         candidates = find_candidates_bounded(binary, sizes()[0], options, counts=counts)
+    candidates = [_at_full_size(c, k) for c in candidates]
     detections, rejections = _pose_all(grey, candidates, calibration, fit_dims, unique, supports, threshold)
     rejections = rejections_noise + rejections
     traced = len(candidates)
@@ -1141,11 +1169,11 @@ def _analyse_shelf(
         if keep is not None and cv2.countNonZero(keep) == 0:
             break  # all noise: nothing left to look at
         run_pass = blurred_candidates if stage == "blurred" else _local_pass
-        binary, local = run_pass(grey, scale, cell_px, options, counts, keep)
+        binary, local = run_pass(search, scale, cell_px, options, counts, keep)
         # A pattern already posed is not posed again from this pass's blob of it.
         local = [
             c
-            for c in local
+            for c in (_at_full_size(c, k) for c in local)
             if all(math.dist(c.centre, d.image_px) > 0.25 * _pattern_px(d) for d in detections)
         ]
         more, why = _pose_all(grey, local, calibration, fit_dims, unique, supports, -1.0)
@@ -1153,6 +1181,53 @@ def _analyse_shelf(
         rejections += why
         traced += len(local)
     return FrameAnalysis(_distinct(detections), rejections, threshold, traced)
+
+
+def _quad_through(edges: EdgePoints) -> np.ndarray | None:
+    """The quadrilateral whose sides are the lines through each side's edge points (total least
+    squares), or None where a side has too few of them."""
+    lines = []
+    for pts, ok in zip(edges.points, edges.valid, strict=True):
+        good = pts[ok]
+        if len(good) < 3:
+            return None
+        vx, vy, x0, y0 = cv2.fitLine(good.astype(np.float32), cv2.DIST_L2, 0, 0.01, 0.01).ravel()
+        lines.append((float(vx), float(vy), float(x0), float(y0)))
+    quad = np.empty((4, 2))
+    for i in range(4):  # corner i joins side i - 1 and side i
+        (ax, ay, ax0, ay0), (bx, by, bx0, by0) = lines[i - 1], lines[i]
+        det = ax * by - ay * bx
+        if abs(det) < 1e-6:
+            return None
+        t = ((bx0 - ax0) * by - (by0 - ay0) * bx) / det
+        quad[i] = (ax0 + t * ax, ay0 + t * ay)
+    return quad
+
+
+def _half_size(grey: np.ndarray) -> np.ndarray:
+    """The frame at half size, each pixel the mean of a 2 x 2 block (an odd last row or column dropped)."""
+    h, w = grey.shape[:2]
+    return cv2.resize(grey[: h - h % 2, : w - w % 2], (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+
+
+def _at_full_size(cand: Candidate, k: int) -> Candidate:
+    """A blob found on the frame shrunk `k` times, in the full frame's pixels (a small pixel's centre
+    is the centre of its k x k block)."""
+    if k == 1:
+        return cand
+    x, y, w, h = cand.bbox
+    half = (k - 1) / 2
+    return Candidate(
+        (x * k, y * k, w * k, h * k),
+        cand.outline.astype(np.float32) * k + half,
+        cand.area * k * k,
+        cand.holes,
+        (cand.centre[0] * k + half, cand.centre[1] * k + half),
+        cand.theta,
+        cand.long_px * k,
+        cand.short_px * k,
+        k,
+    )
 
 
 def _each_box_has_its_own(detections: list[Detection], unique: list[int], wanted: dict[int, int]) -> bool:

@@ -192,6 +192,7 @@ class Candidate:
     theta: float  # second-moment axis, image radians
     long_px: float  # extent along the axis
     short_px: float  # extent across it
+    shrunk: int = 1  # found on the frame shrunk this many times (its outline that much coarser)
 
     def shifted(self, dx: float, dy: float) -> Candidate:
         """The same candidate in the coordinates of a window whose origin is at (-dx, -dy)."""
@@ -205,6 +206,7 @@ class Candidate:
             self.theta,
             self.long_px,
             self.short_px,
+            self.shrunk,
         )
 
 
