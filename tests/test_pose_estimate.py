@@ -179,17 +179,16 @@ def test_boxes_with_a_dims_tie():
 
 
 def test_a_blob_found_at_half_size_maps_to_the_full_frame_s_pixels():
-    from app.pose.estimate import _at_full_size
     from app.pose.vision import Candidate
 
     small = Candidate((10, 20, 30, 8), np.array([[10, 20], [39, 20], [39, 27], [10, 27]], np.int32), 240.0,
                       2, (24.5, 23.5), 0.1, 29.0, 7.0)
-    big = _at_full_size(small, 2)
+    big = small.enlarged(2)
     assert big.bbox == (20, 40, 60, 16) and big.area == 960.0 and big.holes == 2 and big.shrunk == 2
     # A small pixel's centre is its 2 x 2 block's: pixel 10 covers full pixels 20 and 21.
     assert big.outline[0].tolist() == [20.5, 40.5] and big.centre == (49.5, 47.5)
     assert (big.theta, big.long_px, big.short_px) == (0.1, 58.0, 14.0)
-    assert _at_full_size(small, 1) is small
+    assert small.enlarged(1) is small
 
 
 def test_the_quad_through_edge_points_is_the_rectangle_they_lie_on():

@@ -1140,7 +1140,7 @@ def _analyse_shelf(
         counts.append(0)
     else:
         candidates = find_candidates_bounded(binary, sizes()[0], options, counts=counts)
-    candidates = [_at_full_size(c, k) for c in candidates]
+    candidates = [c.enlarged(k) for c in candidates]
     detections, rejections = _pose_all(grey, candidates, calibration, fit_dims, unique, supports, threshold)
     rejections = rejections_noise + rejections
     traced = len(candidates)
@@ -1173,7 +1173,7 @@ def _analyse_shelf(
         # A pattern already posed is not posed again from this pass's blob of it.
         local = [
             c
-            for c in (_at_full_size(c, k) for c in local)
+            for c in (c.enlarged(k) for c in local)
             if all(math.dist(c.centre, d.image_px) > 0.25 * _pattern_px(d) for d in detections)
         ]
         more, why = _pose_all(grey, local, calibration, fit_dims, unique, supports, -1.0)
@@ -1208,26 +1208,6 @@ def _half_size(grey: np.ndarray) -> np.ndarray:
     """The frame at half size, each pixel the mean of a 2 x 2 block (an odd last row or column dropped)."""
     h, w = grey.shape[:2]
     return cv2.resize(grey[: h - h % 2, : w - w % 2], (w // 2, h // 2), interpolation=cv2.INTER_AREA)
-
-
-def _at_full_size(cand: Candidate, k: int) -> Candidate:
-    """A blob found on the frame shrunk `k` times, in the full frame's pixels (a small pixel's centre
-    is the centre of its k x k block)."""
-    if k == 1:
-        return cand
-    x, y, w, h = cand.bbox
-    half = (k - 1) / 2
-    return Candidate(
-        (x * k, y * k, w * k, h * k),
-        cand.outline.astype(np.float32) * k + half,
-        cand.area * k * k,
-        cand.holes,
-        (cand.centre[0] * k + half, cand.centre[1] * k + half),
-        cand.theta,
-        cand.long_px * k,
-        cand.short_px * k,
-        k,
-    )
 
 
 def _each_box_has_its_own(detections: list[Detection], unique: list[int], wanted: dict[int, int]) -> bool:

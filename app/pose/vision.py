@@ -209,6 +209,25 @@ class Candidate:
             self.shrunk,
         )
 
+    def enlarged(self, k: int) -> Candidate:
+        """A blob found on the frame shrunk `k` times, in the full frame's pixels (a small pixel's
+        centre is the centre of its k x k block)."""
+        if k == 1:
+            return self
+        x, y, w, h = self.bbox
+        half = (k - 1) / 2
+        return Candidate(
+            (x * k, y * k, w * k, h * k),
+            self.outline.astype(np.float32) * k + half,
+            self.area * k * k,
+            self.holes,
+            (self.centre[0] * k + half, self.centre[1] * k + half),
+            self.theta,
+            self.long_px * k,
+            self.short_px * k,
+            self.shrunk * k,
+        )
+
 
 @dataclass(frozen=True)
 class VisionOptions:
