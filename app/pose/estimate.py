@@ -1106,18 +1106,8 @@ def _analyse_shelf(
     # The expected cell sizes cost a few back-projections when the calibration is new to their cache;
     # a frame whose boxes the global pass finds on a clean binary never needs them (a partial, not a
     # functools.cache: wrapping a function costs a one-box frame more than the cache lookups it saves).
-    full_sizes = functools.partial(_cell_sizes, calibration, tuple(fit_dims), supports)
-    # Where every cell the given boxes can show spans many pixels, the blobs are looked for on the
-    # frame at half size, a quarter of the pixels for each pass; the pose reads the full frame.
-    k = 2 if grey.shape[1] >= HALF_SIZE_MIN_WIDTH and full_sizes()[0][0] >= HALF_SIZE_MIN_CELL_PX else 1
-    search = _half_size(grey) if k == 2 else grey
-    sizes: Callable[[], tuple[tuple[float, float], tuple[float, float]]] = full_sizes
-    if k == 2:
-        options = replace(options, min_area_px=options.min_area_px / 4, min_short_px=options.min_short_px / 2)
-
-        def sizes() -> tuple[tuple[float, float], tuple[float, float]]:
-            (a, b), (c, d) = full_sizes()
-            return (a / 2, b / 2), (c / 2, d / 2)
+    sizes: CellSizes = functools.partial(_cell_sizes, calibration, tuple(fit_dims), supports)
+    k, search, sizes, options = _search_frame(grey, sizes, options)
     threshold = otsu_threshold(search)
     # Both passes judge components on their statistics before tracing any (linear in the pixels on
     # any content): a frame-wide contour hierarchy costs seconds on a noise frame.
@@ -1181,6 +1171,26 @@ def _analyse_shelf(
         rejections += why
         traced += len(local)
     return FrameAnalysis(_distinct(detections), rejections, threshold, traced)
+
+
+CellSizes = Callable[[], tuple[tuple[float, float], tuple[float, float]]]
+
+
+def _search_frame(
+    grey: np.ndarray, sizes: CellSizes, options: VisionOptions
+) -> tuple[int, np.ndarray, CellSizes, VisionOptions]:
+    """Where the candidate passes look, as (times shrunk, image, its cell sizes, its options): the
+    frame, or the frame at half size where it is large and every cell the given boxes can show spans
+    HALF_SIZE_MIN_CELL_PX or more (a quarter of the pixels for each pass; the pose reads the frame)."""
+    if grey.shape[1] < HALF_SIZE_MIN_WIDTH or sizes()[0][0] < HALF_SIZE_MIN_CELL_PX:
+        return 1, grey, sizes, options
+
+    def halved() -> tuple[tuple[float, float], tuple[float, float]]:
+        (a, b), (c, d) = sizes()
+        return (a / 2, b / 2), (c / 2, d / 2)
+
+    small = replace(options, min_area_px=options.min_area_px / 4, min_short_px=options.min_short_px / 2)
+    return 2, _half_size(grey), halved, small
 
 
 def _quad_through(edges: EdgePoints) -> np.ndarray | None:
