@@ -114,8 +114,11 @@ def _block_noise_upload(size: int, block: int = 6) -> tuple[bytes, bytes]:
 
 def test_sigterm_ends_serve_within_its_grace_while_uploads_run():
     # An upload whose pose job still runs when the signal comes, 0.2 s after it started: 4400x4400
-    # (19 Mpx, under the 24 Mpx cap) of 12 px random blocks takes 1.2-2 s in the pose core (every pass
-    # runs, finding nothing); pixel noise, and blocks of up to 9 px, are blanked as noise at once.
+    # (19 Mpx, under the 24 Mpx cap) of 12 px random blocks takes 0.7-2 s in the pose core (every pass
+    # runs, finding nothing); pixel noise, and blocks of up to 9 px, are blanked as noise at once. The
+    # box is small (cells of 9-18 px here): with cells of 10 px and more the passes would look at the
+    # frame at half size, where 12 px blocks are 6 px noise, blanked in 0.02 s, and the job would be
+    # over before the signal (a fresh clone's CI run saw that: one upload answered 200).
     png, calibration = _block_noise_upload(4400, block=12)
     proc, url = start_serve(
         RFID_POSE_HTTP__SHUTDOWN_GRACE_S="1",
@@ -130,7 +133,7 @@ def test_sigterm_ends_serve_within_its_grace_while_uploads_run():
                 url + "/detect",
                 headers={"Authorization": f"Bearer {TOKEN}"},
                 files={"image": ("noise.png", png), "calibration": ("c.json", calibration)},
-                data={"length": "254", "width": "127", "height": "50.8"},
+                data={"length": "18", "width": "9", "height": "6"},
                 timeout=120,
             )
             results.append(r.status_code)
