@@ -167,6 +167,25 @@ def test_a_full_hd_shelf_is_searched_at_half_size_and_posed_as_at_full_size(seed
         assert err[0] <= err[1] + 0.05, err
 
 
+@pytest.mark.parametrize(("seed", "box"), [(1_200_187, 2), (1_200_195, 0), (1_200_216, 4)])
+def test_a_pattern_merged_with_a_label_at_half_size_is_found_again_at_full_size(seed, box, monkeypatch):
+    # Held-out shelves of bench_uncertainty's shelf-1920x1080 set (1x): at half size a label or tape a
+    # pixel from the pattern's frame merged with it, and the blob was rejected (shape off, sides not
+    # parallel); the local pass at full size inside that blob's box finds the pattern alone.
+    from app.pose import estimate
+
+    scene = shelf_scene(seed, (1920, 1080))
+    tagged, dims, analysis = analyse_at_1x(scene)
+    own = scene.boxes[box]
+    k = next(i for i, b in enumerate(tagged.boxes) if b is own)
+    (det,) = matches(tagged, analysis, k)
+    assert det.side == own.side_up
+    fit = next(f for f in det.fits if dims[f.dims_index] == dims[k])
+    assert np.linalg.norm(fit.P - own.P) < 0.5 and rotation_angle_deg(fit.R, own.R) < 0.5
+    monkeypatch.setattr(estimate, "_again_at_full_size", lambda *a: lambda cand: [])
+    assert not matches(tagged, analyse_at_1x(scene)[2], k)  # what the half-size search alone gave
+
+
 # --- rejections ------------------------------------------------------------------------------------
 
 

@@ -30,6 +30,7 @@ from app.pose.cell_model import better_reading, read_blurred
 from app.pose.cell_pitch import CellPitch, cell_pitch
 from app.pose.dims import Dims
 from app.pose.isolate import (
+    WINDOW_CELLS,
     expected_cell_px,
     few_edges,
     find_candidates_bounded,
@@ -1106,8 +1107,10 @@ def _analyse_shelf(
     # The expected cell sizes cost a few back-projections when the calibration is new to their cache;
     # a frame whose boxes the global pass finds on a clean binary never needs them (a partial, not a
     # functools.cache: wrapping a function costs a one-box frame more than the cache lookups it saves).
-    sizes: CellSizes = functools.partial(_cell_sizes, calibration, tuple(fit_dims), supports)
-    k, search, sizes, options = _search_frame(grey, sizes, options)
+    full_sizes: CellSizes = functools.partial(_cell_sizes, calibration, tuple(fit_dims), supports)
+    k, search, sizes, search_options = _search_frame(grey, full_sizes, options)
+    again = _again_at_full_size(grey, full_sizes, options) if k > 1 else None
+    options = search_options
     threshold = otsu_threshold(search)
     # Both passes judge components on their statistics before tracing any (linear in the pixels on
     # any content): a frame-wide contour hierarchy costs seconds on a noise frame.
@@ -1131,7 +1134,9 @@ def _analyse_shelf(
     else:
         candidates = find_candidates_bounded(binary, sizes()[0], options, counts=counts)
     candidates = [c.enlarged(k) for c in candidates]
-    detections, rejections = _pose_all(grey, candidates, calibration, fit_dims, unique, supports, threshold)
+    detections, rejections = _pose_all(
+        grey, candidates, calibration, fit_dims, unique, supports, threshold, again
+    )
     rejections = rejections_noise + rejections
     traced = len(candidates)
     wanted = {i: dims_list.count(dims_list[i]) for i in unique}
@@ -1166,7 +1171,7 @@ def _analyse_shelf(
             for c in (c.enlarged(k) for c in local)
             if all(math.dist(c.centre, d.image_px) > 0.25 * _pattern_px(d) for d in detections)
         ]
-        more, why = _pose_all(grey, local, calibration, fit_dims, unique, supports, -1.0)
+        more, why = _pose_all(grey, local, calibration, fit_dims, unique, supports, -1.0, again)
         detections += more
         rejections += why
         traced += len(local)
@@ -1281,11 +1286,19 @@ def _pose_all(
     unique: list[int],
     supports: Sequence[Sequence[tuple[float, int]]],
     threshold: float,
+    again: Callable[[Candidate], list[Candidate]] | None = None,
 ) -> tuple[list[Detection], list[Rejection]]:
+    """Each candidate posed or rejected. `again`, where given, looks once more at full size inside
+    the box of a blob found at reduced size and rejected as merged (`_merged`)."""
     detections, rejections = [], []
     for cand in candidates:
         window = Window.around(grey, cand.bbox, margin=4)
         result = _pose_pinhole(window, cand, calibration, fit_dims, threshold, supports)
+        if isinstance(result, str) and again is not None and cand.shrunk > 1 and _merged(result):
+            more, _ = _pose_all(grey, again(cand), calibration, fit_dims, unique, supports, threshold)
+            if more:
+                detections += more
+                continue
         if isinstance(result, Detection):
             for fit in result.fits:
                 fit.dims_index = unique[fit.dims_index]
@@ -1294,6 +1307,30 @@ def _pose_all(
         else:
             rejections.append(Rejection(cand.centre, result))
     return detections, rejections
+
+
+def _merged(reason: str) -> bool:
+    """Whether a rejection is what a pattern merged with a label or tape beside it gets: its outline
+    off the pattern's shape, or its sides not parallel."""
+    return "shape off" in reason or "from parallel" in reason
+
+
+def _again_at_full_size(
+    grey: np.ndarray, sizes: CellSizes, options: VisionOptions
+) -> Callable[[Candidate], list[Candidate]]:
+    """The local pass at full size inside a blob's box and its margin (the local window's reach):
+    at half size a label or tape a pixel from a pattern's frame merges with it."""
+
+    def again(cand: Candidate) -> list[Candidate]:
+        cell_px, on_surface = sizes()
+        scale = math.sqrt(on_surface[0] * on_surface[1])
+        x, y, w, h = cand.bbox
+        m = math.ceil(WINDOW_CELLS * scale) + 4
+        x0, y0 = max(0, x - m), max(0, y - m)
+        binary = local_binary(grey[y0 : y + h + m, x0 : x + w + m], scale)
+        return [c.shifted(x0, y0) for c in find_candidates_bounded(binary, cell_px, options)]
+
+    return again
 
 
 def _weakest_margin(det: Detection) -> float:
