@@ -141,8 +141,8 @@ def test_a_full_hd_shelf_is_searched_at_half_size_and_posed_as_at_full_size(seed
     image = render(scene)
     cal = calibration_from_dict(scene.camera.calibration_doc())
     dims = [Dims(*b.dims) for b in scene.boxes]
-    shrunk, real = [], estimate._half_size
-    monkeypatch.setattr(estimate, "_half_size", lambda g: shrunk.append(g.shape) or real(g))
+    shrunk, real = [], estimate.block_means
+    monkeypatch.setattr(estimate, "block_means", lambda g, down: shrunk.append(g.shape) or real(g, down))
     half = analyse_frame(image, cal, dims)
     assert shrunk == [(1080, 1920)]
     monkeypatch.setattr(estimate, "HALF_SIZE_MIN_WIDTH", 10**9)

@@ -31,6 +31,7 @@ from app.pose.cell_pitch import CellPitch, cell_pitch
 from app.pose.dims import Dims
 from app.pose.isolate import (
     WINDOW_CELLS,
+    block_means,
     expected_cell_px,
     few_edges,
     find_candidates_bounded,
@@ -1195,7 +1196,7 @@ def _search_frame(
         return (a / 2, b / 2), (c / 2, d / 2)
 
     small = replace(options, min_area_px=options.min_area_px / 4, min_short_px=options.min_short_px / 2)
-    return 2, _half_size(grey), halved, small
+    return 2, block_means(grey, 2), halved, small
 
 
 def _quad_through(edges: EdgePoints) -> np.ndarray | None:
@@ -1217,12 +1218,6 @@ def _quad_through(edges: EdgePoints) -> np.ndarray | None:
         t = ((bx0 - ax0) * by - (by0 - ay0) * bx) / det
         quad[i] = (ax0 + t * ax, ay0 + t * ay)
     return quad
-
-
-def _half_size(grey: np.ndarray) -> np.ndarray:
-    """The frame at half size, each pixel the mean of a 2 x 2 block (an odd last row or column dropped)."""
-    h, w = grey.shape[:2]
-    return cv2.resize(grey[: h - h % 2, : w - w % 2], (w // 2, h // 2), interpolation=cv2.INTER_AREA)
 
 
 def _each_box_has_its_own(detections: list[Detection], unique: list[int], wanted: dict[int, int]) -> bool:
@@ -1327,8 +1322,8 @@ def _again_at_full_size(
         x, y, w, h = cand.bbox
         m = math.ceil(WINDOW_CELLS * scale) + 4
         x0, y0 = max(0, x - m), max(0, y - m)
-        binary = local_binary(grey[y0 : y + h + m, x0 : x + w + m], scale)
-        return [c.shifted(x0, y0) for c in find_candidates_bounded(binary, cell_px, options)]
+        _, found = _local_pass(grey[y0 : y + h + m, x0 : x + w + m], scale, cell_px, options, [])
+        return [c.shifted(x0, y0) for c in found]
 
     return again
 

@@ -82,6 +82,18 @@ def _pixels_per_unit(calibration: Calibration, z: float) -> float:
     return 0.5 * (math.dist(pts[0], pts[1]) + math.dist(pts[0], pts[2]))
 
 
+def block_means(image: np.ndarray, down: int) -> np.ndarray:
+    """The image shrunk `down` times, each pixel the mean of a whole down x down block (a last partial
+    row or column of blocks dropped); the image itself for 1."""
+    if down <= 1:
+        return image
+    h, w = image.shape[:2]
+    # On the image cut to a multiple of the block, INTER_AREA takes its integer-factor path, several
+    # times faster than its general one.
+    hc, wc = h - h % down, w - w % down
+    return cv2.resize(image[:hc, :wc], (wc // down, hc // down), interpolation=cv2.INTER_AREA)
+
+
 def local_binary(grey: np.ndarray, cell_px: float) -> np.ndarray:
     """1 where a pixel is white against its neighbourhood (see the module docstring), else 0; uint8."""
     # Smoothing takes the edge off sensor noise, but would wipe out the frame of patterns whose cells
@@ -89,14 +101,8 @@ def local_binary(grey: np.ndarray, cell_px: float) -> np.ndarray:
     smooth = cv2.GaussianBlur(grey, (3, 3), 0.8) if cell_px >= 8 else grey
     h, w = grey.shape[:2]
     down = max(1, min(int(cell_px / 3), w, h))
-    # Averaging whole down x down blocks: on the frame cut to a multiple of the block, INTER_AREA takes
-    # its integer-factor path, several times faster than its general one.
     hc, wc = h - h % down, w - w % down
-    small = (
-        cv2.resize(smooth[:hc, :wc], (wc // down, hc // down), interpolation=cv2.INTER_AREA)
-        if down > 1
-        else smooth
-    )
+    small = block_means(smooth, down)
     k = max(3, round(WINDOW_CELLS * cell_px / down) | 1)
     kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))
     local_max = cv2.dilate(small, kernel).astype(np.float32)
