@@ -1106,8 +1106,9 @@ def _analyse_shelf(
     fit_dims = [dims_list[i] for i in unique]
     supports = [_supports_cached(tuple(dims_list), i) for i in unique]
     # The expected cell sizes cost a few back-projections when the calibration is new to their cache;
-    # a frame whose boxes the global pass finds on a clean binary never needs them (a partial, not a
-    # functools.cache: wrapping a function costs a one-box frame more than the cache lookups it saves).
+    # a frame narrower than HALF_SIZE_MIN_WIDTH whose boxes the global pass finds on a clean binary
+    # never needs them (a partial, not a functools.cache: wrapping a function costs a one-box frame
+    # more than the cache lookups it saves); a wider one asks at once, to choose the search's size.
     full_sizes: CellSizes = functools.partial(_cell_sizes, calibration, tuple(fit_dims), supports)
     k, search, sizes, search_options = _search_frame(grey, full_sizes, options)
     again = _again_at_full_size(grey, full_sizes, options) if k > 1 else None
