@@ -342,6 +342,22 @@ def test_a_blob_whose_size_says_nothing_is_no_box_s_pattern():
     assert all(f.size_error <= 0.3 for d in analysis.detections for f in d.fits)
 
 
+def test_a_distorted_outline_whose_own_fit_fails_names_no_box():
+    # bench_uncertainty's harsh training shelf seed 900295 (1x): box 0's pattern, its outline 18 %
+    # off in shape, fitted box 0 on the surface by its (corrected) size and was listed widened for
+    # boxes 1 and 2; at box 0's own height its size was 31 % off, past the snapped limit, so box 0's
+    # fit went and box 1's widened fit, on a 405 mm stack, was the only one left: box 1 was `ok`
+    # there, 451 mm from its place. Widened fits alone name no box; the pattern is found again, less
+    # distorted, by another pass, a candidate of all three.
+    scene, dims, analysis = analyse_at_1x(shelf_scene(1_900_295, VGA, harsh=True))
+    decided = assign_by_dimensions(analysis.detections, dims)
+    _own_or_not_ok(scene, decided, VGA)
+    assert any("outline distorted" in r.reason for r in analysis.rejections)
+    assert all(not f.widened for d in analysis.detections for f in d.fits[:1])
+    (own,) = matches(scene, analysis, 0)
+    assert own.side == scene.boxes[0].side_up and own.fits[0].dims_index == 0
+
+
 def hidden_base_scene() -> Scene:
     """A base whose up face the box on it covers, and a box apart. The top box's pattern, at 150 +
     100 mm, has the size the base's own side-1 pattern would have on the surface (27.3 mm cells 950 mm
