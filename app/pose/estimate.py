@@ -530,15 +530,15 @@ def _pose_pinhole(
         h_sigma = (fit.height_sigma or 0.0) if fit.support_kind == "measured" else 0.0
         fit.uncertainty = pinhole_uncertainty(fit.evidence, calibration, h_sigma, fit.snap_95)
         out.append(fit)
-    if out and all(f.widened for f in out) and off_size:
-        # The widened fits make the pattern ambiguous between the box its size fitted and the boxes
-        # a distorted outline may also be; that box gone (its size at its own height past the
-        # snapped limit), they would name a box by the distortion alone: on a harsh training shelf
-        # (bench_uncertainty seed 900295) a box's pattern 31 % off at its own place was reported
-        # as another box on a 405 mm stack, 451 mm from it.
+    if out and all(f.widened for f in out):
+        # The widened fits make the pattern ambiguous between the boxes its size fitted and the
+        # boxes a distorted outline may also be; those gone (at their own height the size past the
+        # snapped limit, or no outline), they would name a box by the distortion alone: on a harsh
+        # training shelf (bench_uncertainty seed 900295) a box's pattern 31 % off at its own place
+        # was reported as another box on a 405 mm stack, 451 mm from it.
         return (
-            f"side {side}: outline distorted ({aspect_err:.0%} off in shape) and its size off by "
-            f"{min(off_size):.0%} at its likeliest height (not posed)"
+            f"side {side}: outline distorted ({aspect_err:.0%} off in shape) and its likeliest fits "
+            "fail at their own height (not posed)"
         )
     if not out and off_size:
         return f"side {side}: size off by {min(off_size):.0%} at every fitting height (not a box's up face)"
