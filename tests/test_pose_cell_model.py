@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from app.pose.calibration import calibration_from_dict
-from app.pose.cell_model import better_reading, read_blurred
+from app.pose.cell_model import MIN_CONTRAST, better_reading, read_blurred, reading_contrast
 from app.pose.dims import Dims
 from app.pose.estimate import _off_own_levels, _read_blurred, analyse_frame, classify_cells
 from app.pose.outline import EdgePoints, Window
@@ -144,6 +144,31 @@ def test_no_pattern_no_reading() -> None:
     # A label's grey text: stripes of a tenth of the paper-to-surround contrast.
     text = 200.0 - 10.0 * (np.arange(45).reshape(5, 9) % 2)
     assert read_blurred(text, 1.5, 8.0, 0.15, 100, 100) is None
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(r=RENDERS.filter(lambda r: r.card_share >= 0.45 and r.sigma <= 0.3))
+def test_a_pattern_s_own_reading_has_the_standard_s_contrast(r: Render) -> None:
+    """Ink well below kraft cardboard (here at least 45 % of the way from the ink to the paper): its
+    own reading fits a paper-to-ink contrast of 1 / (1 - card_share) of the edges' one (1.8 and more),
+    to within a fifth, above MIN_CONTRAST whatever the shift and noise, under a blur of up to 0.3
+    cells (the harsh shelves' rectangles inferred from three sides measure 0.21 at most). Past a
+    third of a cell the fit can trade contrast for blur and fall under it (1.22 at 0.55 cells)."""
+    bits = side_bits(r.side)[::-1] if r.reversed_ else side_bits(r.side)
+    share = reading_contrast(r.samples(), bits, r.sigma * 8.0, 8.0, 0.15, r.card, r.paper - r.card)
+    assert share is not None and share >= MIN_CONTRAST
+
+
+@pytest.mark.parametrize("side", [1, 3, 6])
+def test_a_label_s_grey_marks_are_fainter_than_the_standard_s_ink(side: int) -> None:
+    """The standard's layout in grey (a label's text or barcode, lighter than the cardboard): its
+    reading fits, but with a contrast under MIN_CONTRAST; the same layout in ink passes."""
+    paper, card = 210.0, 130.0
+    for ink, faint in ((paper - 0.7 * (paper - card), True), (30.0, False)):
+        s = samples(blurred(raster(side, False, paper, ink, card), 0.4), 0.15)
+        share = reading_contrast(s, side_bits(side), 0.4 * 8.0, 8.0, 0.15, card, paper - card)
+        assert share is not None and (share < MIN_CONTRAST) == faint, (ink, share)
+    assert reading_contrast(np.full((5, 9), math.nan), side_bits(side), 3.2, 8.0, 0.15, card, 80.0) is None
 
 
 def _edges(black: float, white: float, blur_px: float) -> EdgePoints:

@@ -358,6 +358,23 @@ def test_a_distorted_outline_whose_own_fit_fails_names_no_box():
     assert own.side == scene.boxes[0].side_up and own.fits[0].dims_index == 0
 
 
+@pytest.mark.parametrize("seed", [1_500_206, 1_500_391, 1_200_002, 1_200_103])
+def test_a_label_read_through_an_inferred_rectangle_is_no_pattern(seed):
+    # Harsh shelves of bench_uncertainty (sweep seeds 500000.. and held-out 200000.., 1x): blobs on
+    # a shipping label, or over a label and a pattern whose own cells were unreadable, fitted a
+    # rectangle from three sides (its length the standard's) and their samples were read as a side
+    # by the level, weakly: posed where no box's pattern is, a candidate of ambiguous boxes, and at
+    # 500206 box 1 `ok` there (64 mm off, side 1 for side 4). The read's own layout fits those
+    # samples with ink as faint as a label's (0.8-1.3 of the edges' contrast; patterns 1.45 and more).
+    scene, dims, analysis = analyse_at_1x(shelf_scene(seed, VGA, harsh=True))
+    _own_or_not_ok(scene, assign_by_dimensions(analysis.detections, dims), VGA)
+    assert any("as faint as a label" in r.reason for r in analysis.rejections)
+    near = [matches(scene, analysis, i, tol_px=0.02 * VGA[0]) for i in range(len(scene.boxes))]
+    for d in analysis.detections:  # every pattern posed is a box's own, on its side
+        mine = [i for i, found in enumerate(near) if any(f is d for f in found)]
+        assert mine and all(scene.boxes[i].side_up == d.side for i in mine), d.image_px
+
+
 def hidden_base_scene() -> Scene:
     """A base whose up face the box on it covers, and a box apart. The top box's pattern, at 150 +
     100 mm, has the size the base's own side-1 pattern would have on the surface (27.3 mm cells 950 mm

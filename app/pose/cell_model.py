@@ -284,3 +284,23 @@ def better_reading(
     rss, contrasts = _fit_readings(v, blur_px, cell_px, spread, surround)
     best = int(np.argmin(rss))
     return None if best == own else _taken(rss, contrasts, best, own, edge_contrast, MIN_EXCESS)
+
+
+def reading_contrast(
+    samples: np.ndarray,
+    bits: tuple[int, ...],
+    blur_px: float,
+    cell_px: float,
+    spread: float,
+    surround: float,
+    edge_contrast: float,
+) -> float | None:
+    """The paper-to-ink contrast that reading `bits` (the cells' colours along u) fits to the samples,
+    as a share of the edges' paper-to-surround one (what `MIN_CONTRAST` bounds); None where the
+    samples or the bits give no fit."""
+    v = _samples(samples, blur_px, cell_px)
+    own = next((i for i, (_, b, _) in enumerate(READINGS) if b == tuple(bits)), None)
+    if v is None or own is None:
+        return None
+    _, contrasts = _fit_readings(v, blur_px, cell_px, spread, surround)
+    return float(contrasts[own]) / max(edge_contrast, 1e-6)

@@ -26,7 +26,7 @@ import numpy as np
 from app.models import DimsModel, Pose, PoseCandidate, PoseQuality, PoseUncertainty
 from app.pose.blurred import InferredRectangle, blurred_candidates, fit_rectangle_one_short_side
 from app.pose.calibration import Calibration, CalibrationError
-from app.pose.cell_model import better_reading, read_blurred
+from app.pose.cell_model import MIN_CONTRAST, better_reading, read_blurred, reading_contrast
 from app.pose.cell_pitch import CellPitch, cell_pitch
 from app.pose.dims import Dims
 from app.pose.isolate import (
@@ -418,6 +418,8 @@ def _pose_pinhole(
         other = _better_reading(read, samples, edges, cell_px)
         if other is not None:
             return f"side {side} by the level, but side {other} fits the blurred samples far better"
+    if by_level and isinstance(rect, InferredRectangle) and _faint_ink(read, samples, edges, cell_px):
+        return f"side {side} by the level, but its ink is as faint as a label's text (length inferred)"
     bits, reversed_, margins = oriented
     rect = _without_thin_frame_bias(rect, plane, edges, read, bits, reversed_, roll, pattern_px)
     aspect_err = abs((rect.length / rect.width) / (PATTERN_LONG_CELLS / PATTERN_SHORT_CELLS) - 1)
@@ -612,6 +614,24 @@ def _better_reading(read: CellRead, samples: np.ndarray, edges: EdgePoints, cell
     cell the level decided, where blur may have pulled a white cell under it; None when the read stands."""
     got = better_reading(samples, tuple(b for b in read.bits if b is not None), *_model_view(edges, cell_px))
     return None if got is None else got.side
+
+
+def _faint_ink(read: CellRead, samples: np.ndarray, edges: EdgePoints, cell_px: float) -> bool:
+    """Whether the read's own layout, blurred (`app.pose.cell_model`), fits the samples with ink less
+    dark against the paper than MIN_CONTRAST of the edges' paper-to-surround contrast: the standard's
+    black cells are far darker than the cardboard, a label's grey text or barcode is not. Asked of
+    rectangles inferred from three sides, whose length is the standard's and not a measurement: on
+    harsh shelves (bench_uncertainty seeds 200000-200749, 500000-500999, 900000-900299) the 10
+    patterns posed where no box's pattern was were all such (labels, tape, a blob over a label and a
+    pattern), 8 of them under 1.5 (0.58-1.32 where measured); of 371 level-read inferred
+    rectangles at a box's own pattern one was (0.80), and none of the 6,185 patterns posed there
+    was lost. Under a blur past a third of a cell the fit can trade contrast for blur and a
+    pattern's own reading fall under 1.5 (tests/test_pose_cell_model.py): such a pattern is not
+    posed, as the model's own reads are not; those shelves' inferred rectangles measure 0.21 cells
+    at most."""
+    bits = tuple(b for b in read.bits if b is not None)
+    share = reading_contrast(samples, bits, *_model_view(edges, cell_px))
+    return share is not None and share < MIN_CONTRAST
 
 
 def _model_view(edges: EdgePoints, cell_px: float) -> tuple[float, float, float, float, float]:
