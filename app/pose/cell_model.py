@@ -213,6 +213,11 @@ def _samples(samples: np.ndarray, blur_px: float, cell_px: float) -> np.ndarray 
 _SAMPLES = 45  # 5 cells x 9
 
 
+def _reading_index(bits: tuple[int, ...]) -> int | None:
+    """Which of READINGS has these cells' colours along u; None for a layout of no side."""
+    return next((i for i, (_, b, _) in enumerate(READINGS) if b == tuple(bits)), None)
+
+
 def _variance(rss: float, contrast: float) -> float:
     """The best fit's residual variance per sample, floored at 1 % of its contrast (an exact fit)."""
     return max(rss / (_SAMPLES - 2), (0.01 * contrast) ** 2)
@@ -278,7 +283,7 @@ def better_reading(
     v = _samples(samples, blur_px, cell_px)
     if v is None:
         return None
-    own = next((i for i, (_, b, _) in enumerate(READINGS) if b == tuple(bits)), None)
+    own = _reading_index(bits)
     if own is None:
         return None
     rss, contrasts = _fit_readings(v, blur_px, cell_px, spread, surround)
@@ -299,7 +304,7 @@ def reading_contrast(
     as a share of the edges' paper-to-surround one (what `MIN_CONTRAST` bounds); None where the
     samples or the bits give no fit."""
     v = _samples(samples, blur_px, cell_px)
-    own = next((i for i, (_, b, _) in enumerate(READINGS) if b == tuple(bits)), None)
+    own = _reading_index(bits)
     if v is None or own is None:
         return None
     _, contrasts = _fit_readings(v, blur_px, cell_px, spread, surround)
