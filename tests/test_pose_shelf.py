@@ -369,10 +369,28 @@ def test_a_label_read_through_an_inferred_rectangle_is_no_pattern(seed):
     scene, dims, analysis = analyse_at_1x(shelf_scene(seed, VGA, harsh=True))
     _own_or_not_ok(scene, assign_by_dimensions(analysis.detections, dims), VGA)
     assert any("as faint as a label" in r.reason for r in analysis.rejections)
-    near = [matches(scene, analysis, i, tol_px=0.02 * VGA[0]) for i in range(len(scene.boxes))]
-    for d in analysis.detections:  # every pattern posed is a box's own, on its side
+    _every_pattern_a_box_s_own(scene, analysis, VGA)
+
+
+def _every_pattern_a_box_s_own(scene: Scene, analysis, size: tuple[int, int]) -> None:
+    """Every pattern posed lies at some box's up face, on that box's side."""
+    near = [matches(scene, analysis, i, tol_px=0.02 * size[0]) for i in range(len(scene.boxes))]
+    for d in analysis.detections:
         mine = [i for i, found in enumerate(near) if any(f is d for f in found)]
         assert mine and all(scene.boxes[i].side_up == d.side for i in mine), d.image_px
+
+
+def test_edge_points_far_off_their_rectangle_are_no_pattern():
+    # A 1920x1080 shelf of bench_uncertainty's sweep (seed 600312, 1x): a blob on a tall box's faces
+    # was read as side 4 and fitted box 1 on the surface with its edge points 9.9 px RMS off the
+    # rectangle's sides at a fall spread of 0.6 px (right poses: 3.95 spreads at most); box 1, its
+    # own pattern posed, was `ambiguous` between the two.
+    scene, dims, analysis = analyse_at_1x(shelf_scene(1_600_312, (1920, 1080)))
+    decided = assign_by_dimensions(analysis.detections, dims)
+    assert any("off a rectangle's sides" in r.reason for r in analysis.rejections)
+    _every_pattern_a_box_s_own(scene, analysis, (1920, 1080))
+    assert decided[1].status == "ok"
+    assert all(float(d.quality["edge_rms_px"]) < 1.0 for d in analysis.detections)
 
 
 def hidden_base_scene() -> Scene:

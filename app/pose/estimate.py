@@ -95,6 +95,13 @@ MAX_SNAPPED_SIZE_ERROR = 1.5 * MAX_SIZE_ERROR
 # Opposite sides of a pattern on a level face are parallel on its plane to a fraction of a degree;
 # a vertical face's pattern back-projected onto a level plane converges toward the camera's foot point.
 MAX_SKEW_DEG = 7.0
+# A pattern's edge points lie on its rectangle's sides to within a fraction of the edges' fall spread:
+# on 62,000 right poses of bench_uncertainty's sets (training, held-out and sweep seeds) their RMS
+# distance was at most 3.95 spreads (a label touching the frame), 1.5 at the 99.9th percentile. A
+# blob of a face and its pattern, of a box's edge seen at a slant, of several things, lies further
+# off (10 px at a spread of 0.6 px: a 1920x1080 shelf's vertical face read as a side, seed 600312).
+MAX_EDGE_RMS_SPREADS = 6.0
+MIN_EDGE_SPREAD_PX = 0.5  # ... of a spread no narrower than this (a sharp edge's is not measured finer)
 # Above this fall spread (pixels) the outline's blur bias is no longer negligible; its uncertainty
 # grows by BLUR_BIAS_PER_PX pixels per pixel of spread beyond it (see `_blur_bias_px`).
 BLUR_BIAS_FROM_PX = 0.85
@@ -428,13 +435,16 @@ def _pose_pinhole(
     px_per_unit = pattern_px / rect.length
     if rect.skew_deg > MAX_SKEW_DEG:
         return f"side {side}: sides {rect.skew_deg:.1f}° from parallel (a face seen at a slant)"
+    rms_px = rect.rms * px_per_unit
+    if rms_px > MAX_EDGE_RMS_SPREADS * max(edges.blur_px, MIN_EDGE_SPREAD_PX):
+        return f"side {side}: edges {rms_px:.1f} px off a rectangle's sides (not one outline on a level face)"
     kept = [int(v) for v in rect.kept.sum(axis=1).tolist()]
     quality: dict[str, object] = {
         "pattern_px": pattern_px,
         "pattern_area_px": cand.area,
         "cell_margins": list(margins),
         "threshold": threshold,
-        "edge_rms_px": rect.rms * px_per_unit,
+        "edge_rms_px": rms_px,
         "edge_points": kept,
         "aspect_error": aspect_err,
         "skew_deg": rect.skew_deg,
