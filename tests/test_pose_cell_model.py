@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from app.pose.calibration import calibration_from_dict
-from app.pose.cell_model import MIN_CONTRAST, better_reading, read_blurred, reading_contrast
+from app.pose.cell_model import MIN_CONTRAST, read_blurred, reading_fits
 from app.pose.dims import Dims
 from app.pose.estimate import _off_own_levels, _read_blurred, analyse_frame, classify_cells
 from app.pose.outline import EdgePoints, Window
@@ -155,8 +155,8 @@ def test_a_pattern_s_own_reading_has_the_standard_s_contrast(r: Render) -> None:
     cells (the harsh shelves' rectangles inferred from three sides measure 0.21 at most). Past a
     third of a cell the fit can trade contrast for blur and fall under it (1.22 at 0.55 cells)."""
     bits = side_bits(r.side)[::-1] if r.reversed_ else side_bits(r.side)
-    share = reading_contrast(r.samples(), bits, r.sigma * 8.0, 8.0, 0.15, r.card, r.paper - r.card)
-    assert share is not None and share >= MIN_CONTRAST
+    fits = reading_fits(r.samples(), bits, r.sigma * 8.0, 8.0, 0.15, r.card, r.paper - r.card)
+    assert fits is not None and fits.contrast_share() >= MIN_CONTRAST
 
 
 @pytest.mark.parametrize("side", [1, 3, 6])
@@ -166,9 +166,11 @@ def test_a_label_s_grey_marks_are_fainter_than_the_standard_s_ink(side: int) -> 
     paper, card = 210.0, 130.0
     for ink, faint in ((paper - 0.7 * (paper - card), True), (30.0, False)):
         s = samples(blurred(raster(side, False, paper, ink, card), 0.4), 0.15)
-        share = reading_contrast(s, side_bits(side), 0.4 * 8.0, 8.0, 0.15, card, paper - card)
-        assert share is not None and (share < MIN_CONTRAST) == faint, (ink, share)
-    assert reading_contrast(np.full((5, 9), math.nan), side_bits(side), 3.2, 8.0, 0.15, card, 80.0) is None
+        fits = reading_fits(s, side_bits(side), 0.4 * 8.0, 8.0, 0.15, card, paper - card)
+        assert fits is not None
+        share = fits.contrast_share()
+        assert (share < MIN_CONTRAST) == faint, (ink, share)
+    assert reading_fits(np.full((5, 9), math.nan), side_bits(side), 3.2, 8.0, 0.15, card, 80.0) is None
 
 
 def _edges(black: float, white: float, blur_px: float) -> EdgePoints:
@@ -219,11 +221,12 @@ def test_a_white_cell_blurred_under_the_level_is_caught() -> None:
     s = samples(blurred(raster(5, False, 200, 40, 120), 0.5), 0.15)
     read = classify_cells(s, 160.0, 80.0)
     assert read.bits == (1, 1, 0, 0, 0)
-    got = better_reading(s, read.bits, 0.5 * 8.0, 8.0, 0.15, 120, 80)
+    fits = reading_fits(s, read.bits, 0.5 * 8.0, 8.0, 0.15, 120, 80)
+    got = fits.better() if fits is not None else None
     assert got is not None and (got.side, got.reversed) == (5, False)
     # A sample off the frame (NaN) gives no verdict at all.
     s[0, 0] = math.nan
-    assert better_reading(s, read.bits, 0.5 * 8.0, 8.0, 0.15, 120, 80) is None
+    assert reading_fits(s, read.bits, 0.5 * 8.0, 8.0, 0.15, 120, 80) is None
     assert read_blurred(s, 0.5 * 8.0, 8.0, 0.15, 120, 80) is None
 
 
@@ -232,7 +235,8 @@ def test_a_white_cell_blurred_under_the_level_is_caught() -> None:
 def test_a_right_reading_is_never_overruled(r: Render) -> None:
     """The check only ever rejects: given the true cells, no other reading fits better enough."""
     bits = side_bits(r.side)[::-1] if r.reversed_ else side_bits(r.side)
-    assert better_reading(r.samples(), bits, r.sigma * 8.0, 8.0, 0.15, r.card, r.paper - r.card) is None
+    fits = reading_fits(r.samples(), bits, r.sigma * 8.0, 8.0, 0.15, r.card, r.paper - r.card)
+    assert fits is not None and fits.better() is None
 
 
 def _near(scene: shelf_render.Scene, index: int, detections: list) -> list:

@@ -45,7 +45,7 @@ MAX_RMS = 0.08  # the best fit's residual RMS, as a share of its paper-to-ink co
 # readings: 1.7 and more; a label's grey text, 0.1-0.7).
 MIN_CONTRAST = 1.5
 # A reading whose every cell the level decided is rejected when another fits the samples better by
-# this many of the best fit's residual variances (`better_reading`). Set on harsh shelves' training
+# this many of the best fit's residual variances (`ReadingFits.better`). Set on harsh shelves' training
 # seeds (900000-900599, 910000-911499): the four such misreads there exceeded it by 55-207, and none
 # of the 5,853 right readings there (nor of 994 on clean shelves) had a close-fitting other reading
 # better by even 10.
@@ -213,11 +213,6 @@ def _samples(samples: np.ndarray, blur_px: float, cell_px: float) -> np.ndarray 
 _SAMPLES = 45  # 5 cells x 9
 
 
-def _reading_index(bits: tuple[int, ...]) -> int | None:
-    """Which of READINGS has these cells' colours along u; None for a layout of no side."""
-    return next((i for i, (_, b, _) in enumerate(READINGS) if b == tuple(bits)), None)
-
-
 def _variance(rss: float, contrast: float) -> float:
     """The best fit's residual variance per sample, floored at 1 % of its contrast (an exact fit)."""
     return max(rss / (_SAMPLES - 2), (0.01 * contrast) ** 2)
@@ -264,7 +259,36 @@ def read_blurred(
     return _taken(rss, contrasts, int(order[0]), int(order[1]), edge_contrast, MIN_MARGIN)
 
 
-def better_reading(
+@dataclass(frozen=True)
+class ReadingFits:
+    """Every reading's best fit to one pattern's samples (`_fit_readings`), which of them its cells
+    read (`own`), and the edges' paper-to-surround contrast the fits are judged against: fitted once
+    for the checks of a read whose every cell the level decided."""
+
+    rss: np.ndarray
+    contrasts: np.ndarray
+    own: int
+    edge_contrast: float
+
+    def better(self) -> ModelRead | None:
+        """Another reading that fits the samples closely (`MAX_RMS`, `MIN_CONTRAST`, as `read_blurred`
+        asks) and better than the cells' own by at least `MIN_EXCESS` of its residual variance; None
+        when there is none. Blur can pull a white cell between two black ones under the level at all
+        nine of its samples, so that the thesis' rule decides every cell and reads another side (on
+        harsh shelves: the top, 1 1 0 1 0, as the left, 1 1 0 0 0); the blurred layout of the true
+        side still fits those samples far better. The returned reading's `margin` is that excess."""
+        best = int(np.argmin(self.rss))
+        if best == self.own:
+            return None
+        return _taken(self.rss, self.contrasts, best, self.own, self.edge_contrast, MIN_EXCESS)
+
+    def contrast_share(self) -> float:
+        """The paper-to-ink contrast the cells' own reading fits, as a share of the edges'
+        paper-to-surround one (what `MIN_CONTRAST` bounds)."""
+        return float(self.contrasts[self.own]) / max(self.edge_contrast, 1e-6)
+
+
+def reading_fits(
     samples: np.ndarray,
     bits: tuple[int, ...],
     blur_px: float,
@@ -272,40 +296,13 @@ def better_reading(
     spread: float,
     surround: float,
     edge_contrast: float,
-) -> ModelRead | None:
-    """Another reading that fits the samples closely (`MAX_RMS`, `MIN_CONTRAST`, as `read_blurred`
-    asks) and better than `bits` (the cells' colours along u, every cell decided) by at least
-    `MIN_EXCESS` of its residual variance; None when there is none. Blur can pull a white cell
-    between two black ones under the level at all nine of its samples, so that the thesis' rule
-    decides every cell and reads another side (on harsh shelves: the top, 1 1 0 1 0, as the left,
-    1 1 0 0 0); the blurred layout of the true side still fits those samples far better. The
-    returned reading's `margin` is that excess."""
+) -> ReadingFits | None:
+    """Every reading fitted to a pattern's 45 cell samples as `read_blurred` fits them, `bits` (the
+    cells' colours along u, every cell decided) its own; None where a sample is off the frame or
+    `bits` are no side's."""
     v = _samples(samples, blur_px, cell_px)
-    if v is None:
-        return None
-    own = _reading_index(bits)
-    if own is None:
-        return None
-    rss, contrasts = _fit_readings(v, blur_px, cell_px, spread, surround)
-    best = int(np.argmin(rss))
-    return None if best == own else _taken(rss, contrasts, best, own, edge_contrast, MIN_EXCESS)
-
-
-def reading_contrast(
-    samples: np.ndarray,
-    bits: tuple[int, ...],
-    blur_px: float,
-    cell_px: float,
-    spread: float,
-    surround: float,
-    edge_contrast: float,
-) -> float | None:
-    """The paper-to-ink contrast that reading `bits` (the cells' colours along u) fits to the samples,
-    as a share of the edges' paper-to-surround one (what `MIN_CONTRAST` bounds); None where the
-    samples or the bits give no fit."""
-    v = _samples(samples, blur_px, cell_px)
-    own = _reading_index(bits)
+    own = next((i for i, (_, b, _) in enumerate(READINGS) if b == tuple(bits)), None)
     if v is None or own is None:
         return None
-    _, contrasts = _fit_readings(v, blur_px, cell_px, spread, surround)
-    return float(contrasts[own]) / max(edge_contrast, 1e-6)
+    rss, contrasts = _fit_readings(v, blur_px, cell_px, spread, surround)
+    return ReadingFits(rss, contrasts, own, edge_contrast)

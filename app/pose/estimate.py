@@ -26,7 +26,7 @@ import numpy as np
 from app.models import DimsModel, Pose, PoseCandidate, PoseQuality, PoseUncertainty
 from app.pose.blurred import InferredRectangle, blurred_candidates, fit_rectangle_one_short_side
 from app.pose.calibration import Calibration, CalibrationError
-from app.pose.cell_model import MIN_CONTRAST, better_reading, read_blurred, reading_contrast
+from app.pose.cell_model import MIN_CONTRAST, read_blurred, reading_fits
 from app.pose.cell_pitch import CellPitch, cell_pitch
 from app.pose.dims import Dims
 from app.pose.isolate import (
@@ -417,16 +417,11 @@ def _pose_pinhole(
             side = side_from_bits(oriented[0]) if oriented else None
     if oriented is None or side is None:
         return f"cells unreadable {read.bits}"
-    if by_level and edges.blur_px > BLURRED_PASS_FROM_PX:
-        # Blur can also decide every cell, and wrongly: a white cell pulled under the level at all its
-        # samples, or the samples slid off a black end blurred into the cardboard.
-        if _off_own_levels(read, samples):
-            return f"side {side} by the level, but a cell lies across its own ink-to-paper mid-level"
-        other = _better_reading(read, samples, edges, cell_px)
-        if other is not None:
-            return f"side {side} by the level, but side {other} fits the blurred samples far better"
-    if by_level and isinstance(rect, InferredRectangle) and _faint_ink(read, samples, edges, cell_px):
-        return f"side {side} by the level, but its ink is as faint as a label's text (length inferred)"
+    inferred = isinstance(rect, InferredRectangle)
+    if by_level and (edges.blur_px > BLURRED_PASS_FROM_PX or inferred):
+        refuted = _refuted_by_the_model(read, samples, edges, cell_px, inferred)
+        if refuted is not None:
+            return f"side {side} by the level, but {refuted}"
     bits, reversed_, margins = oriented
     rect = _without_thin_frame_bias(rect, plane, edges, read, bits, reversed_, roll, pattern_px)
     aspect_err = abs((rect.length / rect.width) / (PATTERN_LONG_CELLS / PATTERN_SHORT_CELLS) - 1)
@@ -619,29 +614,36 @@ def _off_own_levels(read: CellRead, samples: np.ndarray) -> bool:
     )
 
 
-def _better_reading(read: CellRead, samples: np.ndarray, edges: EdgePoints, cell_px: float) -> int | None:
-    """The side that `app.pose.cell_model.better_reading` finds in the samples of a read whose every
-    cell the level decided, where blur may have pulled a white cell under it; None when the read stands."""
-    got = better_reading(samples, tuple(b for b in read.bits if b is not None), *_model_view(edges, cell_px))
-    return None if got is None else got.side
-
-
-def _faint_ink(read: CellRead, samples: np.ndarray, edges: EdgePoints, cell_px: float) -> bool:
-    """Whether the read's own layout, blurred (`app.pose.cell_model`), fits the samples with ink less
-    dark against the paper than MIN_CONTRAST of the edges' paper-to-surround contrast: the standard's
-    black cells are far darker than the cardboard, a label's grey text or barcode is not. Asked of
-    rectangles inferred from three sides, whose length is the standard's and not a measurement: on
-    harsh shelves (bench_uncertainty seeds 200000-200749, 500000-500999, 900000-900299) the 10
-    patterns posed where no box's pattern was were all such (labels, tape, a blob over a label and a
-    pattern), 8 of them under 1.5 (0.58-1.32 where measured); of 371 level-read inferred
-    rectangles at a box's own pattern one was (0.80), and none of the 6,185 patterns posed there
-    was lost. Under a blur past a third of a cell the fit can trade contrast for blur and a
-    pattern's own reading fall under 1.5 (tests/test_pose_cell_model.py): such a pattern is not
-    posed, as the model's own reads are not; those shelves' inferred rectangles measure 0.21 cells
-    at most."""
+def _refuted_by_the_model(
+    read: CellRead, samples: np.ndarray, edges: EdgePoints, cell_px: float, inferred: bool
+) -> str | None:
+    """Why a read whose every cell the level decided is not taken, or None; the model's fits
+    (`app.pose.cell_model.reading_fits`) made once for its checks. Blur can decide every cell, and
+    wrongly: a white cell pulled under the level at all its samples, or the samples slid off a black
+    end blurred into the cardboard. And a rectangle inferred from three sides has the standard's
+    length whatever it outlines: a label's grey text or barcode reads as cells there, its ink far
+    fainter against the paper than the standard's black cells."""
+    blurred = edges.blur_px > BLURRED_PASS_FROM_PX
+    if blurred and _off_own_levels(read, samples):
+        return "a cell lies across its own ink-to-paper mid-level"
     bits = tuple(b for b in read.bits if b is not None)
-    share = reading_contrast(samples, bits, *_model_view(edges, cell_px))
-    return share is not None and share < MIN_CONTRAST
+    fits = reading_fits(samples, bits, *_model_view(edges, cell_px))
+    if fits is None:
+        return None
+    other = fits.better() if blurred else None
+    if other is not None:
+        return f"side {other.side} fits the blurred samples far better"
+    # MIN_CONTRAST, as the model's own reads are held to it. On harsh shelves (bench_uncertainty
+    # seeds 200000-200749, 500000-500999, 900000-900299) the 10 patterns posed where no box's pattern
+    # was were all inferred rectangles (labels, tape, a blob over a label and a pattern), 8 of them
+    # under it (0.58-1.32 where measured); of 371 level-read inferred rectangles at a box's own
+    # pattern one was (0.80), and none of the 6,185 patterns posed there was lost. Under a blur past
+    # a third of a cell the fit can trade contrast for blur and a pattern's own reading fall under it
+    # (tests/test_pose_cell_model.py): such a pattern is not posed, as the model's own reads are not;
+    # those shelves' inferred rectangles measure 0.21 cells at most.
+    if inferred and fits.contrast_share() < MIN_CONTRAST:
+        return "its ink is as faint as a label's text (length inferred)"
+    return None
 
 
 def _model_view(edges: EdgePoints, cell_px: float) -> tuple[float, float, float, float, float]:
