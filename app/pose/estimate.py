@@ -1195,7 +1195,7 @@ def _analyse_shelf(
         if _each_box_has_its_own(detections, unique, wanted):
             break
         cell_px, on_surface = sizes()
-        scale = math.sqrt(on_surface[0] * on_surface[1])
+        scale = _typical_cell(on_surface)
         if stage == "local, smallest cell":
             if on_surface[0] >= 0.7 * scale:
                 continue  # boxes of similar sizes: the first window suits them all
@@ -1353,6 +1353,11 @@ def _merged(reason: str) -> bool:
     return "shape off" in reason or "from parallel" in reason
 
 
+def _typical_cell(on_surface: tuple[float, float]) -> float:
+    """The local pass's cell size from the range the given boxes' cells span on the surface."""
+    return math.sqrt(on_surface[0] * on_surface[1])
+
+
 def _again_at_full_size(
     grey: np.ndarray, sizes: CellSizes, options: VisionOptions
 ) -> Callable[[Candidate], list[Candidate]]:
@@ -1361,7 +1366,7 @@ def _again_at_full_size(
 
     def again(cand: Candidate) -> list[Candidate]:
         cell_px, on_surface = sizes()
-        scale = math.sqrt(on_surface[0] * on_surface[1])
+        scale = _typical_cell(on_surface)
         x, y, w, h = cand.bbox
         m = math.ceil(WINDOW_CELLS * scale) + 4
         x0, y0 = max(0, x - m), max(0, y - m)
