@@ -18,7 +18,7 @@ from shelf_render import Box, Camera, Look, Scene, fully_visible, plinth, render
 from app.pose.assign import assign_by_dimensions, possible_sizes
 from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
-from app.pose.estimate import Detection, Fit, analyse_frame, feasible_supports
+from app.pose.estimate import Detection, Fit, _blob_aspect, analyse_frame, feasible_supports
 from app.pose.isolate import MAX_TRACED
 from app.pose.rotation import rotation_angle_deg
 from app.shelf_policy import ShelfPolicy
@@ -391,6 +391,24 @@ def test_edge_points_far_off_their_rectangle_are_no_pattern():
     _every_pattern_a_box_s_own(scene, analysis, (1920, 1080))
     assert decided[1].status == "ok"
     assert all(float(d.quality["edge_rms_px"]) < 1.0 for d in analysis.detections)
+
+
+def test_a_blob_longer_than_a_pattern_of_its_width_is_no_pattern_with_a_blurred_end():
+    # A harsh shelf of bench_uncertainty (held-out seed 200552, 1x): the pattern of a box's vertical
+    # face, seen at a slant, blurred past its frame at one end; the rectangle inferred from three sides
+    # has the standard's length for its width, which hid a blob 4.9 times as long as wide. Read as
+    # side 6, it fitted box 5 on its stack, where no box's pattern is.
+    scene, dims, analysis = analyse_at_1x(shelf_scene(1_200_552, VGA, harsh=True))
+    assert any("times as long as wide" in r.reason for r in analysis.rejections)
+    _every_pattern_a_box_s_own(scene, analysis, VGA)
+    _own_or_not_ok(scene, assign_by_dimensions(analysis.detections, dims), VGA)
+
+
+def test_the_blob_aspect_is_long_sides_over_short_ones_on_the_plane():
+    quad = np.array([[0.0, 0.0], [0.0, 30.0], [110.0, 30.0], [110.0, 0.0]])
+    assert _blob_aspect(quad, 1) == pytest.approx(110.0 / 30.0)
+    assert _blob_aspect(quad, 0) == pytest.approx(30.0 / 110.0)
+    assert _blob_aspect(np.roll(quad, 1, axis=0), 0) == pytest.approx(110.0 / 30.0)
 
 
 def hidden_base_scene() -> Scene:

@@ -378,7 +378,9 @@ def _pose_pinhole(
         # frames of seeds 100000.. the same as the full frame's (0.0042 / 0.0041, 0.0059 / 0.0060).
         refined = _quad_through(edges)
         if refined is not None:
-            edges = edge_points(window, refined, slack) or edges
+            again = edge_points(window, refined, slack)
+            if again is not None:
+                edges, quad = again, refined
     if edges is None:
         return "no edge around the blob"
     e = edges.side_px
@@ -395,6 +397,17 @@ def _pose_pinhole(
         # Heavy blur: the frame at the black end may show no edge at all (`app.pose.blurred`). On a
         # sharp image a side without edge points is a broken blob, which another pass may find whole.
         rect = fit_rectangle_one_short_side(plane, edges.valid, roll)
+        if rect is not None:
+            try:
+                blob = _blob_aspect(calibration.raw_to_plane(quad, _FIT_PLANE_Z), roll)
+            except CalibrationError as exc:
+                return str(exc)
+            if blob > (PATTERN_LONG_CELLS / PATTERN_SHORT_CELLS) * (1.0 + MAX_SIZE_ERROR):
+                # The length inferred from the width hides the shape's error, which the blob still
+                # shows: a blob longer than a whole pattern of its width is no pattern with a blurred
+                # end (2,050 harsh shelves: a vertical face's pattern at a slant, 4.9 times its width,
+                # read as side 6; the blobs of 821 right ones 3.7 times at most).
+                return f"blob {blob:.1f} times as long as wide (a longer shape than a pattern's)"
     if rect is None:
         return "outline not found to sub-pixel"
     black, white = edges.black, edges.white
@@ -1240,6 +1253,13 @@ def _search_frame(
 
     small = replace(options, min_area_px=options.min_area_px / 4, min_short_px=options.min_short_px / 2)
     return 2, block_means(grey, 2), halved, small
+
+
+def _blob_aspect(quad: np.ndarray, roll: int) -> float:
+    """The quadrilateral's long sides (roll and roll + 2) over its short ones, on its plane."""
+    sides = np.hypot(*(np.roll(quad, -1, axis=0) - quad).T)
+    long, short = sides[roll % 4] + sides[(roll + 2) % 4], sides[(roll + 1) % 4] + sides[(roll + 3) % 4]
+    return float(long / max(short, 1e-12))
 
 
 def _quad_through(edges: EdgePoints) -> np.ndarray | None:
