@@ -61,6 +61,18 @@ def test_random_scenes_320x240_no_wrong_side_and_sub_millimetre():
     assert posed >= 38
 
 
+@pytest.mark.parametrize("seed", [36, 78, 118, 133, 144])
+def test_blurred_patterns_on_black_boxes_are_not_taken_for_a_label_s_faint_ink(seed):
+    # On a black box the surround is as dark as the ink: the read's own layout fits the ink at about
+    # the edges' contrast (0.95-1.03 on bench_uncertainty's one-box sets), where a label's barcode on
+    # cardboard fits 0.67 (estimate.MIN_OUTLINED_CONTRAST). Random scenes whose reads fit just under
+    # 1.0, which a floor of 1.0 rejected.
+    sc = random_scene(seed, 640, 480)
+    res = render(sc.boxes, sc.camera, photometry=sc.photometry, specks=sc.specks, seed=seed)
+    analysis = analyse_frame(res.image, sc.camera.to_calibration(), [b.dims for b in sc.boxes])
+    assert [d.side for d in analysis.detections] == [res.truths[0].side], analysis.rejections
+
+
 def test_every_pattern_in_the_frame_is_reported_and_matched_by_size():
     small = Dims(100.0, 70.0, 40.0)
     boxes = [BoxPlacement(DIMS, 5, 30, 120, 100, "A"), BoxPlacement(small, 1, 200, 300, 210, "B")]

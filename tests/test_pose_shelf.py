@@ -372,6 +372,18 @@ def test_a_label_read_through_an_inferred_rectangle_is_no_pattern(seed):
     _every_pattern_a_box_s_own(scene, analysis, VGA)
 
 
+def test_a_label_s_barcode_inside_a_whole_outline_is_no_pattern():
+    # A harsh shelf of a sweep (seed 700853, 1x): a shipping label's outline, found whole, its barcode
+    # read as side 6 by the level under blur; the read's own layout fits its ink at 0.67 of the edges'
+    # paper-to-cardboard contrast, lighter than the cardboard (the standard's black ink: 0.95 and
+    # more on black boxes, 1.29 and more on cardboard). It fitted box 2 on the surface, 500 px from
+    # box 2's own pattern.
+    scene, dims, analysis = analyse_at_1x(shelf_scene(1_700_853, VGA, harsh=True))
+    assert any(r.reason.endswith("as faint as a label's text") for r in analysis.rejections)
+    _every_pattern_a_box_s_own(scene, analysis, VGA)
+    _own_or_not_ok(scene, assign_by_dimensions(analysis.detections, dims), VGA)
+
+
 def _every_pattern_a_box_s_own(scene: Scene, analysis, size: tuple[int, int]) -> None:
     """Every pattern posed lies at some box's up face, on that box's side."""
     near = [matches(scene, analysis, i, tol_px=0.02 * size[0]) for i in range(len(scene.boxes))]

@@ -119,6 +119,14 @@ INFERRED_BLUR_SHIFT_PX = 0.57
 # The paper-or-ink pass runs where the posed patterns' edges spread wider than this (pixels): at a
 # render blur of 0.9 px (a spread of 0.78) a 2 px frame beside a black cell already breaks.
 BLURRED_PASS_FROM_PX = 0.75
+# A level read under blur of an outline found whole (`_refuted_by_the_model`) whose read's own layout
+# fits its ink at less than this share of the edges' paper-to-surround contrast is a label's: the
+# standard's ink is black, as dark as the darkest surround (a black box: 0.95-1.03 on the one-box sets
+# of bench_uncertainty, 901 reads at 320x240-1920x1080 and harsh) and darker than cardboard (1.29 and
+# more, 10,586 reads of boxes' own patterns on 4,050 harsh shelves, seeds 200000-200749,
+# 500000-500999, 700000-701999, 900000-900299), where a shipping label's barcode read as side 6 fitted
+# 0.67 (sweep seed 700853). An inferred rectangle is held to MIN_CONTRAST: its outline is no evidence.
+MIN_OUTLINED_CONTRAST = 0.85
 # A stack whose score is within this of another support's is not told apart from it (see _fits_by_size).
 SUPPORT_MARGIN = 1.0
 SUPPORT_SIGMAS = 3.0  # a feasible support this many standard uncertainties from the measured one snaps
@@ -633,9 +641,9 @@ def _refuted_by_the_model(
     """Why a read whose every cell the level decided is not taken, or None; the model's fits
     (`app.pose.cell_model.reading_fits`) made once for its checks. Blur can decide every cell, and
     wrongly: a white cell pulled under the level at all its samples, or the samples slid off a black
-    end blurred into the cardboard. And a rectangle inferred from three sides has the standard's
-    length whatever it outlines: a label's grey text or barcode reads as cells there, its ink far
-    fainter against the paper than the standard's black cells."""
+    end blurred into the cardboard. And a label's grey text or barcode may read as cells, its ink far
+    fainter against the paper than the standard's black cells; the more so in a rectangle inferred
+    from three sides, which has the standard's length whatever it outlines."""
     blurred = edges.blur_px > BLURRED_PASS_FROM_PX
     if blurred and _off_own_levels(read, samples):
         return "a cell lies across its own ink-to-paper mid-level"
@@ -654,8 +662,8 @@ def _refuted_by_the_model(
     # a third of a cell the fit can trade contrast for blur and a pattern's own reading fall under it
     # (tests/test_pose_cell_model.py): such a pattern is not posed, as the model's own reads are not;
     # those shelves' inferred rectangles measure 0.21 cells at most.
-    if inferred and fits.contrast_share() < MIN_CONTRAST:
-        return "its ink is as faint as a label's text (length inferred)"
+    if fits.contrast_share() < (MIN_CONTRAST if inferred else MIN_OUTLINED_CONTRAST):
+        return "its ink is as faint as a label's text" + (" (length inferred)" if inferred else "")
     return None
 
 
