@@ -414,7 +414,7 @@ def _pose_pinhole(
                 # The length inferred from the width hides the shape's error, which the blob still
                 # shows: a blob longer than a whole pattern of its width is no pattern with a blurred
                 # end (2,050 harsh shelves: a vertical face's pattern at a slant, 4.9 times its width,
-                # read as side 6; the blobs of 821 right ones 3.7 times at most).
+                # read as side 6; the blobs of 821 right ones 3.59 times at most).
                 return f"blob {blob:.1f} times as long as wide (a longer shape than a pattern's)"
     if rect is None:
         return "outline not found to sub-pixel"
