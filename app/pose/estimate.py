@@ -410,7 +410,7 @@ def _pose_pinhole(
                 blob = _blob_aspect(calibration.raw_to_plane(quad, _FIT_PLANE_Z), roll)
             except CalibrationError as exc:
                 return str(exc)
-            if blob > (PATTERN_LONG_CELLS / PATTERN_SHORT_CELLS) * (1.0 + MAX_SIZE_ERROR):
+            if _off_the_standard(blob) > MAX_SIZE_ERROR:
                 # The length inferred from the width hides the shape's error, which the blob still
                 # shows: a blob longer than a whole pattern of its width is no pattern with a blurred
                 # end (2,050 harsh shelves: a vertical face's pattern at a slant, 4.9 times its width,
@@ -445,7 +445,7 @@ def _pose_pinhole(
             return f"side {side} by the level, but {refuted}"
     bits, reversed_, margins = oriented
     rect = _without_thin_frame_bias(rect, plane, edges, read, bits, reversed_, roll, pattern_px)
-    aspect_err = abs((rect.length / rect.width) / (PATTERN_LONG_CELLS / PATTERN_SHORT_CELLS) - 1)
+    aspect_err = abs(_off_the_standard(rect.length / rect.width))
     if aspect_err > MAX_SIZE_ERROR:
         return f"side {side}: shape off by {aspect_err:.0%} (not a pattern on a level face)"
     px_per_unit = pattern_px / rect.length
@@ -1261,6 +1261,12 @@ def _search_frame(
 
     small = replace(options, min_area_px=options.min_area_px / 4, min_short_px=options.min_short_px / 2)
     return 2, block_means(grey, 2), halved, small
+
+
+def _off_the_standard(aspect: float) -> float:
+    """How much longer (+) or shorter (-) for its width a shape of this length-to-width ratio is than
+    the standard's 5.5c x 1.5c, relative to it: what MAX_SIZE_ERROR bounds."""
+    return aspect / (PATTERN_LONG_CELLS / PATTERN_SHORT_CELLS) - 1
 
 
 def _blob_aspect(quad: np.ndarray, roll: int) -> float:
