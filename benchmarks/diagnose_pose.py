@@ -36,6 +36,7 @@ from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
 from app.pose.estimate import (
     Detection,
+    Refusal,
     _cell_sizes,
     _pose_pinhole,
     _supports_cached,
@@ -168,8 +169,8 @@ def follow(
         return "trace", why or "?"
     window = Window.around(grey, cand.bbox, margin=4)
     res = _pose_pinhole(window, cand, cal, fit_dims, threshold, supports)
-    if isinstance(res, str):
-        return "pose", res
+    if isinstance(res, Refusal):
+        return "pose", res.reason
     if res.side != box.side_up:
         return "posed elsewhere", f"side {res.side}, truth {box.side_up}"
     return "posed elsewhere", f"{math.dist(res.image_px, uv):.1f} px off"

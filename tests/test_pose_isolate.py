@@ -12,7 +12,7 @@ from shelf_render import fully_visible, render, shelf_scene
 
 from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
-from app.pose.estimate import _cell_sizes, _supports_cached, analyse_frame
+from app.pose.estimate import Unposed, _cell_sizes, _supports_cached, analyse_frame
 from app.pose.isolate import (
     _candidates_from_contours,
     _candidates_from_labels,
@@ -128,3 +128,4 @@ def test_a_noise_frame_is_not_searched():
     assert analysis.detections == []
     assert analysis.candidates == 0
     assert [r.reason for r in analysis.rejections] == ["noise: 100% of the frame not searched"]
+    assert [r.kind for r in analysis.rejections] == [Unposed.NOISE]

@@ -18,7 +18,7 @@ from shelf_render import Box, Camera, Look, Scene, fully_visible, plinth, render
 from app.pose.assign import assign_by_dimensions, possible_sizes
 from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
-from app.pose.estimate import Detection, Fit, _blob_aspect, analyse_frame, feasible_supports
+from app.pose.estimate import Detection, Fit, Unposed, _blob_aspect, analyse_frame, feasible_supports
 from app.pose.isolate import MAX_TRACED
 from app.pose.rotation import rotation_angle_deg
 from app.shelf_policy import ShelfPolicy
@@ -184,6 +184,15 @@ def test_a_pattern_merged_with_a_label_at_half_size_is_found_again_at_full_size(
     assert np.linalg.norm(fit.P - own.P) < 0.5 and rotation_angle_deg(fit.R, own.R) < 0.5
     monkeypatch.setattr(estimate, "_again_at_full_size", lambda *a: lambda cand: [])
     assert not matches(tagged, analyse_at_1x(scene)[2], k)  # what the half-size search alone gave
+
+
+
+def test_only_a_shape_or_a_slant_sends_a_half_size_blob_back_to_the_full_frame():
+    # What a pattern merged at half size with a label or tape beside it is rejected for; a blob longer
+    # than a pattern's, or edge points off a rectangle, are no pattern at any size.
+    from app.pose import estimate
+
+    assert {k for k in Unposed if estimate._merged(k)} == {Unposed.SHAPE, Unposed.SLANT}
 
 
 # --- rejections ------------------------------------------------------------------------------------
@@ -399,7 +408,7 @@ def test_edge_points_far_off_their_rectangle_are_no_pattern():
     # own pattern posed, was `ambiguous` between the two.
     scene, dims, analysis = analyse_at_1x(shelf_scene(1_600_312, (1920, 1080)))
     decided = assign_by_dimensions(analysis.detections, dims)
-    assert any("off a rectangle's sides" in r.reason for r in analysis.rejections)
+    assert any(r.kind is Unposed.EDGES and "off a rectangle's sides" in r.reason for r in analysis.rejections)
     _every_pattern_a_box_s_own(scene, analysis, (1920, 1080))
     assert decided[1].status == "ok"
     assert all(float(d.quality["edge_rms_px"]) < 1.0 for d in analysis.detections)
@@ -411,7 +420,8 @@ def test_a_blob_longer_than_a_pattern_of_its_width_is_no_pattern_with_a_blurred_
     # has the standard's length for its width, which hid a blob 4.9 times as long as wide. Read as
     # side 6, it fitted box 5 on its stack, where no box's pattern is.
     scene, dims, analysis = analyse_at_1x(shelf_scene(1_200_552, VGA, harsh=True))
-    assert any("times as long as wide" in r.reason for r in analysis.rejections)
+    long_blobs = [r for r in analysis.rejections if r.kind is Unposed.LONG_BLOB]
+    assert any("times as long as wide" in r.reason for r in long_blobs)
     _every_pattern_a_box_s_own(scene, analysis, VGA)
     _own_or_not_ok(scene, assign_by_dimensions(analysis.detections, dims), VGA)
 

@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import enum
 import functools
 import itertools
 import math
@@ -225,12 +226,36 @@ class Detection:
     evidence: object | None = None  # what the bounds were computed from, for benchmarks and logs
 
 
+class Unposed(enum.Enum):
+    """Which check kept a candidate blob from being posed: what the passes act on (`_merged`) and
+    diagnostics count; the reason's text gives the particulars."""
+
+    NO_OUTLINE = "no outline"  # no edge around the blob, or no rectangle through its edge points
+    CALIBRATION = "calibration"  # the calibration cannot place the blob (CalibrationError)
+    LONG_BLOB = "long blob"  # a rectangle inferred from three sides whose blob is longer than a pattern's
+    CELLS = "cells"  # unreadable, or read by the level and refuted by the blurred model
+    SHAPE = "shape"  # the outline's length-to-width off the standard's
+    SLANT = "slant"  # opposite sides not parallel on the plane
+    EDGES = "edges"  # edge points off a rectangle's sides
+    SIZE = "size"  # the size fits none of the boxes at a feasible height
+    NOISE = "noise"  # the frame, or part of it, not searched
+
+
+@dataclass(frozen=True)
+class Refusal:
+    """Why `_pose_pinhole` or `_pose_thesis` did not pose a candidate."""
+
+    kind: Unposed
+    reason: str
+
+
 @dataclass
 class Rejection:
     """A candidate blob that was not posed, and why (for logs and the debug overlay)."""
 
     centre: tuple[float, float]
     reason: str
+    kind: Unposed
 
 
 @dataclass
@@ -375,7 +400,7 @@ def _pose_pinhole(
     dims_list: Sequence[Dims],
     threshold: float,
     supports: Sequence[Sequence[tuple[float, int]]] | None = None,
-) -> Detection | str:
+) -> Detection | Refusal:
     quad, slack = initial_quad(cand)
     edges = edge_points(window, quad, slack)
     if edges is not None and cand.shrunk > 1:
@@ -390,7 +415,7 @@ def _pose_pinhole(
             if again is not None:
                 edges, quad = again, refined
     if edges is None:
-        return "no edge around the blob"
+        return Refusal(Unposed.NO_OUTLINE, "no edge around the blob")
     e = edges.side_px
     roll = 1 if e[1] + e[3] > e[0] + e[2] else 0  # which sides are the long ones
     pattern_px = (e[roll] + e[roll + 2]) / 2
@@ -399,7 +424,7 @@ def _pose_pinhole(
             edges.points.shape
         )
     except CalibrationError as exc:
-        return str(exc)
+        return Refusal(Unposed.CALIBRATION, str(exc))
     rect = fit_rectangle(plane, edges.valid, roll, pattern_px)
     if rect is None and edges.blur_px > BLUR_BIAS_FROM_PX:
         # Heavy blur: the frame at the black end may show no edge at all (`app.pose.blurred`). On a
@@ -409,15 +434,16 @@ def _pose_pinhole(
             try:
                 blob = _blob_aspect(calibration.raw_to_plane(quad, _FIT_PLANE_Z), roll)
             except CalibrationError as exc:
-                return str(exc)
+                return Refusal(Unposed.CALIBRATION, str(exc))
             if _off_the_standard(blob) > MAX_SIZE_ERROR:
                 # The length inferred from the width hides the shape's error, which the blob still
                 # shows: a blob longer than a whole pattern of its width is no pattern with a blurred
                 # end (2,050 harsh shelves: a vertical face's pattern at a slant, 4.9 times its width,
                 # read as side 6; the blobs of 821 right ones 3.59 times at most).
-                return f"blob {blob:.1f} times as long as wide (a longer shape than a pattern's)"
+                why = f"blob {blob:.1f} times as long as wide (a longer shape than a pattern's)"
+                return Refusal(Unposed.LONG_BLOB, why)
     if rect is None:
-        return "outline not found to sub-pixel"
+        return Refusal(Unposed.NO_OUTLINE, "outline not found to sub-pixel")
     black, white = edges.black, edges.white
     cell_px = pattern_px / PATTERN_LONG_CELLS
     read, centre_px, samples = read_cells(
@@ -437,23 +463,26 @@ def _pose_pinhole(
             oriented = read.oriented()
             side = side_from_bits(oriented[0]) if oriented else None
     if oriented is None or side is None:
-        return f"cells unreadable {read.bits}"
+        return Refusal(Unposed.CELLS, f"cells unreadable {read.bits}")
     inferred = isinstance(rect, InferredRectangle)
     if by_level and (edges.blur_px > BLURRED_PASS_FROM_PX or inferred):
         refuted = _refuted_by_the_model(read, samples, edges, cell_px, inferred)
         if refuted is not None:
-            return f"side {side} by the level, but {refuted}"
+            return Refusal(Unposed.CELLS, f"side {side} by the level, but {refuted}")
     bits, reversed_, margins = oriented
     rect = _without_thin_frame_bias(rect, plane, edges, read, bits, reversed_, roll, pattern_px)
     aspect_err = abs(_off_the_standard(rect.length / rect.width))
     if aspect_err > MAX_SIZE_ERROR:
-        return f"side {side}: shape off by {aspect_err:.0%} (not a pattern on a level face)"
+        why = f"side {side}: shape off by {aspect_err:.0%} (not a pattern on a level face)"
+        return Refusal(Unposed.SHAPE, why)
     px_per_unit = pattern_px / rect.length
     if rect.skew_deg > MAX_SKEW_DEG:
-        return f"side {side}: sides {rect.skew_deg:.1f}° from parallel (a face seen at a slant)"
+        why = f"side {side}: sides {rect.skew_deg:.1f}° from parallel (a face seen at a slant)"
+        return Refusal(Unposed.SLANT, why)
     rms_px = rect.rms * px_per_unit
     if rms_px > MAX_EDGE_RMS_SPREADS * max(edges.blur_px, MIN_EDGE_SPREAD_PX):
-        return f"side {side}: edges {rms_px:.1f} px off a rectangle's sides (not one outline on a level face)"
+        why = f"side {side}: edges {rms_px:.1f} px off a rectangle's sides (not one outline on a level face)"
+        return Refusal(Unposed.EDGES, why)
     kept = [int(v) for v in rect.kept.sum(axis=1).tolist()]
     quality: dict[str, object] = {
         "pattern_px": pattern_px,
@@ -491,9 +520,10 @@ def _pose_pinhole(
             pitch=pitch,
         )
     if isinstance(fits, str):
-        return fits
+        return Refusal(Unposed.CALIBRATION, fits)
     if not fits:
-        return f"side {side}: size fits none of the boxes at a feasible height (not a box's up face)"
+        why = f"side {side}: size fits none of the boxes at a feasible height (not a box's up face)"
+        return Refusal(Unposed.SIZE, why)
     out: list[Fit] = []
     off_size: list[float] = []
     scaling = calibration.plane_scaling(_FIT_PLANE_Z, _FIT_PLANE_Z)  # the camera's foot, for the lever
@@ -503,7 +533,7 @@ def _pose_pinhole(
         try:
             at_h = _rectangle_at(fit.support + h, rect, edges, calibration, roll, pattern_px)
         except CalibrationError as exc:
-            return str(exc)
+            return Refusal(Unposed.CALIBRATION, str(exc))
         if at_h is None:
             continue
         ux, uy = at_h.u
@@ -564,14 +594,16 @@ def _pose_pinhole(
         # snapped limit, or no outline), they would name a box by the distortion alone: on a harsh
         # training shelf (bench_uncertainty seed 900295) a box's pattern 31 % off at its own place
         # was reported as another box on a 405 mm stack, 451 mm from it.
-        return (
+        return Refusal(
+            Unposed.SIZE,
             f"side {side}: outline distorted ({aspect_err:.0%} off in shape) and its likeliest fits "
-            "fail at their own height (not posed)"
+            "fail at their own height (not posed)",
         )
     if not out and off_size:
-        return f"side {side}: size off by {min(off_size):.0%} at every fitting height (not a box's up face)"
+        why = f"side {side}: size off by {min(off_size):.0%} at every fitting height (not a box's up face)"
+        return Refusal(Unposed.SIZE, why)
     if not out:
-        return "outline not found to sub-pixel"
+        return Refusal(Unposed.NO_OUTLINE, "outline not found to sub-pixel")
     best = out[0]
     assert best.P is not None and best.R is not None
     theta, delta = split_direction(best.phi_deg)
@@ -1010,13 +1042,13 @@ def _pose_thesis(
     calibration: Calibration,
     dims_list: Sequence[Dims],
     threshold: float,
-) -> Detection | str:
+) -> Detection | Refusal:
     black, white = local_levels(window.grey, threshold)
     read = thesis_read(window.image, cand.shifted(-window.x0, -window.y0), threshold, white - black)
     oriented = read.oriented()
     side = read.side()
     if oriented is None or side is None:
-        return f"cells unreadable {read.bits}"
+        return Refusal(Unposed.CELLS, f"cells unreadable {read.bits}")
     _, reversed_, margins = oriented
     u = np.array([math.cos(cand.theta), math.sin(cand.theta)])
     v = np.array([-u[1], u[0]])
@@ -1036,7 +1068,7 @@ def _pose_thesis(
         try:
             pl = calibration.ideal_to_plane(ideal, up_height(dims, side))
         except CalibrationError as exc:
-            return str(exc)
+            return Refusal(Unposed.CALIBRATION, str(exc))
         err = size_error(
             float(np.linalg.norm(pl[2] - pl[1])), float(np.linalg.norm(pl[4] - pl[3])), cell_size(dims, side)
         )
@@ -1045,7 +1077,7 @@ def _pose_thesis(
     assert best is not None
     idx, size_err, pl = best
     if size_err > MAX_SNAPPED_SIZE_ERROR:
-        return f"side {side}: size off by {size_err:.0%} (not this box's up face)"
+        return Refusal(Unposed.SIZE, f"side {side}: size off by {size_err:.0%} (not this box's up face)")
     dims = dims_list[idx]
     axis = pl[2] - pl[1]
     if reversed_:
@@ -1138,7 +1170,7 @@ def analyse_frame(
         return _analyse_shelf(grey, calibration, dims_list, options)
     threshold = frame_threshold(grey, "otsu" if options.threshold == "local" else options.threshold)
     binary = binarize(grey, threshold)
-    pose_fn: Callable[[Window, Candidate, Calibration, Sequence[Dims], float], Detection | str]
+    pose_fn: Callable[[Window, Candidate, Calibration, Sequence[Dims], float], Detection | Refusal]
     if method == "pinhole":
         candidates = find_candidates_fast(binary, options)
         pose_fn = _pose_pinhole
@@ -1152,7 +1184,7 @@ def analyse_frame(
         if isinstance(result, Detection):
             detections.append(result)
         else:
-            rejections.append(Rejection(cand.centre, result))
+            rejections.append(Rejection(cand.centre, result.reason, result.kind))
     return FrameAnalysis(detections, rejections, threshold, len(candidates))
 
 
@@ -1187,7 +1219,9 @@ def _analyse_shelf(
     if keep is not None:
         binary = cv2.bitwise_and(binary, keep)
         blanked = 1.0 - cv2.countNonZero(keep) / keep.size
-        rejections_noise = [Rejection((0.0, 0.0), f"noise: {blanked:.0%} of the frame not searched")]
+        rejections_noise = [
+            Rejection((0.0, 0.0), f"noise: {blanked:.0%} of the frame not searched", Unposed.NOISE)
+        ]
     else:
         rejections_noise = []
     counts: list[int] = []
@@ -1224,7 +1258,9 @@ def _analyse_shelf(
         if stage == "blurred" and not _blurred(detections):
             break  # the patterns posed so far have sharp edges: no frame was blurred away
         if is_noise(binary, counts[-1]):
-            rejections.append(Rejection((0.0, 0.0), f"noise: {counts[-1]} blobs, not searched further"))
+            rejections.append(
+                Rejection((0.0, 0.0), f"noise: {counts[-1]} blobs, not searched further", Unposed.NOISE)
+            )
             break
         if keep is not None and cv2.countNonZero(keep) == 0:
             break  # all noise: nothing left to look at
@@ -1366,7 +1402,7 @@ def _pose_all(
     for cand in candidates:
         window = Window.around(grey, cand.bbox, margin=4)
         result = _pose_pinhole(window, cand, calibration, fit_dims, threshold, supports)
-        if isinstance(result, str) and again is not None and cand.shrunk > 1 and _merged(result):
+        if isinstance(result, Refusal) and again is not None and cand.shrunk > 1 and _merged(result.kind):
             more, _ = _pose_all(grey, again(cand), calibration, fit_dims, unique, supports, threshold)
             if more:
                 detections += more
@@ -1377,14 +1413,14 @@ def _pose_all(
             result.dims_index = unique[result.dims_index]
             detections.append(result)
         else:
-            rejections.append(Rejection(cand.centre, result))
+            rejections.append(Rejection(cand.centre, result.reason, result.kind))
     return detections, rejections
 
 
-def _merged(reason: str) -> bool:
+def _merged(kind: Unposed) -> bool:
     """Whether a rejection is what a pattern merged with a label or tape beside it gets: its outline
     off the pattern's shape, or its sides not parallel."""
-    return "shape off" in reason or "from parallel" in reason
+    return kind in (Unposed.SHAPE, Unposed.SLANT)
 
 
 def _typical_cell(on_surface: tuple[float, float]) -> float:
