@@ -3,7 +3,15 @@
 from __future__ import annotations
 
 import pytest
-from service_doubles import THESIS_EPC, build_test_app, catalogue, running, service_settings, wait_for
+from service_doubles import (
+    CARTON_EPC,
+    THESIS_EPC,
+    build_test_app,
+    catalogue,
+    running,
+    service_settings,
+    wait_for,
+)
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -151,6 +159,25 @@ async def test_metrics_exposes_counters_without_epc_labels():
         assert name in text, name
     assert THESIS_EPC not in text and "nothex" not in text
     assert 'route="/pose/{epc}"' in text and 'status="422"' in text
+
+
+async def test_metrics_count_the_rejected_blobs_by_the_check_that_rejected_them():
+    # The thesis box on the shelf, the carton's tag in the field: the thesis pattern is a blob whose
+    # size fits no carton at any feasible height.
+    app, poller, world = build_test_app()
+    world.put(catalogue()[THESIS_EPC], tag=False)
+    async with running(app) as client:
+
+        async def not_in_view():
+            poller.push([CARTON_EPC])
+            r = await client.get(f"/pose/{CARTON_EPC}")
+            return r.json() if r.status_code == 200 and r.json()["status"] == "not_in_view" else None
+
+        pose = await wait_for(not_in_view)
+        text = (await client.get("/metrics")).text
+    assert pose["P"] is None
+    (line,) = [ln for ln in text.splitlines() if ln.startswith("rfid_pose_rejected_blobs_total{")]
+    assert line.startswith('rfid_pose_rejected_blobs_total{kind="size"} ') and float(line.split()[-1]) >= 1
 
 
 async def test_openapi_documents_the_contract():

@@ -71,6 +71,14 @@ class ServiceMetrics:
         self.failures = Counter(
             f"{NS}_pose_failures", "pose attempts that failed, by stage", ["stage"], registry=r
         )
+        # Why the frames' candidate blobs were not posed (app.pose.estimate.Unposed): on a station whose
+        # light or focus drifts, "cells" and "no outline" climb before the poses stop.
+        self.rejected_blobs = Counter(
+            f"{NS}_rejected_blobs",
+            "candidate blobs the pose core did not pose, by the check that rejected them",
+            ["kind"],
+            registry=r,
+        )
         self.loop_lag = Histogram(
             f"{NS}_event_loop_lag_seconds",
             "how late a 50 ms asyncio sleep wakes up",

@@ -26,7 +26,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from collections import OrderedDict
+from collections import Counter, OrderedDict
 from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -723,14 +723,18 @@ class Orchestrator:
 
     async def _analyse_timed(self, frame: Frame, dims: Any) -> Any:
         """The pose core on `frame` in the pose workers (ValueError when it does not fit the
-        calibration), its time in the pose metric whatever happens."""
+        calibration), its time in the pose metric whatever happens, its rejected blobs counted by
+        the check that rejected them."""
         started = time.perf_counter()
         try:
-            return await asyncio.get_running_loop().run_in_executor(
+            analysis = await asyncio.get_running_loop().run_in_executor(
                 self.executor, self._analyse, frame.image, self.calibration, dims, self.method
             )
         finally:
             self.metrics.pose_seconds.observe(time.perf_counter() - started)
+        for kind, n in Counter(r.kind.value for r in analysis.rejections).items():
+            self.metrics.rejected_blobs.labels(kind).inc(n)
+        return analysis
 
     def _store_decision(
         self, epc: str, decision: Any, detections: Sequence[Any], frame: Frame, reason: str | None
