@@ -5,6 +5,7 @@ literal geometry, not through the pose core's own pattern code."""
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from dataclasses import replace
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 from shelf_render import Box, Camera, Look, Scene, fully_visible, plinth, render, shelf_scene
 
+from app.pose import estimate
 from app.pose.assign import assign_by_dimensions, possible_sizes
 from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
@@ -236,6 +238,72 @@ def test_other_faces_at_a_slant_are_never_reported():
             assert owner, f"a pattern posed where no up face is: side {det.side} at {det.image_px}"
             assert det.side == boxes[owner[0]].side_up
         assert_posed(scene, analysis)
+
+
+
+@pytest.mark.parametrize(("seed", "box"), [(1_300_007, 2), (1_300_289, 1), (1_300_440, 1)])
+def test_a_level_pattern_whose_short_sides_blur_tilts_is_posed(seed, box):
+    # Harsh shelves of bench_uncertainty (seeds 300007, 300289, 300440, 1x): a short side, a cell and
+    # a half long, tilted past MAX_SKEW_DEG under heavy blur while the long sides stayed parallel, and
+    # the pattern was rejected as a face at a slant. Its short sides do not point at the camera's foot.
+    scene = shelf_scene(seed, VGA, harsh=True)
+    tagged, dims, analysis = analyse_at_1x(scene)
+    (det,) = matches(tagged, analysis, box)
+    own = tagged.boxes[box]
+    assert det.side == own.side_up and det.tilted_ends
+    assert float(det.quality["skew_deg"]) <= estimate.MAX_SKEW_DEG  # the long sides', which steer the fit
+    decided = assign_by_dimensions(analysis.detections, dims)
+    assert decided[box].status == "ok" and decided[box].choice.detection is det
+    fit = decided[box].choice.fit
+    assert np.linalg.norm(fit.P - own.P) < 1.0 and rotation_angle_deg(fit.R, own.R) < 2.0
+    _every_pattern_a_box_s_own(tagged, analysis, VGA)
+    _own_or_not_ok(tagged, decided, VGA)
+
+
+def _face_outline(corners: np.ndarray, k: int = 12) -> np.ndarray:
+    """k points along each side of a quadrilateral (4 x 3 corners, in order): 4 x k x 3."""
+    t = (np.arange(k) + 0.5) / k
+    return np.stack([corners[i] + t[:, None] * (corners[(i + 1) % 4] - corners[i]) for i in range(4)])
+
+
+def _plane_rectangle(cal, outline: np.ndarray):
+    """The rectangle fitted to an outline seen by the camera and back-projected onto Z = 0, as the
+    pose core fits a pattern's edge points (the long sides first)."""
+    from app.pose.outline import fit_rectangle
+
+    raw = cal.project(outline.reshape(-1, 3))
+    plane = cal.raw_to_plane(raw, 0.0).reshape(4, -1, 2)
+    long_px = float(np.linalg.norm(raw[outline.shape[1] - 1] - raw[0]))
+    return fit_rectangle(plane, np.ones(plane.shape[:2], bool), 0, long_px, trim=False)
+
+
+def test_a_vertical_face_s_pattern_is_a_slant_and_a_level_one_with_tilted_ends_is_not():
+    cam = camera(tilt=12.0, tilt_dir=0.0, height=1000.0)
+    cal = calibration_from_dict(cam.calibration_doc())
+    foot = np.array(cal.camera_centre[:2])
+    # A pattern 110 x 30 mm on a vertical face 250 mm from the camera's foot, its long sides level:
+    # they stay parallel on the plane, the vertical short ones point at the foot.
+    x0, y0, z0 = foot[0] + 250.0, foot[1] - 55.0, 60.0
+    face = np.array([[x0, y0, z0], [x0, y0 + 110.0, z0], [x0, y0 + 110.0, z0 + 30.0], [x0, y0, z0 + 30.0]])
+    rect = _plane_rectangle(cal, _face_outline(face))
+    assert rect.skew_deg > estimate.MAX_SKEW_DEG and rect.long_skew_deg < 1.0
+    assert estimate._seen_at_a_slant(rect, cal)
+    # A level pattern there whose short sides a blurred end tilts 12 degrees each way (away from the
+    # foot: tilted toward it, they would point at it as a vertical face's do): not a slant.
+    level = np.array([[x0, y0, 0.0], [x0, y0 + 110.0, 0.0], [x0 + 30, y0 + 110.0, 0.0], [x0 + 30, y0, 0.0]])
+    outline = _face_outline(level)
+    for side, turn in ((1, -12.0), (3, 12.0)):
+        mid = outline[side].mean(axis=0)
+        c, s_ = math.cos(math.radians(turn)), math.sin(math.radians(turn))
+        rel = outline[side] - mid
+        outline[side] = mid + rel @ np.array([[c, s_, 0.0], [-s_, c, 0.0], [0.0, 0.0, 1.0]])
+    tilted = _plane_rectangle(cal, outline)
+    assert tilted.skew_deg > estimate.MAX_SKEW_DEG and tilted.long_skew_deg < 1.0
+    assert not estimate._seen_at_a_slant(tilted, cal)
+    # Long sides that converge are a slant whatever the short ones do; so is any skew without a
+    # camera centre to point at.
+    assert estimate._seen_at_a_slant(replace(tilted, long_skew_deg=8.0), cal)
+    assert estimate._seen_at_a_slant(replace(tilted, short_lines=()), cal)
 
 
 def test_the_renderer_leaves_no_pixel_undefined():

@@ -203,6 +203,7 @@ def fit_rectangle_one_short_side(
         width,
         kept,
         max(resid),
-        skew,
-        seen_end,
+        skew_deg=skew,
+        long_skew_deg=skew,  # the long sides' alone: one short side is not seen
+        seen_end=seen_end,
     )

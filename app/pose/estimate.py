@@ -96,6 +96,8 @@ MAX_SNAPPED_SIZE_ERROR = 1.5 * MAX_SIZE_ERROR
 # Opposite sides of a pattern on a level face are parallel on its plane to a fraction of a degree;
 # a vertical face's pattern back-projected onto a level plane converges toward the camera's foot point.
 MAX_SKEW_DEG = 7.0
+# ... and its vertical edges point at the camera's foot, to this many degrees beside their own error.
+FOOT_TOLERANCE_DEG = 5.0
 # A pattern's edge points lie on its rectangle's sides to within a fraction of the edges' fall spread:
 # on 62,000 right poses of bench_uncertainty's sets (training, held-out and sweep seeds) their RMS
 # distance was at most 3.95 spreads (a label touching the frame), 1.5 at the 99.9th percentile. A
@@ -224,6 +226,9 @@ class Detection:
     fits: list[Fit] = field(default_factory=list)
     uncertainty: PoseUncertainty | None = None  # 95 % bounds (app.pose.uncertainty)
     evidence: object | None = None  # what the bounds were computed from, for benchmarks and logs
+    # Short sides tilted past MAX_SKEW_DEG, not as a face seen at a slant (`_seen_at_a_slant`): blur
+    # or a label at an end. Another pass's blob of the same pattern, whole, is posed instead.
+    tilted_ends: bool = False
 
 
 class Unposed(enum.Enum):
@@ -477,8 +482,17 @@ def _pose_pinhole(
         return Refusal(Unposed.SHAPE, why)
     px_per_unit = pattern_px / rect.length
     if rect.skew_deg > MAX_SKEW_DEG:
-        why = f"side {side}: sides {rect.skew_deg:.1f}° from parallel (a face seen at a slant)"
-        return Refusal(Unposed.SLANT, why)
+        if _seen_at_a_slant(rect, calibration):
+            why = f"side {side}: sides {rect.skew_deg:.1f}° from parallel (a face seen at a slant)"
+            return Refusal(Unposed.SLANT, why)
+        # The fit's direction is the long sides' (the short ones span too little to steer it), and
+        # so is the skew that the bounds, the measured height and the distorted fits weigh: with
+        # the short sides' tilt, a third of these patterns' boxes (harsh training shelves) went
+        # from `ok` to `ambiguous` for a distortion that does not move the pose.
+        rect = replace(rect, skew_deg=rect.long_skew_deg)
+        tilted_ends = True
+    else:
+        tilted_ends = False
     rms_px = rect.rms * px_per_unit
     if rms_px > MAX_EDGE_RMS_SPREADS * max(edges.blur_px, MIN_EDGE_SPREAD_PX):
         why = f"side {side}: edges {rms_px:.1f} px off a rectangle's sides (not one outline on a level face)"
@@ -624,6 +638,7 @@ def _pose_pinhole(
         out,
         uncertainty,
         evidence,
+        tilted_ends,
     )
 
 
@@ -710,6 +725,29 @@ def _model_view(edges: EdgePoints, cell_px: float) -> tuple[float, float, float,
         edges.black,
         edges.white - edges.black,
     )
+
+
+def _seen_at_a_slant(rect: Rectangle, calibration: Calibration) -> bool:
+    """Whether a rectangle whose sides are not parallel on the plane is a face seen at a slant. A
+    vertical face's pattern, back-projected onto a level plane, has its vertical edges on lines
+    through the camera's foot; its horizontal ones stay parallel. So long sides that converge, or
+    short sides that both point at the foot (within FOOT_TOLERANCE_DEG and 3 of their own errors),
+    are a slant. Short sides skewed any other way are a level pattern's: a short side spans a cell
+    and a half, and blur, glare or a label beside it tilts it (harsh training shelves, seeds
+    1300000-1300999: 228 of the 284 patterns missed for their skew had long sides parallel to 7°).
+    Without a camera centre (fov models), or with the short sides unmeasured, any skew is a slant."""
+    if rect.long_skew_deg > MAX_SKEW_DEG or not rect.short_lines:
+        return True
+    foot = calibration.plane_scaling(_FIT_PLANE_Z, _FIT_PLANE_Z)
+    if foot is None:
+        return True
+    fx, fy, _ = foot
+    for mx, my, angle, sigma in rect.short_lines:
+        vx, vy = fx - mx, fy - my
+        off = abs(math.cos(angle) * vy - math.sin(angle) * vx) / max(math.hypot(vx, vy), 1e-12)
+        if math.degrees(math.asin(min(off, 1.0))) > FOOT_TOLERANCE_DEG + 3.0 * math.degrees(sigma):
+            return False
+    return True
 
 
 def _without_thin_frame_bias(
@@ -1266,11 +1304,13 @@ def _analyse_shelf(
             break  # all noise: nothing left to look at
         run_pass = blurred_candidates if stage == "blurred" else _local_pass
         binary, local = run_pass(search, scale, cell_px, options, counts, keep)
-        # A pattern already posed is not posed again from this pass's blob of it.
+        # A pattern already posed is not posed again from this pass's blob of it (but for one posed
+        # with tilted ends, which a whole blob of it replaces: `_distinct`).
+        whole = [d for d in detections if not d.tilted_ends]
         local = [
             c
             for c in (c.enlarged(k) for c in local)
-            if all(math.dist(c.centre, d.image_px) > 0.25 * _pattern_px(d) for d in detections)
+            if all(math.dist(c.centre, d.image_px) > 0.25 * _pattern_px(d) for d in whole)
         ]
         more, why = _pose_all(grey, local, calibration, fit_dims, unique, supports, -1.0, again)
         detections += more
@@ -1337,7 +1377,7 @@ def _each_box_has_its_own(detections: list[Detection], unique: list[int], wanted
     """Whether each given box (`wanted[i]` of box `i`'s dimensions) has a posed pattern of its own,
     each pattern counted for the box its likeliest fit is and no other (one that fits three boxes by
     its blurred size is one box's, not three)."""
-    best = Counter(d.fits[0].dims_index for d in _distinct(detections) if d.fits)
+    best = Counter(d.fits[0].dims_index for d in _distinct(detections) if d.fits and not d.tilted_ends)
     return all(best[i] >= wanted[i] for i in unique)
 
 
@@ -1458,9 +1498,10 @@ def _pattern_px(det: Detection) -> float:
 
 def _distinct(detections: list[Detection]) -> list[Detection]:
     """One detection per pattern: two blobs posed within a cell of each other are one pattern (a
-    frame split by a glint, say); the one read with the larger cell margins stays."""
+    frame split by a glint, say); the one whose ends are not tilted (`Detection.tilted_ends`), then
+    the one read with the larger cell margins, stays."""
     out: list[Detection] = []
-    for det in sorted(detections, key=_weakest_margin, reverse=True):
+    for det in sorted(detections, key=lambda d: (not d.tilted_ends, _weakest_margin(d)), reverse=True):
         if all(math.dist(det.image_px, o.image_px) > _pattern_px(o) / PATTERN_LONG_CELLS / 2 for o in out):
             out.append(det)
     return out

@@ -272,6 +272,12 @@ class Rectangle:
     # has parallel sides; another face's pattern, seen at a slant and back-projected here, does not.
     rms: float = 0.0
     skew_deg: float = 0.0
+    # The long sides' part of skew_deg, and each short side's own line: (mean x, mean y, direction,
+    # the direction's standard error), radians. A short side spans a cell and a half, so blur or a
+    # label beside it tilts it far more than a long side; a vertical face's short sides point at
+    # the camera's foot (`estimate._seen_at_a_slant`). Empty where the fit does not measure them.
+    long_skew_deg: float = 0.0
+    short_lines: tuple[tuple[float, float, float, float], ...] = ()
 
     def model_to_plane(self, long_units: float, short_units: float) -> np.ndarray:
         """3x3 affine map from pattern coordinates (long_units along u end to end, short_units across,
@@ -301,24 +307,34 @@ def _side_sums(
     return w.sum(axis=1).tolist(), first.tolist(), second.tolist()
 
 
-def _skew_deg(scatters: list[tuple[float, float, float]]) -> float:
-    """The larger angle between opposite sides' own principal directions, from each side's scatter
-    (xx, yy, xy) about its mean."""
-    angles = [0.5 * math.atan2(2 * cxy, cxx - cyy) for cxx, cyy, cxy in scatters]
-    worst = 0.0
+def _own_directions(scatters: list[tuple[float, float, float]], n: list[float]) -> list[tuple[float, float]]:
+    """Each side's principal direction (radians) and its standard error, from its scatter (xx, yy,
+    xy) about its mean over n points: the scatter across the line over the spread along it."""
+    out = []
+    for (cxx, cyy, cxy), n_i in zip(scatters, n, strict=True):
+        half, mean = math.hypot(0.5 * (cxx - cyy), cxy), 0.5 * (cxx + cyy)
+        across = max(mean - half, 0.0) / max(n_i - 2.0, 1.0)
+        out.append((0.5 * math.atan2(2 * cxy, cxx - cyy), math.sqrt(across / max(mean + half, 1e-300))))
+    return out
+
+
+def _pair_skews_deg(angles: list[float]) -> tuple[float, float]:
+    """The angles between opposite sides' directions (sides 0 and 2, sides 1 and 3), degrees."""
+    out = []
     for i in (0, 1):
         d = abs(angles[i] - angles[i + 2]) % math.pi
-        worst = max(worst, min(d, math.pi - d))
-    return math.degrees(worst)
+        out.append(math.degrees(min(d, math.pi - d)))
+    return out[0], out[1]
 
 
 def _rectangle_from_sums(
     n: list[float], first: list[list[float]], second: list[list[list[float]]], roll: int
-) -> tuple[list[tuple[float, float]], float, float, float, float]:
+) -> tuple[list[tuple[float, float]], float, float, float, list[tuple[float, float]]]:
     """Side means, the shared direction (cos, sin), the largest side's RMS distance of its points
-    to its line and the skew (`_skew_deg`), from per-side sums (Python floats: a handful of
-    numbers). Each side's scatter about its own mean, the short sides' turned a quarter turn (x, y ->
-    -y, x swaps xx and yy and negates xy), summed: the direction is its principal axis."""
+    to its line and each side's own direction with its error (`_own_directions`), from per-side sums
+    (Python floats: a handful of numbers). Each side's scatter about its own mean, the short sides'
+    turned a quarter turn (x, y -> -y, x swaps xx and yy and negates xy), summed: the direction is
+    its principal axis."""
     means, scatters, own = [], [], []
     sxx = syy = sxy = 0.0
     for i in range(4):
@@ -339,7 +355,7 @@ def _rectangle_from_sums(
         (uy * uy * cxx + ux * ux * cyy - 2 * ux * uy * cxy) / n_i
         for (cxx, cyy, cxy), n_i in zip(scatters, n, strict=True)
     )
-    return means, ux, uy, math.sqrt(max(worst, 0.0)), _skew_deg(own)
+    return means, ux, uy, math.sqrt(max(worst, 0.0)), _own_directions(own, n)
 
 
 def fit_rectangle(
@@ -356,7 +372,7 @@ def fit_rectangle(
     n, first, second = _side_sums(points, w)
     if min(n) < MIN_SIDE_POINTS:
         return None
-    means, ux, uy, worst_rms, skew = _rectangle_from_sums(n, first, second, roll)
+    means, ux, uy, worst_rms, own = _rectangle_from_sums(n, first, second, roll)
     kept = valid
     px = math.dist(means[(1 + roll) % 4], means[(3 + roll) % 4]) / pattern_px  # plane units per pixel
     if trim and worst_rms > _TRIM_SKIP_RMS_PX * px:
@@ -380,7 +396,7 @@ def fit_rectangle(
             n, first, second = _side_sums(points, keep.astype(np.float64))
             if min(n) < MIN_SIDE_POINTS:
                 return None
-            means, ux, uy, worst_rms, skew = _rectangle_from_sums(n, first, second, roll)
+            means, ux, uy, worst_rms, own = _rectangle_from_sums(n, first, second, roll)
             kept = keep
     s0, s1, s2, s3 = (means[(roll + i) % 4] for i in range(4))
     if ux * (s1[0] - s3[0]) + uy * (s1[1] - s3[1]) < 0:
@@ -391,4 +407,6 @@ def fit_rectangle(
     length = abs(ux * (s1[0] - s3[0]) + uy * (s1[1] - s3[1]))
     width = abs(nx * (s0[0] - s2[0]) + ny * (s0[1] - s2[1]))
     centre = (along * ux + across * nx, along * uy + across * ny)
-    return Rectangle(centre, (ux, uy), length, width, kept, worst_rms, skew)
+    skews = _pair_skews_deg([a for a, _ in own])
+    short = tuple((*means[i], *own[i]) for i in ((roll + 1) % 4, (roll + 3) % 4))
+    return Rectangle(centre, (ux, uy), length, width, kept, worst_rms, max(skews), skews[roll % 2], short)
