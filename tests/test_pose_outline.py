@@ -128,6 +128,33 @@ def test_fit_rectangle_recovers_the_rectangle(cx, cy, angle, length, aspect, rol
     assert np.allclose(rect.u, (math.cos(angle), math.sin(angle)), atol=1e-9)
 
 
+@pytest.mark.parametrize("roll", [0, 1])
+def test_the_short_sides_lines_and_their_errors_are_what_their_points_scatter(roll):
+    # 400 rectangles 100 x 27 with edge noise 0.05: each short side's direction scatters about its
+    # true one by the standard error the fit gives it, several times as far as the long sides'.
+    corners = _corners(10.0, -5.0, 0.7, 100.0, 27.0)
+    if roll:
+        corners = corners[[3, 0, 1, 2]]
+    rng = np.random.default_rng(5)
+    errors, sigmas, long_skews, short_skews = [], [], [], []
+    valid = np.ones((4, 24), bool)
+    for _ in range(400):
+        rect = fit_rectangle(_side_points(corners, 24, 0.05, rng), valid, roll, 100.0, trim=False)
+        assert rect is not None and len(rect.short_lines) == 2
+        pair = []
+        for mx, my, angle, sigma in rect.short_lines:
+            d = (angle - (0.7 + math.pi / 2) + math.pi / 2) % math.pi - math.pi / 2
+            errors.append(d)
+            pair.append(d)
+            sigmas.append(sigma)
+            assert math.dist((mx, my), (10.0, -5.0)) == pytest.approx(50.0, abs=0.1)
+        short_skews.append(math.degrees(abs(pair[0] - pair[1])))
+        long_skews.append(rect.long_skew_deg)
+        assert rect.skew_deg == pytest.approx(max(rect.long_skew_deg, short_skews[-1]), abs=1e-9)
+    assert float(np.std(errors)) == pytest.approx(float(np.median(sigmas)), rel=0.15)
+    assert 3 * float(np.median(long_skews)) < float(np.median(short_skews))
+
+
 def test_fit_rectangle_drops_points_far_off_their_side():
     corners = _corners(10.0, -5.0, 0.7, 100.0, 27.0)
     rng = np.random.default_rng(3)

@@ -189,12 +189,13 @@ def test_a_pattern_merged_with_a_label_at_half_size_is_found_again_at_full_size(
 
 
 
-def test_only_a_shape_or_a_slant_sends_a_half_size_blob_back_to_the_full_frame():
-    # What a pattern merged at half size with a label or tape beside it is rejected for; a blob longer
-    # than a pattern's, or edge points off a rectangle, are no pattern at any size.
-    from app.pose import estimate
-
-    assert {k for k in Unposed if estimate._merged(k)} == {Unposed.SHAPE, Unposed.SLANT}
+def test_only_a_shape_a_slant_or_tilted_ends_send_a_half_size_blob_back_to_the_full_frame():
+    # What a pattern merged at half size with a label or tape beside it is rejected or posed with; a
+    # blob longer than a pattern's, or edge points off a rectangle, are no pattern at any size.
+    merged = {k for k in Unposed if estimate._merged(estimate.Refusal(k, ""))}
+    assert merged == {Unposed.SHAPE, Unposed.SLANT}
+    posed = Detection(6, np.zeros(3), np.eye(3), 0.0, 0.0, 0.0, (0.0, 0.0), Dims(3.0, 2.0, 1.0), 0, "pinhole")
+    assert not estimate._merged(posed) and estimate._merged(replace(posed, tilted_ends=True))
 
 
 # --- rejections ------------------------------------------------------------------------------------

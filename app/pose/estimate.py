@@ -1437,12 +1437,12 @@ def _pose_all(
     again: Callable[[Candidate], list[Candidate]] | None = None,
 ) -> tuple[list[Detection], list[Rejection]]:
     """Each candidate posed or rejected. `again`, where given, looks once more at full size inside
-    the box of a blob found at reduced size and rejected as merged (`_merged`)."""
+    the box of a blob found at reduced size and rejected or posed as merged (`_merged`)."""
     detections, rejections = [], []
     for cand in candidates:
         window = Window.around(grey, cand.bbox, margin=4)
         result = _pose_pinhole(window, cand, calibration, fit_dims, threshold, supports)
-        if isinstance(result, Refusal) and again is not None and cand.shrunk > 1 and _merged(result.kind):
+        if again is not None and cand.shrunk > 1 and _merged(result):
             more, _ = _pose_all(grey, again(cand), calibration, fit_dims, unique, supports, threshold)
             if more:
                 detections += more
@@ -1457,10 +1457,12 @@ def _pose_all(
     return detections, rejections
 
 
-def _merged(kind: Unposed) -> bool:
-    """Whether a rejection is what a pattern merged with a label or tape beside it gets: its outline
-    off the pattern's shape, or its sides not parallel."""
-    return kind in (Unposed.SHAPE, Unposed.SLANT)
+def _merged(result: Detection | Refusal) -> bool:
+    """Whether a pose or a rejection is what a pattern merged with a label or tape beside it gets:
+    its outline off the pattern's shape or its sides not parallel, or posed with tilted ends."""
+    if isinstance(result, Detection):
+        return result.tilted_ends
+    return result.kind in (Unposed.SHAPE, Unposed.SLANT)
 
 
 def _typical_cell(on_surface: tuple[float, float]) -> float:
