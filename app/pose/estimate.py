@@ -487,8 +487,9 @@ def _pose_pinhole(
             return Refusal(Unposed.SLANT, why)
         # The fit's direction is the long sides' (the short ones span too little to steer it), and
         # so is the skew that the bounds, the measured height and the distorted fits weigh: with
-        # the short sides' tilt, a third of these patterns' boxes (harsh training shelves) went
-        # from `ok` to `ambiguous` for a distortion that does not move the pose.
+        # the short sides' tilt weighed as well, harsh shelves' `ok` boxes fell from 832 to 766 of
+        # 3,454 (bench_uncertainty seeds 300000-300999) instead of rising to 860, for a distortion
+        # that does not move the pose.
         rect = replace(rect, skew_deg=rect.long_skew_deg)
         tilted_ends = True
     else:
@@ -733,8 +734,9 @@ def _seen_at_a_slant(rect: Rectangle, calibration: Calibration) -> bool:
     through the camera's foot; its horizontal ones stay parallel. So long sides that converge, or
     short sides that both point at the foot (within FOOT_TOLERANCE_DEG and 3 of their own errors),
     are a slant. Short sides skewed any other way are a level pattern's: a short side spans a cell
-    and a half, and blur, glare or a label beside it tilts it (harsh training shelves, seeds
-    1300000-1300999: 228 of the 284 patterns missed for their skew had long sides parallel to 7°).
+    and a half, and blur, glare or a label beside it tilts it (harsh shelves of seeds 1300000-1300999:
+    of the 284 blobs rejected for their skew at patterns posed by no pass, 228 had long sides
+    parallel to 7°).
     Without a camera centre (fov models), or with the short sides unmeasured, any skew is a slant."""
     if rect.long_skew_deg > MAX_SKEW_DEG or not rect.short_lines:
         return True
