@@ -11,9 +11,10 @@ w = `--under` (1.6) where the coverage is below 95 % and 1 above
 (coverage smoothed by a logistic of log(bound / error), width 0.08, 0.02 for the thesis method's xy
 (`THESIS_TAU`), so that Nelder-Mead sees a slope);
 Nelder-Mead in log space from several starts, the best kept. Constants the fit drives to nothing stay
-at their floor. Then `one_end_angle` alone (`fit_one_end`): the yaw's widening where the rectangle was
-inferred from three sides. `--write` puts the fitted values into the dataclass defaults of
-app/pose/uncertainty.py (the one place they live) and prints the diff's lines.
+at their floor. Then `one_end_angle` and `tilted_end_angle` alone (`fit_apart`): the yaw's widening where the
+rectangle was inferred from three sides, and where its short sides were tilted. `--write` puts the
+fitted values into the dataclass defaults of app/pose/uncertainty.py (the one place they live) and
+prints the diff's lines.
 
 The whole refit, from nothing, on one command per step (the training seeds 900000.. are never the
 held-out seeds 200000.. of the README's table):
@@ -109,6 +110,7 @@ class Pinhole:
         self.long = (np.arange(4)[None, :] - roll[:, None]) % 2 == 0
         # a rectangle inferred from three sides: one short side without its points
         self.one_end = np.where(self.long, np.inf, self.pts).min(1) < U.MIN_SIDE_POINTS
+        self.tilted = np.array([bool(e.get("tilted_ends", False)) for e in ev])  # short sides tilted
         self.size_error, self.skew, self.lever = g("size_error"), g("skew_rad"), g("lever")
         self.cells_sigma = g("cells_sigma")
         # A height's error moves P's x, y (`bounds`' lever term): its sigma where it was measured,
@@ -156,7 +158,9 @@ class Pinhole:
             + (c.angle_floor_px * self.unit / length) ** 2
             + (c.skew_angle * self.skew) ** 2
             + (c.size_angle * self.size_error) ** 2
-        ) * np.where(self.one_end, c.one_end_angle**2, 1.0)
+        )
+        var_angle = var_angle * np.where(self.one_end, c.one_end_angle**2, 1.0)
+        var_angle = var_angle * np.where(self.tilted, c.tilted_end_angle**2, 1.0)
         xy = np.hypot(
             radius95(np.sqrt(var_along), np.sqrt(var_across)),
             self.lever * np.hypot(U.Z95 * self.h_sigma, self.h_95),
@@ -281,14 +285,16 @@ def fit(
     return make(best.x)
 
 
-def fit_one_end(model: Pinhole, c: U.PinholeConstants) -> float:
-    """`one_end_angle`: the factor that puts 95 % of the inferred rectangles' yaw errors inside their
-    bound (the 95th percentile of error / bound among them, the other constants as fitted), never
-    below 1. Fitted apart: they are a few per cent of a set, which the per-set objective cannot see."""
-    k = model.one_end
+def fit_apart(model: Pinhole, c: U.PinholeConstants, name: str) -> float:
+    """The widening `name` of the yaw's sigma for the poses it applies to (`one_end_angle`: the
+    rectangles inferred from three sides; `tilted_end_angle`: those whose short sides a blurred end
+    or a label tilted): the factor that puts 95 % of their yaw errors inside their bound (the 95th
+    percentile of error / bound among them, the other constants as fitted), never below 1. Fitted
+    apart: they are a few per cent of a set, which the per-set objective cannot see."""
+    k = {"one_end_angle": model.one_end, "tilted_end_angle": model.tilted}[name]
     if k.sum() < 20:
-        return c.one_end_angle
-    _, ab = model.bounds(replace(c, one_end_angle=1.0))
+        return float(getattr(c, name))
+    _, ab = model.bounds(replace(c, **{name: 1.0}))
     return max(1.0, float(np.quantile(model.angle[k] / ab[k], 0.95)))
 
 
@@ -302,13 +308,15 @@ def report(model, c, label: str) -> None:
             f"{100 * np.mean(model.angle[k] <= ab[k]):5.1f} % "
             f"sharp {np.median(ab[k]) / np.median(model.angle[k]):5.2f}"
         )
-    k = getattr(model, "one_end", None)  # the pinhole method's rectangles inferred from three sides
-    if k is not None and k.any():
-        print(
-            f"  {label} {'(three sides)':16s} n={int(k.sum()):5d}  angle cov "
-            f"{100 * np.mean(model.angle[k] <= ab[k]):5.1f} % sharp "
-            f"{np.median(ab[k]) / np.median(model.angle[k]):5.2f}  (every set's)"
-        )
+    # the pinhole method's rectangles inferred from three sides, and those with tilted short sides
+    for what, attr in (("(three sides)", "one_end"), ("(tilted ends)", "tilted")):
+        k = getattr(model, attr, None)
+        if k is not None and k.any():
+            print(
+                f"  {label} {what:16s} n={int(k.sum()):5d}  angle cov "
+                f"{100 * np.mean(model.angle[k] <= ab[k]):5.1f} % sharp "
+                f"{np.median(ab[k]) / np.median(model.angle[k]):5.2f}  (every set's)"
+            )
 
 
 def check_copy(model, c) -> None:
@@ -377,9 +385,10 @@ def main() -> None:
     values: dict[str, float] = {}
     if "pinhole" in methods and pin.rows:
         cp = fit(pin, U.PINHOLE, PINHOLE_FITTED, args.lam, args.under, args.starts, args.seed)
-        cp = replace(cp, one_end_angle=fit_one_end(pin, cp))
+        for name in ("one_end_angle", "tilted_end_angle"):
+            cp = replace(cp, **{name: fit_apart(pin, cp, name)})
         report(pin, cp, "pinhole")
-        kept = (*PINHOLE_FITTED, "one_end_angle")
+        kept = (*PINHOLE_FITTED, "one_end_angle", "tilted_end_angle")
         values = {f.name: getattr(cp, f.name) for f in fields(cp) if f.name in kept}
         print("  PinholeConstants:", {k: round(v, 5) for k, v in values.items()})
     tvalues: dict[str, float] = {}

@@ -23,6 +23,7 @@ from app.pose.uncertainty import (
     calibration_quality,
     cells_weight,
     offset_radius_95,
+    pinhole_evidence,
     pinhole_sigmas,
     radius_95,
     snapped_height_95,
@@ -161,6 +162,24 @@ def test_a_rectangle_inferred_from_three_sides_widens_the_yaw_alone():
     assert angle == pytest.approx(PINHOLE.one_end_angle * angle1) and PINHOLE.one_end_angle > 1.2
     # a rectangle with every side seen keeps its yaw
     assert pinhole_sigmas(seen)[2] == pinhole_sigmas(seen, c=replace(PINHOLE, one_end_angle=1.0))[2]
+
+
+
+def test_tilted_short_sides_widen_the_yaw_alone():
+    whole = EdgeEvidence(
+        (0.05,) * 4, (20,) * 4, (100.0, 10.0, 100.0, 10.0), (80.0, 22.0, 80.0, 22.0), 0, 60.0, 0.7, 1.6, 85.0
+    )
+    tilted = replace(whole, tilted_ends=True)
+    a, b, angle = pinhole_sigmas(tilted)
+    assert (a, b) == pinhole_sigmas(whole)[:2]
+    assert angle == pytest.approx(PINHOLE.tilted_end_angle * pinhole_sigmas(whole)[2])
+    assert PINHOLE.tilted_end_angle > 1.1
+    # and the evidence carries the flag from the fit to the bound
+    pts = np.zeros((4, 24, 2))
+    for i, (x0, y0, x1, y1) in enumerate(((0, 0, 55, 0), (55, 0, 55, 15), (55, 15, 0, 15), (0, 15, 0, 0))):
+        pts[i, :, 0], pts[i, :, 1] = np.linspace(x0, x1, 24), np.linspace(y0, y1, 24)
+    args = (pts, np.ones((4, 24), bool), (1.0, 0.0), 0, [55.0, 15.0, 55.0, 15.0], 1.0, 0.6, 55.0, 55.0)
+    assert pinhole_evidence(*args, tilted_ends=True).tilted_ends and not pinhole_evidence(*args).tilted_ends
 
 
 def test_a_rectangle_inferred_from_three_sides_is_placed_by_its_seen_short_side_alone():

@@ -590,6 +590,7 @@ def _pose_pinhole(
             skew_rad=math.radians(rect.skew_deg),
             lever=lever,
             cells_sigma=pitch.centre_sigma * to_face if pitch is not None else 0.0,
+            tilted_ends=tilted_ends,
         )
         if pitch is not None:
             # Under blur the outline's centre is pulled toward the black end (its thin frame's bias,

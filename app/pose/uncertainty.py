@@ -107,6 +107,8 @@ class EdgeEvidence:
     # under heavy blur, the sigma of the centre along the pattern as the cells' steps place it
     # (`app.pose.cell_pitch`), plane units of the up face; 0 where only the outline placed it
     cells_sigma: float = 0.0
+    # short sides tilted by a blurred end or a label (`estimate.Detection.tilted_ends`)
+    tilted_ends: bool = False
 
     def effective_points(self, profiles_per_side: int, span: float) -> np.ndarray:
         """Independent points per side: one per correlation length (a blur width or a pixel, whichever
@@ -146,9 +148,14 @@ class PinholeConstants:
     # The yaw's sigma is this much wider where the blur hid one short side and the rectangle was
     # inferred from three (`app.pose.blurred.fit_rectangle_one_short_side`): the long sides' ends
     # at the hidden one bend into the blur, which their residuals underrate. Fitted alone, after
-    # the rest (fit_uncertainty.py's `fit_one_end`), on the 397 inferred rectangles of the training
+    # the rest (fit_uncertainty.py's `fit_apart`), on the 397 inferred rectangles of the training
     # shelf-harsh records, seeds 900000..901199: their yaw coverage 87.7 % -> 95.0 %.
     one_end_angle: float = 1.651
+    # The same where the short sides were tilted past MAX_SKEW_DEG by a blurred end or a label
+    # (`EdgeEvidence.tilted_ends`): what tilted them bends the long sides' ends too. Fitted alone
+    # (fit_uncertainty.py's `fit_apart`) on the 222 such rectangles of the training shelf-harsh
+    # records, seeds 900000..901199: their yaw coverage 89.2 % -> 94.6 %.
+    tilted_end_angle: float = 1.302
     cells_along: float = 0.7674  # the cells' centre's sigma (`EdgeEvidence.cells_sigma`), its scale
 
 
@@ -242,6 +249,7 @@ def pinhole_evidence(
     skew_rad: float = 0.0,
     lever: float = 0.0,
     cells_sigma: float = 0.0,
+    tilted_ends: bool = False,
 ) -> EdgeEvidence:
     """The fit's residuals per side from the edge points on the fit plane (4 x K x 2), the points it
     kept (4 x K), its direction u and which sides are long; `scale` takes fit-plane units to the up
@@ -282,6 +290,7 @@ def pinhole_evidence(
         skew_rad,
         lever,
         cells_sigma,
+        tilted_ends,
     )
 
 
@@ -335,6 +344,8 @@ def pinhole_sigmas(
     )
     if one_end:
         var_angle *= c.one_end_angle * c.one_end_angle
+    if ev.tilted_ends:
+        var_angle *= c.tilted_end_angle * c.tilted_end_angle
     return math.sqrt(var_along), math.sqrt(var_across), math.sqrt(var_angle)
 
 
