@@ -70,6 +70,13 @@ class PoseQuality(BaseModel):
     skew_deg: float | None = Field(
         default=None, description="largest angle between opposite sides of the fitted outline on its plane"
     )
+    tilted_ends: bool | None = Field(
+        default=None,
+        description=(
+            "the short sides were tilted past 7° by a blurred end, glare or a label, not as a face seen at a "
+            "slant (their lines miss the camera's foot): posed from the long sides, its yaw bound widened"
+        ),
+    )
 
 
 class PoseCandidate(BaseModel):

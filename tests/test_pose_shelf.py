@@ -252,7 +252,8 @@ def test_a_level_pattern_whose_short_sides_blur_tilts_is_posed(seed, box):
     (det,) = matches(tagged, analysis, box)
     own = tagged.boxes[box]
     assert det.side == own.side_up and det.tilted_ends
-    assert float(det.quality["skew_deg"]) <= estimate.MAX_SKEW_DEG  # the long sides', which steer the fit
+    assert det.quality["tilted_ends"] is True and float(det.quality["skew_deg"]) > estimate.MAX_SKEW_DEG
+    assert det.evidence.tilted_ends and det.evidence.skew_rad <= math.radians(estimate.MAX_SKEW_DEG)
     decided = assign_by_dimensions(analysis.detections, dims)
     assert decided[box].status == "ok" and decided[box].choice.detection is det
     fit = decided[box].choice.fit

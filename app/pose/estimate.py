@@ -481,6 +481,7 @@ def _pose_pinhole(
         why = f"side {side}: shape off by {aspect_err:.0%} (not a pattern on a level face)"
         return Refusal(Unposed.SHAPE, why)
     px_per_unit = pattern_px / rect.length
+    skew_deg = rect.skew_deg  # the outline's, for `quality`
     if rect.skew_deg > MAX_SKEW_DEG:
         if _seen_at_a_slant(rect, calibration):
             why = f"side {side}: sides {rect.skew_deg:.1f}° from parallel (a face seen at a slant)"
@@ -507,7 +508,8 @@ def _pose_pinhole(
         "edge_rms_px": rms_px,
         "edge_points": kept,
         "aspect_error": aspect_err,
-        "skew_deg": rect.skew_deg,
+        "skew_deg": skew_deg,
+        "tilted_ends": tilted_ends,
     }
     cam_z = _camera_height(calibration)
     pitch = None
