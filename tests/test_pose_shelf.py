@@ -282,14 +282,14 @@ def _plane_rectangle(cal, outline: np.ndarray):
 def test_a_vertical_face_s_pattern_is_a_slant_and_a_level_one_with_tilted_ends_is_not():
     cam = camera(tilt=12.0, tilt_dir=0.0, height=1000.0)
     cal = calibration_from_dict(cam.calibration_doc())
-    foot = np.array(cal.camera_centre[:2])
+    foot = cal.plane_scaling(0.0, 0.0)
     # A pattern 110 x 30 mm on a vertical face 250 mm from the camera's foot, its long sides level:
     # they stay parallel on the plane, the vertical short ones point at the foot.
     x0, y0, z0 = foot[0] + 250.0, foot[1] - 55.0, 60.0
     face = np.array([[x0, y0, z0], [x0, y0 + 110.0, z0], [x0, y0 + 110.0, z0 + 30.0], [x0, y0, z0 + 30.0]])
     rect = _plane_rectangle(cal, _face_outline(face))
     assert rect.skew_deg > estimate.MAX_SKEW_DEG and rect.long_skew_deg < 1.0
-    assert estimate._seen_at_a_slant(rect, cal)
+    assert estimate._seen_at_a_slant(rect, foot)
     # A level pattern there whose short sides a blurred end tilts 12 degrees each way (away from the
     # foot: tilted toward it, they would point at it as a vertical face's do): not a slant.
     level = np.array([[x0, y0, 0.0], [x0, y0 + 110.0, 0.0], [x0 + 30, y0 + 110.0, 0.0], [x0 + 30, y0, 0.0]])
@@ -301,11 +301,12 @@ def test_a_vertical_face_s_pattern_is_a_slant_and_a_level_one_with_tilted_ends_i
         outline[side] = mid + rel @ np.array([[c, s_, 0.0], [-s_, c, 0.0], [0.0, 0.0, 1.0]])
     tilted = _plane_rectangle(cal, outline)
     assert tilted.skew_deg > estimate.MAX_SKEW_DEG and tilted.long_skew_deg < 1.0
-    assert not estimate._seen_at_a_slant(tilted, cal)
+    assert not estimate._seen_at_a_slant(tilted, foot)
     # Long sides that converge are a slant whatever the short ones do; so is any skew without a
-    # camera centre to point at.
-    assert estimate._seen_at_a_slant(replace(tilted, long_skew_deg=8.0), cal)
-    assert estimate._seen_at_a_slant(replace(tilted, short_lines=()), cal)
+    # camera centre to point at, or without short sides measured.
+    assert estimate._seen_at_a_slant(replace(tilted, long_skew_deg=8.0), foot)
+    assert estimate._seen_at_a_slant(replace(tilted, short_lines=()), foot)
+    assert estimate._seen_at_a_slant(tilted, None)
 
 
 def test_the_renderer_leaves_no_pixel_undefined():

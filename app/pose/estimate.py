@@ -482,9 +482,13 @@ def _pose_pinhole(
         return Refusal(Unposed.SHAPE, why)
     px_per_unit = pattern_px / rect.length
     skew_deg = rect.skew_deg  # the outline's, for `quality`
-    if rect.skew_deg > MAX_SKEW_DEG:
-        if _seen_at_a_slant(rect, calibration):
-            why = f"side {side}: sides {rect.skew_deg:.1f}° from parallel (a face seen at a slant)"
+    # The camera's foot (None without a camera centre): where a vertical face's edges point, and the
+    # centre of the heights' lever below.
+    scaling = calibration.plane_scaling(_FIT_PLANE_Z, _FIT_PLANE_Z)
+    tilted_ends = skew_deg > MAX_SKEW_DEG
+    if tilted_ends:
+        if _seen_at_a_slant(rect, scaling):
+            why = f"side {side}: sides {skew_deg:.1f}° from parallel (a face seen at a slant)"
             return Refusal(Unposed.SLANT, why)
         # The fit's direction is the long sides' (the short ones span too little to steer it), and
         # so is the skew that the bounds, the measured height and the distorted fits weigh: with
@@ -492,9 +496,6 @@ def _pose_pinhole(
         # 3,454 (bench_uncertainty seeds 300000-300999) instead of rising to 860, for a distortion
         # that does not move the pose.
         rect = replace(rect, skew_deg=rect.long_skew_deg)
-        tilted_ends = True
-    else:
-        tilted_ends = False
     rms_px = rect.rms * px_per_unit
     if rms_px > MAX_EDGE_RMS_SPREADS * max(edges.blur_px, MIN_EDGE_SPREAD_PX):
         why = f"side {side}: edges {rms_px:.1f} px off a rectangle's sides (not one outline on a level face)"
@@ -543,7 +544,6 @@ def _pose_pinhole(
         return Refusal(Unposed.SIZE, why)
     out: list[Fit] = []
     off_size: list[float] = []
-    scaling = calibration.plane_scaling(_FIT_PLANE_Z, _FIT_PLANE_Z)  # the camera's foot, for the lever
     for fit in fits:
         dims = dims_list[fit.dims_index]
         h = up_height(dims, side)
@@ -731,7 +731,7 @@ def _model_view(edges: EdgePoints, cell_px: float) -> tuple[float, float, float,
     )
 
 
-def _seen_at_a_slant(rect: Rectangle, calibration: Calibration) -> bool:
+def _seen_at_a_slant(rect: Rectangle, foot: tuple[float, float, float] | None) -> bool:
     """Whether a rectangle whose sides are not parallel on the plane is a face seen at a slant. A
     vertical face's pattern, back-projected onto a level plane, has its vertical edges on lines
     through the camera's foot; its horizontal ones stay parallel. So long sides that converge, or
@@ -740,11 +740,9 @@ def _seen_at_a_slant(rect: Rectangle, calibration: Calibration) -> bool:
     and a half, and blur, glare or a label beside it tilts it (harsh shelves of seeds 1300000-1300999:
     of the 284 blobs rejected for their skew at patterns posed by no pass, 228 had long sides
     parallel to 7°).
-    Without a camera centre (fov models), or with the short sides unmeasured, any skew is a slant."""
-    if rect.long_skew_deg > MAX_SKEW_DEG or not rect.short_lines:
-        return True
-    foot = calibration.plane_scaling(_FIT_PLANE_Z, _FIT_PLANE_Z)
-    if foot is None:
+    `foot` is the camera's foot on the fit plane as `Calibration.plane_scaling` gives it. Without a
+    camera centre (fov models: None), or with the short sides unmeasured, any skew is a slant."""
+    if rect.long_skew_deg > MAX_SKEW_DEG or not rect.short_lines or foot is None:
         return True
     fx, fy, _ = foot
     for mx, my, angle, sigma in rect.short_lines:
