@@ -165,6 +165,20 @@ async def wait_for(predicate: Any, *, timeout_s: float = 30.0, interval_s: float
         await asyncio.sleep(interval_s)
 
 
+async def pose_when(client: httpx.AsyncClient, epc: str, status: str = "ok", *, reading: Any = None) -> Any:
+    """The pose of `epc` (its JSON) once its status is `status`. `reading`: (poller, tags) that the
+    poller reads every try, as a reader reads a box in its field every round (read once, a tag
+    departs after the settings' 0.5 s lost timeout, sooner than a loaded machine may pose it)."""
+
+    async def ready() -> Any:
+        if reading is not None:
+            reading[0].push(reading[1])
+        r = await client.get(f"/pose/{epc}")
+        return r.json() if r.status_code == 200 and r.json()["status"] == status else None
+
+    return await wait_for(ready)
+
+
 class ServerThread:
     """An ASGI app (lifespan on) served by uvicorn on 127.0.0.1 in a daemon thread with its own loop,
     so that real sockets, TCP back-pressure and close handshakes are exercised. `url` is http://..."""

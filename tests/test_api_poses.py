@@ -16,6 +16,7 @@ from service_doubles import (
     THESIS_EPC,
     build_test_app,
     catalogue,
+    pose_when,
     running,
     service_settings,
     wait_for,
@@ -37,20 +38,6 @@ def _truth(world: World, epc: str) -> tuple[np.ndarray, np.ndarray]:
 def _rotation_error_deg(r1: np.ndarray, r2: np.ndarray) -> float:
     c = (np.trace(r1.T @ r2) - 1) / 2
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
-
-
-async def _pose(client, epc, status="ok", *, reading=None):
-    """The pose of `epc` once its status is `status`. `reading`: the poller and tags it reads every
-    try, as a reader reads a box in its field every round (read once, a tag departs after the
-    settings' 0.5 s lost timeout, sooner than a loaded machine may pose it)."""
-
-    async def ready():
-        if reading is not None:
-            reading[0].push(reading[1])
-        r = await client.get(f"/pose/{epc}")
-        return r.json() if r.status_code == 200 and r.json()["status"] == status else None
-
-    return await wait_for(ready)
 
 
 async def test_unknown_epc_is_404_problem_and_bad_epc_is_422():
@@ -83,7 +70,7 @@ async def test_a_box_that_arrives_is_posed_to_the_truth():
     box = catalogue()[THESIS_EPC]
     world.put(box.__class__(**{**box.__dict__, "phi_deg": 33.0, "x": 200.0, "y": 150.0}))
     async with running(app) as client:
-        pose = await _pose(client, THESIS_EPC, reading=(poller, [THESIS_EPC]))
+        pose = await pose_when(client, THESIS_EPC, reading=(poller, [THESIS_EPC]))
         p_true, r_true = _truth(world, THESIS_EPC)
         assert np.linalg.norm(np.array(pose["P"]) - p_true) < 1.0
         assert _rotation_error_deg(np.array(pose["R"]), r_true) < 0.5
@@ -107,7 +94,7 @@ async def test_urn_spelling_finds_the_same_pose():
     world.put(catalogue()[CARTON_EPC])
     async with running(app) as client:
         poller.push([CARTON_EPC])
-        await _pose(client, CARTON_EPC)
+        await pose_when(client, CARTON_EPC)
         r = await client.get("/pose/urn:epc:id:sgtin:0614141.812345.12345")
         assert r.status_code == 200 and r.json()["epc"] == CARTON_EPC
         assert r.json()["urn"] == "urn:epc:id:sgtin:0614141.812345.12345"
@@ -118,7 +105,7 @@ async def test_fresh_waits_for_a_new_frame_and_sees_a_move():
     world.put(catalogue()[THESIS_EPC])
     async with running(app) as client:
         poller.push([THESIS_EPC])
-        first = await _pose(client, THESIS_EPC)
+        first = await pose_when(client, THESIS_EPC)
         world.move(THESIS_EPC, x=190.0, phi_deg=120.0)
         poller.push([THESIS_EPC])  # keep it present
         r = await client.get(f"/pose/{THESIS_EPC}", params={"fresh": "true"})
@@ -140,7 +127,7 @@ async def test_fresh_for_an_absent_epc_is_404_or_409():
         r = await client.get(f"/pose/{THESIS_EPC}?fresh=true")
         assert r.status_code == 404 and r.json()["type"].endswith("unknown-epc")
         poller.push([THESIS_EPC])
-        await _pose(client, THESIS_EPC)
+        await pose_when(client, THESIS_EPC)
 
         async def departed():
             poller.push([])  # empty rounds: the lost timeout (0.5 s) runs out
@@ -166,8 +153,8 @@ async def test_thesis_policy_two_epcs_are_ambiguous_then_the_remaining_one_is_po
     world.put(cat[CARTON_EPC].__class__(**{**cat[CARTON_EPC].__dict__, "x": 330.0, "y": 230.0}))
     async with running(app) as client:
         both = (poller, [THESIS_EPC, CARTON_EPC])
-        a = await _pose(client, THESIS_EPC, "ambiguous", reading=both)
-        b = await _pose(client, CARTON_EPC, "ambiguous", reading=both)
+        a = await pose_when(client, THESIS_EPC, "ambiguous", reading=both)
+        b = await pose_when(client, CARTON_EPC, "ambiguous", reading=both)
         assert a["P"] is None and "2 EPCs" in a["detail"] and b["present"] is True
 
         async def carton_gone_thesis_posed():
@@ -186,7 +173,7 @@ async def test_thesis_policy_tag_without_a_visible_box_is_no_pattern():
     app, poller, _ = build_test_app(service_settings(pose={"policy": "thesis"}))  # empty shelf
     async with running(app) as client:
         poller.push([THESIS_EPC])
-        pose = await _pose(client, THESIS_EPC, "no_pattern")
+        pose = await pose_when(client, THESIS_EPC, "no_pattern")
         assert pose["P"] is None and pose["frame"] is not None and "no pattern" in pose["detail"]
         assert pose["dims"]["length"] == 254.0
 
@@ -194,13 +181,8 @@ async def test_thesis_policy_tag_without_a_visible_box_is_no_pattern():
 async def test_shelf_policy_tag_without_a_visible_box_is_not_in_view():
     app, poller, _ = build_test_app()  # empty shelf
     async with running(app) as client:
-
-        async def not_in_view():
-            poller.push([THESIS_EPC])  # stays in the field however slow the first round is
-            r = await client.get(f"/pose/{THESIS_EPC}")
-            return r.json() if r.status_code == 200 and r.json()["status"] == "not_in_view" else None
-
-        pose = await wait_for(not_in_view)
+        # read every try: it stays in the field however slow the first round is
+        pose = await pose_when(client, THESIS_EPC, "not_in_view", reading=(poller, [THESIS_EPC]))
         assert pose["P"] is None and pose["frame"] is not None and "no pattern" in pose["detail"]
         assert pose["dims"]["length"] == 254.0
 
@@ -212,8 +194,8 @@ async def test_shelf_policy_poses_two_skus_from_one_frame():
     world.put(cat[CARTON_EPC].__class__(**{**cat[CARTON_EPC].__dict__, "x": 330.0, "y": 230.0}))
     async with running(app) as client:
         poller.push([THESIS_EPC, CARTON_EPC])
-        a = await _pose(client, THESIS_EPC)
-        b = await _pose(client, CARTON_EPC)
+        a = await pose_when(client, THESIS_EPC)
+        b = await pose_when(client, CARTON_EPC)
         assert a["frame"] == b["frame"] and a["assigned_by"] == b["assigned_by"] == "dimensions"
         for pose, epc in ((a, THESIS_EPC), (b, CARTON_EPC)):
             p_true, r_true = _truth(world, epc)
@@ -227,7 +209,7 @@ async def test_epc_without_pml_is_pml_error_and_the_loop_goes_on():
     unknown = "E2801160600002084E3F1A2B"
     async with running(app) as client:
         poller.push([unknown])
-        pose = await _pose(client, unknown, "pml_error")
+        pose = await pose_when(client, unknown, "pml_error")
         assert pose["detail"].startswith("unknown_epc")
 
         async def unknown_gone():
@@ -236,7 +218,7 @@ async def test_epc_without_pml_is_pml_error_and_the_loop_goes_on():
 
         await wait_for(unknown_gone)
         poller.push([THESIS_EPC])
-        await _pose(client, THESIS_EPC)  # the next box is posed as usual
+        await pose_when(client, THESIS_EPC)  # the next box is posed as usual
 
 
 async def test_pml_units_are_converted_to_the_calibration_units(tmp_path):
@@ -251,7 +233,7 @@ async def test_pml_units_are_converted_to_the_calibration_units(tmp_path):
     world.put(catalogue()[THESIS_EPC])
     async with running(app) as client:
         poller.push([THESIS_EPC])
-        pose = await _pose(client, THESIS_EPC)
+        pose = await pose_when(client, THESIS_EPC)
         assert pose["dims"] == pytest.approx({"length": 254.0, "width": 127.0, "height": 50.8})
         assert pose["P"][2] == pytest.approx(25.4, abs=1e-6)
 
@@ -262,7 +244,7 @@ async def test_reader_down_shows_in_status_and_readyz():
     world.put(catalogue()[THESIS_EPC])
     async with running(app) as client:
         poller.push([THESIS_EPC])
-        await _pose(client, THESIS_EPC)
+        await pose_when(client, THESIS_EPC)
         poller.fail()
         orch = app.state.service.orchestrator
         await orch.check_health()
@@ -274,7 +256,7 @@ async def test_reader_down_shows_in_status_and_readyz():
         assert r.json()["components"]["reader"]["ok"] is False
         poller.recover()
         poller.push([THESIS_EPC])
-        await _pose(client, THESIS_EPC)  # re-posed once the reader answers again
+        await pose_when(client, THESIS_EPC)  # re-posed once the reader answers again
 
 
 async def test_camera_down_is_camera_error(tmp_path):
@@ -288,7 +270,7 @@ async def test_camera_down_is_camera_error(tmp_path):
     app, poller, _ = build_test_app(settings, world=world, calibration=calibration)
     async with running(app) as client:
         poller.push([THESIS_EPC])
-        pose = await _pose(client, THESIS_EPC, "camera_error")
+        pose = await pose_when(client, THESIS_EPC, "camera_error")
         assert "missing.png" in pose["detail"]
         r = await client.get("/readyz")
         assert r.status_code == 503 and r.json()["components"]["camera"]["ok"] is False
@@ -365,7 +347,7 @@ async def test_failure_flags_of_epcs_that_never_get_a_pml_are_forgotten_with_the
     async with running(app) as client:
         orch = app.state.service.orchestrator
         poller.push([unknown])
-        await _pose(client, unknown, "pml_error")
+        await pose_when(client, unknown, "pml_error")
         assert ("pml", unknown) in orch._failing
 
         async def gone():

@@ -8,6 +8,7 @@ from service_doubles import (
     THESIS_EPC,
     build_test_app,
     catalogue,
+    pose_when,
     running,
     service_settings,
     wait_for,
@@ -167,13 +168,7 @@ async def test_metrics_count_the_rejected_blobs_by_the_check_that_rejected_them(
     app, poller, world = build_test_app()
     world.put(catalogue()[THESIS_EPC], tag=False)
     async with running(app) as client:
-
-        async def not_in_view():
-            poller.push([CARTON_EPC])
-            r = await client.get(f"/pose/{CARTON_EPC}")
-            return r.json() if r.status_code == 200 and r.json()["status"] == "not_in_view" else None
-
-        pose = await wait_for(not_in_view)
+        pose = await pose_when(client, CARTON_EPC, "not_in_view", reading=(poller, [CARTON_EPC]))
         text = (await client.get("/metrics")).text
     assert pose["P"] is None
     (line,) = [ln for ln in text.splitlines() if ln.startswith("rfid_pose_rejected_blobs_total{")]

@@ -10,18 +10,17 @@ import sys
 from pathlib import Path
 
 import pytest
-from service_doubles import THESIS_EPC, build_test_app, catalogue, running, service_settings, wait_for
+from service_doubles import (
+    THESIS_EPC,
+    build_test_app,
+    catalogue,
+    pose_when,
+    running,
+    service_settings,
+)
 
 pytestmark = pytest.mark.timeout(90)
 ROOT = Path(__file__).resolve().parents[1]
-
-
-async def _status(client, epc, status):
-    async def seen():
-        r = await client.get(f"/pose/{epc}")
-        return r.json() if r.status_code == 200 and r.json()["status"] == status else None
-
-    return await wait_for(seen)
 
 
 async def test_uncertain_raised_and_cleared():
@@ -30,17 +29,17 @@ async def test_uncertain_raised_and_cleared():
     world.put(catalogue()[THESIS_EPC])
     async with running(app) as client:
         poller.push([THESIS_EPC])
-        pose = await _status(client, THESIS_EPC, "uncertain")
+        pose = await pose_when(client, THESIS_EPC, "uncertain")
         assert pose["P"] is not None and pose["R"] is not None
         assert pose["uncertainty"]["xy_95"] > 1e-6 and "exceeds the limit" in pose["detail"]
         orch = app.state.service.orchestrator
         orch.max_xy_95 = 10.0  # as if the view got better: the next re-pose is within the limit
         poller.push([THESIS_EPC])
-        pose = await _status(client, THESIS_EPC, "ok")
+        pose = await pose_when(client, THESIS_EPC, "ok")
         assert pose["detail"] is None and pose["uncertainty"]["xy_95"] < 10.0
         orch.max_xy_95 = 1e-6
         poller.push([THESIS_EPC])
-        await _status(client, THESIS_EPC, "uncertain")
+        await pose_when(client, THESIS_EPC, "uncertain")
         metrics = (await client.get("/metrics")).text
         assert 'status="uncertain"' in metrics
 
@@ -50,7 +49,7 @@ async def test_bounds_in_rest_and_poses_list_without_a_limit():
     world.put(catalogue()[THESIS_EPC])
     async with running(app) as client:
         poller.push([THESIS_EPC])
-        pose = await _status(client, THESIS_EPC, "ok")
+        pose = await pose_when(client, THESIS_EPC, "ok")
         u = pose["uncertainty"]
         assert 0 < u["xy_95"] < 2.0 and 0 < u["angle_95_deg"] < 2.0 and u["z_95"] == 0.0
         listed = (await client.get("/poses")).json()
