@@ -188,7 +188,6 @@ def test_a_pattern_merged_with_a_label_at_half_size_is_found_again_at_full_size(
     assert not matches(tagged, analyse_at_1x(scene)[2], k)  # what the half-size search alone gave
 
 
-
 def test_only_a_shape_a_slant_or_tilted_ends_send_a_half_size_blob_back_to_the_full_frame():
     # What a pattern merged at half size with a label or tape beside it is rejected or posed with; a
     # blob longer than a pattern's, or edge points off a rectangle, are no pattern at any size.
@@ -239,7 +238,6 @@ def test_other_faces_at_a_slant_are_never_reported():
             assert owner, f"a pattern posed where no up face is: side {det.side} at {det.image_px}"
             assert det.side == boxes[owner[0]].side_up
         assert_posed(scene, analysis)
-
 
 
 @pytest.mark.parametrize(("seed", "box"), [(1_300_007, 2), (1_300_289, 1), (1_300_440, 1)])

@@ -164,7 +164,6 @@ def test_a_rectangle_inferred_from_three_sides_widens_the_yaw_alone():
     assert pinhole_sigmas(seen)[2] == pinhole_sigmas(seen, c=replace(PINHOLE, one_end_angle=1.0))[2]
 
 
-
 def test_tilted_short_sides_widen_the_yaw_alone():
     whole = EdgeEvidence(
         (0.05,) * 4, (20,) * 4, (100.0, 10.0, 100.0, 10.0), (80.0, 22.0, 80.0, 22.0), 0, 60.0, 0.7, 1.6, 85.0
