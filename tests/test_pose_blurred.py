@@ -5,6 +5,7 @@ tests/shelf_render.py, the independent renderer."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -12,12 +13,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from shelf_render import Box, Look, Scene, fully_visible, shelf_scene
-from test_pose_shelf import analyse, analyse_at_1x, camera, matches
+from test_pose_shelf import VGA, _own_or_not_ok, analyse, analyse_at_1x, camera, matches
 
+from app.pose.assign import assign_by_dimensions
 from app.pose.blurred import (
-    MAX_CLOSE_PX,
+    MAX_DILATE_PX,
     InferredRectangle,
-    close_bounded,
+    dilate_bounded,
     fit_rectangle_one_short_side,
     paper_or_ink,
 )
@@ -90,6 +92,36 @@ def test_a_frame_the_blur_wiped_out_is_found_as_paper_and_ink():
         assert np.linalg.norm(fit.P - box.P) < 2.0
         assert rotation_angle_deg(fit.R, box.R) < 1.5
     assert len(analysis.detections) == 3
+
+
+def test_a_label_beside_a_blurred_pattern_stays_apart_and_the_pattern_is_posed():
+    # Each box's label a few millimetres beyond its pattern's end (shelf_render's corner label): under
+    # this blur the paper-or-ink blob of box 1's pattern took its label in too, when necks were
+    # filled by a closing, and no pass posed it.
+    boxes = [replace(b, label=True) for b in BOXES]
+    scene = Scene(camera(), boxes, harsh_look(2.0), seed=1)
+    _, _, analysis = analyse(scene)
+    dims = [Dims(*b.dims) for b in boxes]
+    for i, box in enumerate(boxes):
+        (det,) = matches(scene, analysis, i)
+        assert det.side == box.side_up
+        fit = fit_of(det, dims, i)
+        assert np.linalg.norm(fit.P - box.P) < 3.0
+        assert rotation_angle_deg(fit.R, box.R) < 1.5
+    assert len(analysis.detections) == 3
+
+
+def test_a_read_whose_cells_pitch_outruns_its_inferred_length_is_refused():
+    # A held-out harsh shelf of bench_uncertainty (seed 200377, 1x): box 2's side-6 pattern, its
+    # paper-or-ink blob holding the white cells and part of the ink, fitted a rectangle from its seen
+    # short side, the length inferred from the width, and the level read it a cell off, as side 4:
+    # box 2 was `ok` there, 32 mm off. The thin frame's blur only ever makes an inferred length too
+    # long; the cells' pitch put this pattern 11 % longer.
+    scene, dims, analysis = analyse_at_1x(shelf_scene(1_200_377, VGA, harsh=True))
+    assert scene.boxes[2].side_up == 6
+    assert all(d.side == 6 for d in matches(scene, analysis, 2, tol_px=12.8))
+    assert any("cells' pitch +11%" in r.reason for r in analysis.rejections)
+    _own_or_not_ok(scene, assign_by_dimensions(analysis.detections, dims), VGA)
 
 
 def test_a_black_end_without_an_edge_is_placed_from_the_other_short_side():
@@ -244,8 +276,9 @@ def test_a_blurred_pattern_is_centred_along_its_length_by_its_cells(seed, box):
 # twice the 0.3 px then taken off: its face measured 34-49 mm high, and with a sigma of some
 # 80 mm the surface (no box under it) scored best, so the box was snapped there, 101-117 mm below
 # its place. Now its height is measured within a few mm and, the surface and its own stack within a
-# sigma of each other, reported as measured.
-@pytest.mark.parametrize(("seed", "box"), [(1_900_059, 4), (1_900_584, 4), (1_900_254, 5)])
+# sigma of each other, reported as measured. (The first of them was 1_900_059 box 4, whose black end
+# shows 3 edge points since the paper-or-ink pass no longer closes paper to paper: not inferred.)
+@pytest.mark.parametrize(("seed", "box"), [(1_900_242, 5), (1_900_584, 4), (1_900_254, 5)])
 def test_a_stack_top_whose_length_the_blur_hid_is_not_dropped_to_the_surface(seed, box):
     dims, truth, det = _harsh_shelf_box(seed, box)
     assert det.side == truth.side_up and truth.support > 0
@@ -298,39 +331,47 @@ def _blots(shape: tuple[int, int], cell: int, seed: int) -> np.ndarray:
     return img
 
 
+def _exact_dilate(binary: np.ndarray, size: int) -> np.ndarray:
+    size = max(3, size | 1)
+    return cv2.dilate(binary, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
+
+
 @pytest.mark.parametrize("cell", [8, 20])
-def test_a_narrow_closing_is_the_exact_elliptical_closing(cell):
+def test_a_narrow_dilation_is_the_exact_elliptical_dilation(cell):
     binary = _blots((300, 400), cell, seed=cell)
     size = max(3, round(0.6 * cell) | 1)
-    assert size <= MAX_CLOSE_PX
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
-    exact = cv2.morphologyEx(binary, cv2.MORPH_CLOSE, kernel)
-    np.testing.assert_array_equal(close_bounded(binary, size), exact)
-
-
-def _exact_close(binary: np.ndarray, size: int) -> np.ndarray:
-    size = max(3, size | 1)
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
-    return cv2.morphologyEx(binary, cv2.MORPH_CLOSE, kernel)
+    assert size <= MAX_DILATE_PX
+    np.testing.assert_array_equal(dilate_bounded(binary, size), _exact_dilate(binary, size))
 
 
 @pytest.mark.parametrize("cell,shape", [(60, (700, 1100)), (130, (1301, 1999)), (200, (2000, 2600))])
-def test_a_wide_closing_runs_shrunk_and_lies_between_the_exact_ones_a_block_either_side(cell, shape):
-    # Big cells (a 16 Mpx frame of the thesis bench): the exact closing would cost size^2 a pixel.
+def test_a_wide_dilation_runs_shrunk_and_lies_between_the_exact_ones_a_block_either_side(cell, shape):
+    # Big cells (a 16 Mpx frame of the thesis bench): the exact dilation would cost size^2 a pixel.
     binary = _blots(shape, cell, seed=cell)
     size = round(0.6 * cell) | 1
-    assert size > MAX_CLOSE_PX
-    block = math.ceil(size / MAX_CLOSE_PX)
-    got = close_bounded(binary, size)
+    assert size > MAX_DILATE_PX
+    block = math.ceil(size / MAX_DILATE_PX)
+    got = dilate_bounded(binary, size)
     assert got.shape == binary.shape and got.dtype == np.uint8
-    assert np.all(got >= binary)  # a closing only adds
-    # A closing whose diameter is the asked one within two blocks either way, its outline within a
-    # block: it fills what the narrower exact closing fills, and nothing the wider one leaves open.
-    grow = np.ones((2 * block + 1, 2 * block + 1), np.uint8)
-    narrower = cv2.erode(_exact_close(binary, size - 2 * block), grow) | binary
-    wider = cv2.dilate(_exact_close(binary, size + 2 * block), grow)
-    assert np.count_nonzero(narrower & (1 - got)) <= 1e-4 * np.count_nonzero(narrower)
-    assert np.count_nonzero(got & (1 - wider)) == 0
-    # ... and it is no exact closing of some other size: it does fill the necks of this one.
-    filled = (_exact_close(binary, size) == 1) & (binary == 0)
-    assert got[filled].mean() > 0.9
+    assert np.all(got >= binary)  # a dilation only adds
+    # Within two blocks of the asked diameter either way: all that the narrower exact dilation
+    # sets, nothing beyond the wider one.
+    assert np.all(got >= _exact_dilate(binary, size - 4 * block))
+    assert np.all(got <= _exact_dilate(binary, size + 4 * block))
+    # ... and no exact dilation of some other size either: it does reach where this one reaches.
+    grown = (_exact_dilate(binary, size) == 1) & (binary == 0)
+    assert got[grown].mean() > 0.9
+
+
+def test_the_neck_between_paper_and_ink_is_filled_and_a_gap_between_two_papers_is_not():
+    # A blurred pattern's paper and ink with a gap of grey between them, a label's paper beyond a
+    # gap as wide: only the first is the pattern's own neck (a closing bridged both).
+    cell = 10
+    grey = np.full((200, 300), 120, np.uint8)
+    grey[100:115, 40:80] = 245  # the pattern's white part
+    grey[100:115, 83:120] = 25  # its ink, 3 px (0.3 cell) along from the paper
+    grey[92:97, 40:75] = 245  # a label's edge 3 px beside the paper
+    _, labels = cv2.connectedComponents(paper_or_ink(grey, cell))
+    pattern, ink, label = labels[107, 60], labels[107, 100], labels[94, 60]
+    assert pattern == ink != 0  # one blob across the neck
+    assert label not in (0, pattern)  # the label stays apart

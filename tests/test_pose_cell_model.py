@@ -245,10 +245,12 @@ def _near(scene: shelf_render.Scene, index: int, detections: list) -> list:
     return [d for d in detections if math.dist(d.image_px, uv) < 0.02 * 640]
 
 
-@pytest.mark.parametrize(("seed", "index"), [(1_910_337, 4), (1_911_321, 0), (1_900_561, 0)])
+@pytest.mark.parametrize(("seed", "index"), [(1_300_011, 1), (1_301_844, 2)])
 def test_harsh_shelf_misreads_of_the_top_as_the_left_are_rejected(seed: int, index: int) -> None:
-    """Harsh shelves (training seeds of bench_uncertainty, 1x supersampling) where every cell of a
-    top face's pattern (side 5) was decided and read as side 4: now not posed at all, and said why."""
+    """Harsh shelves (sweep seeds of bench_uncertainty, 1x supersampling) where every cell of a top
+    face's pattern (side 5) is decided and read as side 4: not posed from that blob, and said why.
+    (The first seeds, 1_910_337, 1_911_321 and 1_900_561, no longer make such a blob since the
+    paper-or-ink pass stopped closing paper to paper: test_pose_shelf keeps them for the outcome.)"""
     scene = shelf_render.shelf_scene(seed, (640, 480), harsh=True)
     analysis = analyse_frame(
         shelf_render.render(scene, supersample=1),
@@ -274,10 +276,11 @@ def test_a_cell_at_the_cardboard_s_grey_is_neither_ink_nor_paper() -> None:
     assert not _off_own_levels(classify_cells(s, (card + paper) / 2, paper - card), s)
 
 
-@pytest.mark.parametrize(("seed", "index"), [(1_300_395, 1), (1_301_961, 1)])
+@pytest.mark.parametrize(("seed", "index"), [(1_301_800, 1), (1_301_567, 2)])
 def test_harsh_shelf_cells_across_their_own_mid_level_are_rejected(seed: int, index: int) -> None:
-    """Harsh shelves (bench_uncertainty's sweep seeds 300000.., 1x) where the level decided every cell
-    and misread one, at the cardboard's grey: side 3 as 2, side 5 as 4. Now not posed, and said why."""
+    """Harsh shelves (bench_uncertainty's sweep seeds 300000.., 1x) where the level decides every cell
+    and misreads one, at the cardboard's grey: side 3 as 2, side 6 as 4. Not posed from that blob,
+    and said why. (The first seeds, 1_300_395 and 1_301_961, test_pose_shelf keeps for the outcome.)"""
     scene = shelf_render.shelf_scene(seed, (640, 480), harsh=True)
     analysis = analyse_frame(
         shelf_render.render(scene, supersample=1),

@@ -240,11 +240,12 @@ def test_other_faces_at_a_slant_are_never_reported():
         assert_posed(scene, analysis)
 
 
-@pytest.mark.parametrize(("seed", "box"), [(1_300_007, 2), (1_300_289, 1), (1_300_440, 1)])
+@pytest.mark.parametrize(("seed", "box"), [(1_300_007, 2), (1_300_289, 1), (1_300_022, 1)])
 def test_a_level_pattern_whose_short_sides_blur_tilts_is_posed(seed, box):
-    # Harsh shelves of bench_uncertainty (seeds 300007, 300289, 300440, 1x): a short side, a cell and
+    # Harsh shelves of bench_uncertainty (seeds 300007, 300289, 300022, 1x): a short side, a cell and
     # a half long, tilted past MAX_SKEW_DEG under heavy blur while the long sides stayed parallel, and
     # the pattern was rejected as a face at a slant. Its short sides do not point at the camera's foot.
+    # (300440, the third at first, is posed whole since necks are no longer closed paper to paper.)
     scene = shelf_scene(seed, VGA, harsh=True)
     tagged, dims, analysis = analyse_at_1x(scene)
     (det,) = matches(tagged, analysis, box)
@@ -414,7 +415,9 @@ def test_a_blob_whose_size_says_nothing_is_no_box_s_pattern():
     # floor, give or take 0.6 m, and so fitted box 0 on the surface within 3 sigmas: box 0 was `ok`
     # there, 58 mm from its place, on the wrong side. A fit 54 % off the standard's size at its height
     # is no fit (or, its size taken smaller by the blurred outline's mean shift, no fit at all).
-    scene, dims, analysis = analyse_at_1x(shelf_scene(1_300_847, VGA, harsh=True))
+    # That blob no longer forms since necks are not closed paper to paper (the seed is kept below for
+    # the outcome); on seed 500334 a blob at box 0's pattern is 32 % off at every fitting height.
+    scene, dims, analysis = analyse_at_1x(shelf_scene(1_500_334, VGA, harsh=True))
     _own_or_not_ok(scene, assign_by_dimensions(analysis.detections, dims), VGA)
     assert any("size off by" in r.reason or "size fits none" in r.reason for r in analysis.rejections)
     assert all(f.size_error <= 0.3 for d in analysis.detections for f in d.fits)
@@ -436,14 +439,16 @@ def test_a_distorted_outline_whose_own_fit_fails_names_no_box():
     assert own.side == scene.boxes[0].side_up and own.fits[0].dims_index == 0
 
 
-@pytest.mark.parametrize("seed", [1_500_206, 1_500_391, 1_200_002, 1_200_103])
+@pytest.mark.parametrize("seed", [1_300_218, 1_500_391, 1_200_002, 1_200_103])
 def test_a_label_read_through_an_inferred_rectangle_is_no_pattern(seed):
-    # Harsh shelves of bench_uncertainty (sweep seeds 500000.. and held-out 200000.., 1x): blobs on
-    # a shipping label, or over a label and a pattern whose own cells were unreadable, fitted a
+    # Harsh shelves of bench_uncertainty (sweep seeds 300000.., 500000.. and held-out 200000.., 1x):
+    # blobs on a shipping label, or over a label and a pattern whose own cells were unreadable, fitted a
     # rectangle from three sides (its length the standard's) and their samples were read as a side
     # by the level, weakly: posed where no box's pattern is, a candidate of ambiguous boxes, and at
-    # 500206 box 1 `ok` there (64 mm off, side 1 for side 4). The read's own layout fits those
-    # samples with ink as faint as a label's (0.8-1.3 of the edges' contrast; patterns 1.45 and more).
+    # 500206 box 1 `ok` there (64 mm off, side 1 for side 4; that blob no longer forms since necks are
+    # not closed paper to paper, and the seed is kept below for the outcome). The read's own layout
+    # fits those samples with ink as faint as a label's (0.8-1.3 of the edges' contrast; patterns 1.45
+    # and more).
     scene, dims, analysis = analyse_at_1x(shelf_scene(seed, VGA, harsh=True))
     _own_or_not_ok(scene, assign_by_dimensions(analysis.detections, dims), VGA)
     assert any("as faint as a label" in r.reason for r in analysis.rejections)
@@ -455,10 +460,31 @@ def test_a_label_s_barcode_inside_a_whole_outline_is_no_pattern():
     # read as side 6 by the level under blur; the read's own layout fits its ink at 0.67 of the edges'
     # paper-to-cardboard contrast, lighter than the cardboard (the standard's black ink: 0.95 and
     # more on black boxes, 1.29 and more on cardboard). It fitted box 2 on the surface, 500 px from
-    # box 2's own pattern.
-    scene, dims, analysis = analyse_at_1x(shelf_scene(1_700_853, VGA, harsh=True))
+    # box 2's own pattern. That outline no longer forms whole since necks are not closed paper to
+    # paper (the seed is kept below for the outcome); seed 300096 has one, read as side 4.
+    scene, dims, analysis = analyse_at_1x(shelf_scene(1_300_096, VGA, harsh=True))
     assert any(r.reason.endswith("as faint as a label's text") for r in analysis.rejections)
     _every_pattern_a_box_s_own(scene, analysis, VGA)
+    _own_or_not_ok(scene, assign_by_dimensions(analysis.detections, dims), VGA)
+
+
+# Harsh shelves (1x) whose blobs the tests above were first written on: a misread top (1910337,
+# 1911321, 1900561), a cell across its own mid-level (1300395, 1301961), a blob whose size says
+# nothing (1300847), a label through an inferred rectangle (1500206) or found whole (1700853), a
+# level pattern's short sides tilted (1300440). Since the paper-or-ink pass no longer closes paper to
+# paper those blobs do not form; every pattern posed is still a box's own, and no box is `ok` at
+# another's pattern.
+@pytest.mark.parametrize(
+    "seed",
+    [1_910_337, 1_911_321, 1_900_561, 1_300_395, 1_301_961, 1_300_847, 1_500_206, 1_700_853, 1_300_440],
+)
+def test_harsh_shelves_of_the_first_misreads_pose_only_their_boxes_own_patterns(seed):
+    scene, dims, analysis = analyse_at_1x(shelf_scene(seed, VGA, harsh=True))
+    # At a box whose up face is in view, on its side (a stack's lower boxes project near its top too).
+    shown = [i for i in range(len(scene.boxes)) if fully_visible(scene, i)]
+    for det in analysis.detections:
+        owners = [i for i in shown if any(d is det for d in matches(scene, analysis, i, 0.02 * VGA[0]))]
+        assert owners and all(scene.boxes[i].side_up == det.side for i in owners), det.image_px
     _own_or_not_ok(scene, assign_by_dimensions(analysis.detections, dims), VGA)
 
 

@@ -9,10 +9,14 @@ plain: a bright bar with dark blots in it, both far from the cardboard's grey.
 So this pass looks for *paper or ink*: pixels well above or well below the local cardboard level (the
 median over a window of several cells, which a pattern of 5.5 x 1.5 cells cannot dominate), each side
 by at least a fraction of its local range. The white parts and the black cells of one pattern are then
-one solid blob (no holes: the cells are part of it); a closing of about half a cell fills the narrow
-neck where the ink's blur meets the frame's. The blob only proposes a candidate: the grey-level edge
-fit, the cell read (bit 0 white, bit 4 black, a valid side) and the size on the plane judge it as
-they judge every other candidate, so a label or a shadow it proposes is rejected there.
+one solid blob (no holes: the cells are part of it). Where the ink's blur meets the frame's, a
+narrow neck of pixels is neither: it is filled where it lies within 0.3 cells of both paper and ink
+(`NECK_CELLS`). Not by a closing of paper and ink, which also bridged paper to paper: a label placed a few
+millimetres beside the pattern, or tape, merged with it into one blob of no pattern's shape (7 of the
+22 up faces missed on 60 harsh shelves, `benchmarks/diagnose_pose.py`). The blob only proposes a
+candidate: the grey-level edge fit, the cell read (bit 0 white, bit 4 black, a valid side) and the
+size on the plane judge it as they judge every other candidate, so a label or a shadow it proposes is
+rejected there.
 """
 
 from __future__ import annotations
@@ -31,20 +35,22 @@ from app.pose.vision import Candidate, VisionOptions
 BETA = 0.3  # fraction of the local range (median to max, or median to min) a pixel must clear
 FLOOR = 10.0  # ... and at least this many grey levels: noisy flat cardboard stays background
 WINDOW_CELLS = 5.0  # the window of the cardboard's level: the pattern covers a third of it at most
-CLOSE_CELLS = 0.6  # closing diameter, in cells: fills the neck between a black cell and the frame
+# A pixel within half this many cells of both paper and ink is the neck between them, and filled: a
+# gap up to 0.3 cells wide between the two is filled whole.
+NECK_CELLS = 0.6
 # A pattern's ink share (black cells over paper and ink) lies between 1 and 4 of 8.25 cells; blur and
 # the bounding box's cardboard widen that a little either way.
 MIN_INK = 0.08
 MAX_INK = 0.6
-MAX_CLOSE_PX = 15  # closings wider than this run on a shrunk image (`close_bounded`)
+MAX_DILATE_PX = 15  # dilations wider than this run on a shrunk image (`dilate_bounded`)
 _MAX_MEDIAN_KERNEL = 255  # OpenCV's limit for an 8-bit median filter
 
 
 def paper_or_ink(grey: np.ndarray, cell_px: float) -> np.ndarray:
-    """1 where a pixel is paper (well above the local cardboard level) or ink (well below it), after
-    a closing of `CLOSE_CELLS`; uint8, the size of `grey`. Local statistics on an image downsampled to
-    about a third of a cell per pixel, as in `app.pose.isolate.local_binary`, so the cost stays linear
-    in the pixels."""
+    """1 where a pixel is paper (well above the local cardboard level) or ink (well below it), the
+    necks between the two filled (`NECK_CELLS`); uint8, the size of `grey`. Local statistics on an
+    image downsampled to about a third of a cell per pixel, as in `app.pose.isolate.local_binary`, so
+    the cost stays linear in the pixels."""
     return _paper_and_ink(grey, cell_px)[0]
 
 
@@ -78,7 +84,7 @@ def blurred_candidates(
 
 
 def _paper_and_ink(grey: np.ndarray, cell_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(paper or ink, closed; paper; ink), uint8 0/1 each."""
+    """(paper or ink, necks filled; paper; ink), uint8 0/1 each."""
     h, w = grey.shape[:2]
     down = max(1, int(cell_px / 3))
     small = (
@@ -99,32 +105,30 @@ def _paper_and_ink(grey: np.ndarray, cell_px: float) -> tuple[np.ndarray, np.nda
     g = cv2.GaussianBlur(grey, (3, 3), 0.8).astype(np.float32)
     paper = (g > above).view(np.uint8)
     ink = (g < below).view(np.uint8)
-    size = max(3, round(CLOSE_CELLS * cell_px) | 1)
-    return close_bounded(paper | ink, size), paper, ink
+    size = max(3, round(NECK_CELLS * cell_px) | 1)
+    neck = cv2.bitwise_and(dilate_bounded(paper, size), dilate_bounded(ink, size))
+    return paper | ink | neck, paper, ink
 
 
-def close_bounded(binary: np.ndarray, size: int) -> np.ndarray:
-    """A closing of a 0/1 image by a disc `size` px across, at a cost linear in its pixels whatever
+def dilate_bounded(binary: np.ndarray, size: int) -> np.ndarray:
+    """A dilation of a 0/1 image by a disc `size` px across, at a cost linear in its pixels whatever
     the size: an elliptical kernel costs about size² per pixel (seconds on a 16 Mpx frame whose cells
-    are 100 px), so past MAX_CLOSE_PX the closing runs on the image shrunk by a whole factor (a pixel
-    set where most of its block is) and is brought back with the original pixels kept. Its outline
-    is then a block coarser than the exact closing's, a few hundredths of a cell: the blob only
-    proposes a candidate, whose edges the grey-level fit measures."""
-    if size <= MAX_CLOSE_PX:
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
-        return cv2.morphologyEx(binary, cv2.MORPH_CLOSE, kernel)
+    are 100 px), so past MAX_DILATE_PX it runs on the image shrunk by a whole factor (a block set where
+    any of its pixels is) and is brought back to full size. Its outline is then a block coarser than
+    the exact dilation's, a few hundredths of a cell: the blob only proposes a candidate, whose edges
+    the grey-level fit measures."""
+    if size <= MAX_DILATE_PX:
+        return cv2.dilate(binary, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
     h, w = binary.shape[:2]
-    f = math.ceil(size / MAX_CLOSE_PX)
+    f = math.ceil(size / MAX_DILATE_PX)
     # Whole blocks (the frame padded with background to a multiple of f), so the shrunk image's
     # pixels lie exactly on blocks of the frame's and come back to them.
     hp, wp = -(-h // f) * f, -(-w // f) * f
     padded = cv2.copyMakeBorder(binary, 0, hp - h, 0, wp - w, cv2.BORDER_CONSTANT, value=0)
-    # INTER_AREA of 0/1 rounds each block's mean: set where about half of the block or more is.
-    small = cv2.resize(padded, (wp // f, hp // f), interpolation=cv2.INTER_AREA)
+    small = np.ascontiguousarray(padded.reshape(hp // f, f, wp // f, f).max(axis=(1, 3)))
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (max(3, round(size / f) | 1),) * 2)
-    closed = cv2.morphologyEx(small, cv2.MORPH_CLOSE, kernel)
-    full = cv2.resize(closed, (wp, hp), interpolation=cv2.INTER_NEAREST)[:h, :w]
-    return cv2.bitwise_or(full, binary)
+    grown = cv2.dilate(small, kernel)
+    return np.ascontiguousarray(cv2.resize(grown, (wp, hp), interpolation=cv2.INTER_NEAREST)[:h, :w])
 
 
 @dataclass

@@ -93,6 +93,13 @@ MAX_SIZE_ERROR = 0.2
 # loosely that a support 3 sigmas off still explains it (a blob a few pixels wide whose length is
 # inferred from its width) says nothing of which box it is, yet would fit every one on the surface.
 MAX_SNAPPED_SIZE_ERROR = 1.5 * MAX_SIZE_ERROR
+# A rectangle inferred from its width (`app.pose.blurred`) is too long, never too short: the thin
+# frame's blur widens the width it is inferred from. So its cells' pitch puts the pattern shorter
+# (harsh shelves, bench_uncertainty seeds 800000-802999 and 200000-200749: -17 % to +1.3 % on 1,235
+# right poses); a pitch longer by this much means the steps between the cells are not where the read
+# puts them: a blob holding part of its pattern's ink, read a cell off (+10.7 % at seed 200377, side
+# 6 read as 4).
+MAX_PITCH_OVER_INFERRED = 0.05
 # Opposite sides of a pattern on a level face are parallel on its plane to a fraction of a degree;
 # a vertical face's pattern back-projected onto a level plane converges toward the camera's foot point.
 MAX_SKEW_DEG = 7.0
@@ -519,6 +526,12 @@ def _pose_pinhole(
         pitch = cell_pitch(
             window, rect, calibration, _FIT_PLANE_Z, bits, reversed_, edges.blur_px, pattern_px
         )
+        if pitch is not None and inferred and pitch.length > (1 + MAX_PITCH_OVER_INFERRED) * rect.length:
+            why = (
+                f"side {side}: its cells' pitch {pitch.length / rect.length - 1:+.0%} on a length inferred"
+                " from the width (its cells are not where the read puts them)"
+            )
+            return Refusal(Unposed.CELLS, why)
     fits: list[Fit] | str
     if cam_z is None or supports is None:
         fits = _fits_on_surface(rect, edges, calibration, dims_list, side, roll, pattern_px)
