@@ -11,12 +11,12 @@ median over a window of several cells, which a pattern of 5.5 x 1.5 cells cannot
 by at least a fraction of its local range. The white parts and the black cells of one pattern are then
 one solid blob (no holes: the cells are part of it). Where the ink's blur meets the frame's, a
 narrow neck of pixels is neither: it is filled where it lies within 0.3 cells of both paper and ink
-(`NECK_CELLS`). Not by a closing of paper and ink, which also bridged paper to paper: a label placed a few
-millimetres beside the pattern, or tape, merged with it into one blob of no pattern's shape (7 of the
-22 up faces missed on 60 harsh shelves, `benchmarks/diagnose_pose.py`). The blob only proposes a
-candidate: the grey-level edge fit, the cell read (bit 0 white, bit 4 black, a valid side) and the
-size on the plane judge it as they judge every other candidate, so a label or a shadow it proposes is
-rejected there.
+(`NECK_CELLS`). Not by a closing of paper and ink, which also bridged paper to paper: a label placed
+a few millimetres beside the pattern, or tape, merged with it into one blob of no pattern's shape (7
+of the 22 up faces missed on 60 harsh shelves, `benchmarks/diagnose_pose.py`). The blob only
+proposes a candidate: the grey-level edge fit, the cell read (bit 0 white, bit 4 black, a valid
+side) and the size on the plane judge it as they judge every other candidate, so a label or a shadow
+it proposes is rejected there.
 """
 
 from __future__ import annotations
