@@ -54,6 +54,12 @@ PINHOLE_FITTED = (
     "size_angle",
     "cells_along",
 )
+# The yaw's widenings fitted apart (`fit_apart`), each with the poses it applies to (the attribute of
+# `Pinhole` that marks them) and their label in the report.
+PINHOLE_APART = {
+    "one_end_angle": ("one_end", "(three sides)"),  # rectangles inferred from three sides
+    "tilted_end_angle": ("tilted", "(tilted ends)"),  # short sides tilted by a blurred end or a label
+}
 THESIS_FITTED = (
     "perspective_scale",
     "perspective_rel",
@@ -291,7 +297,7 @@ def fit_apart(model: Pinhole, c: U.PinholeConstants, name: str) -> float:
     or a label tilted): the factor that puts 95 % of their yaw errors inside their bound (the 95th
     percentile of error / bound among them, the other constants as fitted), never below 1. Fitted
     apart: they are a few per cent of a set, which the per-set objective cannot see."""
-    k = {"one_end_angle": model.one_end, "tilted_end_angle": model.tilted}[name]
+    k = getattr(model, PINHOLE_APART[name][0])
     if k.sum() < 20:
         return float(getattr(c, name))
     _, ab = model.bounds(replace(c, **{name: 1.0}))
@@ -308,8 +314,7 @@ def report(model, c, label: str) -> None:
             f"{100 * np.mean(model.angle[k] <= ab[k]):5.1f} % "
             f"sharp {np.median(ab[k]) / np.median(model.angle[k]):5.2f}"
         )
-    # the pinhole method's rectangles inferred from three sides, and those with tilted short sides
-    for what, attr in (("(three sides)", "one_end"), ("(tilted ends)", "tilted")):
+    for attr, what in PINHOLE_APART.values():  # the pinhole method's poses of the widenings
         k = getattr(model, attr, None)
         if k is not None and k.any():
             print(
@@ -385,10 +390,10 @@ def main() -> None:
     values: dict[str, float] = {}
     if "pinhole" in methods and pin.rows:
         cp = fit(pin, U.PINHOLE, PINHOLE_FITTED, args.lam, args.under, args.starts, args.seed)
-        for name in ("one_end_angle", "tilted_end_angle"):
+        for name in PINHOLE_APART:
             cp = replace(cp, **{name: fit_apart(pin, cp, name)})
         report(pin, cp, "pinhole")
-        kept = (*PINHOLE_FITTED, "one_end_angle", "tilted_end_angle")
+        kept = (*PINHOLE_FITTED, *PINHOLE_APART)
         values = {f.name: getattr(cp, f.name) for f in fields(cp) if f.name in kept}
         print("  PinholeConstants:", {k: round(v, 5) for k, v in values.items()})
     tvalues: dict[str, float] = {}
