@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from app.pose import assign
-from app.pose.assign import assign_by_dimensions, stacks, stacks_under
+from app.pose.assign import assign_by_dimensions
 from app.pose.dims import Dims
 from app.pose.estimate import DEPTH_PENALTY, FIT_MARGIN, Detection, Fit
 from app.pose.pattern import up_height
@@ -145,33 +145,12 @@ def test_a_measured_height_near_a_stack_hides_the_boxes_of_that_stack():
 
 
 def test_a_support_only_one_box_stacked_on_itself_would_make_is_no_reading():
-    # TOP at twice the base's height: feasible_supports lists it (a stack of two of the other boxes,
-    # the base counted twice), but there is one base; with two bases it is a reading.
+    # TOP at twice the base's height, as a fit made by hand (the pose core lists no such support:
+    # app.pose.stacks): there is one base; with two bases it is a reading.
     boxes = [BASE, TOP]
     p = det(fit(boxes, 0, 0.0), fit(boxes, 1, 0.0, 2 * BASE.height))
     base, top = assign_by_dimensions([p], boxes)
     assert base.status == "ok" and top.status == "not_in_view"
-    assert stacks_under(boxes, 1, 2 * BASE.height) == []
-    assert stacks_under([BASE, BASE, TOP], 2, 2 * BASE.height) == [{0: 2}]
-
-
-def test_stacks_lists_every_pile_of_one_or_two_other_boxes():
-    a, b = Dims(300.0, 200.0, 100.0), Dims(150.0, 120.0, 80.0)
-    piles = stacks([a, b, b], 0)
-    assert (80.0, {1: 1}) in piles and (160.0, {1: 2}) in piles and (270.0, {1: 2}) in piles
-    assert all(under.get(0, 0) == 0 for _, under in piles)  # not on itself
-    assert len(piles) == 3 + 6  # one b on any of 3 faces; two b's: 6 pairs of faces
-    assert stacks([a], 0) == []
-
-
-def test_stacks_under_lists_each_way_the_other_boxes_make_a_support():
-    a, b, c = Dims(300.0, 200.0, 100.0), Dims(150.0, 120.0, 80.0), Dims(180.0, 120.0, 70.0)
-    boxes = [a, b, c]
-    assert stacks_under(boxes, 0, 120.0) == [{1: 1}, {2: 1}]  # b or c on its 120 mm edge
-    assert stacks_under(boxes, 0, 150.0) == [{1: 1}, {1: 1, 2: 1}]  # b on its end, or b (80) + c (70)
-    assert stacks_under(boxes, 1, 170.0) == [{0: 1, 2: 1}]  # a (100) under c (70)
-    assert stacks_under(boxes, 0, 99.0) == []
-    assert stacks_under(boxes, 0, 0.0) == []
 
 
 def test_equal_boxes_stay_ambiguous_with_the_same_candidates():

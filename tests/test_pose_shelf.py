@@ -20,7 +20,7 @@ from app.pose import estimate
 from app.pose.assign import assign_by_dimensions, possible_sizes
 from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
-from app.pose.estimate import Detection, Fit, Unposed, _blob_aspect, analyse_frame, feasible_supports
+from app.pose.estimate import Detection, Fit, Unposed, _blob_aspect, analyse_frame
 from app.pose.isolate import MAX_TRACED
 from app.pose.rotation import rotation_angle_deg
 from app.shelf_policy import ShelfPolicy
@@ -496,6 +496,16 @@ def _every_pattern_a_box_s_own(scene: Scene, analysis, size: tuple[int, int]) ->
         assert mine and all(scene.boxes[i].side_up == d.side for i in mine), d.image_px
 
 
+def test_a_box_s_whole_face_is_no_pattern_of_another_box_on_a_pile_of_one_box_twice():
+    # A harsh shelf (seed 700723, 1x): box 0's whole up face, light cardboard on the dark shelf,
+    # outlined as a pattern, its own pattern's cells and the shaded cardboard read as side 6; its size
+    # put it 542 mm up as box 1's face, on box 0 stood on its end twice, where one box 0 is given.
+    # Box 0's own pattern inside it went unposed, and box 0 had that misread as its candidate.
+    scene, _, analysis = analyse_at_1x(shelf_scene(700_723, VGA, harsh=True))
+    _every_pattern_a_box_s_own(scene, analysis, VGA)
+    assert [d.side for d in matches(scene, analysis, 0, 0.02 * VGA[0])] == [scene.boxes[0].side_up]
+
+
 def test_edge_points_far_off_their_rectangle_are_no_pattern():
     # A 1920x1080 shelf of bench_uncertainty's sweep (seed 600312, 1x): a blob on a tall box's faces
     # was read as side 4 and fitted box 1 on the surface with its edge points 9.9 px RMS off the
@@ -695,14 +705,6 @@ def test_a_box_on_an_untagged_tray_is_measured_or_its_snap_bounded(seed, box, su
     assert float(np.hypot(*(fit.P[:2] - own.P[:2]))) <= fit.uncertainty.xy_95
     if support == "measured":
         assert abs(float(fit.P[2] - own.P[2])) < 2.0 and fit.uncertainty.z_95 < 10.0
-
-
-def test_feasible_supports_are_stacks_of_the_other_boxes():
-    a, b = Dims(300.0, 200.0, 100.0), Dims(150.0, 120.0, 80.0)
-    sup = dict(feasible_supports([a, b, b], 0))
-    assert sup[0.0] == 0 and sup[80.0] == 1 and sup[160.0] == 2 and sup[150.0 + 120.0] == 2
-    assert 100.0 not in sup  # a box is not its own support
-    assert dict(feasible_supports([a], 0)) == {0.0: 0}
 
 
 # --- assignment by dimensions ----------------------------------------------------------------------

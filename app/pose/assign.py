@@ -39,8 +39,9 @@ from datetime import datetime
 
 from app.models import Pose
 from app.pose.dims import Dims
-from app.pose.estimate import DEPTH_PENALTY, MAX_STACK, SUPPORT_SIGMAS, Detection, Fit, split_direction
+from app.pose.estimate import DEPTH_PENALTY, SUPPORT_SIGMAS, Detection, Fit, split_direction
 from app.pose.pattern import up_height
+from app.pose.stacks import group_of, stacks, stacks_at
 
 # Readings are enumerated pattern by pattern; past this many steps (dozens of boxes and patterns with
 # many fits each: a hostile upload, never a shelf) every box a pattern fits is called ambiguous.
@@ -73,57 +74,6 @@ class Assignment:
     choice: Choice | None = None  # status ok
     candidates: list[Choice] = field(default_factory=list)  # status ambiguous
     detail: str | None = None
-
-
-def group_of(dims_list: Sequence[Dims]) -> list[int]:
-    """For each box, the index of the first box with the same dimensions."""
-    return [next(j for j in range(i + 1) if dims_list[j] == dims_list[i]) for i in range(len(dims_list))]
-
-
-def stacks(
-    dims_list: Sequence[Dims], box: int, max_stack: int = MAX_STACK
-) -> list[tuple[float, dict[int, int]]]:
-    """(Z of the top, boxes under by group of `group_of`) of every stack that box `box` may stand on:
-    one to `max_stack` given boxes other than `box` itself, each on any of its faces, each way once."""
-    groups = group_of(dims_list)
-    free: dict[int, int] = {}
-    for j, g in enumerate(groups):
-        if j != box:
-            free[g] = free.get(g, 0) + 1
-    heights = {g: sorted({dims_list[g].length, dims_list[g].width, dims_list[g].height}) for g in free}
-    found: dict[tuple[float, tuple[tuple[int, int], ...]], None] = {}
-
-    def walk(z: float, first: int, used: dict[int, int], depth: int) -> None:
-        if depth:
-            found[(round(z, 6), tuple(sorted(used.items())))] = None
-        if depth == max_stack:
-            return
-        for g in sorted(free):
-            if g < first or used.get(g, 0) >= free[g]:
-                continue
-            used[g] = used.get(g, 0) + 1
-            for h in heights[g]:
-                walk(z + h, g, used, depth + 1)
-            used[g] -= 1
-            if not used[g]:
-                del used[g]
-
-    walk(0.0, 0, {}, 0)
-    return [(z, dict(under)) for z, under in sorted(found)]
-
-
-def stacks_under(
-    dims_list: Sequence[Dims], box: int, support: float, max_stack: int = MAX_STACK
-) -> list[dict[int, int]]:
-    """Each way (group -> boxes) the given boxes may stand under box `box` when it rests at Z =
-    `support` (see `stacks`)."""
-    return _at(stacks(dims_list, box, max_stack), support)
-
-
-def _at(tops: Sequence[tuple[float, dict[int, int]]], support: float) -> list[dict[int, int]]:
-    """The stacks of `tops` (as `stacks` lists them) whose top is at Z = `support`."""
-    tol = 1e-6 * max(1.0, abs(support))
-    return [under for z, under in tops if abs(z - support) <= tol]
 
 
 def fit_cost(fit: Fit, side: int, dims: Dims, depth: int) -> float:
@@ -184,7 +134,7 @@ def _options(
             if fit.support_kind in ("stack", "measured") and fit.dims_index not in tops:
                 tops[fit.dims_index] = stacks(dims_list, fit.dims_index)
             if fit.support_kind == "stack":
-                for under in _at(tops[fit.dims_index], fit.support):
+                for under in stacks_at(tops[fit.dims_index], fit.support):
                     opts.append(_Option(g, choice, under, fit_cost(fit, det.side, dims, sum(under.values()))))
                 if fit.z_measured is not None and fit.z_sigma:
                     # The other stacks within the size's tolerance too: the pose core snapped to the

@@ -60,6 +60,7 @@ from app.pose.pattern import (
     up_height,
 )
 from app.pose.rotation import euler_xyz, euler_zyz, quaternion, rotation_for
+from app.pose.stacks import feasible_supports
 from app.pose.uncertainty import (
     NOT_GIVEN_SIGMAS,
     SupportList,
@@ -166,7 +167,6 @@ STRETCH_DOUBT = 0.28  # the size's relative sigma per unit of aspect error, on a
 STRETCH_PER_ASPECT = 0.3
 DEPTH_PENALTY = 2.0  # a fit's score: its distance in standard uncertainties, plus this per box under it
 FIT_MARGIN = 1.0  # fits scoring more than this above the best one are listed as `unlikely`
-MAX_STACK = 2  # boxes under a box, at most, when feasible supports are enumerated
 # A height above the surface (a stack snap, or a height neither the surface nor a stack explains,
 # reported as measured) is taken from a clean outline only: a label, tape or glare merged into a
 # blurred frame stretches one side (aspect error) or tilts one (skew), and the size then puts the
@@ -1168,27 +1168,6 @@ def _pose_thesis(
 
 
 # --- entry points -----------------------------------------------------------------------------------
-
-
-def feasible_supports(
-    dims_list: Sequence[Dims], index: int, max_stack: int = MAX_STACK
-) -> list[tuple[float, int]]:
-    """(Z, boxes under) of every face box `index` may rest on: the surface, or the top of a stack of up
-    to `max_stack` of the other given boxes, each standing on any of its faces (SPEC §12)."""
-    others = [d for j, d in enumerate(dims_list) if j != index]
-    found: dict[float, int] = {0.0: 0}
-    level: dict[float, int] = {0.0: 0}
-    for depth in range(1, max_stack + 1):
-        nxt: dict[float, int] = {}
-        for z in level:
-            for d in others:
-                for h in {d.length, d.width, d.height}:
-                    key = round(z + h, 6)
-                    if key not in found and key not in nxt:
-                        nxt[key] = depth
-        found.update(nxt)
-        level = nxt
-    return sorted(found.items())
 
 
 @functools.lru_cache(maxsize=256)

@@ -1,0 +1,74 @@
+"""The stacks a box may stand on (SPEC §12): piles of one or two of the other given boxes.
+
+Pure. A box is one entry of the given list: boxes of one SKU are several entries, so they may stack on
+each other, but no box stands on itself or appears twice in one pile.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections import Counter
+from collections.abc import Iterator, Sequence
+
+from app.pose.dims import Dims
+
+MAX_STACK = 2  # boxes under a box, at most
+
+
+def group_of(dims_list: Sequence[Dims]) -> list[int]:
+    """For each box, the index of the first box with the same dimensions."""
+    return [next(j for j in range(i + 1) if dims_list[j] == dims_list[i]) for i in range(len(dims_list))]
+
+
+def _piles(
+    dims_list: Sequence[Dims], box: int, max_stack: int
+) -> Iterator[tuple[tuple[int, ...], list[list[float]]]]:
+    """Each pile of one to `max_stack` given boxes other than `box` (their groups of `group_of`, in
+    order, a group no more often than it is given), with the heights each box may stand at."""
+    free = Counter(g for j, g in enumerate(group_of(dims_list)) if j != box)
+    heights = {g: sorted({dims_list[g].length, dims_list[g].width, dims_list[g].height}) for g in free}
+    for depth in range(1, max_stack + 1):
+        for pile in itertools.combinations_with_replacement(sorted(free), depth):
+            if all(pile.count(g) <= free[g] for g in set(pile)):
+                yield pile, [heights[g] for g in pile]
+
+
+def stacks(
+    dims_list: Sequence[Dims], box: int, max_stack: int = MAX_STACK
+) -> list[tuple[float, dict[int, int]]]:
+    """(Z of the top, boxes under by group of `group_of`) of every stack that box `box` may stand on:
+    one to `max_stack` given boxes other than `box` itself, each on any of its faces, each way once."""
+    found: set[tuple[float, tuple[tuple[int, int], ...]]] = set()
+    for pile, heights in _piles(dims_list, box, max_stack):
+        under = tuple(sorted(Counter(pile).items()))
+        for faces in itertools.product(*heights):
+            found.add((round(sum(faces), 6), under))
+    return [(z, dict(under)) for z, under in sorted(found)]
+
+
+def feasible_supports(
+    dims_list: Sequence[Dims], index: int, max_stack: int = MAX_STACK
+) -> list[tuple[float, int]]:
+    """(Z, fewest boxes under) of every face box `index` may rest on: the surface, or the top of one
+    of its `stacks`. Each box once: a support that needed one box twice or under itself (listed
+    until 2026-12-24) made a box's face, whole in the image, read as another box's pattern high up
+    (harsh shelf 700723: a 271 mm box on its end, twice, under a 248 mm one)."""
+    found: dict[float, int] = {0.0: 0}
+    for pile, heights in _piles(dims_list, index, max_stack):
+        for faces in itertools.product(*heights):
+            found.setdefault(round(sum(faces), 6), len(pile))  # piles come fewest boxes first
+    return sorted(found.items())
+
+
+def stacks_under(
+    dims_list: Sequence[Dims], box: int, support: float, max_stack: int = MAX_STACK
+) -> list[dict[int, int]]:
+    """Each way (group -> boxes) the given boxes may stand under box `box` when it rests at Z =
+    `support` (see `stacks`)."""
+    return stacks_at(stacks(dims_list, box, max_stack), support)
+
+
+def stacks_at(tops: Sequence[tuple[float, dict[int, int]]], support: float) -> list[dict[int, int]]:
+    """The stacks of `tops` (as `stacks` lists them) whose top is at Z = `support`."""
+    tol = 1e-6 * max(1.0, abs(support))
+    return [under for z, under in tops if abs(z - support) <= tol]
