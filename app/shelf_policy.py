@@ -208,10 +208,11 @@ class ShelfPolicy:
         patterns: Sequence[PatternLike],
         sizes: Sequence[set[int]] | None = None,
     ) -> dict[str, Decision]:
-        """One decision per present EPC whose size is in `dims_list` (the list the frame was analysed
-        with; each pattern's `dims_index` points into it). `sizes`, per pattern, the sizes (indices
-        into `dims_list`) the frame's readings allow it to be (`app.pose.assign.possible_sizes`;
-        default: its `dims_index` alone): a pattern of two present sizes is a candidate of both and
+        """One decision per present EPC whose size is in `dims_list` (one entry per size, as
+        `dims_list()` gives them). `sizes`, per pattern, the sizes (indices into `dims_list`) the
+        frame's readings allow it to be (`app.pose.assign.possible_sizes`, of a frame analysed for
+        each box: `app.pose.assign.boxes_of_sizes`; default: its `dims_index` alone, where the frame
+        was analysed for `dims_list` itself): a pattern of two present sizes is a candidate of both and
         no rule gives it to either (the covered base of a stack fits its top box's pattern too).
         Updates the tracks of the EPCs posed."""
         keys = [size_key(d) for d in dims_list]

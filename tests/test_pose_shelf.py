@@ -17,7 +17,7 @@ import pytest
 from shelf_render import Box, Camera, Look, Scene, fully_visible, plinth, render, shelf_scene
 
 from app.pose import estimate
-from app.pose.assign import assign_by_dimensions, possible_sizes
+from app.pose.assign import assign_by_dimensions, boxes_of_sizes, possible_sizes
 from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
 from app.pose.estimate import Detection, Fit, Unposed, _blob_aspect, analyse_frame
@@ -568,9 +568,9 @@ def test_the_hidden_base_of_a_stack_is_not_given_the_top_box_s_pattern():
 
 
 def test_the_shelf_policy_does_not_give_a_hidden_base_its_top_box_s_pattern():
-    # The scene of the test above, as the service sees it: three tagged boxes present, the frame
-    # analysed for their sizes (one entry per size, as ShelfPolicy.dims_list gives them), the sizes
-    # each pattern may be by the frame's readings, then ShelfPolicy.decide. The base's up face is
+    # The scene of the test above, as the service sees it: three tagged boxes present, their sizes
+    # (ShelfPolicy.dims_list) and how many of each, the frame analysed for each box, the sizes each
+    # pattern may be by the frame's readings, then ShelfPolicy.decide. The base's up face is
     # covered, so no pattern is its own.
     scene = hidden_base_scene()
     epcs = ("BASE", "TOP", "OTHER")
@@ -584,8 +584,9 @@ def test_the_shelf_policy_does_not_give_a_hidden_base_its_top_box_s_pattern():
 
     policy = present()
     dims_list = policy.dims_list()
-    _, _, analysis = analyse(scene, dims_list)
-    sizes = possible_sizes(analysis.detections, dims_list, policy.size_counts(dims_list))
+    boxes, size_of_box = boxes_of_sizes(dims_list, policy.size_counts(dims_list))
+    _, _, analysis = analyse(scene, boxes)
+    sizes = possible_sizes(analysis.detections, boxes, size_of_box)
     decisions = policy.decide(dims_list, analysis.detections, sizes)
     # The top box's pattern may be either box's: a candidate of both, posed for neither.
     (det,) = matches(scene, analysis, 1)
@@ -595,6 +596,30 @@ def test_the_shelf_policy_does_not_give_a_hidden_base_its_top_box_s_pattern():
     assert "another present size" in (decisions["BASE"].detail or "")
     # Without the readings (each pattern its likeliest box alone), the base took it.
     assert present().decide(dims_list, analysis.detections)["BASE"].kind == "pose"
+
+
+def test_the_shelf_policy_has_both_patterns_of_two_boxes_of_one_size_posed():
+    # A clean shelf of two boxes of one SKU (seed 51190, 1x). The service analysed its frames for one
+    # entry per size, so the pose core looked for one pattern of that size: the first pass posed one
+    # and the search stopped, and both EPCs were `ambiguous` with that one pattern as their only
+    # candidate (on 300 shelves of seeds 51000.., 1,014 of 1,021 own patterns posed that way, 965 of
+    # 983 harsh). The frame is analysed for each box now (boxes_of_sizes).
+    scene = shelf_scene(51_190, VGA)
+    policy = ShelfPolicy()
+    for i, box in enumerate(scene.boxes):
+        policy.arrived(f"E{i}", 1)
+        policy.set_dims(f"E{i}", Dims(*box.dims))
+    dims_list = policy.dims_list()
+    assert len(dims_list) == 1 and policy.size_counts(dims_list) == [2]
+    boxes, size_of_box = boxes_of_sizes(dims_list, policy.size_counts(dims_list))
+    assert boxes == dims_list * 2 and size_of_box == [0, 0]
+    image = render(scene, supersample=1)
+    analysis = analyse_frame(image, calibration_from_dict(scene.camera.calibration_doc()), boxes)
+    for i in range(2):
+        assert [d.side for d in matches(scene, analysis, i)] == [scene.boxes[i].side_up]
+    sizes = possible_sizes(analysis.detections, boxes, size_of_box)
+    decisions = policy.decide(dims_list, analysis.detections, sizes)
+    assert {(d.kind, d.candidates) for d in decisions.values()} == {("ambiguous", (0, 1))}
 
 
 # --- stacks ----------------------------------------------------------------------------------------

@@ -354,31 +354,30 @@ def box_poses(
     return out
 
 
-def possible_sizes(
-    detections: Sequence[Detection], sizes: Sequence[Dims], counts: Sequence[int]
-) -> list[set[int]]:
-    """Per detection, the sizes (indices into `sizes`, one entry per size, as the frame was analysed
-    with them) whose boxes it may be by the frame's readings, with `counts[j]` boxes of size `j` in
-    the field: each size whose box `assign_by_dimensions` makes `ok` at it or lists it as a
-    candidate of. For the service's shelf policy, which groups its EPCs by size: a detection listed
-    for two sizes is neither one's by dimensions alone (the covered base of a stack, say)."""
-    first: dict[int, int] = {}  # size -> its first box in the list of boxes
+def boxes_of_sizes(sizes: Sequence[Dims], counts: Sequence[int]) -> tuple[list[Dims], list[int]]:
+    """One entry per box, size `j` repeated `counts[j]` times in order, and each box's size: the boxes
+    a frame is analysed for where boxes are counted by size (the service's shelf policy). The pose
+    core needs each box: it looks for as many patterns of a size as there are boxes of it, and a
+    stack of two boxes of one size is feasible only where two are given."""
     boxes: list[Dims] = []
     size_of_box: list[int] = []
     for j, (dims, n) in enumerate(zip(sizes, counts, strict=True)):
-        if n > 0:
-            first[j] = len(boxes)
         boxes += [dims] * n
         size_of_box += [j] * n
-    remapped = [
-        replace(
-            det, fits=[replace(f, dims_index=first[f.dims_index]) for f in det.fits if f.dims_index in first]
-        )
-        for det in detections
-    ]
-    index = {id(det): k for k, det in enumerate(remapped)}
+    return boxes, size_of_box
+
+
+def possible_sizes(
+    detections: Sequence[Detection], boxes: Sequence[Dims], size_of_box: Sequence[int]
+) -> list[set[int]]:
+    """Per detection (of a frame analysed for `boxes`, as `boxes_of_sizes` lists them), the sizes
+    (`size_of_box`) whose boxes it may be by the frame's readings: each size whose box
+    `assign_by_dimensions` makes `ok` at it or lists it as a candidate of. For the service's shelf
+    policy, which groups its EPCs by size: a detection listed for two sizes is neither one's by
+    dimensions alone (the covered base of a stack, say)."""
+    index = {id(det): k for k, det in enumerate(detections)}
     out: list[set[int]] = [set() for _ in detections]
-    for b, a in enumerate(assign_by_dimensions(remapped, boxes)):
+    for b, a in enumerate(assign_by_dimensions(detections, boxes)):
         for c in [a.choice] if a.choice is not None else a.candidates:
             out[index[id(c.detection)]].add(size_of_box[b])
     return out

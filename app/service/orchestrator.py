@@ -34,7 +34,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from app.models import DimsModel, Pose, PoseCandidate, PoseStatus
-from app.pose.assign import possible_sizes
+from app.pose.assign import boxes_of_sizes, possible_sizes
 from app.pose.dims import Dims
 from app.service.hub import Hub
 from app.service.metrics import ServiceMetrics
@@ -682,6 +682,7 @@ class Orchestrator:
         dims_list = self.shelf.dims_list()
         if not dims_list:
             return  # every present EPC's PML failed; their status says why
+        boxes, size_of_box = boxes_of_sizes(dims_list, self.shelf.size_counts(dims_list))
         try:
             frame = await self._capture()
         except CameraError as exc:
@@ -691,7 +692,7 @@ class Orchestrator:
                 self._put_status(epc, "camera_error", str(exc))
             return
         try:
-            analysis = await self._analyse_timed(frame, dims_list)
+            analysis = await self._analyse_timed(frame, boxes)
         except ValueError as exc:  # the frame does not fit the calibration
             self.metrics.failures.labels("pose_core").inc()
             self._once("core", "*", "cannot pose frame %s: %s", frame.index, exc)
@@ -703,7 +704,7 @@ class Orchestrator:
         # Which sizes each pattern may be, by the frame's readings (app.pose.assign): a few ms, up to
         # tens with many boxes, so in the pose workers too.
         sizes = await asyncio.get_running_loop().run_in_executor(
-            self.executor, possible_sizes, analysis.detections, dims_list, self.shelf.size_counts(dims_list)
+            self.executor, possible_sizes, analysis.detections, boxes, size_of_box
         )
         decisions = self.shelf.decide(dims_list, analysis.detections, sizes)
         posed = [e for e, d in decisions.items() if d.kind == "pose"]
