@@ -169,3 +169,18 @@ def test_too_many_readings_to_weigh_are_ambiguous_never_a_guess(monkeypatch):
     monkeypatch.setattr(assign, "MAX_STEPS", 1)
     a, b = assign_by_dimensions([p], boxes)
     assert a.status == "ambiguous" and "too many" in (a.detail or "") and b.status == "not_in_view"
+
+
+def test_a_stack_whose_likeliest_pile_shows_a_pattern_stands_on_another_pile():
+    # TOP's pattern 0.1 sigma above the base's top, where a box X 5 mm taller than the base would
+    # put it 0.9 sigma lower; the base shows its own pattern on the surface, so it is not under TOP:
+    # the reading stands TOP on X (the piles are chosen at each reading's end, the boxes already
+    # showing patterns counted), and both boxes are `ok` at their own patterns.
+    x = Dims(300.0, 190.0, BASE.height + 5.0)
+    boxes = [BASE, TOP, x]
+    on_base = det(fit(boxes, 1, 0.1, BASE.height), at=1.0)
+    own = det(fit(boxes, 0, 0.0), at=2.0)
+    base, top, under = assign_by_dimensions([on_base, own], boxes)
+    assert (base.status, top.status) == ("ok", "ok")
+    assert base.choice.detection is own and top.choice.detection is on_base
+    assert under.status == "not_in_view"

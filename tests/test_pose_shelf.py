@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import random
 import subprocess
 import sys
 from dataclasses import replace
@@ -620,6 +621,27 @@ def test_the_shelf_policy_has_both_patterns_of_two_boxes_of_one_size_posed():
     sizes = possible_sizes(analysis.detections, boxes, size_of_box)
     decisions = policy.decide(dims_list, analysis.detections, sizes)
     assert {(d.kind, d.candidates) for d in decisions.values()} == {("ambiguous", (0, 1))}
+
+
+def test_a_field_of_boxes_out_of_view_is_weighed_to_the_end():
+    # A clean shelf of six boxes (seed 52015, 1x) with six more sizes in the reader's field, out of
+    # the camera's view. Each stack fit of a pattern is an option once per pile of the boxes within
+    # its height's tolerance, and walked an option at a time the readings passed MAX_STEPS: every box
+    # was `ambiguous` ("too many patterns and boxes to weigh every reading"). Walked a fit at a time,
+    # the piles chosen at each reading's end, they are weighed to the end, and the three boxes whose
+    # patterns only they fit are `ok`.
+    scene = shelf_scene(52_015, VGA)
+    rng = random.Random(52_015)
+    out_of_view = [
+        Dims.sorted(rng.uniform(150, 300), rng.uniform(100, 250), rng.uniform(60, 180)) for _ in range(6)
+    ]
+    dims = [Dims(*b.dims) for b in scene.boxes] + out_of_view
+    image = render(scene, supersample=1)
+    analysis = analyse_frame(image, calibration_from_dict(scene.camera.calibration_doc()), dims)
+    decided = assign_by_dimensions(analysis.detections, dims)
+    assert not any("too many" in (a.detail or "") for a in decided)
+    assert [i for i, a in enumerate(decided) if a.status == "ok"] == [1, 3, 5]
+    _own_or_not_ok(scene, decided[: len(scene.boxes)], VGA)
 
 
 # --- stacks ----------------------------------------------------------------------------------------

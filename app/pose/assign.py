@@ -163,15 +163,89 @@ def _options(
     return out
 
 
+@dataclass(frozen=True)
+class _Way:
+    """The options of one pattern that give it to one group by one fit, differing only in the boxes
+    under it: their cost less DEPTH_PENALTY per box under (what the leaf gives back for each box a
+    reading accounts for), cheapest first. Which of them a reading takes changes nothing but its cost
+    and the boxes it needs, so the readings are walked a way at a time and the boxes under are chosen
+    at each leaf (`_cheapest_piles`): a field of many boxes out of view (a reader's whole bay, a
+    camera on part of it) lists a stack fit once per pile within its height's tolerance, hundreds of
+    options, and walked an option at a time the readings were cut off at MAX_STEPS."""
+
+    group: int
+    piles: tuple[tuple[float, _Option], ...]
+
+    @property
+    def least(self) -> float:
+        return self.piles[0][0]
+
+
+def _ways(options: Sequence[_Option]) -> list[_Way]:
+    """A pattern's options gathered by group and fit (`_Way`), the cheapest way first."""
+    by: dict[tuple[int, int], list[tuple[float, _Option]]] = {}
+    for o in options:
+        net = o.cost - DEPTH_PENALTY * sum(o.under.values())
+        by.setdefault((o.group, id(o.choice.fit)), []).append((net, o))
+    ways = [_Way(g, tuple(sorted(piles, key=lambda p: p[0]))) for (g, _), piles in by.items()]
+    return sorted(ways, key=lambda w: w.least)
+
+
+def _cheapest_piles(
+    ways: Sequence[_Way], used: dict[int, int], members: dict[int, int], steps: list[int]
+) -> tuple[float, list[_Option]] | None:
+    """The least cost (`_Way`) at which each way takes one of its piles, the boxes under them and
+    the boxes already `used` within each group's number, and the options taken; None where no
+    choice fits, or past MAX_STEPS (`steps`, shared with the readings' walk)."""
+    rest = [0.0] * (len(ways) + 1)  # the least the ways from i on can cost
+    for i in range(len(ways) - 1, -1, -1):
+        rest[i] = rest[i + 1] + ways[i].least
+    least = [math.inf]
+    picked: list[list[_Option]] = []
+    chosen: list[_Option] = []
+    left = dict(used)
+
+    def walk(i: int, cost: float) -> bool:
+        steps[0] += 1
+        if steps[0] > MAX_STEPS:
+            return False
+        if i == len(ways):
+            if cost < least[0]:
+                least[0] = cost
+                picked[:] = [list(chosen)]
+            return True
+        for net, opt in ways[i].piles:
+            if cost + net + rest[i + 1] >= least[0]:
+                break  # cheapest first: none further on can do better
+            if any(left[h] + n > members[h] for h, n in opt.under.items()):
+                continue
+            for h, n in opt.under.items():
+                left[h] += n
+            chosen.append(opt)
+            ok = walk(i + 1, cost + net)
+            chosen.pop()
+            for h, n in opt.under.items():
+                left[h] -= n
+            if not ok:
+                return False
+        return True
+
+    if not walk(0, 0.0) or not picked:
+        return None
+    return least[0], picked[0]
+
+
 def _read(options: Sequence[Sequence[_Option]], members: dict[int, int]) -> list[_Reading] | None:
     """The readings the evidence allows (see the module docstring): of those that give as many
     patterns to boxes as any can, the ones within READING_MARGIN of the likeliest. A box that neither
     shows a pattern nor stands under a stack costs DEPTH_PENALTY: out of sight, as a box under another
-    is. None past MAX_STEPS."""
+    is; so a reading costs its options' costs less DEPTH_PENALTY per box they account for (`_Way`),
+    plus DEPTH_PENALTY per box of the field not showing a pattern. None past MAX_STEPS."""
     boxes = sum(members.values())
-    used = dict.fromkeys(members, 0)  # boxes of each group showing a pattern or under a stack
+    ways = [_ways(opts) for opts in options]
+    shown = dict.fromkeys(members, 0)  # boxes of each group showing a pattern
     mine: dict[int, list[int]] = {g: [] for g in members}
-    taken: dict[int, _Option] = {}
+    taken: dict[int, _Way] = {}
     leaves: list[_Reading] = []
     best = [-1, math.inf]  # the most patterns given to boxes in a reading so far, its least cost
     steps = [0]
@@ -181,31 +255,32 @@ def _read(options: Sequence[Sequence[_Option]], members: dict[int, int]) -> list
         if steps[0] > MAX_STEPS:
             return False
         most = count + len(options) - k
-        if most < best[0] or (most == best[0] and cost > best[1] + READING_MARGIN):
+        least = cost + DEPTH_PENALTY * (boxes - most)  # where it gives every pattern left a box
+        if most < best[0] or (most == best[0] and least > best[1] + READING_MARGIN):
             return True  # costs only add up: this branch can do no better
         if k == len(options):
-            cost += DEPTH_PENALTY * (boxes - sum(used.values()))
+            piles = _cheapest_piles(list(taken.values()), shown, members, steps)
+            if piles is None:
+                return steps[0] <= MAX_STEPS  # no boxes left to stand under these patterns
+            cost = piles[0] + DEPTH_PENALTY * (boxes - count)
             if count > best[0] or cost < best[1]:
                 best[0], best[1] = count, min(cost, best[1]) if count == best[0] else cost
                 # only the readings still allowed are kept
                 leaves[:] = [r for r in leaves if r.count == count and r.cost <= best[1] + READING_MARGIN]
             if cost <= best[1] + READING_MARGIN:
-                leaves.append(_Reading(count, cost, {g: tuple(v) for g, v in mine.items()}, dict(taken)))
+                how = dict(zip(taken, piles[1], strict=True))
+                leaves.append(_Reading(count, cost, {g: tuple(v) for g, v in mine.items()}, how))
             return True
-        for opt in options[k]:
-            need = dict(opt.under)
-            need[opt.group] = need.get(opt.group, 0) + 1
-            if any(used[h] + n > members[h] for h, n in need.items()):
+        for way in ways[k]:
+            if shown[way.group] + 1 > members[way.group]:
                 continue
-            for h, n in need.items():
-                used[h] += n
-            mine[opt.group].append(k)
-            taken[k] = opt
-            ok = walk(k + 1, count + 1, cost + opt.cost)
+            shown[way.group] += 1
+            mine[way.group].append(k)
+            taken[k] = way
+            ok = walk(k + 1, count + 1, cost + way.least)
             del taken[k]
-            mine[opt.group].pop()
-            for h, n in need.items():
-                used[h] -= n
+            mine[way.group].pop()
+            shown[way.group] -= 1
             if not ok:
                 return False
         return walk(k + 1, count, cost)
