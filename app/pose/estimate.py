@@ -16,6 +16,7 @@ import enum
 import functools
 import itertools
 import math
+import operator
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -1402,23 +1403,26 @@ def _cell_sizes(
 ) -> tuple[tuple[float, float], tuple[float, float]]:
     """(cell px range over every feasible height, the range on the surface): the local window suits
     boxes on the surface, the usual case; higher faces show larger cells, which it still spans."""
-    key = (id(calibration), fit_dims, tuple(tuple(s) for s in supports))
+    # By identity: the supports are `_supports_cached`'s lists, the same frame after frame, and with
+    # dozens of boxes in the field thousands of heights each, whose tuples cost a frame 0.1 s to hash.
+    key = (id(calibration), fit_dims, tuple(map(id, supports)))
     hit = _CELL_CACHE.get(key)
-    if hit is None or hit[0] is not calibration:
-        top = _camera_height_or_inf(calibration)
-        heights = sorted({z for sup in supports for z, _ in sup if z < top})
-        sizes = (
-            expected_cell_px(calibration, fit_dims, heights),
-            expected_cell_px(calibration, fit_dims, (0.0,)),
-        )
-        if len(_CELL_CACHE) > 64:
-            _CELL_CACHE.clear()
-        _CELL_CACHE[key] = (calibration, sizes)
-        return sizes
-    return hit[1]
+    if hit is not None and hit[0] is calibration and all(map(operator.is_, hit[1], supports)):
+        return hit[2]
+    top = _camera_height_or_inf(calibration)
+    heights = sorted({z for sup in supports for z, _ in sup if z < top})
+    sizes = (
+        expected_cell_px(calibration, fit_dims, heights),
+        expected_cell_px(calibration, fit_dims, (0.0,)),
+    )
+    if len(_CELL_CACHE) > 64:
+        _CELL_CACHE.clear()
+    _CELL_CACHE[key] = (calibration, tuple(supports), sizes)
+    return sizes
 
 
-_CELL_CACHE: dict[tuple, tuple[Calibration, tuple[tuple[float, float], tuple[float, float]]]] = {}
+_CellRanges = tuple[tuple[float, float], tuple[float, float]]
+_CELL_CACHE: dict[tuple, tuple[Calibration, tuple[Sequence[tuple[float, int]], ...], _CellRanges]] = {}
 
 
 def _pose_all(

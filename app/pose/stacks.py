@@ -6,6 +6,7 @@ each other, but no box stands on itself or appears twice in one pile.
 
 from __future__ import annotations
 
+import functools
 import itertools
 from collections import Counter
 from collections.abc import Iterator, Sequence
@@ -37,13 +38,21 @@ def stacks(
     dims_list: Sequence[Dims], box: int, max_stack: int = MAX_STACK
 ) -> list[tuple[float, dict[int, int]]]:
     """(Z of the top, boxes under by group of `group_of`) of every stack that box `box` may stand on:
-    one to `max_stack` given boxes other than `box` itself, each on any of its faces, each way once."""
+    one to `max_stack` given boxes other than `box` itself, each on any of its faces, each way once.
+    The `under` maps are shared between calls for the same boxes: read them, do not change them."""
+    return list(_stacks(tuple(dims_list), box, max_stack))
+
+
+@functools.lru_cache(maxsize=256)
+def _stacks(dims: tuple[Dims, ...], box: int, max_stack: int) -> tuple[tuple[float, dict[int, int]], ...]:
+    # The same boxes are in the field frame after frame; with dozens of sizes out of the camera's view
+    # (a reader's whole bay) a box has thousands of piles, some ms each time (app.pose.assign).
     found: set[tuple[float, tuple[tuple[int, int], ...]]] = set()
-    for pile, heights in _piles(dims_list, box, max_stack):
+    for pile, heights in _piles(dims, box, max_stack):
         under = tuple(sorted(Counter(pile).items()))
         for faces in itertools.product(*heights):
             found.add((round(sum(faces), 6), under))
-    return [(z, dict(under)) for z, under in sorted(found)]
+    return tuple((z, dict(under)) for z, under in sorted(found))
 
 
 def feasible_supports(
