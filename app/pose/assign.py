@@ -41,7 +41,7 @@ from app.models import Pose
 from app.pose.dims import Dims
 from app.pose.estimate import DEPTH_PENALTY, SUPPORT_SIGMAS, Detection, Fit, split_direction
 from app.pose.pattern import up_height
-from app.pose.stacks import group_of, stacks, stacks_at
+from app.pose.stacks import group_of, stack_tops
 
 # Readings are enumerated pattern by pattern; past this many steps (dozens of boxes and patterns with
 # many fits each: a hostile upload, never a shelf) every box a pattern fits is called ambiguous.
@@ -116,9 +116,7 @@ def _options(
     """Per pattern, each way it may be a box's: one fit per group (its likeliest), a stack fit once
     per way the given boxes can make its support or another support within its tolerance."""
     out: list[list[_Option]] = []
-    # The stacks each box may stand on, enumerated once a frame: every stack or measured fit of that
-    # box, of every pattern, is weighed against the same list.
-    tops: dict[int, list[tuple[float, dict[int, int]]]] = {}
+    field = tuple(dims_list)
     for det in detections:
         seen: set[int] = set()
         opts: list[_Option] = []
@@ -131,10 +129,9 @@ def _options(
             seen.add(g)
             dims = dims_list[fit.dims_index]
             choice = Choice(det, fit)
-            if fit.support_kind in ("stack", "measured") and fit.dims_index not in tops:
-                tops[fit.dims_index] = stacks(dims_list, fit.dims_index)
             if fit.support_kind == "stack":
-                for under in stacks_at(tops[fit.dims_index], fit.support):
+                tops = stack_tops(field, fit.dims_index)
+                for under in tops.at(fit.support):
                     opts.append(_Option(g, choice, under, fit_cost(fit, det.side, dims, sum(under.values()))))
                 if fit.z_measured is not None and fit.z_sigma:
                     # The other stacks within the size's tolerance too: the pose core snapped to the
@@ -143,8 +140,8 @@ def _options(
                     # millimetre away of the box hidden under this one.
                     measured = fit.z_measured - up_height(dims, det.side)
                     tol = SUPPORT_SIGMAS * fit.z_sigma
-                    for z, under in tops[fit.dims_index]:
-                        if abs(z - measured) <= tol and abs(z - fit.support) > 1e-6 * max(1.0, z):
+                    for z, under in tops.between(measured - tol, measured + tol):
+                        if abs(z - fit.support) > 1e-6 * max(1.0, z):
                             cost = _height_cost(measured, z, fit.z_sigma, sum(under.values()))
                             opts.append(_Option(g, choice, under, cost))
             elif fit.support_kind == "measured":
@@ -153,10 +150,10 @@ def _options(
                 opts.append(_Option(g, choice, {}, MEASURED_COST))
                 if fit.z_sigma:
                     tol = SUPPORT_SIGMAS * fit.z_sigma
-                    for z, under in tops[fit.dims_index]:
-                        if abs(z - fit.support) <= tol:
-                            cost = _height_cost(fit.support, z, fit.z_sigma, sum(under.values()))
-                            opts.append(_Option(g, choice, under, cost))
+                    near = stack_tops(field, fit.dims_index).between(fit.support - tol, fit.support + tol)
+                    for z, under in near:
+                        cost = _height_cost(fit.support, z, fit.z_sigma, sum(under.values()))
+                        opts.append(_Option(g, choice, under, cost))
             else:
                 opts.append(_Option(g, choice, {}, fit_cost(fit, det.side, dims, 0)))
         out.append(sorted(opts, key=lambda o: o.cost))

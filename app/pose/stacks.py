@@ -6,10 +6,12 @@ each other, but no box stands on itself or appears twice in one pile.
 
 from __future__ import annotations
 
+import bisect
 import functools
 import itertools
 from collections import Counter
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 
 from app.pose.dims import Dims
 
@@ -34,25 +36,44 @@ def _piles(
                 yield pile, [heights[g] for g in pile]
 
 
-def stacks(
-    dims_list: Sequence[Dims], box: int, max_stack: int = MAX_STACK
-) -> list[tuple[float, dict[int, int]]]:
-    """(Z of the top, boxes under by group of `group_of`) of every stack that box `box` may stand on:
-    one to `max_stack` given boxes other than `box` itself, each on any of its faces, each way once.
-    The `under` maps are shared between calls for the same boxes: read them, do not change them."""
-    return list(_stacks(tuple(dims_list), box, max_stack))
+@dataclass(frozen=True)
+class StackTops:
+    """Every stack a box may stand on (`stacks`), in order of the Z of its top, for windows of
+    heights: with dozens of sizes out of the camera's view (a reader's whole bay) a box has thousands
+    of them, and each fit of each pattern asks for the few within its height's tolerance."""
+
+    entries: tuple[tuple[float, dict[int, int]], ...]  # (Z of the top, boxes under by group)
+    z: tuple[float, ...]
+
+    def between(self, lo: float, hi: float) -> Sequence[tuple[float, dict[int, int]]]:
+        """The stacks whose top is at lo <= Z <= hi."""
+        return self.entries[bisect.bisect_left(self.z, lo) : bisect.bisect_right(self.z, hi)]
+
+    def at(self, support: float) -> list[dict[int, int]]:
+        """Each way (group -> boxes) the boxes may stand under a box resting at Z = `support`."""
+        tol = 1e-6 * max(1.0, abs(support))
+        return [under for _, under in self.between(support - tol, support + tol)]
 
 
 @functools.lru_cache(maxsize=256)
-def _stacks(dims: tuple[Dims, ...], box: int, max_stack: int) -> tuple[tuple[float, dict[int, int]], ...]:
-    # The same boxes are in the field frame after frame; with dozens of sizes out of the camera's view
-    # (a reader's whole bay) a box has thousands of piles, some ms each time (app.pose.assign).
+def stack_tops(dims: tuple[Dims, ...], box: int, max_stack: int = MAX_STACK) -> StackTops:
+    """The `stacks` of box `box`, cached: the same boxes are in the field frame after frame. The
+    `under` maps are shared between calls: read them, do not change them."""
     found: set[tuple[float, tuple[tuple[int, int], ...]]] = set()
     for pile, heights in _piles(dims, box, max_stack):
         under = tuple(sorted(Counter(pile).items()))
         for faces in itertools.product(*heights):
             found.add((round(sum(faces), 6), under))
-    return tuple((z, dict(under)) for z, under in sorted(found))
+    entries = tuple((z, dict(under)) for z, under in sorted(found))
+    return StackTops(entries, tuple(z for z, _ in entries))
+
+
+def stacks(
+    dims_list: Sequence[Dims], box: int, max_stack: int = MAX_STACK
+) -> list[tuple[float, dict[int, int]]]:
+    """(Z of the top, boxes under by group of `group_of`) of every stack that box `box` may stand on:
+    one to `max_stack` given boxes other than `box` itself, each on any of its faces, each way once."""
+    return list(stack_tops(tuple(dims_list), box, max_stack).entries)
 
 
 def feasible_supports(
@@ -74,10 +95,4 @@ def stacks_under(
 ) -> list[dict[int, int]]:
     """Each way (group -> boxes) the given boxes may stand under box `box` when it rests at Z =
     `support` (see `stacks`)."""
-    return stacks_at(stacks(dims_list, box, max_stack), support)
-
-
-def stacks_at(tops: Sequence[tuple[float, dict[int, int]]], support: float) -> list[dict[int, int]]:
-    """The stacks of `tops` (as `stacks` lists them) whose top is at Z = `support`."""
-    tol = 1e-6 * max(1.0, abs(support))
-    return [under for z, under in tops if abs(z - support) <= tol]
+    return stack_tops(tuple(dims_list), box, max_stack).at(support)
