@@ -84,9 +84,10 @@ def feasible_supports(
     until 2026-12-24) made a box's face, whole in the image, read as another box's pattern high up
     (harsh shelf 700723: a 271 mm box on its end, twice, under a 248 mm one)."""
     found: dict[float, int] = {0.0: 0}
-    for pile, heights in _piles(dims_list, index, max_stack):
-        for faces in itertools.product(*heights):
-            found.setdefault(round(sum(faces), 6), len(pile))  # piles come fewest boxes first
+    for z, under in stack_tops(tuple(dims_list), index, max_stack).entries:
+        depth = sum(under.values())
+        if found.get(z, depth) >= depth:
+            found[z] = depth
     return sorted(found.items())
 
 
