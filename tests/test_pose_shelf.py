@@ -50,13 +50,14 @@ def analyse(scene: Scene, dims: list[Dims] | None = None):
     return image, cal, analyse_frame(image, cal, dims)
 
 
-def analyse_at_1x(scene: Scene):
+def analyse_at_1x(scene: Scene, dims: list[Dims] | None = None):
     """A shelf as bench_uncertainty renders and poses it (1x supersampling): the scene with the boxes
-    a reader gives (the trays of a `raised` shelf carry no tag), their dimensions, the analysis."""
+    a reader gives (the trays of a `raised` shelf carry no tag), the dimensions the frame is analysed
+    for (`dims`, else those boxes'), the analysis."""
     image = render(scene, supersample=1)
     cal = calibration_from_dict(scene.camera.calibration_doc())
     tagged = replace(scene, boxes=[b for b in scene.boxes if b.pattern])
-    dims = [Dims(*b.dims) for b in tagged.boxes]
+    dims = dims if dims is not None else [Dims(*b.dims) for b in tagged.boxes]
     return tagged, dims, analyse_frame(image, cal, dims)
 
 
@@ -614,8 +615,7 @@ def test_the_shelf_policy_has_both_patterns_of_two_boxes_of_one_size_posed():
     assert len(dims_list) == 1 and policy.size_counts(dims_list) == [2]
     boxes, size_of_box = boxes_of_sizes(dims_list, policy.size_counts(dims_list))
     assert boxes == dims_list * 2 and size_of_box == [0, 0]
-    image = render(scene, supersample=1)
-    analysis = analyse_frame(image, calibration_from_dict(scene.camera.calibration_doc()), boxes)
+    _, _, analysis = analyse_at_1x(scene, boxes)
     for i in range(2):
         assert [d.side for d in matches(scene, analysis, i)] == [scene.boxes[i].side_up]
     sizes = possible_sizes(analysis.detections, boxes, size_of_box)
@@ -635,9 +635,7 @@ def test_a_field_of_boxes_out_of_view_is_weighed_to_the_end():
     out_of_view = [
         Dims.sorted(rng.uniform(150, 300), rng.uniform(100, 250), rng.uniform(60, 180)) for _ in range(6)
     ]
-    dims = [Dims(*b.dims) for b in scene.boxes] + out_of_view
-    image = render(scene, supersample=1)
-    analysis = analyse_frame(image, calibration_from_dict(scene.camera.calibration_doc()), dims)
+    _, dims, analysis = analyse_at_1x(scene, [Dims(*b.dims) for b in scene.boxes] + out_of_view)
     decided = assign_by_dimensions(analysis.detections, dims)
     assert not any("too many" in (a.detail or "") for a in decided)
     assert [i for i, a in enumerate(decided) if a.status == "ok"] == [1, 3, 5]
