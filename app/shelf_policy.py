@@ -197,7 +197,7 @@ class ShelfPolicy:
     # -- the decision ---------------------------------------------------------------------------------
 
     def size_counts(self, dims_list: Sequence[Dims]) -> list[int]:
-        """Present EPCs of each size of `dims_list` (for `app.pose.assign.possible_sizes`)."""
+        """Present EPCs of each size of `dims_list` (for `app.pose.assign.boxes_of_sizes`)."""
         keys = [size_key(d) for d in dims_list]
         sizes = [size_key(s.dims) for s in self._epcs.values() if s.dims is not None]
         return [sizes.count(k) for k in keys]
