@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from service_doubles import PML_STORE
 
+from app.pose.assign import boxes_of_sizes, possible_sizes
 from app.pose.estimate import analyse_frame
 from app.shelf_policy import ShelfPolicy
 from app.sim.render import CameraModel, Photometry, render
@@ -32,8 +33,9 @@ pytestmark = pytest.mark.timeout(120)
 
 
 class Rounds:
-    """What the service does per decision round, without the service: presence from the World's
-    tags, one frame, the pose core, the policy."""
+    """What the service does per decision round (`Orchestrator._shelf_round`), without the service:
+    presence from the World's tags, one frame analysed for each box, the readings' sizes, the
+    policy."""
 
     def __init__(self, world: World) -> None:
         self.world = world
@@ -58,8 +60,10 @@ class Rounds:
             return
         _, placements = self.world.snapshot()
         image = render(placements, self.camera, photometry=Photometry(black=DEMO_SHELF_GREY), seed=1).image
-        analysis = analyse_frame(image, self.calibration, dims)
-        for epc, d in self.policy.decide(dims, analysis.detections).items():
+        each, size_of_box = boxes_of_sizes(dims, self.policy.size_counts(dims))
+        analysis = analyse_frame(image, self.calibration, each)
+        sizes = possible_sizes(analysis.detections, each, size_of_box)
+        for epc, d in self.policy.decide(dims, analysis.detections, sizes).items():
             if d.kind == "pose":
                 assert d.pattern is not None
                 p = analysis.detections[d.pattern].P
@@ -160,3 +164,4 @@ def test_the_demo_cartons_are_kraft_grey_100_to_170_on_the_rendered_frame():
         medians.append(float(np.median(images[1][changed])))
     assert all(100 <= m <= 170 for m in medians), medians
     assert max(medians) - min(medians) >= 40, medians  # light and dark cartons, not one shade
+

@@ -7,9 +7,11 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from app.pose import assign
-from app.pose.assign import assign_by_dimensions
+from app.pose.assign import assign_by_dimensions, possible_sizes
 from app.pose.dims import Dims
 from app.pose.estimate import DEPTH_PENALTY, FIT_MARGIN, Detection, Fit
 from app.pose.pattern import up_height
@@ -184,3 +186,78 @@ def test_a_stack_whose_likeliest_pile_shows_a_pattern_stands_on_another_pile():
     assert (base.status, top.status) == ("ok", "ok")
     assert base.choice.detection is own and top.choice.detection is on_base
     assert under.status == "not_in_view"
+
+
+# possible_sizes: the sizes the service's shelf policy may give each pattern to (one size per box here).
+
+
+def test_a_pattern_another_size_could_be_only_if_its_own_pattern_were_nobody_s_is_one_size_s():
+    # As in the shelf demo's "A2 slides to the back": p fits BASE and, about as well, OTHER (there the
+    # tray on an A box); OTHER's own pattern q is in view and fits it alone. `detect` keeps p a
+    # candidate of both (it may be an untagged box's); for the policy, which takes every pattern in
+    # view for a present box's, p is BASE's only.
+    boxes = [BASE, OTHER]
+    p = det(fit(boxes, 0, 0.1), fit(boxes, 1, 0.5))
+    assert not p.fits[1].unlikely
+    q = det(fit(boxes, 1, 0.0), at=100.0)
+    base, other = assign_by_dimensions([p, q], boxes)
+    assert base.status == "ambiguous" and len(other.candidates) == 2
+    assert possible_sizes([p, q], boxes, [0, 1]) == [{0}, {1}]
+    # Without q, p may be either box's.
+    assert possible_sizes([p], boxes, [0, 1]) == [{0, 1}]
+    # A q that fits OTHER about as well as p does (within RIVAL_MARGIN: a false pattern, a label read
+    # as one, on a harsh shelf) leaves p to both.
+    rival = det(fit(boxes, 1, 0.5 - 0.9 * assign.RIVAL_MARGIN), at=100.0)
+    assert possible_sizes([p, rival], boxes, [0, 1]) == [{0, 1}, {1}]
+    # Nor is a fit at a measured height ruled out: it has no score to compare.
+    p.fits[1].support_kind, p.fits[1].score = "measured", 1e6
+    assert possible_sizes([p, q], boxes, [0, 1]) == [{0, 1}, {1}]
+    # The base of a stack, its top covered, stays both boxes' too.
+    stacked = det(fit([BASE, TOP], 0, 0.2), fit([BASE, TOP], 1, 0.3, BASE.height))
+    assert possible_sizes([stacked], [BASE, TOP], [0, 1]) == [{0, 1}]
+
+
+def test_a_pattern_keeps_its_likely_sizes_where_only_an_unlikely_fit_would_be_left():
+    # p fits BASE (likely) and OTHER (unlikely); q fits BASE alone. Both given boxes showing a
+    # pattern needs p to be OTHER's at its unlikely fit: no ground to rule BASE out for p (on raised
+    # shelves a box's true fit is often the unlikely one).
+    boxes = [BASE, OTHER]
+    p = det(fit(boxes, 0, 0.0), fit(boxes, 1, 1.6))
+    assert p.fits[1].unlikely
+    q = det(fit(boxes, 0, 0.2), at=100.0)
+    assert possible_sizes([p, q], boxes, [0, 1]) == [{0, 1}, {0}]
+
+
+def test_boxes_of_one_size_count_as_one_size():
+    boxes = [BASE, BASE, TOP]
+    p, q = det(fit(boxes, 0, 0.1)), det(fit(boxes, 0, -0.2), at=50.0)
+    assert possible_sizes([p, q], boxes, [0, 0, 1]) == [{0}, {0}]
+
+
+def _brute_most(edges: list[set[int]], capacity: dict[int, int]) -> int:
+    best = 0
+
+    def walk(k: int, left: dict[int, int], n: int) -> None:
+        nonlocal best
+        if k == len(edges):
+            best = max(best, n)
+            return
+        walk(k + 1, left, n)
+        for g in edges[k]:
+            if left.get(g, 0) > 0:
+                left[g] -= 1
+                walk(k + 1, left, n + 1)
+                left[g] += 1
+
+    walk(0, dict(capacity), 0)
+    return best
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(st.sets(st.integers(0, 3), max_size=4), max_size=7),
+    st.lists(st.integers(0, 3), min_size=4, max_size=4),
+)
+def test_the_most_patterns_given_at_once_is_a_maximum_matching(edges, caps):
+    capacity = dict(enumerate(caps))
+    assert assign._most_matched(edges, capacity) == _brute_most(edges, capacity)

@@ -53,6 +53,13 @@ MAX_STEPS = 20_000
 # 1.0 had left one when a measured height was not yet weighed on the stacks near it (harsh frames,
 # whose heights' sigmas run short), so this keeps half as much again.
 READING_MARGIN = 1.5
+# `possible_sizes` rules a pattern's likely fit to a box out by the boxes' number only where every
+# other pattern that box likely fits fits it better by this much (`Fit.score`, about sigmas of the
+# height). Over 3,000 shelves (1,000 each clean, harsh, raised on untagged trays, 640x480, seeds
+# 4000000..), without it (and without sparing fits at measured heights) the policy posed one box at
+# a false pattern on a harsh shelf and four more at other boxes' patterns on raised ones; with it,
+# none beyond the 30 it posed wrong before (all on raised shelves), and 251 more boxes posed right.
+RIVAL_MARGIN = 0.5
 # A fit at a measured height (no feasible support within its tolerance, or two that tie under blur):
 # the size puts it on something, given or not, as one box under it.
 MEASURED_COST = DEPTH_PENALTY
@@ -443,13 +450,98 @@ def possible_sizes(
     detections: Sequence[Detection], boxes: Sequence[Dims], size_of_box: Sequence[int]
 ) -> list[set[int]]:
     """Per detection (of a frame analysed for `boxes`, as `boxes_of_sizes` lists them), the sizes
-    (`size_of_box`) whose boxes it may be by the frame's readings: each size whose box
-    `assign_by_dimensions` makes `ok` at it or lists it as a candidate of. For the service's shelf
-    policy, which groups its EPCs by size: a detection listed for two sizes is neither one's by
-    dimensions alone (the covered base of a stack, say)."""
-    index = {id(det): k for k, det in enumerate(detections)}
+    (`size_of_box`) whose boxes it may be: each size some allowed reading gives it to, and each it
+    fits (not `unlikely`) unless that would leave another pattern no box to be (`_leaves_one_out`).
+    For the service's shelf policy, which groups its EPCs by size: a detection listed for two sizes
+    is neither one's by dimensions alone (the covered base of a stack, say).
+
+    `assign_by_dimensions`' candidates keep every likely fit, for `detect`: a pattern is a box's on
+    dimensions alone only where no other box fits it. The policy's rules (elimination, continuity,
+    zones) already take each pattern in view for a present box's; on that premise, a pattern that
+    would be a tray's stacked on an A box only if the tray's own pattern, in view, were nobody's is
+    an A box's, and the policy's cues may say which one. Only the boxes' number rules a fit out here,
+    never its cost or the boxes under a stack: on raised shelves (bench_uncertainty `shelf-raised`)
+    the true reading is often one the readings do not list (a box snapped to a stack that in truth
+    stands on an untagged tray). And only where the patterns it would displace fit that box clearly
+    better (`_ruled_out`): a false pattern breaks the premise."""
+    groups = group_of(boxes)
+    members: dict[int, int] = {}
+    size_of_group: dict[int, int] = {}
+    for b, g in enumerate(groups):
+        members[g] = members.get(g, 0) + 1
+        size_of_group[g] = size_of_box[b]
+    options = _options(detections, boxes, groups)
+    readings = _read(options, members)
+    likely = [{o.group for o in opts if not o.choice.fit.unlikely} for opts in options]
+    if readings is None:
+        return [{size_of_group[g] for g in gs} for gs in likely]
     out: list[set[int]] = [set() for _ in detections]
-    for b, a in enumerate(assign_by_dimensions(detections, boxes)):
-        for c in [a.choice] if a.choice is not None else a.candidates:
-            out[index[id(c.detection)]].add(size_of_box[b])
+    for r in readings:
+        for g, taken in r.given.items():
+            for k in taken:
+                out[k].add(size_of_group[g])
+    edges = [{o.group for o in opts} for opts in options]
+    most = _most_matched(edges, members)
+    # one fit per group (its options differ only in the boxes under it); a fit at a measured height
+    # has no score to compare (on something not given, any height fits)
+    score = [{o.group: _comparable_score(o.choice.fit) for o in opts} for opts in options]
+    for k, gs in enumerate(likely):
+        kept = {g for g in gs if not _ruled_out(k, g, likely, score, edges, members, most)}
+        # Ruling out every likely fit would leave the pattern to the readings' unlikely ones alone,
+        # which is no ground to rule anything out (a box's true fit may be the unlikely one).
+        out[k] |= {size_of_group[g] for g in (kept or gs)}
     return out
+
+
+def _most_matched(edges: Sequence[set[int]], capacity: dict[int, int]) -> int:
+    """The most patterns that can be given to boxes at once, each pattern to one of its groups
+    (`edges`), each group to at most its number of boxes: a bipartite matching, by augmenting
+    paths (Kuhn); patterns and boxes number dozens at most."""
+    owners: dict[int, list[int]] = {g: [] for g in capacity}
+
+    def place(k: int, seen: set[int]) -> bool:
+        for g in edges[k]:
+            if g in seen or capacity.get(g, 0) <= 0:
+                continue
+            seen.add(g)
+            if len(owners[g]) < capacity[g]:
+                owners[g].append(k)
+                return True
+            for j in list(owners[g]):
+                if place(j, seen):  # j moved to another group, freeing its place
+                    owners[g].remove(j)
+                    owners[g].append(k)
+                    return True
+        return False
+
+    return sum(place(k, set()) for k in range(len(edges)))
+
+
+def _comparable_score(fit: Fit) -> float:
+    return math.inf if fit.support_kind == "measured" else fit.score
+
+
+def _ruled_out(
+    k: int,
+    g: int,
+    likely: Sequence[set[int]],
+    score: Sequence[dict[int, float]],
+    edges: Sequence[set[int]],
+    members: dict[int, int],
+    most: int,
+) -> bool:
+    """Whether pattern `k` is not group `g`'s: giving it to `g` leaves another pattern no box to be,
+    and every other pattern `g` fits likely fits it better than `k` does by RIVAL_MARGIN (a false
+    pattern, a label read as one, fits about as well as any: then `k` stays `g`'s too). Never a fit
+    at a measured height, nor by one."""
+    mine = score[k][g]
+    rivals = [score[j][g] for j, gs in enumerate(likely) if j != k and g in gs]
+    if math.isinf(mine) or not rivals or any(r > mine - RIVAL_MARGIN for r in rivals):
+        return False
+    return _leaves_one_out(edges, members, most, k, g)
+
+
+def _leaves_one_out(edges: Sequence[set[int]], capacity: dict[int, int], most: int, k: int, g: int) -> bool:
+    """Whether giving pattern `k` to group `g` leaves fewer patterns given to boxes than `most`."""
+    rest = [set() if j == k else e for j, e in enumerate(edges)]
+    return 1 + _most_matched(rest, {**capacity, g: capacity[g] - 1}) < most

@@ -1,0 +1,119 @@
+"""The shelf policy's decisions on random shelves against the truth: how many boxes it poses, and at
+whose pattern.
+
+Each shelf of tests/shelf_render.py (640x480, 1x: 2-5 boxes, same-SKU pairs, stacks, labels, tape) is
+decided as the service's shelf round decides it (`Orchestrator._shelf_round`): every tagged box is
+present on one antenna (no zones) with its dimensions, the frame is analysed for each box
+(`boxes_of_sizes`), the readings give each pattern its possible sizes (`possible_sizes`), and the
+policy decides; then a second round on the same frame, with the first round's tracks (continuity).
+Sets: `clean`, `harsh` (heavy blur, low contrast, glare, JPEG) and `raised` (every box on an
+untagged tray or plinth: SPEC §12's supports do not hold, the hardest case for any reading).
+
+Per set and round: boxes posed at their own pattern (`right`), posed at another box's or a false
+pattern (`wrong`: the robot would pick the wrong box), `ambiguous`, `not_in_view`, and the fully
+visible boxes. A pose is at a box's own pattern when the pattern's centre in the image lies within
+8 px of the box's up face's centre. The seeds of wrong poses are printed.
+
+    python benchmarks/bench_policy.py [--frames 1000] [--seed 4000000] [--sets clean,harsh,raised]
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import platform
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from app.pose.assign import boxes_of_sizes, possible_sizes
+from app.pose.calibration import calibration_from_dict
+from app.pose.dims import Dims
+from app.pose.estimate import analyse_frame
+from app.shelf_policy import ShelfPolicy
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+import shelf_render
+
+SETS = ("clean", "harsh", "raised")
+ROUNDS = 2
+KINDS = ("right", "wrong", "ambiguous", "not_in_view", "visible")
+
+
+def shelf(job: tuple[str, int]) -> tuple[str, int, Counter[tuple[int, str]]]:
+    """One shelf, decided for `ROUNDS` rounds: counts per (round, kind)."""
+    name, seed = job
+    scene = shelf_render.shelf_scene(seed, (640, 480), harsh=name == "harsh", raised=name == "raised")
+    image = shelf_render.render(scene, supersample=1)
+    calibration = calibration_from_dict(scene.camera.calibration_doc())
+    tagged = [i for i, b in enumerate(scene.boxes) if b.pattern]  # the trays of `raised` carry no tag
+    policy = ShelfPolicy()
+    for i in tagged:
+        policy.arrived(f"E{i}", 1)
+        policy.set_dims(f"E{i}", Dims(*scene.boxes[i].dims))
+    dims_list = policy.dims_list()
+    boxes, size_of_box = boxes_of_sizes(dims_list, policy.size_counts(dims_list))
+    detections = analyse_frame(image, calibration, boxes).detections
+    sizes = possible_sizes(detections, boxes, size_of_box)
+    out: Counter[tuple[int, str]] = Counter()
+    for r in range(1, ROUNDS + 1):
+        for epc, d in policy.decide(dims_list, detections, sizes).items():
+            i = int(epc[1:])
+            box = scene.boxes[i]
+            face = scene.camera.project((box.P + np.array([0.0, 0.0, box.h / 2]))[None])[0]
+            if d.kind == "pose":
+                assert d.pattern is not None
+                at = np.array(detections[d.pattern].image_px)
+                out[(r, "right" if np.hypot(*(at - face)) < 8.0 else "wrong")] += 1
+            else:
+                out[(r, d.kind)] += 1
+            if shelf_render.fully_visible(scene, i):
+                out[(r, "visible")] += 1
+    return name, seed, out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--frames", type=int, default=1000, help="shelves per set")
+    ap.add_argument("--seed", type=int, default=4_000_000, help="set k's shelves are seed + 10000 k ..")
+    ap.add_argument("--sets", default=",".join(SETS))
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args()
+    sets = [s for s in args.sets.split(",") if s]
+    unknown = [s for s in sets if s not in SETS]
+    if unknown:
+        ap.error(f"unknown set(s) {', '.join(unknown)}; known: {', '.join(SETS)}")
+    print(
+        f"# bench_policy: {args.frames} shelves per set, seeds {args.seed}.., OpenCV {cv2.__version__}, "
+        f"numpy {np.__version__}, {platform.machine()}, {args.workers} workers",
+        flush=True,
+    )
+    jobs = [(name, args.seed + 10_000 * SETS.index(name) + i) for name in sets for i in range(args.frames)]
+    totals = {name: Counter[tuple[int, str]]() for name in sets}
+    wrong: list[tuple[str, int]] = []
+    t0 = time.perf_counter()
+    with multiprocessing.get_context("fork").Pool(
+        args.workers, initializer=cv2.setNumThreads, initargs=(1,)
+    ) as pool:
+        for k, (name, seed, counts) in enumerate(pool.imap(shelf, jobs, chunksize=4), 1):
+            totals[name].update(counts)
+            if counts[(1, "wrong")] or counts[(ROUNDS, "wrong")]:
+                wrong.append((name, seed))
+            if k % 500 == 0:
+                print(f"  {k}/{len(jobs)} shelves, {time.perf_counter() - t0:.0f} s", flush=True)
+    print()
+    print("| set | round | " + " | ".join(KINDS) + " |")
+    print("|---|---|" + "---|" * len(KINDS))
+    for name in sets:
+        for r in range(1, ROUNDS + 1):
+            print(f"| {name} | {r} | " + " | ".join(str(totals[name][(r, k)]) for k in KINDS) + " |")
+    print(f"\nshelves with a wrong pose: {len(wrong)}: " + ", ".join(f"{n} {s}" for n, s in wrong))
+    print(f"<!-- {time.perf_counter() - t0:.0f} s -->")
+
+
+if __name__ == "__main__":
+    main()
