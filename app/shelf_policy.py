@@ -197,9 +197,14 @@ class ShelfPolicy:
     # -- the decision ---------------------------------------------------------------------------------
 
     def size_counts(self, dims_list: Sequence[Dims]) -> list[int]:
-        """Present EPCs of each size of `dims_list` (for `app.pose.assign.boxes_of_sizes`)."""
+        """Boxes of each size of `dims_list` that may be in view, for `app.pose.assign.boxes_of_sizes`:
+        the present EPCs and the ghosts. A ghost's box is often still there (its tag went silent as it
+        was picked up): the pose core, which stops searching once each box it was given has a
+        pattern, must look for it too, or the first pattern it finds may be the ghost's, and the
+        dimensions rule would give it to the present EPC of its size."""
         keys = [size_key(d) for d in dims_list]
         sizes = [size_key(s.dims) for s in self._epcs.values() if s.dims is not None]
+        sizes += [t.size for t in self.ghosts.values()]
         return [sizes.count(k) for k in keys]
 
     def decide(

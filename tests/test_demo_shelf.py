@@ -165,3 +165,23 @@ def test_the_demo_cartons_are_kraft_grey_100_to_170_on_the_rendered_frame():
     assert all(100 <= m <= 170 for m in medians), medians
     assert max(medians) - min(medians) >= 40, medians  # light and dark cartons, not one shade
 
+
+@pytest.mark.parametrize("silent", ["A1", "A2"])
+def test_a_box_whose_tag_went_silent_keeps_its_pattern_from_the_present_box_of_its_size(silent):
+    # Two cartons of SKU A, posed; one's tag goes silent while its box is still in view (being carried
+    # off). The frame must be searched for both boxes (the present one and the ghost): searched for
+    # the present one alone, the pose core stopped at the first pattern of the size, and when that
+    # was the ghost's the dimensions rule gave it to the present EPC (`Rounds.run` checks every pose
+    # against the box's place).
+    world = World()
+    script = ShelfScript(world, catalogue_from_boxes_json(PML_STORE / "boxes.json"), step_s=0, linger_s=0)
+    rounds = Rounds(world)
+    gone, stays = (script.boxes[n] for n in ((silent, "A2") if silent == "A1" else (silent, "A1")))
+    for box in (gone, stays):
+        world.put(box)
+        rounds.run()
+    world.remove_tag(gone.epc)
+    rounds.seen.clear()
+    rounds.run()
+    assert rounds.policy.ghosts.keys() == {gone.epc}
+    assert [(epc, what) for _, epc, what, _ in rounds.seen] == [(stays.epc, "continuity")]

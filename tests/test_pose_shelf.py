@@ -61,11 +61,18 @@ def analyse_at_1x(scene: Scene, dims: list[Dims] | None = None):
     return tagged, dims, analyse_frame(image, cal, dims)
 
 
-def matches(scene: Scene, analysis, box_index: int, tol_px: float = 8.0) -> list[Detection]:
+def is_own(scene: Scene, det: Detection | None, box_index: int, tol_px: float = 8.0) -> bool:
+    """Whether the pattern is the box's own: its centre within `tol_px` of the box's up face's."""
+    if det is None:
+        return False
     box = scene.boxes[box_index]
     top = box.P + np.array([0.0, 0.0, box.h / 2])
     uv = scene.camera.project(top[None])[0]
-    return [d for d in analysis.detections if np.hypot(*(np.array(d.image_px) - uv)) < tol_px]
+    return bool(np.hypot(*(np.array(det.image_px) - uv)) < tol_px)
+
+
+def matches(scene: Scene, analysis, box_index: int, tol_px: float = 8.0) -> list[Detection]:
+    return [d for d in analysis.detections if is_own(scene, d, box_index, tol_px)]
 
 
 def assert_posed(scene: Scene, analysis, pos_mm: float = 0.5, rot_deg: float = 0.5) -> None:
@@ -621,6 +628,46 @@ def test_the_shelf_policy_has_both_patterns_of_two_boxes_of_one_size_posed():
     sizes = possible_sizes(analysis.detections, boxes, size_of_box)
     decisions = policy.decide(dims_list, analysis.detections, sizes)
     assert {(d.kind, d.candidates) for d in decisions.values()} == {("ambiguous", (0, 1))}
+
+
+def test_a_box_whose_tag_went_silent_is_searched_for_and_keeps_its_pattern():
+    # The same-SKU pair of seed 51190, each box in its own antenna's zone: both posed (zones), then
+    # one tag goes silent while its box is still in view (being carried off): a ghost. The frame must
+    # be searched for the ghost's box too. Searched for the present box alone, the pose core stops at
+    # the first pattern of the size; where that was the ghost's (the box that goes silent here), the
+    # dimensions rule gave it to the present EPC: the robot would have picked the box going away.
+    scene = shelf_scene(51_190, VGA)
+    dims = Dims(*scene.boxes[0].dims)
+    image = render(scene, supersample=1)  # as analyse_at_1x, analysed here once per round
+    cal = calibration_from_dict(scene.camera.calibration_doc())
+    (first,) = analyse_frame(image, cal, [dims]).detections
+    gone = next(i for i in range(2) if is_own(scene, first, i))
+    stays = 1 - gone
+    zones = {
+        i + 1: [[(b.P[0] + dx, b.P[1] + dy) for dx, dy in ((-60, -60), (60, -60), (60, 60), (-60, 60))]]
+        for i, b in enumerate(scene.boxes)
+    }
+    policy = ShelfPolicy(zones=zones)
+
+    def round_() -> dict[str, tuple[str, Detection | None]]:
+        dims_list = policy.dims_list()
+        boxes, size_of_box = boxes_of_sizes(dims_list, policy.size_counts(dims_list))
+        detections = analyse_frame(image, cal, boxes).detections
+        sizes = possible_sizes(detections, boxes, size_of_box)
+        return {
+            e: (d.kind, None if d.pattern is None else detections[d.pattern])
+            for e, d in policy.decide(dims_list, detections, sizes).items()
+        }
+
+    for i in range(2):
+        policy.arrived(f"E{i}", i + 1)
+        policy.set_dims(f"E{i}", dims)
+    both = round_()
+    assert all(both[f"E{i}"][0] == "pose" and is_own(scene, both[f"E{i}"][1], i) for i in range(2))
+    policy.departed(f"E{gone}")
+    assert policy.size_counts(policy.dims_list()) == [2]  # the present box and the ghost
+    kind, pattern = round_()[f"E{stays}"]
+    assert kind == "pose" and is_own(scene, pattern, stays)
 
 
 def test_a_field_of_boxes_out_of_view_is_weighed_to_the_end():
