@@ -39,6 +39,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from app.pose import uncertainty as U
+from app.pose.pattern import PATTERN_LONG_CELLS, PATTERN_SHORT_CELLS
 
 PINHOLE_FITTED = (
     "stat_scale",
@@ -57,8 +58,10 @@ PINHOLE_FITTED = (
 # The yaw's widenings fitted apart (`fit_apart`), each with the poses it applies to (the attribute of
 # `Pinhole` that marks them) and their label in the report.
 PINHOLE_APART = {
-    "one_end_angle": ("one_end", "(three sides)"),  # rectangles inferred from three sides
-    "tilted_end_angle": ("tilted", "(tilted ends)"),  # short sides tilted by a blurred end or a label
+    "one_end_angle": ("one_end", "(three sides)", "angle"),  # rectangles inferred from three sides
+    "tilted_end_angle": ("tilted", "(tilted ends)", "angle"),  # short sides tilted by blur or a label
+    "one_long_xy": ("one_long", "(one long side)", "xy"),  # widths inferred beside a label
+    "one_long_angle": ("one_long", "(one long side)", "angle"),
 }
 THESIS_FITTED = (
     "perspective_scale",
@@ -116,6 +119,8 @@ class Pinhole:
         self.long = (np.arange(4)[None, :] - roll[:, None]) % 2 == 0
         # a rectangle inferred from three sides: one short side without its points
         self.one_end = np.where(self.long, np.inf, self.pts).min(1) < U.MIN_SIDE_POINTS
+        # a rectangle whose width was inferred from its length: one long side without its points
+        self.one_long = np.where(self.long, self.pts, np.inf).min(1) < U.MIN_SIDE_POINTS
         self.tilted = np.array([bool(e.get("tilted_ends", False)) for e in ev])  # short sides tilted
         self.size_error, self.skew, self.lever = g("size_error"), g("skew_rad"), g("lever")
         self.cells_sigma = g("cells_sigma")
@@ -142,7 +147,13 @@ class Pinhole:
             (np.where(self.pts >= U.MIN_SIDE_POINTS, var_off, 0.0) * ~self.long).sum(1),
             (var_off * ~self.long).sum(1) / 4,
         )
-        var_across = (var_off * self.long).sum(1) / 4
+        half = 0.5 * PATTERN_SHORT_CELLS / PATTERN_LONG_CELLS
+        var_across = np.where(
+            self.one_long,  # the seen long side's offset and the inferred width's half (`pinhole_sigmas`)
+            (np.where(self.pts >= U.MIN_SIDE_POINTS, var_off, 0.0) * self.long).sum(1)
+            + half * half * (var_off * ~self.long).sum(1),
+            (var_off * self.long).sum(1) / 4,
+        )
         info = (n_eff * self.span / np.maximum(s2, 1e-30)).sum(1)
         var_angle = 1 / np.maximum(info, 1e-30)
         bias = c.bias_px * (self.spread / np.maximum(self.ppx / 22.0, 1e-6)) ** c.bias_power * self.unit
@@ -167,6 +178,9 @@ class Pinhole:
         )
         var_angle = var_angle * np.where(self.one_end, c.one_end_angle**2, 1.0)
         var_angle = var_angle * np.where(self.tilted, c.tilted_end_angle**2, 1.0)
+        var_angle = var_angle * np.where(self.one_long, c.one_long_angle**2, 1.0)
+        var_along = var_along * np.where(self.one_long, c.one_long_xy**2, 1.0)
+        var_across = var_across * np.where(self.one_long, c.one_long_xy**2, 1.0)
         xy = np.hypot(
             radius95(np.sqrt(var_along), np.sqrt(var_across)),
             self.lever * np.hypot(U.Z95 * self.h_sigma, self.h_95),
@@ -297,10 +311,15 @@ def fit_apart(model: Pinhole, c: U.PinholeConstants, name: str) -> float:
     or a label tilted): the factor that puts 95 % of their yaw errors inside their bound (the 95th
     percentile of error / bound among them, the other constants as fitted), never below 1. Fitted
     apart: they are a few per cent of a set, which the per-set objective cannot see."""
-    k = getattr(model, PINHOLE_APART[name][0])
+    attr, _, bound = PINHOLE_APART[name]
+    k = getattr(model, attr)
     if k.sum() < 20:
         return float(getattr(c, name))
-    _, ab = model.bounds(replace(c, **{name: 1.0}))
+    xb, ab = model.bounds(replace(c, **{name: 1.0}))
+    if bound == "xy":
+        # the vision's radius scales with it; the height's lever, which it does not widen, is small
+        # on these (most snap to the surface)
+        return max(1.0, float(np.quantile(model.xy[k] / xb[k], 0.95)))
     return max(1.0, float(np.quantile(model.angle[k] / ab[k], 0.95)))
 
 
@@ -314,12 +333,13 @@ def report(model, c, label: str) -> None:
             f"{100 * np.mean(model.angle[k] <= ab[k]):5.1f} % "
             f"sharp {np.median(ab[k]) / np.median(model.angle[k]):5.2f}"
         )
-    for attr, what in PINHOLE_APART.values():  # the pinhole method's poses of the widenings
+    for attr, what in dict.fromkeys((a, w) for a, w, _ in PINHOLE_APART.values()):  # the widenings' poses
         k = getattr(model, attr, None)
         if k is not None and k.any():
             print(
-                f"  {label} {what:16s} n={int(k.sum()):5d}  angle cov "
-                f"{100 * np.mean(model.angle[k] <= ab[k]):5.1f} % sharp "
+                f"  {label} {what:16s} n={int(k.sum()):5d}  "
+                f"xy cov {100 * np.mean(model.xy[k] <= xb[k]):5.1f} % "
+                f"|  angle cov {100 * np.mean(model.angle[k] <= ab[k]):5.1f} % sharp "
                 f"{np.median(ab[k]) / np.median(model.angle[k]):5.2f}  (every set's)"
             )
 

@@ -197,6 +197,25 @@ def test_a_pattern_merged_with_a_label_at_half_size_is_found_again_at_full_size(
     assert not matches(tagged, analyse_at_1x(scene)[2], k)  # what the half-size search alone gave
 
 
+@pytest.mark.parametrize(("seed", "box"), [(51_086, 1), (51_095, 1), (51_293, 0)])
+def test_a_pattern_with_a_label_against_a_long_side_is_posed(seed, box, monkeypatch):
+    # Clean shelves (1x) where a shipping label lies against the pattern's frame along one long side:
+    # the outline runs round both, 33-35 % too wide for its length, and was rejected as "shape off"
+    # (benchmarks/diagnose_pose.py). The width is now the standard's for the length, against the
+    # long side away from the label (`app.pose.labelled`); the cells are read on that rectangle.
+    scene = shelf_scene(seed, VGA)
+    tagged, dims, analysis = analyse_at_1x(scene)
+    own = scene.boxes[box]
+    (det,) = matches(tagged, analysis, box)
+    assert det.side == own.side_up
+    fit = next(f for f in det.fits if dims[f.dims_index] == dims[box])
+    assert fit.support_kind == "surface"
+    assert np.linalg.norm(fit.P - own.P) < 0.1 and rotation_angle_deg(fit.R, own.R) < 0.1
+    assert fit.uncertainty is not None and np.linalg.norm(fit.P[:2] - own.P[:2]) < fit.uncertainty.xy_95
+    monkeypatch.setattr(estimate, "fit_rectangle_one_long_side", lambda *a: None)
+    assert not matches(tagged, analyse_at_1x(scene)[2], box)  # rejected before
+
+
 def test_only_a_shape_a_slant_or_tilted_ends_send_a_half_size_blob_back_to_the_full_frame():
     # What a pattern merged at half size with a label or tape beside it is rejected or posed with; a
     # blob longer than a pattern's, or edge points off a rectangle, are no pattern at any size.

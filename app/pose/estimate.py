@@ -41,6 +41,7 @@ from app.pose.isolate import (
     local_binary,
     noise_mask,
 )
+from app.pose.labelled import WidthInferredRectangle, fit_rectangle_one_long_side
 from app.pose.outline import (
     EdgePoints,
     Rectangle,
@@ -486,8 +487,24 @@ def _pose_pinhole(
     rect = _without_thin_frame_bias(rect, plane, edges, read, bits, reversed_, roll, pattern_px)
     aspect_err = abs(_off_the_standard(rect.length / rect.width))
     if aspect_err > MAX_SIZE_ERROR:
-        why = f"side {side}: shape off by {aspect_err:.0%} (not a pattern on a level face)"
-        return Refusal(Unposed.SHAPE, why)
+        # Too wide for its length, read by the level: a label against one long side may have widened
+        # it. On a sharp image only: under blur a label a pixel away merges too, and the short sides
+        # that place the inferred rectangle blur into it. Not for a blob found at half size: the full
+        # frame's own pass, where a label a pixel away is apart, is the better way to its pattern
+        # (`_again_at_full_size`).
+        too_wide = _off_the_standard(rect.length / rect.width) < 0
+        sharp = edges.blur_px <= BLUR_BIAS_FROM_PX
+        beside = (
+            _beside_a_label(window, rect, plane, roll, edges, calibration, cell_px, side)
+            if too_wide and by_level and sharp and not inferred and cand.shrunk <= 1
+            else None
+        )
+        if beside is None:
+            why = f"side {side}: shape off by {aspect_err:.0%} (not a pattern on a level face)"
+            return Refusal(Unposed.SHAPE, why)
+        # The width is the standard's for the length (`app.pose.labelled`): the shape says no more.
+        rect, (bits, reversed_, margins) = beside
+        aspect_err = 0.0
     px_per_unit = pattern_px / rect.length
     skew_deg = rect.skew_deg  # the outline's, for `quality`
     # The camera's foot (None without a camera centre): where a vertical face's edges point, and the
@@ -520,6 +537,8 @@ def _pose_pinhole(
         "skew_deg": skew_deg,
         "tilted_ends": tilted_ends,
     }
+    if isinstance(rect, WidthInferredRectangle):
+        quality["width_inferred"] = True  # from the length: a label against one long side
     cam_z = _camera_height(calibration)
     pitch = None
     if cam_z is not None and supports is not None and edges.blur_px > BLUR_BIAS_FROM_PX:
@@ -585,6 +604,10 @@ def _pose_pinhole(
             # short side instead.
             length = PATTERN_LONG_CELLS * cell_size(dims, side)
             centre = _along(at_h, at_h.centre, rect.seen_end * (at_h.length - length) / 2)
+        elif isinstance(rect, WidthInferredRectangle):
+            # Likewise across: half the fit's box's own pattern width from the seen long side.
+            width = PATTERN_SHORT_CELLS * cell_size(dims, side)
+            centre = _across(at_h, at_h.centre, rect.seen_side * (at_h.width - width) / 2)
         fit.R = rotation_for(side, math.radians(phi))
         lever = 0.0
         if cam_z is not None and scaling is not None:
@@ -660,9 +683,40 @@ def _pose_pinhole(
     )
 
 
+def _beside_a_label(
+    window: Window,
+    rect: Rectangle,
+    plane: np.ndarray,
+    roll: int,
+    edges: EdgePoints,
+    calibration: Calibration,
+    cell_px: float,
+    side: int,
+) -> tuple[WidthInferredRectangle, tuple[tuple[int, ...], bool, tuple[float, ...]]] | None:
+    """The rectangle of a pattern whose outline a label against one long side widened
+    (`app.pose.labelled`), with its cells read on it: None unless they read the same side, every cell
+    decided by its level."""
+    labelled = fit_rectangle_one_long_side(plane, rect, roll)
+    if labelled is None:
+        return None
+    black, white = edges.black, edges.white
+    read, _, _ = read_cells(
+        window, labelled, calibration, _FIT_PLANE_Z, (black + white) / 2, white - black, cell_px
+    )
+    oriented = read.oriented()
+    if oriented is None or side_from_bits(oriented[0]) != side:
+        return None
+    return labelled, oriented
+
+
 def _along(rect: Rectangle, point: tuple[float, float], shift: float) -> tuple[float, float]:
     """`point` moved `shift` along the rectangle's u."""
     return point[0] + shift * rect.u[0], point[1] + shift * rect.u[1]
+
+
+def _across(rect: Rectangle, point: tuple[float, float], shift: float) -> tuple[float, float]:
+    """`point` moved `shift` across the rectangle, along its normal (-u_y, u_x)."""
+    return point[0] - shift * rect.u[1], point[1] + shift * rect.u[0]
 
 
 def _read_blurred(read: CellRead, samples: np.ndarray, edges: EdgePoints, cell_px: float) -> CellRead | None:
@@ -879,7 +933,12 @@ def _outline_size(
     # Under heavy blur the thin frame's bias is only partly corrected, and what is left moves every
     # side alike: four offsets that add up, not average out (`_blur_bias_px`). Its mean
     # (`_blur_shift_px`) is taken off the size, so that a stack above the truth does not win by it.
-    if isinstance(rect, InferredRectangle):
+    if isinstance(rect, WidthInferredRectangle):
+        # Its width is the length times 1.5 / 5.5: the size rests on the two short sides alone.
+        length_px = rect.length * px_per_unit
+        rel = [math.hypot(math.sqrt(2.0) * side, 2.0 * bias_px) / length_px for side in sides]
+        shrink = 1.0 - 2.0 * _blur_shift_px(spread_px) / length_px
+    elif isinstance(rect, InferredRectangle):
         # Its length is the width times 5.5 / 1.5: the size rests on the two long sides alone.
         width_px = rect.width * px_per_unit
         rel = [math.hypot(math.sqrt(2.0) * side, 2.0 * bias_px) / width_px for side in sides]

@@ -45,6 +45,7 @@ import numpy as np
 
 from app.models import PoseUncertainty
 from app.pose.outline import MIN_SIDE_POINTS, _side_sums
+from app.pose.pattern import PATTERN_LONG_CELLS, PATTERN_SHORT_CELLS
 
 # Quantiles of a normal distribution: two-sided 95 % for one axis.
 Z95 = 1.959964
@@ -156,6 +157,14 @@ class PinholeConstants:
     # (fit_uncertainty.py's `fit_apart`) on the 222 such rectangles of the training shelf-harsh
     # records, seeds 900000..901199: their yaw coverage 89.2 % -> 94.6 %.
     tilted_end_angle: float = 1.302
+    # Where a label against one long side widened the outline and the width was inferred from the
+    # length (`app.pose.labelled`), the centre's sigmas (along and across) and the yaw's are this much
+    # wider: the short sides that place the pattern run into the label's end, which their residuals
+    # underrate. Fitted alone (fit_uncertainty.py's `fit_apart`) on the 37 such rectangles of the
+    # training shelf records (bench_uncertainty --seed 900000, 600 frames a shelf set): their xy
+    # coverage 89 % -> 95 %, yaw 73 % -> 95 %.
+    one_long_xy: float = 2.26
+    one_long_angle: float = 2.312
     cells_along: float = 0.7674  # the cells' centre's sigma (`EdgeEvidence.cells_sigma`), its scale
 
 
@@ -317,7 +326,17 @@ def pinhole_sigmas(
         var_along = var_off[(r + 1) % 4] if short[0] >= MIN_SIDE_POINTS else var_off[(r + 3) % 4]
     else:
         var_along = (var_off[(r + 1) % 4] + var_off[(r + 3) % 4]) / 4.0
-    var_across = (var_off[r % 4] + var_off[(r + 2) % 4]) / 4.0
+    long_points = (ev.points[r % 4], ev.points[(r + 2) % 4])
+    one_long = min(long_points) < MIN_SIDE_POINTS
+    if one_long:
+        # One long side seen, the width the standard's for the length (a label against the other,
+        # `app.pose.labelled`): the centre is that side's offset plus half the width, whose error is
+        # the length's (the short sides' offsets) times 1.5 / 5.5.
+        seen = r % 4 if long_points[0] >= MIN_SIDE_POINTS else (r + 2) % 4
+        half = 0.5 * PATTERN_SHORT_CELLS / PATTERN_LONG_CELLS
+        var_across = var_off[seen] + half * half * (var_off[(r + 1) % 4] + var_off[(r + 3) % 4])
+    else:
+        var_across = (var_off[r % 4] + var_off[(r + 2) % 4]) / 4.0
     info = sum(n * sv / max(v, 1e-30) for n, sv, v in zip(n_eff, ev.span_var, scaled, strict=True))
     var_angle = 1.0 / max(info, 1e-30)
     frame_px = ev.pattern_px / 22.0  # the white frame is c/4 of a 5.5c pattern
@@ -346,6 +365,10 @@ def pinhole_sigmas(
         var_angle *= c.one_end_angle * c.one_end_angle
     if ev.tilted_ends:
         var_angle *= c.tilted_end_angle * c.tilted_end_angle
+    if one_long:
+        var_along *= c.one_long_xy * c.one_long_xy
+        var_across *= c.one_long_xy * c.one_long_xy
+        var_angle *= c.one_long_angle * c.one_long_angle
     return math.sqrt(var_along), math.sqrt(var_across), math.sqrt(var_angle)
 
 
