@@ -37,6 +37,7 @@ MIN_OUTSIDE_MORE = 3
 # 700000..) every inferred rectangle that read another side or no box's face had a short side of
 # 3-11 of 24 points; the clean shelves' labelled patterns keep 17-24.
 MIN_END_SHARE = 0.5
+ASPECT = PATTERN_SHORT_CELLS / PATTERN_LONG_CELLS  # the standard's width per length
 
 
 @dataclass
@@ -62,25 +63,27 @@ def fit_rectangle_one_long_side(
         return None
     u = np.array(rect.u)
     nrm = np.array([-u[1], u[0]])
-    width = rect.length * PATTERN_SHORT_CELLS / PATTERN_LONG_CELLS
+    standard = rect.length * ASPECT  # the pattern's width for the outline's length
+    slack = SPAN_SLACK * standard
     offsets = {i: float((points[i][kept[i]] @ nrm).mean()) for i in long_sides}
     ends = np.concatenate([points[i][kept[i]] @ nrm for i in short_sides])
-    outside: dict[int, int] = {}
-    for s in long_sides:
+
+    def span(s: int) -> tuple[float, float]:
+        """Across u, where the pattern lies if long side `s` is its own: toward the other."""
         other = offsets[long_sides[1] if s == long_sides[0] else long_sides[0]]
-        lo, hi = sorted((offsets[s], offsets[s] + math.copysign(width, other - offsets[s])))
-        slack = SPAN_SLACK * width
-        outside[s] = int(np.count_nonzero((ends < lo - slack) | (ends > hi + slack)))
+        lo, hi = sorted((offsets[s], offsets[s] + math.copysign(standard, other - offsets[s])))
+        return lo - slack, hi + slack
+
+    outside = {s: int(np.count_nonzero((ends < span(s)[0]) | (ends > span(s)[1]))) for s in long_sides}
     seen, label = sorted(long_sides, key=lambda s: outside[s])
     if outside[seen] > MAX_OUTSIDE_SHARE * ends.size or outside[label] < outside[seen] + MIN_OUTSIDE_MORE:
         return None
-    toward = math.copysign(1.0, offsets[label] - offsets[seen])  # from the seen side into the pattern
-    lo, hi = sorted((offsets[seen], offsets[seen] + toward * width))
+    lo, hi = span(seen)
     use = kept.copy()
     use[label] = False
     for i in short_sides:
         across = points[i] @ nrm
-        use[i] &= (across >= lo - SPAN_SLACK * width) & (across <= hi + SPAN_SLACK * width)
+        use[i] &= (across >= lo) & (across <= hi)
     if int(use[seen].sum()) < MIN_SIDE_POINTS or min(int(use[i].sum()) for i in short_sides) < (
         MIN_END_SHARE * points.shape[1]
     ):
@@ -105,9 +108,10 @@ def fit_rectangle_one_long_side(
     m = np.array([-v[1], v[0]])
     s1, s3 = means[short_sides[0]], means[short_sides[1]]
     length = abs(float(v @ (s1 - s3)))
-    width = length * PATTERN_SHORT_CELLS / PATTERN_LONG_CELLS
+    width = length * ASPECT
     along = 0.5 * float(v @ (s1 + s3))
-    toward = math.copysign(1.0, offsets[label] - offsets[seen]) * math.copysign(1.0, float(m @ nrm))
+    # From the seen side into the pattern (m is u's normal turned by the refit's few millidegrees).
+    toward = math.copysign(1.0, offsets[label] - offsets[seen])
     across = float(m @ means[seen]) + toward * width / 2
     centre = along * v + across * m
     resid = []
