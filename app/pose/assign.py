@@ -294,13 +294,19 @@ def _read(options: Sequence[Sequence[_Option]], members: dict[int, int]) -> list
     return [r for r in leaves if r.count == best[0] and r.cost <= best[1] + READING_MARGIN]
 
 
-def assign_by_dimensions(detections: Sequence[Detection], dims_list: Sequence[Dims]) -> list[Assignment]:
-    """One `Assignment` per box of `dims_list`, in order (see the module docstring). The detections'
-    `fits` must index into `dims_list` (as `analyse_frame(image, calibration, dims_list)` makes them)."""
+def _groups(dims_list: Sequence[Dims]) -> tuple[list[int], dict[int, int]]:
+    """Each box's group (boxes of equal dimensions, `group_of`) and how many boxes each group has."""
     groups = group_of(dims_list)
     members: dict[int, int] = {}
     for g in groups:
         members[g] = members.get(g, 0) + 1
+    return groups, members
+
+
+def assign_by_dimensions(detections: Sequence[Detection], dims_list: Sequence[Dims]) -> list[Assignment]:
+    """One `Assignment` per box of `dims_list`, in order (see the module docstring). The detections'
+    `fits` must index into `dims_list` (as `analyse_frame(image, calibration, dims_list)` makes them)."""
+    groups, members = _groups(dims_list)
     options = _options(detections, dims_list, groups)
     # The patterns that fit each group about as well as any box (not `unlikely`), and the groups each
     # such pattern fits.
@@ -464,12 +470,8 @@ def possible_sizes(
     the true reading is often one the readings do not list (a box snapped to a stack that in truth
     stands on an untagged tray). And only where the patterns it would displace fit that box clearly
     better (`_ruled_out`): a false pattern breaks the premise."""
-    groups = group_of(boxes)
-    members: dict[int, int] = {}
-    size_of_group: dict[int, int] = {}
-    for b, g in enumerate(groups):
-        members[g] = members.get(g, 0) + 1
-        size_of_group[g] = size_of_box[b]
+    groups, members = _groups(boxes)
+    size_of_group = {g: size_of_box[b] for b, g in enumerate(groups)}
     options = _options(detections, boxes, groups)
     readings = _read(options, members)
     likely = [{o.group for o in opts if not o.choice.fit.unlikely} for opts in options]
