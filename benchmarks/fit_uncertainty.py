@@ -59,6 +59,7 @@ PINHOLE_FITTED = (
 # `Pinhole` that marks them) and their label in the report.
 PINHOLE_APART = {
     "one_end_angle": ("one_end", "(three sides)", "angle"),  # rectangles inferred from three sides
+    "one_end_xy": ("one_end", "(three sides)", "xy"),
     "tilted_end_angle": ("tilted", "(tilted ends)", "angle"),  # short sides tilted by blur or a label
     "one_long_xy": ("one_long", "(one long side)", "xy"),  # widths inferred beside a label
     "one_long_angle": ("one_long", "(one long side)", "angle"),
@@ -179,6 +180,8 @@ class Pinhole:
         var_angle = var_angle * np.where(self.one_end, c.one_end_angle**2, 1.0)
         var_angle = var_angle * np.where(self.tilted, c.tilted_end_angle**2, 1.0)
         var_angle = var_angle * np.where(self.one_long, c.one_long_angle**2, 1.0)
+        var_along = var_along * np.where(self.one_end, c.one_end_xy**2, 1.0)
+        var_across = var_across * np.where(self.one_end, c.one_end_xy**2, 1.0)
         var_along = var_along * np.where(self.one_long, c.one_long_xy**2, 1.0)
         var_across = var_across * np.where(self.one_long, c.one_long_xy**2, 1.0)
         xy = np.hypot(

@@ -187,12 +187,16 @@ def test_a_rectangle_inferred_from_three_sides_is_placed_by_its_seen_short_side_
     ev = EdgeEvidence(
         (0.05,) * 4, (20,) * 4, (100.0, 10.0, 100.0, 10.0), (80.0, 22.0, 80.0, 22.0), 0, 60.0, 0.7, 0.6, 85.0
     )
-    no_floor = replace(PINHOLE, floor_px=0.0, bias_px=0.0)
+    no_floor = replace(PINHOLE, floor_px=0.0, bias_px=0.0, one_end_xy=1.0)
     a_seen, b_seen, _ = pinhole_sigmas(ev, c=no_floor)
     for missing in (1, 3):
         points = tuple(0 if i == missing else 20 for i in range(4))
         a, b, _ = pinhole_sigmas(replace(ev, points=points), c=no_floor)
         assert a == pytest.approx(math.sqrt(2.0) * a_seen) and b == pytest.approx(b_seen)
+        # and the fitted widening of such rectangles' centre, both ways
+        widened = replace(no_floor, one_end_xy=PINHOLE.one_end_xy)
+        a_w, b_w, _ = pinhole_sigmas(replace(ev, points=points), c=widened)
+        assert a_w == pytest.approx(PINHOLE.one_end_xy * a) and b_w == pytest.approx(PINHOLE.one_end_xy * b)
 
 
 def test_the_cells_centre_narrows_the_sigma_along_the_pattern_alone():

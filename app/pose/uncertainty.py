@@ -152,6 +152,10 @@ class PinholeConstants:
     # the rest (fit_uncertainty.py's `fit_apart`), on the 397 inferred rectangles of the training
     # shelf-harsh records, seeds 900000..901199: their yaw coverage 87.7 % -> 95.0 %.
     one_end_angle: float = 1.651
+    # And the centre's sigmas (along and across) this much, likewise fitted apart, on the 741 such
+    # rectangles of the training shelf records (seeds 900000.., 600 frames a shelf set, and 910000..,
+    # 1,500 harsh): their xy coverage 91.0 % -> 95 % (held out, seeds 200000..: 89.5 % before).
+    one_end_xy: float = 1.254
     # The same where the short sides were tilted past MAX_SKEW_DEG by a blurred end or a label
     # (`EdgeEvidence.tilted_ends`): what tilted them bends the long sides' ends too. Fitted alone
     # (fit_uncertainty.py's `fit_apart`) on the 222 such rectangles of the training shelf-harsh
@@ -195,7 +199,14 @@ PINHOLE = PinholeConstants()
 # against, at the pitch's own sigma. Kept apart from PINHOLE, which is fitted to poses placed with
 # these weights: a weight that moved with that fit would move the very poses it is fitted to.
 OUTLINE_ALONG = PinholeConstants(
-    stat_scale=1.054, bias_px=0.05076, bias_power=0.812, floor_px=0.004496, size_xy=0.1175, cells_along=1.0
+    stat_scale=1.054,
+    bias_px=0.05076,
+    bias_power=0.812,
+    floor_px=0.004496,
+    size_xy=0.1175,
+    cells_along=1.0,
+    one_end_xy=1.0,  # the widenings fitted since (to the bounds, not the poses) left out
+    one_long_xy=1.0,
 )
 THESIS = ThesisConstants()
 
@@ -363,6 +374,8 @@ def pinhole_sigmas(
     )
     if one_end:
         var_angle *= c.one_end_angle * c.one_end_angle
+        var_along *= c.one_end_xy * c.one_end_xy
+        var_across *= c.one_end_xy * c.one_end_xy
     if ev.tilted_ends:
         var_angle *= c.tilted_end_angle * c.tilted_end_angle
     if one_long:
