@@ -485,14 +485,15 @@ def _pose_pinhole(
             return Refusal(Unposed.CELLS, f"side {side} by the level, but {refuted}")
     bits, reversed_, margins = oriented
     rect = _without_thin_frame_bias(rect, plane, edges, read, bits, reversed_, roll, pattern_px)
-    aspect_err = abs(_off_the_standard(rect.length / rect.width))
+    off_shape = _off_the_standard(rect.length / rect.width)
+    aspect_err = abs(off_shape)
     if aspect_err > MAX_SIZE_ERROR:
         # Too wide for its length, read by the level: a label against one long side may have widened
         # it. On a sharp image only: under blur a label a pixel away merges too, and the short sides
         # that place the inferred rectangle blur into it. Not for a blob found at half size: the full
         # frame's own pass, where a label a pixel away is apart, is the better way to its pattern
         # (`_again_at_full_size`).
-        too_wide = _off_the_standard(rect.length / rect.width) < 0
+        too_wide = off_shape < 0
         sharp = edges.blur_px <= BLUR_BIAS_FROM_PX
         beside = (
             _beside_a_label(window, rect, plane, roll, edges, calibration, cell_px, side)
