@@ -11,8 +11,9 @@ w = `--under` (1.6) where the coverage is below 95 % and 1 above
 (coverage smoothed by a logistic of log(bound / error), width 0.08, 0.02 for the thesis method's xy
 (`THESIS_TAU`), so that Nelder-Mead sees a slope);
 Nelder-Mead in log space from several starts, the best kept. Constants the fit drives to nothing stay
-at their floor. Then `one_end_angle` and `tilted_end_angle` alone (`fit_apart`): the yaw's widening where the
-rectangle was inferred from three sides, and where its short sides were tilted. `--write` puts the
+at their floor. Then the widenings of `PINHOLE_APART` alone (`fit_apart`): the yaw's and the centre's
+where the rectangle was inferred from three sides, the yaw's where its short sides were tilted, and
+both where its width was inferred beside a label. `--write` puts the
 fitted values into the dataclass defaults of app/pose/uncertainty.py (the one place they live) and
 prints the diff's lines.
 
@@ -55,8 +56,8 @@ PINHOLE_FITTED = (
     "size_angle",
     "cells_along",
 )
-# The yaw's widenings fitted apart (`fit_apart`), each with the poses it applies to (the attribute of
-# `Pinhole` that marks them) and their label in the report.
+# The widenings fitted apart (`fit_apart`), each with the poses it applies to (the attribute of
+# `Pinhole` that marks them), their label in the report, and the bound it widens (xy or the yaw's).
 PINHOLE_APART = {
     "one_end_angle": ("one_end", "(three sides)", "angle"),  # rectangles inferred from three sides
     "one_end_xy": ("one_end", "(three sides)", "xy"),
@@ -309,11 +310,10 @@ def fit(
 
 
 def fit_apart(model: Pinhole, c: U.PinholeConstants, name: str) -> float:
-    """The widening `name` of the yaw's sigma for the poses it applies to (`one_end_angle`: the
-    rectangles inferred from three sides; `tilted_end_angle`: those whose short sides a blurred end
-    or a label tilted): the factor that puts 95 % of their yaw errors inside their bound (the 95th
-    percentile of error / bound among them, the other constants as fitted), never below 1. Fitted
-    apart: they are a few per cent of a set, which the per-set objective cannot see."""
+    """The widening `name` (`PINHOLE_APART`) of the yaw's or the centre's sigmas for the poses it
+    applies to: the factor that puts 95 % of their errors inside their bound (the 95th percentile of
+    error / bound among them, the other constants as fitted), never below 1. Fitted apart: they are
+    a few per cent of a set, which the per-set objective cannot see."""
     attr, _, bound = PINHOLE_APART[name]
     k = getattr(model, attr)
     if k.sum() < 20:
