@@ -39,7 +39,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
 from app.pose.dims import Dims
 
@@ -47,6 +47,12 @@ Point = tuple[float, float]
 Polygon = Sequence[Point]
 DecisionKind = Literal["pose", "ambiguous", "not_in_view"]
 Rule = Literal["dimensions", "continuity", "arrival", "moved", "zone"]
+
+
+class _Coordinates(Protocol):
+    """x, y (and z) by index: a sequence of floats or a numpy vector."""
+
+    def __getitem__(self, index: int, /) -> Any: ...
 
 
 class PatternLike(Protocol):
@@ -57,7 +63,7 @@ class PatternLike(Protocol):
     phi_deg: float
 
     @property
-    def P(self) -> Sequence[float]: ...
+    def P(self) -> _Coordinates: ...
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 whose pattern.
 
 Each shelf of tests/shelf_render.py (640x480, 1x: 2-5 boxes, same-SKU pairs, stacks, labels, tape) is
-decided as the service's shelf round decides it (`Orchestrator._shelf_round`): every tagged box is
+decided as the service's shelf round decides it (`app.shelf_round`): every tagged box is
 present on one antenna (no zones) with its dimensions, the frame is analysed for each box
 (`boxes_of_sizes`), the readings give each pattern its possible sizes (`possible_sizes`), and the
 policy decides; then a second round on the same frame, with the first round's tracks (continuity).
@@ -25,16 +25,17 @@ import platform
 import sys
 import time
 from collections import Counter
+from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from app.pose.assign import boxes_of_sizes, possible_sizes
 from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
-from app.pose.estimate import analyse_frame
+from app.pose.estimate import Detection, analyse_frame
 from app.shelf_policy import ShelfPolicy
+from app.shelf_round import shelf_round
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import shelf_render
@@ -55,13 +56,18 @@ def shelf(job: tuple[str, int]) -> tuple[str, int, Counter[tuple[int, str]]]:
     for i in tagged:
         policy.arrived(f"E{i}", 1)
         policy.set_dims(f"E{i}", Dims(*scene.boxes[i].dims))
-    dims_list = policy.dims_list()
-    boxes, size_of_box = boxes_of_sizes(dims_list, policy.size_counts(dims_list))
-    detections = analyse_frame(image, calibration, boxes).detections
-    sizes = possible_sizes(detections, boxes, size_of_box)
+    analysed: dict[tuple[Dims, ...], Sequence[Detection]] = {}
+
+    def analyse(boxes: list[Dims]) -> Sequence[Detection]:
+        # the rounds search the same frame for the same boxes: it is posed once
+        if tuple(boxes) not in analysed:
+            analysed[tuple(boxes)] = analyse_frame(image, calibration, boxes).detections
+        return analysed[tuple(boxes)]
+
     out: Counter[tuple[int, str]] = Counter()
     for r in range(1, ROUNDS + 1):
-        for epc, d in policy.decide(dims_list, detections, sizes).items():
+        detections, decisions = shelf_round(policy, analyse)
+        for epc, d in decisions.items():
             i = int(epc[1:])
             box = scene.boxes[i]
             face = scene.camera.project((box.P + np.array([0.0, 0.0, box.h / 2]))[None])[0]

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from service_doubles import PML_STORE
 
-from app.pose.assign import boxes_of_sizes, possible_sizes
 from app.pose.estimate import analyse_frame
 from app.shelf_policy import ShelfPolicy
+from app.shelf_round import shelf_round
 from app.sim.render import CameraModel, Photometry, render
 from app.sim.world import (
     CARTON,
@@ -55,18 +55,17 @@ class Rounds:
             self.policy.arrived(epc, boxes[epc].antenna)
             self.policy.set_dims(epc, boxes[epc].dims)
         self.present = tagged
-        dims = self.policy.dims_list()
-        if not dims:
+        if not self.policy.dims_list():
             return
         _, placements = self.world.snapshot()
         image = render(placements, self.camera, photometry=Photometry(black=DEMO_SHELF_GREY), seed=1).image
-        each, size_of_box = boxes_of_sizes(dims, self.policy.size_counts(dims))
-        analysis = analyse_frame(image, self.calibration, each)
-        sizes = possible_sizes(analysis.detections, each, size_of_box)
-        for epc, d in self.policy.decide(dims, analysis.detections, sizes).items():
+        detections, decisions = shelf_round(
+            self.policy, lambda boxes: analyse_frame(image, self.calibration, boxes).detections
+        )
+        for epc, d in decisions.items():
             if d.kind == "pose":
                 assert d.pattern is not None
-                p = analysis.detections[d.pattern].P
+                p = detections[d.pattern].P
                 box = boxes[epc]
                 tol = 30.0 if epc == STACKED else 1.0  # today's core assumes pz = h/2 (no support)
                 assert np.hypot(p[0] - box.x, p[1] - box.y) < tol, (self.act, epc, d, p, box)

@@ -18,13 +18,14 @@ import pytest
 from shelf_render import Box, Camera, Look, Scene, fully_visible, plinth, render, shelf_scene
 
 from app.pose import estimate
-from app.pose.assign import assign_by_dimensions, boxes_of_sizes, possible_sizes
+from app.pose.assign import assign_by_dimensions
 from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
 from app.pose.estimate import Detection, Fit, Unposed, _blob_aspect, analyse_frame
 from app.pose.isolate import MAX_TRACED
 from app.pose.rotation import rotation_angle_deg
 from app.shelf_policy import ShelfPolicy
+from app.shelf_round import shelf_round, shelf_search
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -611,11 +612,10 @@ def test_the_shelf_policy_does_not_give_a_hidden_base_its_top_box_s_pattern():
         return policy
 
     policy = present()
-    dims_list = policy.dims_list()
-    boxes, size_of_box = boxes_of_sizes(dims_list, policy.size_counts(dims_list))
-    _, _, analysis = analyse(scene, boxes)
-    sizes = possible_sizes(analysis.detections, boxes, size_of_box)
-    decisions = policy.decide(dims_list, analysis.detections, sizes)
+    search = shelf_search(policy)
+    _, _, analysis = analyse(scene, search.boxes)
+    sizes = search.possible_sizes(analysis.detections)
+    decisions = policy.decide(search.dims_list, analysis.detections, sizes)
     # The top box's pattern may be either box's: a candidate of both, posed for neither.
     (det,) = matches(scene, analysis, 1)
     k = analysis.detections.index(det)
@@ -623,7 +623,7 @@ def test_the_shelf_policy_does_not_give_a_hidden_base_its_top_box_s_pattern():
     assert decisions["BASE"].candidates == decisions["TOP"].candidates == (k,)
     assert "another present size" in (decisions["BASE"].detail or "")
     # Without the readings (each pattern its likeliest box alone), the base took it.
-    assert present().decide(dims_list, analysis.detections)["BASE"].kind == "pose"
+    assert present().decide(search.dims_list, analysis.detections)["BASE"].kind == "pose"
 
 
 def test_the_shelf_policy_has_both_patterns_of_two_boxes_of_one_size_posed():
@@ -637,15 +637,14 @@ def test_the_shelf_policy_has_both_patterns_of_two_boxes_of_one_size_posed():
     for i, box in enumerate(scene.boxes):
         policy.arrived(f"E{i}", 1)
         policy.set_dims(f"E{i}", Dims(*box.dims))
-    dims_list = policy.dims_list()
-    assert len(dims_list) == 1 and policy.size_counts(dims_list) == [2]
-    boxes, size_of_box = boxes_of_sizes(dims_list, policy.size_counts(dims_list))
-    assert boxes == dims_list * 2 and size_of_box == [0, 0]
-    _, _, analysis = analyse_at_1x(scene, boxes)
+    search = shelf_search(policy)
+    assert len(search.dims_list) == 1
+    assert search.boxes == search.dims_list * 2 and search.size_of_box == [0, 0]
+    _, _, analysis = analyse_at_1x(scene, search.boxes)
     for i in range(2):
         assert [d.side for d in matches(scene, analysis, i)] == [scene.boxes[i].side_up]
-    sizes = possible_sizes(analysis.detections, boxes, size_of_box)
-    decisions = policy.decide(dims_list, analysis.detections, sizes)
+    sizes = search.possible_sizes(analysis.detections)
+    decisions = policy.decide(search.dims_list, analysis.detections, sizes)
     assert {(d.kind, d.candidates) for d in decisions.values()} == {("ambiguous", (0, 1))}
 
 
@@ -669,14 +668,8 @@ def test_a_box_whose_tag_went_silent_is_searched_for_and_keeps_its_pattern():
     policy = ShelfPolicy(zones=zones)
 
     def round_() -> dict[str, tuple[str, Detection | None]]:
-        dims_list = policy.dims_list()
-        boxes, size_of_box = boxes_of_sizes(dims_list, policy.size_counts(dims_list))
-        detections = analyse_frame(image, cal, boxes).detections
-        sizes = possible_sizes(detections, boxes, size_of_box)
-        return {
-            e: (d.kind, None if d.pattern is None else detections[d.pattern])
-            for e, d in policy.decide(dims_list, detections, sizes).items()
-        }
+        found, decisions = shelf_round(policy, lambda boxes: analyse_frame(image, cal, boxes).detections)
+        return {e: (d.kind, None if d.pattern is None else found[d.pattern]) for e, d in decisions.items()}
 
     for i in range(2):
         policy.arrived(f"E{i}", i + 1)

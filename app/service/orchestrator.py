@@ -34,13 +34,13 @@ from typing import Any, Protocol
 import numpy as np
 
 from app.models import DimsModel, Pose, PoseCandidate, PoseStatus
-from app.pose.assign import boxes_of_sizes, possible_sizes
 from app.pose.dims import Dims
 from app.service.hub import Hub
 from app.service.metrics import ServiceMetrics
 from app.service.pose_store import PoseStore, StoredPose
 from app.service.supervisor import Supervisor, SupervisorHealth, close_all
 from app.service.threads import DaemonExecutor
+from app.shelf_round import shelf_search
 from app.trust import gate
 from drivers.cameras.base import Camera, CameraError, Frame
 from drivers.supervision import Spawn
@@ -679,10 +679,9 @@ class Orchestrator:
         if not self.present:
             return
         failed = await self._shelf_dims()
-        dims_list = self.shelf.dims_list()
-        if not dims_list:
+        search = shelf_search(self.shelf)
+        if not search.dims_list:
             return  # every present EPC's PML failed; their status says why
-        boxes, size_of_box = boxes_of_sizes(dims_list, self.shelf.size_counts(dims_list))
         try:
             frame = await self._capture()
         except CameraError as exc:
@@ -692,7 +691,7 @@ class Orchestrator:
                 self._put_status(epc, "camera_error", str(exc))
             return
         try:
-            analysis = await self._analyse_timed(frame, boxes)
+            analysis = await self._analyse_timed(frame, search.boxes)
         except ValueError as exc:  # the frame does not fit the calibration
             self.metrics.failures.labels("pose_core").inc()
             self._once("core", "*", "cannot pose frame %s: %s", frame.index, exc)
@@ -704,9 +703,9 @@ class Orchestrator:
         # Which sizes each pattern may be, by the frame's readings (app.pose.assign): a few ms, up to
         # tens with many boxes, so in the pose workers too.
         sizes = await asyncio.get_running_loop().run_in_executor(
-            self.executor, possible_sizes, analysis.detections, boxes, size_of_box
+            self.executor, search.possible_sizes, analysis.detections
         )
-        decisions = self.shelf.decide(dims_list, analysis.detections, sizes)
+        decisions = self.shelf.decide(search.dims_list, analysis.detections, sizes)
         posed = [e for e, d in decisions.items() if d.kind == "pose"]
         self.last_frame = (frame, analysis, posed[0] if len(posed) == 1 else None)
         for epc, decision in decisions.items():
