@@ -9,7 +9,17 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from app.pose.dims import Dims
-from app.pose.stacks import feasible_supports, stacks, stacks_under
+from app.pose.stacks import feasible_supports, stack_tops
+
+
+def stacks(boxes: list[Dims], box: int) -> list[tuple[float, dict[int, int]]]:
+    """(Z of the top, boxes under by group) of every stack box `box` may stand on."""
+    return list(stack_tops(tuple(boxes), box).entries)
+
+
+def stacks_under(boxes: list[Dims], box: int, support: float) -> list[dict[int, int]]:
+    """Each way the other boxes may stand under box `box` resting at Z = `support`."""
+    return stack_tops(tuple(boxes), box).at(support)
 
 
 def test_feasible_supports_are_stacks_of_the_other_boxes():

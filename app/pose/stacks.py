@@ -38,7 +38,7 @@ def _piles(
 
 @dataclass(frozen=True)
 class StackTops:
-    """Every stack a box may stand on (`stacks`), in order of the Z of its top, for windows of
+    """Every stack a box may stand on, in order of the Z of its top, for windows of
     heights: with dozens of sizes out of the camera's view (a reader's whole bay) a box has thousands
     of them, and each fit of each pattern asks for the few within its height's tolerance."""
 
@@ -57,8 +57,10 @@ class StackTops:
 
 @functools.lru_cache(maxsize=256)
 def stack_tops(dims: tuple[Dims, ...], box: int, max_stack: int = MAX_STACK) -> StackTops:
-    """The `stacks` of box `box`, cached: the same boxes are in the field frame after frame. The
-    `under` maps are shared between calls: read them, do not change them."""
+    """Every stack box `box` may stand on (one to `max_stack` given boxes other than `box` itself,
+    each on any of its faces, each way once) as (Z of the top, boxes under by group of `group_of`),
+    cached: the same boxes are in the field frame after frame. The `under` maps are shared between
+    calls: read them, do not change them."""
     found: set[tuple[float, tuple[tuple[int, int], ...]]] = set()
     for pile, heights in _piles(dims, box, max_stack):
         under = tuple(sorted(Counter(pile).items()))
@@ -68,19 +70,11 @@ def stack_tops(dims: tuple[Dims, ...], box: int, max_stack: int = MAX_STACK) -> 
     return StackTops(entries, tuple(z for z, _ in entries))
 
 
-def stacks(
-    dims_list: Sequence[Dims], box: int, max_stack: int = MAX_STACK
-) -> list[tuple[float, dict[int, int]]]:
-    """(Z of the top, boxes under by group of `group_of`) of every stack that box `box` may stand on:
-    one to `max_stack` given boxes other than `box` itself, each on any of its faces, each way once."""
-    return list(stack_tops(tuple(dims_list), box, max_stack).entries)
-
-
 def feasible_supports(
     dims_list: Sequence[Dims], index: int, max_stack: int = MAX_STACK
 ) -> list[tuple[float, int]]:
     """(Z, fewest boxes under) of every face box `index` may rest on: the surface, or the top of one
-    of its `stacks`. Each box once: a support that needed one box twice or under itself (listed
+    of its `stack_tops`. Each box once: a support that needed one box twice or under itself (listed
     until 2026-12-24) made a box's face, whole in the image, read as another box's pattern high up
     (harsh shelf 700723: a 271 mm box on its end, twice, under a 248 mm one)."""
     found: dict[float, int] = {0.0: 0}
@@ -89,11 +83,3 @@ def feasible_supports(
         if found.get(z, depth) >= depth:
             found[z] = depth
     return sorted(found.items())
-
-
-def stacks_under(
-    dims_list: Sequence[Dims], box: int, support: float, max_stack: int = MAX_STACK
-) -> list[dict[int, int]]:
-    """Each way (group -> boxes) the given boxes may stand under box `box` when it rests at Z =
-    `support` (see `stacks`)."""
-    return stack_tops(tuple(dims_list), box, max_stack).at(support)
