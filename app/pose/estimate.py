@@ -391,6 +391,15 @@ def read_cells(
     return classify_cells(samples, level, contrast), (cx, cy), samples
 
 
+def _read_between_edges(
+    window: Window, rect: Rectangle, calibration: Calibration, edges: EdgePoints, cell_px: float
+) -> tuple[CellRead, tuple[float, float], np.ndarray]:
+    """`read_cells` on the fit plane at the level half-way between the grey levels either side of
+    the outline's edges, with their difference as the contrast."""
+    black, white = edges.black, edges.white
+    return read_cells(window, rect, calibration, _FIT_PLANE_Z, (black + white) / 2, white - black, cell_px)
+
+
 def _rectangle_at(
     z: float, rect: Rectangle, edges: EdgePoints, calibration: Calibration, roll: int, pattern_px: float
 ) -> Rectangle | None:
@@ -458,11 +467,8 @@ def _pose_pinhole(
                 return Refusal(Unposed.LONG_BLOB, why)
     if rect is None:
         return Refusal(Unposed.NO_OUTLINE, "outline not found to sub-pixel")
-    black, white = edges.black, edges.white
     cell_px = pattern_px / PATTERN_LONG_CELLS
-    read, centre_px, samples = read_cells(
-        window, rect, calibration, _FIT_PLANE_Z, (black + white) / 2, white - black, cell_px
-    )
+    read, centre_px, samples = _read_between_edges(window, rect, calibration, edges, cell_px)
     oriented = read.oriented()
     side = side_from_bits(oriented[0]) if oriented else None
     by_level = side is not None  # every cell decided by the level, not by the model below
@@ -700,10 +706,7 @@ def _beside_a_label(
     labelled = fit_rectangle_one_long_side(plane, rect, roll)
     if labelled is None:
         return None
-    black, white = edges.black, edges.white
-    read, _, _ = read_cells(
-        window, labelled, calibration, _FIT_PLANE_Z, (black + white) / 2, white - black, cell_px
-    )
+    read, _, _ = _read_between_edges(window, labelled, calibration, edges, cell_px)
     oriented = read.oriented()
     if oriented is None or side_from_bits(oriented[0]) != side:
         return None
