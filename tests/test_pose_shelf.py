@@ -209,6 +209,9 @@ def test_a_pattern_with_a_label_against_a_long_side_is_posed(seed, box, monkeypa
     own = scene.boxes[box]
     (det,) = matches(tagged, analysis, box)
     assert det.side == own.side_up
+    # Its place in the image is the pattern's, not the outline's round the label as well (9 px off
+    # on shelf 4000852 before 2026-12-25, where benchmarks/bench_policy.py took it for another box's).
+    assert is_own(tagged, det, box, tol_px=1.0)
     fit = next(f for f in det.fits if dims[f.dims_index] == dims[box])
     assert fit.support_kind == "surface"
     assert np.linalg.norm(fit.P - own.P) < 0.1 and rotation_angle_deg(fit.R, own.R) < 0.1

@@ -510,7 +510,8 @@ def _pose_pinhole(
             why = f"side {side}: shape off by {aspect_err:.0%} (not a pattern on a level face)"
             return Refusal(Unposed.SHAPE, why)
         # The width is the standard's for the length (`app.pose.labelled`): the shape says no more.
-        rect, (bits, reversed_, margins) = beside
+        # Its centre in the image is that rectangle's, not the outline's round the label too.
+        rect, (bits, reversed_, margins), centre_px = beside
         aspect_err = 0.0
     px_per_unit = pattern_px / rect.length
     skew_deg = rect.skew_deg  # the outline's, for `quality`
@@ -699,18 +700,20 @@ def _beside_a_label(
     calibration: Calibration,
     cell_px: float,
     side: int,
-) -> tuple[WidthInferredRectangle, tuple[tuple[int, ...], bool, tuple[float, ...]]] | None:
+) -> (
+    tuple[WidthInferredRectangle, tuple[tuple[int, ...], bool, tuple[float, ...]], tuple[float, float]] | None
+):
     """The rectangle of a pattern whose outline a label against one long side widened
-    (`app.pose.labelled`), with its cells read on it: None unless they read the same side, every cell
-    decided by its level."""
+    (`app.pose.labelled`), with its cells read on it and its centre in the raw image: None unless
+    the cells read the same side, every cell decided by its level."""
     labelled = fit_rectangle_one_long_side(plane, rect, roll)
     if labelled is None:
         return None
-    read, _, _ = _read_between_edges(window, labelled, calibration, edges, cell_px)
+    read, centre_px, _ = _read_between_edges(window, labelled, calibration, edges, cell_px)
     oriented = read.oriented()
     if oriented is None or side_from_bits(oriented[0]) != side:
         return None
-    return labelled, oriented
+    return labelled, oriented, centre_px
 
 
 def _along(rect: Rectangle, point: tuple[float, float], shift: float) -> tuple[float, float]:
