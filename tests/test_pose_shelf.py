@@ -220,6 +220,17 @@ def test_a_pattern_with_a_label_against_a_long_side_is_posed(seed, box, monkeypa
     assert not matches(tagged, analyse_at_1x(scene)[2], box)  # rejected before
 
 
+@pytest.mark.parametrize(("seed", "box"), [(51_023, 1), (51_033, 5), (51_018, 5)])
+def test_a_blurred_pattern_s_centre_in_the_image_is_where_its_pose_puts_it(seed, box):
+    # Harsh shelves (1x): `image_px` was the centre of the outline as first fitted, on which the cells
+    # are read; the thin frame's bias and the cells' pitch then moved the pose's centre, and the image
+    # centre stayed 3.8, 3.5 and 3.1 px from the truth (2.0 px at the 95th percentile on 60 shelves).
+    scene, _, analysis = analyse_at_1x(shelf_scene(seed, VGA, harsh=True))
+    (det,) = matches(scene, analysis, box)
+    assert np.linalg.norm(det.P - scene.boxes[box].P) < 0.5
+    assert is_own(scene, det, box, tol_px=0.75)
+
+
 def test_only_a_shape_a_slant_or_tilted_ends_send_a_half_size_blob_back_to_the_full_frame():
     # What a pattern merged at half size with a label or tape beside it is rejected or posed with; a
     # blob longer than a pattern's, or edge points off a rectangle, are no pattern at any size.

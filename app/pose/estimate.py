@@ -669,6 +669,12 @@ def _pose_pinhole(
         return Refusal(Unposed.NO_OUTLINE, "outline not found to sub-pixel")
     best = out[0]
     assert best.P is not None and best.R is not None
+    if cam_z is not None and supports is not None:
+        # The pattern's centre in the image is where the pose puts it: the cells were read on the
+        # outline as first fitted, before its thin frame's bias, the label beside it or the cells'
+        # pitch moved it (on harsh shelves up to 3.8 px from the truth, 2.0 px at the 95th percentile).
+        top = best.support + up_height(dims_list[best.dims_index], side)
+        centre_px = tuple(calibration.plane_to_raw(np.array([best.P[:2]]), top)[0].tolist())
     theta, delta = split_direction(best.phi_deg)
     quality.update(best.quality())
     uncertainty, evidence = best.uncertainty, best.evidence
