@@ -14,10 +14,10 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from app.pose.assign import boxes_of_sizes, possible_sizes
+from app.pose.assign import Choice, as_detection, boxes_of_sizes, possible_sizes
 from app.pose.dims import Dims
 from app.pose.estimate import Detection
-from app.shelf_policy import Decision, ShelfPolicy
+from app.shelf_policy import Decision, ShelfPolicy, size_key
 
 
 @dataclass(frozen=True)
@@ -33,6 +33,18 @@ class ShelfSearch:
         (`app.pose.assign.possible_sizes`): what `ShelfPolicy.decide` takes as `sizes`."""
         return possible_sizes(detections, self.boxes, self.size_of_box)
 
+    def detection_for(self, detection: Detection, dims: Dims) -> Detection:
+        """The detection as a box of `dims` (an EPC the policy gave it to, or may): the fields of its
+        likeliest fit to that size. The policy may give a pattern to a size that is not its likeliest
+        fit's (the readings rule that one out): its P, height and bounds are then that fit's, not the
+        headline's, which stand the pattern at another box's height. The detection itself where it
+        has no fit of that size."""
+        key = size_key(dims)
+        for fit in detection.fits:
+            if size_key(self.boxes[fit.dims_index]) == key:
+                return detection if fit is detection.fits[0] else as_detection(Choice(detection, fit), dims)
+        return detection
+
 
 def shelf_search(policy: ShelfPolicy) -> ShelfSearch:
     """The search of the policy's next round: no boxes where no present EPC's dimensions are known."""
@@ -43,11 +55,13 @@ def shelf_search(policy: ShelfPolicy) -> ShelfSearch:
 
 def shelf_round(
     policy: ShelfPolicy, analyse: Callable[[list[Dims]], Sequence[Detection]]
-) -> tuple[Sequence[Detection], dict[str, Decision]]:
-    """One whole round: `analyse` poses a frame for the given boxes; returns its detections and the
-    policy's decisions (the indices in them are the detections'). The policy's tracks are updated."""
+) -> tuple[ShelfSearch, Sequence[Detection], dict[str, Decision]]:
+    """One whole round: `analyse` poses a frame for the given boxes; returns the search, the frame's
+    detections and the policy's decisions (the indices in them are the detections'; a pose to report
+    for an EPC is `search.detection_for(detections[d.pattern], policy.dims(epc))`). The policy's
+    tracks are updated."""
     search = shelf_search(policy)
     if not search.dims_list:
-        return [], {}
+        return search, [], {}
     detections = analyse(search.boxes)
-    return detections, policy.decide(search.dims_list, detections, search.possible_sizes(detections))
+    return search, detections, policy.decide(search.dims_list, detections, search.possible_sizes(detections))

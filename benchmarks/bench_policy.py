@@ -66,7 +66,7 @@ def shelf(job: tuple[str, int]) -> tuple[str, int, Counter[tuple[int, str]]]:
 
     out: Counter[tuple[int, str]] = Counter()
     for r in range(1, ROUNDS + 1):
-        detections, decisions = shelf_round(policy, analyse)
+        _, detections, decisions = shelf_round(policy, analyse)
         for epc, d in decisions.items():
             i = int(epc[1:])
             box = scene.boxes[i]

@@ -20,7 +20,6 @@ from app.sim.world import (
     CARTON,
     DEMO_SHELF_GREY,
     DEMO_ZONES,
-    STACKED,
     SceneFileWorld,
     ShelfScript,
     World,
@@ -59,16 +58,16 @@ class Rounds:
             return
         _, placements = self.world.snapshot()
         image = render(placements, self.camera, photometry=Photometry(black=DEMO_SHELF_GREY), seed=1).image
-        detections, decisions = shelf_round(
+        search, detections, decisions = shelf_round(
             self.policy, lambda boxes: analyse_frame(image, self.calibration, boxes).detections
         )
         for epc, d in decisions.items():
             if d.kind == "pose":
                 assert d.pattern is not None
-                p = detections[d.pattern].P
+                # as the service reports it: at the fit of the EPC's size
+                p = search.detection_for(detections[d.pattern], boxes[epc].dims).P
                 box = boxes[epc]
-                tol = 30.0 if epc == STACKED else 1.0  # today's core assumes pz = h/2 (no support)
-                assert np.hypot(p[0] - box.x, p[1] - box.y) < tol, (self.act, epc, d, p, box)
+                assert np.hypot(p[0] - box.x, p[1] - box.y) < 1.0, (self.act, epc, d, p, box)
                 self.seen.append((self.act, epc, d.rule, 0))
             else:
                 self.seen.append((self.act, epc, d.kind, len(d.candidates)))

@@ -682,7 +682,7 @@ def test_a_box_whose_tag_went_silent_is_searched_for_and_keeps_its_pattern():
     policy = ShelfPolicy(zones=zones)
 
     def round_() -> dict[str, tuple[str, Detection | None]]:
-        found, decisions = shelf_round(policy, lambda boxes: analyse_frame(image, cal, boxes).detections)
+        _, found, decisions = shelf_round(policy, lambda boxes: analyse_frame(image, cal, boxes).detections)
         return {e: (d.kind, None if d.pattern is None else found[d.pattern]) for e, d in decisions.items()}
 
     for i in range(2):
@@ -694,6 +694,31 @@ def test_a_box_whose_tag_went_silent_is_searched_for_and_keeps_its_pattern():
     assert policy.size_counts(policy.dims_list()) == [2]  # the present box and the ghost
     kind, pattern = round_()[f"E{stays}"]
     assert kind == "pose" and is_own(scene, pattern, stays)
+
+
+def test_the_service_reports_a_box_at_the_fit_of_its_own_size():
+    # Clean shelf 4000270 (bench_policy, 1x): box 4's pattern fits another size best, the readings give
+    # it to box 4's size (the other size's own pattern is in view and fits it clearly better), and the
+    # policy poses box 4 at it. The detection's headline fit put box 4 37 mm from where it stands;
+    # the service now reports the fit of its own size (`ShelfSearch.detection_for`).
+    scene = shelf_scene(4_000_270, VGA)
+    image = render(scene, supersample=1)
+    cal = calibration_from_dict(scene.camera.calibration_doc())
+    policy = ShelfPolicy()
+    for i, box in enumerate(scene.boxes):
+        policy.arrived(f"E{i}", 1)
+        policy.set_dims(f"E{i}", Dims(*box.dims))
+    search, found, decisions = shelf_round(policy, lambda boxes: analyse_frame(image, cal, boxes).detections)
+    d = decisions["E4"]
+    assert d.kind == "pose" and d.pattern is not None
+    own = scene.boxes[4]
+    headline = found[d.pattern]
+    assert np.linalg.norm(headline.P - own.P) > 30.0  # the other size's fit
+    reported = search.detection_for(headline, Dims(*own.dims))
+    assert reported.dims == Dims(*own.dims)
+    assert np.linalg.norm(reported.P - own.P) < 0.5 and rotation_angle_deg(reported.R, own.R) < 0.5
+    assert reported.uncertainty is not None
+    assert np.linalg.norm(reported.P[:2] - own.P[:2]) < reported.uncertainty.xy_95
 
 
 def test_a_field_of_boxes_out_of_view_is_weighed_to_the_end():

@@ -3,6 +3,9 @@ that the policy decides with the frame's readings."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
+import numpy as np
 import pytest
 from test_pose_assign import BASE, OTHER, det, fit
 
@@ -38,7 +41,8 @@ def test_a_round_without_known_dimensions_searches_nothing():
     policy = ShelfPolicy()
     policy.arrived("A", 1)  # its PML not fetched yet
     frame = Frame()
-    assert shelf_round(policy, frame) == ([], {})
+    _, detections, decisions = shelf_round(policy, frame)
+    assert (list(detections), decisions) == ([], {})
     assert frame.searched == []
 
 
@@ -48,14 +52,14 @@ def test_the_readings_give_a_pattern_that_fits_two_sizes_to_one():
     p = det(fit(BOXES, 0, 0.1), fit(BOXES, 1, 0.5))
     q = det(fit(BOXES, 1, 0.0), at=100.0)
     policy = present(("A", BASE), ("B", OTHER))
-    detections, decisions = shelf_round(policy, Frame(p, q))
+    _, detections, decisions = shelf_round(policy, Frame(p, q))
     assert list(detections) == [p, q]
     assert {e: (d.kind, d.pattern, d.rule) for e, d in decisions.items()} == {
         "A": ("pose", 0, "dimensions"),
         "B": ("pose", 1, "dimensions"),
     }
     # Without q, p may be either size's: a candidate of both, posed for neither.
-    _, alone = shelf_round(present(("A", BASE), ("B", OTHER)), Frame(p))
+    *_, alone = shelf_round(present(("A", BASE), ("B", OTHER)), Frame(p))
     assert {(d.kind, d.candidates) for d in alone.values()} == {("ambiguous", (0,))}
 
 
@@ -78,7 +82,7 @@ def test_a_box_whose_tag_went_silent_once_posed_is_searched_for_too(posed):
     p = det(fit(BOXES, 0, 0.0))
     r = det(fit(BOXES, 1, 0.0), at=100.0)
     if posed:
-        _, decisions = shelf_round(policy, Frame(p, r))
+        *_, decisions = shelf_round(policy, Frame(p, r))
         assert decisions["A1"].kind == "pose"
     policy.departed("A1")
     policy.arrived("A2", 1)
@@ -86,3 +90,22 @@ def test_a_box_whose_tag_went_silent_once_posed_is_searched_for_too(posed):
     frame = Frame(p, r)
     shelf_round(policy, frame)
     assert frame.searched == [[OTHER, BASE, BASE] if posed else [OTHER, BASE]]
+
+
+def test_a_pattern_given_to_a_size_that_is_not_its_likeliest_fit_s_is_reported_at_that_size_s_fit():
+    # p fits OTHER best and BASE within the margin; q, in view, fits OTHER clearly better than p does
+    # (RIVAL_MARGIN), so the readings give p to BASE alone and BASE's EPC is posed at it. The pose to
+    # report is BASE's fit (its height, P and bounds), not p's headline OTHER fit: on clean shelf
+    # 4000270 (bench_policy) that put a box 37 mm from where it is.
+    base_fit, other_fit = fit(BOXES, 0, 0.9), fit(BOXES, 1, 0.6)
+    base_fit.P, other_fit.P = np.array([10.0, 20.0, 75.0]), np.array([14.0, 26.0, 90.0])
+    p = det(base_fit, other_fit)
+    p = replace(p, P=p.fits[0].P)
+    assert p.fits[0] is other_fit and not base_fit.unlikely
+    q = det(fit(BOXES, 1, 0.0), at=100.0)
+    search, detections, decisions = shelf_round(present(("A", BASE), ("B", OTHER)), Frame(p, q))
+    assert (decisions["A"].kind, decisions["A"].pattern) == ("pose", 0)
+    reported = search.detection_for(detections[0], BASE)
+    assert np.array_equal(reported.P, base_fit.P) and reported.dims == BASE
+    assert search.detection_for(detections[0], OTHER) is p  # its likeliest fit: the detection itself
+    assert search.detection_for(q, BASE) is q  # no fit of that size: as it is

@@ -40,7 +40,7 @@ from app.service.metrics import ServiceMetrics
 from app.service.pose_store import PoseStore, StoredPose
 from app.service.supervisor import Supervisor, SupervisorHealth, close_all
 from app.service.threads import DaemonExecutor
-from app.shelf_round import shelf_search
+from app.shelf_round import ShelfSearch, shelf_search
 from app.trust import gate
 from drivers.cameras.base import Camera, CameraError, Frame
 from drivers.supervision import Spawn
@@ -712,7 +712,7 @@ class Orchestrator:
             # One that departed while the frame was analysed gets this frame's answer with present false
             # (it was in the field when the frame was taken), as under the thesis policy.
             if epc not in failed:
-                self._store_decision(epc, decision, analysis.detections, frame, reasons.get(epc))
+                self._store_decision(epc, decision, analysis.detections, search, frame, reasons.get(epc))
 
     async def _capture(self) -> Frame:
         """A frame from the camera (CameraError as it raises), its wait in the capture metric."""
@@ -737,10 +737,21 @@ class Orchestrator:
         return analysis
 
     def _store_decision(
-        self, epc: str, decision: Any, detections: Sequence[Any], frame: Frame, reason: str | None
+        self,
+        epc: str,
+        decision: Any,
+        detections: Sequence[Any],
+        search: ShelfSearch,
+        frame: Frame,
+        reason: str | None,
     ) -> None:
+        dims = self.shelf.dims(epc) if self.shelf is not None else None
+
+        def as_box(i: int) -> Any:
+            # a pattern given to this EPC's size is reported at that size's fit, not its headline's
+            return detections[i] if dims is None else search.detection_for(detections[i], dims)
+
         if decision.kind != "pose":
-            dims = self.shelf.dims(epc) if self.shelf is not None else None
             before = self.store.get(epc)
             if before is None or before.pose.status != decision.kind:
                 log.info("%s is %s: %s", epc, decision.kind, decision.detail)
@@ -749,14 +760,14 @@ class Orchestrator:
                 stored = self._put_status(epc, "not_in_view", decision.detail, dims=dims, frame=frame)
             else:
                 stored = self._put_status(epc, "ambiguous", decision.detail, dims=dims, frame=frame)
-                candidates = [self._candidate(detections[i]) for i in decision.candidates]
+                candidates = [self._candidate(as_box(i)) for i in decision.candidates]
                 self.store.put(
                     stored.pose.model_copy(update={"candidates": candidates}),
                     frame_monotonic=frame.monotonic,
                 )
             return
         pose = self._to_pose(
-            detections[decision.pattern],
+            as_box(decision.pattern),
             epc=epc,
             units=self.units,
             captured_at=frame.captured_at,
