@@ -9,10 +9,12 @@ policy decides; then a second round on the same frame, with the first round's tr
 Sets: `clean`, `harsh` (heavy blur, low contrast, glare, JPEG) and `raised` (every box on an
 untagged tray or plinth: SPEC §12's supports do not hold, the hardest case for any reading).
 
-Per set and round: boxes posed at their own pattern (`right`), posed at another box's or a false
-pattern (`wrong`: the robot would pick the wrong box), `ambiguous`, `not_in_view`, and the fully
-visible boxes. A pose is at a box's own pattern when the pattern's centre in the image lies within
-8 px of the box's up face's centre. The seeds of wrong poses are printed.
+Per set and round: boxes posed at their own pattern (`right`; `off` counts those of them whose
+reported P, the fit of the box's own size as the service gives it, lies over 5 mm from the box),
+posed at another box's or a false pattern (`wrong`: the robot would pick the wrong box),
+`ambiguous`, `not_in_view`, and the fully visible boxes. A pose is at a box's own pattern when the
+pattern's centre in the image lies within 8 px of the box's up face's centre. The seeds of wrong
+and off poses are printed.
 
     python benchmarks/bench_policy.py [--frames 1000] [--seed 4000000] [--sets clean,harsh,raised]
 """
@@ -42,7 +44,8 @@ import shelf_render
 
 SETS = ("clean", "harsh", "raised")
 ROUNDS = 2
-KINDS = ("right", "wrong", "ambiguous", "not_in_view", "visible")
+KINDS = ("right", "off", "wrong", "ambiguous", "not_in_view", "visible")
+OFF_MM = 5.0  # a pose at the box's own pattern this far (3-D) from the box is counted `off` as well
 
 
 def shelf(job: tuple[str, int]) -> tuple[str, int, Counter[tuple[int, str]]]:
@@ -66,7 +69,7 @@ def shelf(job: tuple[str, int]) -> tuple[str, int, Counter[tuple[int, str]]]:
 
     out: Counter[tuple[int, str]] = Counter()
     for r in range(1, ROUNDS + 1):
-        _, detections, decisions = shelf_round(policy, analyse)
+        search, detections, decisions = shelf_round(policy, analyse)
         for epc, d in decisions.items():
             i = int(epc[1:])
             box = scene.boxes[i]
@@ -74,7 +77,12 @@ def shelf(job: tuple[str, int]) -> tuple[str, int, Counter[tuple[int, str]]]:
             if d.kind == "pose":
                 assert d.pattern is not None
                 at = np.array(detections[d.pattern].image_px)
-                out[(r, "right" if np.hypot(*(at - face)) < 8.0 else "wrong")] += 1
+                right = np.hypot(*(at - face)) < 8.0
+                out[(r, "right" if right else "wrong")] += 1
+                # as the service reports it (the fit of the EPC's size)
+                reported = search.detection_for(detections[d.pattern], Dims(*box.dims))
+                if right and np.linalg.norm(reported.P - box.P) > OFF_MM:
+                    out[(r, "off")] += 1
             else:
                 out[(r, d.kind)] += 1
             if shelf_render.fully_visible(scene, i):
@@ -101,6 +109,7 @@ def main() -> None:
     jobs = [(name, args.seed + 10_000 * SETS.index(name) + i) for name in sets for i in range(args.frames)]
     totals = {name: Counter[tuple[int, str]]() for name in sets}
     wrong: list[tuple[str, int]] = []
+    off: list[tuple[str, int]] = []
     t0 = time.perf_counter()
     with multiprocessing.get_context("fork").Pool(
         args.workers, initializer=cv2.setNumThreads, initargs=(1,)
@@ -109,6 +118,8 @@ def main() -> None:
             totals[name].update(counts)
             if counts[(1, "wrong")] or counts[(ROUNDS, "wrong")]:
                 wrong.append((name, seed))
+            if counts[(1, "off")] or counts[(ROUNDS, "off")]:
+                off.append((name, seed))
             if k % 500 == 0:
                 print(f"  {k}/{len(jobs)} shelves, {time.perf_counter() - t0:.0f} s", flush=True)
     print()
@@ -118,6 +129,7 @@ def main() -> None:
         for r in range(1, ROUNDS + 1):
             print(f"| {name} | {r} | " + " | ".join(str(totals[name][(r, k)]) for k in KINDS) + " |")
     print(f"\nshelves with a wrong pose: {len(wrong)}: " + ", ".join(f"{n} {s}" for n, s in wrong))
+    print(f"shelves with a pose off: {len(off)}: " + ", ".join(f"{n} {s}" for n, s in off))
     print(f"<!-- {time.perf_counter() - t0:.0f} s -->")
 
 
