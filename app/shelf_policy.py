@@ -37,7 +37,7 @@ ambiguous, never wrongly posed, unless the tagged box itself is hidden).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
@@ -64,6 +64,10 @@ class PatternLike(Protocol):
 
     @property
     def P(self) -> _Coordinates: ...
+
+
+# Pattern i of a frame as a box of these dimensions would be reported (see `ShelfPolicy.decide`).
+View = Callable[[int, Dims], PatternLike]
 
 
 @dataclass(frozen=True)
@@ -218,6 +222,7 @@ class ShelfPolicy:
         dims_list: Sequence[Dims],
         patterns: Sequence[PatternLike],
         sizes: Sequence[set[int]] | None = None,
+        view: View | None = None,
     ) -> dict[str, Decision]:
         """One decision per present EPC whose size is in `dims_list` (one entry per size, as
         `dims_list()` gives them). `sizes`, per pattern, the sizes (indices into `dims_list`) the
@@ -225,6 +230,9 @@ class ShelfPolicy:
         each box: `app.pose.assign.boxes_of_sizes`; default: its `dims_index` alone, where the frame
         was analysed for `dims_list` itself): a pattern of two present sizes is a candidate of both and
         no rule gives it to either (the covered base of a stack fits its top box's pattern too).
+        `view(i, dims)`: pattern `i` as a box of `dims` (its fit of that size, whose height puts it at
+        another x, y where that is not its likeliest fit: `app.shelf_round.ShelfSearch.detection_for`),
+        where the zones and tracks of the EPCs of that size look; default: the pattern as given.
         Updates the tracks of the EPCs posed."""
         keys = [size_key(d) for d in dims_list]
         wanted = set(keys)
@@ -242,17 +250,19 @@ class ShelfPolicy:
                 shared.add(i)
         decisions: dict[str, Decision] = {}
         seen_ghosts: set[str] = set()
+        by_key = {size_key(d): d for d in dims_list}
         for size, (epcs, pats) in groups.items():
-            decisions.update(self._decide_group(size, epcs, pats, patterns, seen_ghosts, shared))
+            seen = {i: patterns[i] if view is None else view(i, by_key[size]) for i in pats}
+            decisions.update(self._decide_group(size, epcs, pats, seen, seen_ghosts, shared))
         # A ghost whose pattern is no longer where it was (in a frame searched for its size): the box
         # is gone, and so is its claim. Ghosts of sizes not searched for wait (bounded in number).
         for epc in [g for g, t in self.ghosts.items() if t.size in groups and g not in seen_ghosts]:
             del self.ghosts[epc]
         for d in decisions.values():
             if d.kind == "pose" and d.pattern is not None:
-                pat = patterns[d.pattern]
                 dims = self._epcs[d.epc].dims
                 assert dims is not None
+                pat = patterns[d.pattern] if view is None else view(d.pattern, dims)
                 self.tracks[d.epc] = Track(
                     float(pat.P[0]), float(pat.P[1]), pat.side, float(pat.phi_deg), size_key(dims)
                 )
@@ -283,7 +293,7 @@ class ShelfPolicy:
         size: tuple[float, float, float],
         epcs: list[str],
         pats: list[int],
-        patterns: Sequence[PatternLike],
+        patterns: Mapping[int, PatternLike],  # the group's patterns, as boxes of its size
         seen_ghosts: set[str],
         shared: set[int],
     ) -> dict[str, Decision]:

@@ -45,6 +45,11 @@ class ShelfSearch:
                 return detection if fit is detection.fits[0] else as_detection(Choice(detection, fit), dims)
         return detection
 
+    def view(self, detections: Sequence[Detection]) -> Callable[[int, Dims], Detection]:
+        """`detection_for` on the frame's detections by index: what `ShelfPolicy.decide` takes as
+        `view`, so that its zones and tracks see each pattern where it would be reported."""
+        return lambda i, dims: self.detection_for(detections[i], dims)
+
 
 def shelf_search(policy: ShelfPolicy) -> ShelfSearch:
     """The search of the policy's next round: no boxes where no present EPC's dimensions are known."""
@@ -64,4 +69,5 @@ def shelf_round(
     if not search.dims_list:
         return search, [], {}
     detections = analyse(search.boxes)
-    return search, detections, policy.decide(search.dims_list, detections, search.possible_sizes(detections))
+    sizes = search.possible_sizes(detections)
+    return search, detections, policy.decide(search.dims_list, detections, sizes, search.view(detections))

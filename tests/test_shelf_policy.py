@@ -166,6 +166,25 @@ def test_zones_decide_between_equal_boxes_on_two_antennas():
     assert d["A2"].pattern == 1 and d["A2"].rule == "zone"
 
 
+def test_zones_and_tracks_see_each_pattern_where_it_would_be_reported_for_the_size():
+    # Pattern 0's likeliest fit is another size's, at another height: given as at x = 150 (the left
+    # zone), it lies at x = 300 as a box of A's size (the right zone). The zones decide by the latter,
+    # and the track keeps it, so that the next round's continuity finds it there.
+    p = policy(zones={1: [LEFT], 2: [RIGHT]})
+    arrive(p, "A1", A, antenna=2)
+    arrive(p, "A2", A, antenna=1)
+    pats = [Pat(150, 150), Pat(100, 200)]
+    as_a = {0: Pat(300, 150), 1: Pat(100, 200)}
+    d = p.decide([A], pats, view=lambda i, dims: as_a[i] if dims == A else pats[i])
+    assert (d["A1"].pattern, d["A1"].rule) == (0, "zone") and (d["A2"].pattern, d["A2"].rule) == (1, "zone")
+    assert (p.tracks["A1"].x, p.tracks["A1"].y) == (300.0, 150.0)
+    # As given, both patterns lie in the left zone: neither EPC is decided by it.
+    q = policy(zones={1: [LEFT], 2: [RIGHT]})
+    arrive(q, "A1", A, antenna=2)
+    arrive(q, "A2", A, antenna=1)
+    assert q.decide([A], pats)["A1"].kind == "not_in_view"
+
+
 def test_an_antenna_without_a_zone_restricts_nothing():
     p = policy(zones={1: [LEFT]})
     arrive(p, "A1", A, antenna=1)

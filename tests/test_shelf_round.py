@@ -109,3 +109,7 @@ def test_a_pattern_given_to_a_size_that_is_not_its_likeliest_fit_s_is_reported_a
     assert np.array_equal(reported.P, base_fit.P) and reported.dims == BASE
     assert search.detection_for(detections[0], OTHER) is p  # its likeliest fit: the detection itself
     assert search.detection_for(q, BASE) is q  # no fit of that size: as it is
+    policy = present(("A", BASE), ("B", OTHER))
+    shelf_round(policy, Frame(p, q))
+    # the policy's track of A is where A is reported, not where the headline fit puts the pattern
+    assert (policy.tracks["A"].x, policy.tracks["A"].y) == (10.0, 20.0)

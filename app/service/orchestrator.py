@@ -705,7 +705,9 @@ class Orchestrator:
         sizes = await asyncio.get_running_loop().run_in_executor(
             self.executor, search.possible_sizes, analysis.detections
         )
-        decisions = self.shelf.decide(search.dims_list, analysis.detections, sizes)
+        # the policy's zones and tracks see each pattern where it would be reported for each size
+        view = search.view(analysis.detections)
+        decisions = self.shelf.decide(search.dims_list, analysis.detections, sizes, view)
         posed = [e for e, d in decisions.items() if d.kind == "pose"]
         self.last_frame = (frame, analysis, posed[0] if len(posed) == 1 else None)
         for epc, decision in decisions.items():
