@@ -28,7 +28,13 @@ import cv2
 import numpy as np
 
 from app.pose.isolate import find_candidates_bounded
-from app.pose.outline import MIN_SIDE_POINTS, Rectangle
+from app.pose.outline import (
+    MIN_SIDE_POINTS,
+    Rectangle,
+    shared_direction,
+    skew_deg,
+    worst_side_rms,
+)
 from app.pose.pattern import PATTERN_LONG_CELLS, PATTERN_SHORT_CELLS
 from app.pose.vision import Candidate, VisionOptions
 
@@ -160,17 +166,9 @@ def fit_rectangle_one_short_side(
     if len(seen) != 1:
         return None
     good = seen[0]
-    means = {}
-    scatter = np.zeros((2, 2))
-    for i in (*long_sides, good):
-        p = points[i][valid[i]]
-        means[i] = p.mean(axis=0)
-        d = p - means[i]
-        c = d.T @ d
-        if i == good:  # a short side runs across u: turned a quarter turn (x, y -> -y, x)
-            c = np.array([[c[1, 1], -c[0, 1]], [-c[0, 1], c[0, 0]]])
-        scatter += c
-    a = 0.5 * math.atan2(2 * scatter[0, 1], scatter[0, 0] - scatter[1, 1])
+    sides = (*long_sides, good)
+    # a short side runs across u: its scatter turned a quarter turn
+    a, means, own = shared_direction(points, valid, sides, (good,))
     u = np.array([math.cos(a), math.sin(a)])
     nrm = np.array([-u[1], u[0]])
     width = abs(float(nrm @ (means[long_sides[0]] - means[long_sides[1]])))
@@ -186,18 +184,9 @@ def fit_rectangle_one_short_side(
         u, nrm = -u, -nrm
         along, across = -along, -across
     centre = along * u + across * nrm
-    resid = []
-    for i in (*long_sides, good):
-        p = points[i][valid[i]] - means[i]
-        axis = u if i == good else nrm
-        resid.append(float(np.sqrt(np.mean((p @ axis) ** 2))))
-    dirs = []
-    for i in long_sides:
-        p = points[i][valid[i]] - means[i]
-        c = p.T @ p
-        dirs.append(0.5 * math.atan2(2 * c[0, 1], c[0, 0] - c[1, 1]))
-    skew = abs(dirs[0] - dirs[1]) % math.pi
-    skew = math.degrees(min(skew, math.pi - skew))
+    # the long sides' own directions (from their scatters in the points' dtype): their skew
+    d0, d1 = (0.5 * math.atan2(2 * c[0, 1], c[0, 0] - c[1, 1]) for c in (own[i] for i in long_sides))
+    skew = skew_deg(d0, d1)
     kept = valid.copy()
     seen_end = 1.0 if float(u @ means[good]) > along else -1.0
     return InferredRectangle(
@@ -206,7 +195,7 @@ def fit_rectangle_one_short_side(
         length,
         width,
         kept,
-        max(resid),
+        worst_side_rms(points, valid, means, sides, (good,), u),
         skew_deg=skew,
         long_skew_deg=skew,  # the long sides' alone: one short side is not seen
         seen_end=seen_end,

@@ -22,7 +22,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.pose.outline import MIN_SIDE_POINTS, Rectangle, _own_directions
+from app.pose.outline import (
+    MIN_SIDE_POINTS,
+    Rectangle,
+    _own_directions,
+    shared_direction,
+    skew_deg,
+    worst_side_rms,
+)
 from app.pose.pattern import PATTERN_LONG_CELLS, PATTERN_SHORT_CELLS
 
 # A short side's edge point this far (a share of the inferred width) outside the span that a long
@@ -89,19 +96,8 @@ def fit_rectangle_one_long_side(
     ):
         return None
     # The direction: each side's scatter about its own mean, the short sides' turned a quarter turn.
-    means = {}
-    own = {}
-    scatter = np.zeros((2, 2))
-    for i in (seen, *short_sides):
-        p = points[i][use[i]]
-        means[i] = p.mean(axis=0)
-        d = p - means[i]
-        c = d.T @ d
-        own[i] = (float(c[0, 0]), float(c[1, 1]), float(c[0, 1]))
-        if i != seen:
-            c = np.array([[c[1, 1], -c[0, 1]], [-c[0, 1], c[0, 0]]])
-        scatter += c
-    a = 0.5 * math.atan2(2 * scatter[0, 1], scatter[0, 0] - scatter[1, 1])
+    sides = (seen, *short_sides)
+    a, means, own = shared_direction(points, use, sides, short_sides)
     v = np.array([math.cos(a), math.sin(a)])
     if v @ u < 0:
         v = -v  # keep u's sense: toward side roll + 1
@@ -114,21 +110,17 @@ def fit_rectangle_one_long_side(
     toward = math.copysign(1.0, offsets[label] - offsets[seen])
     across = float(m @ means[seen]) + toward * width / 2
     centre = along * v + across * m
-    resid = []
-    for i in (seen, *short_sides):
-        axis = m if i == seen else v
-        resid.append(float(np.sqrt(np.mean(((points[i][use[i]] - means[i]) @ axis) ** 2))))
     # The short sides' own lines (the slant test's), and their skew: the long sides' is not measured.
-    lines = _own_directions([own[i] for i in short_sides], [float(use[i].sum()) for i in short_sides])
-    d = abs(lines[0][0] - lines[1][0]) % math.pi
-    skew = math.degrees(min(d, math.pi - d))
+    scatters = [(float(c[0, 0]), float(c[1, 1]), float(c[0, 1])) for c in (own[i] for i in short_sides)]
+    lines = _own_directions(scatters, [float(use[i].sum()) for i in short_sides])
+    skew = skew_deg(lines[0][0], lines[1][0])
     return WidthInferredRectangle(
         (float(centre[0]), float(centre[1])),
         (float(v[0]), float(v[1])),
         length,
         width,
         use,
-        max(resid),
+        worst_side_rms(points, use, means, sides, short_sides, v),
         skew_deg=skew,
         long_skew_deg=0.0,  # one long side: no pair to compare
         short_lines=tuple(

@@ -318,13 +318,57 @@ def _own_directions(scatters: list[tuple[float, float, float]], n: list[float]) 
     return out
 
 
+def skew_deg(a: float, b: float) -> float:
+    """The angle between two lines of directions `a` and `b` (radians, a half turn apart the same
+    line), degrees."""
+    d = abs(a - b) % math.pi
+    return math.degrees(min(d, math.pi - d))
+
+
 def _pair_skews_deg(angles: list[float]) -> tuple[float, float]:
     """The angles between opposite sides' directions (sides 0 and 2, sides 1 and 3), degrees."""
-    out = []
-    for i in (0, 1):
-        d = abs(angles[i] - angles[i + 2]) % math.pi
-        out.append(math.degrees(min(d, math.pi - d)))
-    return out[0], out[1]
+    return skew_deg(angles[0], angles[2]), skew_deg(angles[1], angles[3])
+
+
+def shared_direction(
+    points: np.ndarray, use: np.ndarray, sides: tuple[int, ...], across: tuple[int, ...]
+) -> tuple[float, dict[int, np.ndarray], dict[int, np.ndarray]]:
+    """The direction (radians) shared by some `sides` of edge points (4 x K x 2; `use`, 4 x K, the
+    points that count): total least squares on each side's scatter about its own mean, those of the
+    sides in `across` (which run across that direction) turned a quarter turn (x, y -> -y, x) first.
+    With each side's mean and its own scatter matrix (in the points' dtype), for `worst_side_rms`
+    and the sides' own directions.
+    For rectangles fitted to fewer than four sides (`app.pose.blurred`, `app.pose.labelled`);
+    `fit_rectangle` takes all four from their sums."""
+    means: dict[int, np.ndarray] = {}
+    own: dict[int, np.ndarray] = {}
+    scatter = np.zeros((2, 2))
+    for i in sides:
+        p = points[i][use[i]]
+        means[i] = p.mean(axis=0)
+        d = p - means[i]
+        c = own[i] = d.T @ d
+        if i in across:
+            c = np.array([[c[1, 1], -c[0, 1]], [-c[0, 1], c[0, 0]]])
+        scatter += c
+    return 0.5 * math.atan2(2 * scatter[0, 1], scatter[0, 0] - scatter[1, 1]), means, own
+
+
+def worst_side_rms(
+    points: np.ndarray,
+    use: np.ndarray,
+    means: dict[int, np.ndarray],
+    sides: tuple[int, ...],
+    across: tuple[int, ...],
+    u: np.ndarray,
+) -> float:
+    """The largest RMS distance of a side's points (`shared_direction`'s) to its line through its
+    mean: along `u` for the sides in `across`, across `u` for the others."""
+    normal = np.array([-u[1], u[0]])
+    return max(
+        float(np.sqrt(np.mean(((points[i][use[i]] - means[i]) @ (u if i in across else normal)) ** 2)))
+        for i in sides
+    )
 
 
 def _rectangle_from_sums(
