@@ -946,16 +946,15 @@ def _outline_size(
     # Under heavy blur the thin frame's bias is only partly corrected, and what is left moves every
     # side alike: four offsets that add up, not average out (`_blur_bias_px`). Its mean
     # (`_blur_shift_px`) is taken off the size, so that a stack above the truth does not win by it.
-    if isinstance(rect, WidthInferredRectangle):
-        # Its width is the length times 1.5 / 5.5: the size rests on the two short sides alone.
-        length_px = rect.length * px_per_unit
-        rel = [math.hypot(math.sqrt(2.0) * side, 2.0 * bias_px) / length_px for side in sides]
-        shrink = 1.0 - 2.0 * _blur_shift_px(spread_px) / length_px
-    elif isinstance(rect, InferredRectangle):
-        # Its length is the width times 5.5 / 1.5: the size rests on the two long sides alone.
-        width_px = rect.width * px_per_unit
-        rel = [math.hypot(math.sqrt(2.0) * side, 2.0 * bias_px) / width_px for side in sides]
-        shrink = 1.0 - 2.0 * _blur_shift_px(spread_px, inferred=True) / width_px
+    if isinstance(rect, InferredRectangle | WidthInferredRectangle):
+        # One pair of sides measured, the other placed from it at the standard's 5.5 : 1.5: the size
+        # rests on that pair alone. The short sides where a label took a long side (the width is
+        # the length's 1.5 / 5.5), the long sides where blur hid a short one (the length is the
+        # width's 5.5 / 1.5).
+        inferred = isinstance(rect, InferredRectangle)
+        pair_px = (rect.width if inferred else rect.length) * px_per_unit
+        rel = [math.hypot(math.sqrt(2.0) * side, 2.0 * bias_px) / pair_px for side in sides]
+        shrink = 1.0 - 2.0 * _blur_shift_px(spread_px, inferred=inferred) / pair_px
     elif bias_px > 0:
         rel = [math.hypot(2.0 * side, 4.0 * bias_px) / sum_px for side in sides]
         shrink = 1.0 - 4.0 * _blur_shift_px(spread_px) / sum_px
