@@ -251,9 +251,10 @@ class ShelfPolicy:
         decisions: dict[str, Decision] = {}
         seen_ghosts: set[str] = set()
         by_key = {size_key(d): d for d in dims_list}
+        seen: dict[tuple[float, float, float], dict[int, PatternLike]] = {}  # per size, its patterns
         for size, (epcs, pats) in groups.items():
-            seen = {i: patterns[i] if view is None else view(i, by_key[size]) for i in pats}
-            decisions.update(self._decide_group(size, epcs, pats, seen, seen_ghosts, shared))
+            seen[size] = {i: patterns[i] if view is None else view(i, by_key[size]) for i in pats}
+            decisions.update(self._decide_group(size, epcs, pats, seen[size], seen_ghosts, shared))
         # A ghost whose pattern is no longer where it was (in a frame searched for its size): the box
         # is gone, and so is its claim. Ghosts of sizes not searched for wait (bounded in number).
         for epc in [g for g, t in self.ghosts.items() if t.size in groups and g not in seen_ghosts]:
@@ -262,7 +263,7 @@ class ShelfPolicy:
             if d.kind == "pose" and d.pattern is not None:
                 dims = self._epcs[d.epc].dims
                 assert dims is not None
-                pat = patterns[d.pattern] if view is None else view(d.pattern, dims)
+                pat = seen[size_key(dims)][d.pattern]  # a pattern of its group, as a box of its size
                 self.tracks[d.epc] = Track(
                     float(pat.P[0]), float(pat.P[1]), pat.side, float(pat.phi_deg), size_key(dims)
                 )

@@ -46,9 +46,18 @@ class ShelfSearch:
         return detection
 
     def view(self, detections: Sequence[Detection]) -> Callable[[int, Dims], Detection]:
-        """`detection_for` on the frame's detections by index: what `ShelfPolicy.decide` takes as
-        `view`, so that its zones and tracks see each pattern where it would be reported."""
-        return lambda i, dims: self.detection_for(detections[i], dims)
+        """`detection_for` on the frame's detections by index, each pattern and size worked out once:
+        what `ShelfPolicy.decide` takes as `view`, so that its zones and tracks see each pattern where
+        it is reported, and what the service reports."""
+        seen: dict[tuple[int, tuple[float, float, float]], Detection] = {}
+
+        def as_box(i: int, dims: Dims) -> Detection:
+            key = (i, size_key(dims))
+            if key not in seen:
+                seen[key] = self.detection_for(detections[i], dims)
+            return seen[key]
+
+        return as_box
 
 
 def shelf_search(policy: ShelfPolicy) -> ShelfSearch:

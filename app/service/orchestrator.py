@@ -40,7 +40,7 @@ from app.service.metrics import ServiceMetrics
 from app.service.pose_store import PoseStore, StoredPose
 from app.service.supervisor import Supervisor, SupervisorHealth, close_all
 from app.service.threads import DaemonExecutor
-from app.shelf_round import ShelfSearch, shelf_search
+from app.shelf_round import shelf_search
 from app.trust import gate
 from drivers.cameras.base import Camera, CameraError, Frame
 from drivers.supervision import Spawn
@@ -714,7 +714,7 @@ class Orchestrator:
             # One that departed while the frame was analysed gets this frame's answer with present false
             # (it was in the field when the frame was taken), as under the thesis policy.
             if epc not in failed:
-                self._store_decision(epc, decision, analysis.detections, search, frame, reasons.get(epc))
+                self._store_decision(epc, decision, view, frame, reasons.get(epc))
 
     async def _capture(self) -> Frame:
         """A frame from the camera (CameraError as it raises), its wait in the capture metric."""
@@ -742,16 +742,17 @@ class Orchestrator:
         self,
         epc: str,
         decision: Any,
-        detections: Sequence[Any],
-        search: ShelfSearch,
+        view: Callable[[int, Dims], Any],
         frame: Frame,
         reason: str | None,
     ) -> None:
         dims = self.shelf.dims(epc) if self.shelf is not None else None
 
         def as_box(i: int) -> Any:
-            # a pattern given to this EPC's size is reported at that size's fit, not its headline's
-            return detections[i] if dims is None else search.detection_for(detections[i], dims)
+            # a pattern given to this EPC's size is reported at that size's fit (`ShelfSearch.view`);
+            # the policy decides only EPCs whose dimensions it has
+            assert dims is not None
+            return view(i, dims)
 
         if decision.kind != "pose":
             before = self.store.get(epc)
