@@ -73,11 +73,9 @@ def shelf(job: tuple[str, int]) -> tuple[str, int, Counter[tuple[int, str]]]:
         for epc, d in decisions.items():
             i = int(epc[1:])
             box = scene.boxes[i]
-            face = scene.camera.project((box.P + np.array([0.0, 0.0, box.h / 2]))[None])[0]
             if d.kind == "pose":
                 assert d.pattern is not None
-                at = np.array(detections[d.pattern].image_px)
-                right = np.hypot(*(at - face)) < 8.0
+                right = shelf_render.at_own_pattern(scene, i, detections[d.pattern].image_px)
                 out[(r, "right" if right else "wrong")] += 1
                 # as the service reports it (the fit of the EPC's size)
                 reported = search.detection_for(detections[d.pattern], Dims(*box.dims))

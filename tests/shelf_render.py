@@ -657,6 +657,14 @@ def plinth(box: Box, rng: np.random.Generator) -> Box:
     )
 
 
+def at_own_pattern(scene: Scene, box_index: int, image_px: tuple[float, float], tol_px: float = 8.0) -> bool:
+    """Whether a pattern found at `image_px` is box `box_index`'s own: within `tol_px` of its up face's
+    centre in the image."""
+    box = scene.boxes[box_index]
+    uv = scene.camera.project((box.P + np.array([0.0, 0.0, box.h / 2]))[None])[0]
+    return bool(math.hypot(image_px[0] - uv[0], image_px[1] - uv[1]) < tol_px)
+
+
 def fully_visible(scene: Scene, box_index: int, margin_px: float = 3.0) -> bool:
     """The up face's pattern is inside the image and not covered by a box stacked on it."""
     box = scene.boxes[box_index]

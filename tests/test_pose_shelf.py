@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from shelf_render import Box, Camera, Look, Scene, fully_visible, plinth, render, shelf_scene
+from shelf_render import Box, Camera, Look, Scene, at_own_pattern, fully_visible, plinth, render, shelf_scene
 
 from app.pose import estimate
 from app.pose.assign import assign_by_dimensions
@@ -64,12 +64,7 @@ def analyse_at_1x(scene: Scene, dims: list[Dims] | None = None):
 
 def is_own(scene: Scene, det: Detection | None, box_index: int, tol_px: float = 8.0) -> bool:
     """Whether the pattern is the box's own: its centre within `tol_px` of the box's up face's."""
-    if det is None:
-        return False
-    box = scene.boxes[box_index]
-    top = box.P + np.array([0.0, 0.0, box.h / 2])
-    uv = scene.camera.project(top[None])[0]
-    return bool(np.hypot(*(np.array(det.image_px) - uv)) < tol_px)
+    return det is not None and at_own_pattern(scene, box_index, det.image_px, tol_px)
 
 
 def matches(scene: Scene, analysis, box_index: int, tol_px: float = 8.0) -> list[Detection]:
