@@ -71,6 +71,15 @@ def matches(scene: Scene, analysis, box_index: int, tol_px: float = 8.0) -> list
     return [d for d in analysis.detections if is_own(scene, d, box_index, tol_px)]
 
 
+def every_box_present(scene: Scene) -> ShelfPolicy:
+    """A shelf policy with every box of the scene present as E<i> on antenna 1, its dimensions known."""
+    policy = ShelfPolicy()
+    for i, box in enumerate(scene.boxes):
+        policy.arrived(f"E{i}", 1)
+        policy.set_dims(f"E{i}", Dims(*box.dims))
+    return policy
+
+
 def assert_posed(scene: Scene, analysis, pos_mm: float = 0.5, rot_deg: float = 0.5) -> None:
     """Every fully visible pattern posed once, on its side, at its pose; nothing else reported."""
     wanted = 0
@@ -642,10 +651,7 @@ def test_the_shelf_policy_has_both_patterns_of_two_boxes_of_one_size_posed():
     # candidate (on 300 shelves of seeds 51000.., 1,014 of 1,021 own patterns posed that way, 965 of
     # 983 harsh). The frame is analysed for each box now (boxes_of_sizes).
     scene = shelf_scene(51_190, VGA)
-    policy = ShelfPolicy()
-    for i, box in enumerate(scene.boxes):
-        policy.arrived(f"E{i}", 1)
-        policy.set_dims(f"E{i}", Dims(*box.dims))
+    policy = every_box_present(scene)
     search = shelf_search(policy)
     assert len(search.dims_list) == 1
     assert search.boxes == search.dims_list * 2 and search.size_of_box == [0, 0]
@@ -699,10 +705,7 @@ def test_the_service_reports_a_box_at_the_fit_of_its_own_size():
     scene = shelf_scene(4_000_270, VGA)
     image = render(scene, supersample=1)
     cal = calibration_from_dict(scene.camera.calibration_doc())
-    policy = ShelfPolicy()
-    for i, box in enumerate(scene.boxes):
-        policy.arrived(f"E{i}", 1)
-        policy.set_dims(f"E{i}", Dims(*box.dims))
+    policy = every_box_present(scene)
     search, found, decisions = shelf_round(policy, lambda boxes: analyse_frame(image, cal, boxes).detections)
     d = decisions["E4"]
     assert d.kind == "pose" and d.pattern is not None
