@@ -6,6 +6,9 @@ Sets (one box per frame, the scenes of bench_pose: random box, side, angle, posi
 - `320x240`, `640x480`, `1920x1080`: the scenes' own photometry (blur 0.3-0.9 px, noise 0.5-4 grey levels);
 - `harsh` (640x480): heavy blur sigma 1.2-2.2 px, contrast times 0.45-0.7, noise sigma 4-9, JPEG
   quality 50-70;
+- `square` (640x480): the `640x480` scenes with the box turned square to the camera, within 3°,
+  as boxes stand on a shelf that the camera looks at square (the other sets' random angles put
+  one box in twenty that near the pixel grid, whose edges' sub-pixel errors do not average out);
 - `shelf-640x480`, `shelf-1920x1080`, `shelf-harsh` (640x480): the shelf issue's scenes
   (tests/shelf_render.py, as bench_pose's shelf sets: 2-5 cardboard boxes, same-SKU pairs, stacks,
   labels, tape, vignetting, light gradient, glare; harsh: heavy blur, low contrast, JPEG), posed as the
@@ -14,7 +17,9 @@ Sets (one box per frame, the scenes of bench_pose: random box, side, angle, posi
   `ambiguous` with its own pattern among the candidates (`posed` counts both, `ok` the first);
 - `shelf-raised` (640x480): those shelves with every box standing on an untagged flat box or tray
   20-65 mm tall (`shelf_render.plinth`), lower than any given box, so that no stack of them explains
-  it: the up faces' heights are measured (`quality.support` = `measured`), where `z_95` is checked.
+  it: the up faces' heights are measured (`quality.support` = `measured`), where `z_95` is checked;
+- `shelf-square` (640x480): the `shelf-640x480` shelves with every box square to the shelf, within
+  3°, as on a real shelf (`square` above says why).
 
 Per set and method: posed frames, coverage (the share of poses whose true error lies inside the bound:
 target 95 % ± 3 %) of `xy_95` (|ΔP| on the plane), `angle_95_deg` (the yaw φ) and `z_95` where the
@@ -31,7 +36,8 @@ The model's constants (app/pose/uncertainty.py) were fitted on `--seed 900000`; 
 README are from the held-out `--seed 200000` (a different seed range: other scenes, other noise).
 
     python benchmarks/bench_uncertainty.py [--frames 2000] [--shelf-frames 600]
-        [--sets 320x240,640x480,1920x1080,harsh,shelf-640x480,shelf-1920x1080,shelf-harsh,shelf-raised]
+        [--sets 320x240,640x480,1920x1080,harsh,square,shelf-640x480,shelf-1920x1080,shelf-harsh,
+                shelf-raised,shelf-square]
         [--seed 200000] [--workers 2] [--per-camera 20] [--png docs/img/uncertainty_reliability.png]
         [--records FILE.jsonl] [--from-records FILE.jsonl,…]
 
@@ -79,10 +85,12 @@ SETS = (
     "640x480",
     "1920x1080",
     "harsh",
+    "square",
     "shelf-640x480",
     "shelf-1920x1080",
     "shelf-harsh",
     "shelf-raised",
+    "shelf-square",
 )
 # bench_pose's shelf seeds start at 50_000 + 1000 x its --seed; these sets add their own seed to this.
 SHELF_SEED0 = 1_000_000
@@ -111,13 +119,22 @@ def scene_for(seed: int, width: int, height: int, per_camera: int) -> Scene:
     return Scene(camera, (random_box(rng),), random_photometry(rng), int(rng.integers(0, 6)), seed)
 
 
+def squared(scene: Scene, rng: np.random.Generator, within_deg: float = 3.0) -> Scene:
+    """The scene with its box turned to the nearest quarter turn, then up to `within_deg` off it."""
+    box = scene.boxes[0]
+    phi = 90.0 * round(box.phi_deg / 90.0) + float(rng.uniform(-within_deg, within_deg))
+    return replace(scene, boxes=(replace(box, phi_deg=phi % 360.0),))
+
+
 def frame(args: tuple[str, int, int]) -> list[dict[str, object]]:
     """Render one frame of a set and pose it with both methods: truth, estimate, bounds, evidence."""
     name, seed, per_camera = args
     if name.startswith("shelf-"):
         return shelf_frame(name, seed)
-    w, h = (640, 480) if name == "harsh" else (int(v) for v in name.split("x"))
+    w, h = (640, 480) if name in ("harsh", "square") else (int(v) for v in name.split("x"))
     scene = scene_for(seed, w, h, per_camera)
+    if name == "square":
+        scene = squared(scene, np.random.default_rng([seed, 3]))
     ph, quality = scene.photometry, None
     if name == "harsh":
         ph, quality = harsh(ph, np.random.default_rng(seed + 7))
@@ -172,10 +189,15 @@ def shelf_frame(name: str, seed: int) -> list[dict[str, object]]:
     twice as much and the share of patterns posed is the same (135 of 138 fully visible at either on
     seeds 200000-200039 at 640x480); the yaw's median error is 0.028° at 2x against 0.037° at 1x,
     so 1x errs on the side of wider misses."""
-    res = "640x480" if name in ("shelf-harsh", "shelf-raised") else name.removeprefix("shelf-")
+    at_640 = ("shelf-harsh", "shelf-raised", "shelf-square")
+    res = "640x480" if name in at_640 else name.removeprefix("shelf-")
     w, h = (int(v) for v in res.split("x"))
     scene = shelf_render.shelf_scene(
-        SHELF_SEED0 + seed, (w, h), harsh=name == "shelf-harsh", raised=name == "shelf-raised"
+        SHELF_SEED0 + seed,
+        (w, h),
+        harsh=name == "shelf-harsh",
+        raised=name == "shelf-raised",
+        square=name == "shelf-square",
     )
     image = shelf_render.render(scene, supersample=1)
     calib = calibration_from_dict(scene.camera.calibration_doc())

@@ -526,13 +526,22 @@ def shelf_scene(
     harsh: bool = False,
     markers: bool = False,
     raised: bool = False,
+    square: bool = False,
 ) -> Scene:
     """A random shelf: 2-5 cardboard boxes (a same-SKU pair, a stack, labels and tape at random),
     camera about 1.1 m up, tilted up to 12°; `harsh` adds heavy blur, low contrast, strong glare and
     JPEG 50-70. `raised` stands each box on an untagged flat box or tray (`plinth`), lower than any
     box `random_dims` makes, so that no stack of the given boxes can be under it: its height can only
-    be measured."""
+    be measured. `square` turns every box square to the shelf, within 3° (as boxes stand on a real
+    shelf), the rest of the scene the same."""
     rng = np.random.default_rng(seed)
+    turn = np.random.default_rng([seed, 7])
+
+    def phi(drawn: float) -> float:
+        if not square:
+            return drawn
+        return (90.0 * round(drawn / 90.0) + float(turn.uniform(-3.0, 3.0))) % 360.0
+
     n = int(n_boxes if n_boxes is not None else rng.integers(2, 6))
     same = bool(rng.random() < 0.5) if same_sku is None else same_sku
     stacked = bool(rng.random() < 0.4) if stack is None else stack
@@ -563,7 +572,7 @@ def shelf_scene(
             Box(
                 dims,
                 side,
-                float(rng.uniform(0, 360)),
+                phi(float(rng.uniform(0, 360))),
                 x,
                 y,
                 0.0,
@@ -593,7 +602,7 @@ def shelf_scene(
             Box(
                 top_dims,
                 top_side,
-                float(rng.uniform(0, 360)),
+                phi(float(rng.uniform(0, 360))),
                 base.x + float(rng.uniform(-10, 10)),
                 base.y + float(rng.uniform(-10, 10)),
                 base_top,
