@@ -17,12 +17,21 @@ both where its width was inferred beside a label. `--write` puts the
 fitted values into the dataclass defaults of app/pose/uncertainty.py (the one place they live) and
 prints the diff's lines.
 
-The whole refit, from nothing, on one command per step (the training seeds 900000.. are never the
-held-out seeds 200000.. of the README's table):
+`--apart` names the widenings to fit apart again (the others keep the values their own, larger
+fits gave); `--grid-only` fits the grid terms alone (`GRID_FITTED`: a side square to the pixel grid),
+every other constant as it is.
+
+The refit of 2026-12-25, on one command per step (the training seeds 900000.. are never the held-out
+seeds 200000.. of the README's table; the second command adds 900 harsh shelves, a set whose
+bounds vary most):
 
     python benchmarks/bench_uncertainty.py --frames 300 --shelf-frames 150 --seed 900000 \\
         --records train.jsonl --png /tmp/train.png
-    python benchmarks/fit_uncertainty.py train.jsonl --write
+    python benchmarks/bench_uncertainty.py --sets shelf-harsh --shelf-frames 900 --seed 900300 \\
+        --records train.jsonl --png /tmp/train_h.png
+    python benchmarks/fit_uncertainty.py train.jsonl --methods pinhole \\
+        --apart one_end_angle,tilted_end_angle --write
+    python benchmarks/fit_uncertainty.py train.jsonl --methods thesis --grid-only --write
 
 then the held-out check (README "How far a pose can be trusted").
 """
@@ -65,6 +74,12 @@ PINHOLE_APART = {
     "one_long_xy": ("one_long", "(one long side)", "xy"),  # widths inferred beside a label
     "one_long_angle": ("one_long", "(one long side)", "angle"),
 }
+# The terms of a side square to the pixel grid. Random angles put a few per cent of a set near the
+# grid, which the per-set objective would not see: bench_uncertainty's `square` set is those boxes,
+# and the report shows the poses of every set whose long sides' points cross fewer pixels of the
+# grid than GRID_SQUARE_PX (`Pinhole.square`).
+GRID_FITTED = ("grid_xy", "grid_angle", "grid_cycles")
+GRID_SQUARE_PX = 4.0
 THESIS_FITTED = (
     "perspective_scale",
     "perspective_rel",
@@ -126,6 +141,10 @@ class Pinhole:
         self.tilted = np.array([bool(e.get("tilted_ends", False)) for e in ev])  # short sides tilted
         self.size_error, self.skew, self.lever = g("size_error"), g("skew_rad"), g("lever")
         self.cells_sigma = g("cells_sigma")
+        # per side, the pixels its points cross across the pixel grid; unmeasured: no term (inf)
+        self.grid = np.array([e.get("grid_cycles") or (math.inf,) * 4 for e in ev], float).reshape(-1, 4)
+        # the poses whose long sides are square to the pixel grid (reported apart)
+        self.square = (np.where(self.long, self.grid, np.inf).min(1) < GRID_SQUARE_PX)
         # A height's error moves P's x, y (`bounds`' lever term): its sigma where it was measured,
         # the snap's 95 % bound where it was snapped.
         self.h_sigma = np.array(
@@ -143,7 +162,8 @@ class Pinhole:
         step = self.side * span / max(profiles - 1, 1)
         n_eff = np.maximum(self.pts * np.minimum(1.0, step / corr[:, None]), 2.0)
         s2 = (c.stat_scale * self.sig) ** 2
-        var_off = s2 / n_eff
+        grid = np.exp(-((self.grid / c.grid_cycles) ** 2))
+        var_off = s2 / n_eff * (1.0 + c.grid_xy * grid * (n_eff - 1.0))
         var_along = np.where(
             self.one_end,  # the seen short side's offset alone (`pinhole_sigmas`)
             (np.where(self.pts >= U.MIN_SIDE_POINTS, var_off, 0.0) * ~self.long).sum(1),
@@ -178,6 +198,7 @@ class Pinhole:
             + (c.skew_angle * self.skew) ** 2
             + (c.size_angle * self.size_error) ** 2
         )
+        var_angle = var_angle * (1.0 + c.grid_angle * (grid * self.long).sum(1) / 2) ** 2
         var_angle = var_angle * np.where(self.one_end, c.one_end_angle**2, 1.0)
         var_angle = var_angle * np.where(self.tilted, c.tilted_end_angle**2, 1.0)
         var_angle = var_angle * np.where(self.one_long, c.one_long_angle**2, 1.0)
@@ -234,12 +255,14 @@ class Thesis:
         known = contrast > 0
         self.contrast = np.where(known, U.CONTRAST_REF / np.where(known, contrast, 1.0), 1.0)
         self.half = np.maximum(self.length / 2, 1e-9)
+        self.grid = np.array([np.inf if e.grid_cycles is None else e.grid_cycles for e in self.ev])
 
     def bounds(self, c: U.ThesisConstants) -> tuple[np.ndarray, np.ndarray]:
         contrast = self.contrast**c.contrast_power
-        staircase = c.pixel_scale * self.size**c.pixel_power * contrast * self.unit
+        grid = np.exp(-((self.grid / c.grid_cycles) ** 2))
+        staircase = c.pixel_scale * self.size**c.pixel_power * contrast * self.unit * (1 + c.grid_xy * grid)
         sigma = np.hypot(staircase, c.perspective_rel * self.pb)
-        ends = c.angle_pixel * self.size**c.angle_power * contrast * self.unit
+        ends = c.angle_pixel * self.size**c.angle_power * contrast * self.unit * (1 + c.grid_angle * grid)
         ang = np.hypot(np.hypot(ends, c.angle_scale * self.pb) / self.half, c.angle_floor)
         return offset_radius95(c.perspective_scale * self.pb, sigma), np.degrees(U.Z95 * ang)
 
@@ -336,7 +359,8 @@ def report(model, c, label: str) -> None:
             f"{100 * np.mean(model.angle[k] <= ab[k]):5.1f} % "
             f"sharp {np.median(ab[k]) / np.median(model.angle[k]):5.2f}"
         )
-    for attr, what in dict.fromkeys((a, w) for a, w, _ in PINHOLE_APART.values()):  # the widenings' poses
+    widened = dict.fromkeys((a, w) for a, w, _ in PINHOLE_APART.values())
+    for attr, what in {**widened, ("square", "(square to grid)"): None}:  # the poses fitted apart
         k = getattr(model, attr, None)
         if k is not None and k.any():
             print(
@@ -390,6 +414,17 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0, help="of the random starts")
     ap.add_argument("--write", action="store_true", help="write the fitted constants into the module")
     ap.add_argument(
+        "--apart",
+        default=",".join(PINHOLE_APART),
+        help="the widenings to fit apart again (default: all); the others keep their values, which "
+        "were fitted on more records of their kind than a refit may have",
+    )
+    ap.add_argument(
+        "--grid-only",
+        action="store_true",
+        help="fit only the grid terms (GRID_FITTED) of --methods, every other constant as it is",
+    )
+    ap.add_argument(
         "--methods",
         default="pinhole,thesis",
         help="which methods' constants to fit (the thesis method's bounds move no pose of the pinhole's)",
@@ -411,19 +446,35 @@ def main() -> None:
         report(the, U.THESIS, "thesis ")
     print("fitted:")
     values: dict[str, float] = {}
-    if "pinhole" in methods and pin.rows:
-        cp = fit(pin, U.PINHOLE, PINHOLE_FITTED, args.lam, args.under, args.starts, args.seed)
-        for name in PINHOLE_APART:
+    tvalues: dict[str, float] = {}
+    if args.grid_only:
+        if "pinhole" in methods and pin.rows:
+            cp = fit(pin, U.PINHOLE, GRID_FITTED, args.lam, args.under, args.starts, args.seed)
+            report(pin, cp, "pinhole")
+            values = {name: getattr(cp, name) for name in GRID_FITTED}
+            print("  PinholeConstants:", {k: round(v, 5) for k, v in values.items()})
+        if "thesis" in methods and the.rows:
+            ct = fit(the, U.THESIS, GRID_FITTED, args.lam, args.under, args.starts, args.seed, THESIS_TAU)
+            report(the, ct, "thesis ")
+            tvalues = {name: getattr(ct, name) for name in GRID_FITTED}
+            print("  ThesisConstants:", {k: round(v, 5) for k, v in tvalues.items()})
+        methods.clear()
+    elif "pinhole" in methods and pin.rows:
+        names = (*PINHOLE_FITTED, *GRID_FITTED)
+        cp = fit(pin, U.PINHOLE, names, args.lam, args.under, args.starts, args.seed)
+        for name in filter(None, args.apart.split(",")):
+            if name not in PINHOLE_APART:
+                raise SystemExit(f"--apart: one of {', '.join(PINHOLE_APART)}, not {name!r}")
             cp = replace(cp, **{name: fit_apart(pin, cp, name)})
         report(pin, cp, "pinhole")
-        kept = (*PINHOLE_FITTED, *PINHOLE_APART)
+        kept = (*PINHOLE_FITTED, *GRID_FITTED, *PINHOLE_APART)
         values = {f.name: getattr(cp, f.name) for f in fields(cp) if f.name in kept}
         print("  PinholeConstants:", {k: round(v, 5) for k, v in values.items()})
-    tvalues: dict[str, float] = {}
     if "thesis" in methods and the.rows:
-        ct = fit(the, U.THESIS, THESIS_FITTED, args.lam, args.under, args.starts, args.seed, THESIS_TAU)
+        tnames = (*THESIS_FITTED, *GRID_FITTED)
+        ct = fit(the, U.THESIS, tnames, args.lam, args.under, args.starts, args.seed, THESIS_TAU)
         report(the, ct, "thesis ")
-        tvalues = {f.name: getattr(ct, f.name) for f in fields(ct) if f.name in THESIS_FITTED}
+        tvalues = {f.name: getattr(ct, f.name) for f in fields(ct) if f.name in tnames}
         print("  ThesisConstants:", {k: round(v, 5) for k, v in tvalues.items()})
     if args.write:
         if values:

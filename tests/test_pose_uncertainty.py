@@ -267,6 +267,18 @@ def test_thesis_bound_is_its_measured_perspective_bias_and_the_blob_s_staircase(
     assert thesis_sigmas(replace(ev, contrast=0.0)) == thesis_sigmas(replace(ev, contrast=CONTRAST_REF))
 
 
+def test_a_thesis_blob_square_to_the_pixel_grid_widens_its_staircase():
+    # its staircase's steps line up along the side instead of averaging out (`ThesisConstants.grid_xy`)
+    ev = ThesisEvidence(perspective_bias=0.05, unit_px=0.5, length=55.0, pattern_px=110.0, contrast=120.0)
+    assert THESIS.grid_xy > 0 and THESIS.grid_angle > 0
+    unknown = thesis_sigmas(ev)
+    square = thesis_sigmas(replace(ev, grid_cycles=0.1))
+    slanted = thesis_sigmas(replace(ev, grid_cycles=60.0))
+    assert square[1] > 1.3 * unknown[1] and square[2] > 1.3 * unknown[2]
+    assert slanted == pytest.approx(unknown, rel=0.02)
+    assert square[0] == unknown[0]  # the perspective bias is the rectangle's, whatever the grid
+
+
 def test_thesis_method_bounds_wider_than_pinhole():
     pin = _bounds(DIMS, Photometry())
     thesis = _bounds(DIMS, Photometry(), method="thesis")
@@ -314,3 +326,54 @@ def test_gate_raises_and_clears_uncertain():
     assert "xy_95 0.8 mm exceeds the limit of 0.5 mm" in (raised.detail or "")
     assert gate(_pose(0.8), None).status == "ok"  # unset = off
     assert gate(_pose(0.8).model_copy(update={"status": "ambiguous"}), limit).status == "ambiguous"
+
+
+def test_a_side_square_to_the_pixel_grid_widens_xy_and_yaw():
+    # Its profiles share one sub-pixel phase, so their errors are correlated and do not average out
+    # along it (`PinholeConstants.grid_xy`, `grid_angle`, `grid_cycles`).
+    ev = EdgeEvidence(
+        (0.05,) * 4, (20,) * 4, (100.0, 10.0, 100.0, 10.0), (80.0, 22.0, 80.0, 22.0), 0, 60.0, 0.7, 0.6, 85.0
+    )
+    assert PINHOLE.grid_xy > 0 and PINHOLE.grid_angle > 0
+    a, b, angle = pinhole_sigmas(ev)
+    square = pinhole_sigmas(replace(ev, grid_cycles=(0.1, 0.05, 0.1, 0.05)))
+    slanted = pinhole_sigmas(replace(ev, grid_cycles=(40.0, 11.0, 40.0, 11.0)))
+    assert square[0] > 1.5 * a and square[1] > 1.5 * b and square[2] > 1.5 * angle
+    assert slanted == pytest.approx((a, b, angle), rel=0.02)  # many cycles: the errors average out
+    # the yaw: 1 + grid_angle times the long sides' mean coherence
+    w = math.exp(-((0.1 / PINHOLE.grid_cycles) ** 2))
+    assert square[2] == pytest.approx(angle * (1 + PINHOLE.grid_angle * w))
+    # the long sides' crossing sets the yaw's term and the centre's across them; the short sides'
+    # the centre's along the pattern
+    long_square = pinhole_sigmas(replace(ev, grid_cycles=(0.1, 40.0, 0.1, 40.0)))
+    assert long_square[2] == pytest.approx(square[2])
+    assert long_square[1] == pytest.approx(square[1]) and long_square[0] == pytest.approx(a, rel=1e-3)
+
+
+def test_grid_cycles_count_the_pixels_a_side_crosses_across_the_grid():
+    from app.pose.outline import grid_cycles
+
+    pts = np.zeros((4, 24, 2))
+    ends = ((0, 0, 60, 0.4), (60, 0.4, 60, 16.4), (60, 16.4, 0, 16), (10, 10, 30, 30))
+    for i, (x0, y0, x1, y1) in enumerate(ends):
+        pts[i, :, 0], pts[i, :, 1] = np.linspace(x0, x1, 24), np.linspace(y0, y1, 24)
+    kept = np.ones((4, 24), bool)
+    kept[2, 18:] = False  # the last points of side 2 trimmed: its kept span ends earlier
+    cycles = grid_cycles(pts, kept)
+    assert cycles[0] == pytest.approx(0.4) and cycles[1] == pytest.approx(0.0)
+    assert cycles[2] == pytest.approx(0.4 * 17 / 23) and cycles[3] == pytest.approx(20.0)
+    kept[3, 1:] = False
+    assert grid_cycles(pts, kept)[3] == 0.0  # a side with one point crosses nothing
+
+
+def test_a_box_square_to_the_camera_gets_the_grid_terms_and_one_at_an_angle_does_not():
+    cam = CameraModel.thesis_bench(640, 480)
+    cycles = {}
+    for phi in (0.6, 30.0):
+        box = BoxPlacement(DIMS, 1, phi, 200.0, 150.0)
+        res = render([box], cam, photometry=Photometry(blur_sigma=0.5, noise_sigma=1.0), seed=3)
+        (det,) = estimate_poses(res.image, cam.to_calibration(), DIMS)
+        ev = det.evidence
+        assert isinstance(ev, EdgeEvidence)
+        cycles[phi] = [ev.grid_cycles[(ev.roll + k) % 4] for k in (0, 2)]
+    assert max(cycles[0.6]) < 1.5 and min(cycles[30.0]) > 20.0

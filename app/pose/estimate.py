@@ -49,6 +49,7 @@ from app.pose.outline import (
     blur_from_spread,
     edge_points,
     fit_rectangle,
+    grid_cycles,
     initial_quad,
     thin_frame_bias,
 )
@@ -585,6 +586,7 @@ def _pose_pinhole(
         return Refusal(Unposed.SIZE, why)
     out: list[Fit] = []
     off_size: list[float] = []
+    cycles = grid_cycles(edges.points, rect.kept)
     for fit in fits:
         dims = dims_list[fit.dims_index]
         h = up_height(dims, side)
@@ -638,6 +640,7 @@ def _pose_pinhole(
             lever=lever,
             cells_sigma=pitch.centre_sigma * to_face if pitch is not None else 0.0,
             tilted_ends=tilted_ends,
+            grid_cycles=cycles,
         )
         if pitch is not None:
             # Under blur the outline's centre is pulled toward the black end (its thin frame's bias,

@@ -201,6 +201,23 @@ def edge_points(window: Window, quad: np.ndarray, slack: float = 0.5) -> EdgePoi
     return EdgePoints(points, valid.reshape(4, k), black, white, lengths, blur)
 
 
+def grid_cycles(points: np.ndarray, kept: np.ndarray) -> tuple[float, float, float, float]:
+    """Per side, how many pixels its kept edge points (raw image pixels, 4 x K x 2) cross across the
+    nearer of the pixel grid's axes from the first to the last: the cycles of sub-pixel phase its
+    profiles run through. A side square to the grid runs through few, so the centre of fall's
+    phase-dependent error (a few hundredths of a pixel on a sharp edge) is the same on all its
+    profiles and does not average out along it (`uncertainty.PinholeConstants.grid_xy`)."""
+    out = []
+    for pts, ok in zip(points, kept, strict=True):
+        idx = np.flatnonzero(ok)
+        if idx.size < 2:
+            out.append(0.0)
+            continue
+        (x0, y0), (x1, y1) = pts[idx[0]].tolist(), pts[idx[-1]].tolist()
+        out.append(min(abs(x1 - x0), abs(y1 - y0)))
+    return out[0], out[1], out[2], out[3]
+
+
 _BIAS_CACHE: dict[tuple[int, int, int], float] = {}
 
 

@@ -110,6 +110,9 @@ class EdgeEvidence:
     cells_sigma: float = 0.0
     # short sides tilted by a blurred end or a label (`estimate.Detection.tilted_ends`)
     tilted_ends: bool = False
+    # per side: the pixels its edge points cross across the pixel grid (`outline.grid_cycles`); empty
+    # where not measured (no term)
+    grid_cycles: tuple[float, ...] = ()
 
     def effective_points(self, profiles_per_side: int, span: float) -> np.ndarray:
         """Independent points per side: one per correlation length (a blur width or a pixel, whichever
@@ -125,33 +128,35 @@ class PinholeConstants:
     correction (Nelder-Mead in log space, minimising per set and per bound (xy, yaw) the squared gap
     between a smoothed coverage and 0.95, weighted 1.6 where the coverage is short of 0.95, plus
     0.002 x log(sharpness)², from several starts) to
-    bench_uncertainty's training records of seeds 900000..900299 (320x240, 640x480, 1920x1080, harsh)
-    and 900000..900149 (the three shelf sets; shelf-harsh also 900300..901199), on the pose core of
-    2026-12-22 whose blurred patterns are centred along their length by their cells too
-    (`cells_weight`); its README figures are from the held-out seeds 200000 and on."""
+    bench_uncertainty's training records of seeds 900000..900299 (320x240, 640x480, 1920x1080, harsh,
+    square) and 900000..900149 (the five shelf sets; shelf-harsh also 900300..901199), on the pose
+    core of 2026-12-22 whose blurred patterns are centred along their length by their cells too
+    (`cells_weight`), refitted on 2026-12-25 with the terms of a side square to the pixel grid
+    (`grid_xy`); its README figures are from the held-out seeds 200000 and on."""
 
     corr_blurs: float = 0.005116  # a correlation length along a side, in blur sigmas (fit: ~none)
     min_spread_px: float = 0.5
-    stat_scale: float = 1.41  # the edge-fit sigma's scale: neighbouring profiles share pixels
-    bias_px: float = 0.05463  # the edge bias, pixels, at a blur as wide as the frame
-    bias_power: float = 0.7086  # how fast it grows with blur / frame width
-    floor_px: float = 0.0002257  # what the edges do not show at all, pixels
-    angle_scale: float = 0.6371
+    stat_scale: float = 1.327  # the edge-fit sigma's scale: neighbouring profiles share pixels
+    bias_px: float = 0.05746  # the edge bias, pixels, at a blur as wide as the frame
+    bias_power: float = 0.7582  # how fast it grows with blur / frame width
+    floor_px: float = 0.003558  # what the edges do not show at all, pixels
+    angle_scale: float = 0.5827
     angle_bias: float = 0.0  # the edge bias's effect on the yaw, per (bias / pattern length) (fit: none)
-    angle_floor_px: float = 0.01482  # what the edges do not show of the yaw: pixels at the pattern's ends
-    size_xy: float = 0.008471  # the centre's sigma along the pattern per size error, in pattern lengths
-    size_across: float = 0.04446  # and across it
+    angle_floor_px: float = 0.01618  # what the edges do not show of the yaw: pixels at the pattern's ends
+    size_xy: float = 0.00171  # the centre's sigma along the pattern per size error, in pattern lengths
+    size_across: float = 0.03588  # and across it
     # Both, where the cells placed the centre (heavy blur): there the size's error is mostly the thin
     # frame's blur bias, alike on every side, which moves the centre little.
-    size_cells: float = 0.7791
-    skew_angle: float = 0.0375  # the yaw's sigma per radian of skew
-    size_angle: float = 0.1321  # the yaw's sigma (radians) per size error: a stretched side tilts its line
+    size_cells: float = 0.8487
+    skew_angle: float = 0.06506  # the yaw's sigma per radian of skew
+    size_angle: float = 0.105  # the yaw's sigma (radians) per size error: a stretched side tilts its line
     # The yaw's sigma is this much wider where the blur hid one short side and the rectangle was
     # inferred from three (`app.pose.blurred.fit_rectangle_one_short_side`): the long sides' ends
     # at the hidden one bend into the blur, which their residuals underrate. Fitted alone, after
     # the rest (fit_uncertainty.py's `fit_apart`), on the 397 inferred rectangles of the training
-    # shelf-harsh records, seeds 900000..901199: their yaw coverage 87.7 % -> 95.0 %.
-    one_end_angle: float = 1.651
+    # shelf-harsh records, seeds 900000..901199: their yaw coverage 87.7 % -> 95.0 %; again with the
+    # grid terms (2026-12-25), on the 352 of those records: 94.9 %.
+    one_end_angle: float = 1.8
     # And the centre's sigmas (along and across) this much, likewise fitted apart, on the 741 such
     # rectangles of the training shelf records (seeds 900000.., 600 frames a shelf set, and 910000..,
     # 1,500 harsh): their xy coverage 91.0 % -> 95 % (held out, seeds 200000..: 89.5 % before).
@@ -159,8 +164,9 @@ class PinholeConstants:
     # The same where the short sides were tilted past MAX_SKEW_DEG by a blurred end or a label
     # (`EdgeEvidence.tilted_ends`): what tilted them bends the long sides' ends too. Fitted alone
     # (fit_uncertainty.py's `fit_apart`) on the 222 such rectangles of the training shelf-harsh
-    # records, seeds 900000..901199: their yaw coverage 89.2 % -> 94.6 %.
-    tilted_end_angle: float = 1.302
+    # records, seeds 900000..901199: their yaw coverage 89.2 % -> 94.6 %; again with the grid terms
+    # (2026-12-25), on the 214 of those records: 94.9 %.
+    tilted_end_angle: float = 1.338
     # Where a label against one long side widened the outline and the width was inferred from the
     # length (`app.pose.labelled`), the centre's sigmas (along and across) and the yaw's are this much
     # wider: the short sides that place the pattern run into the label's end, which their residuals
@@ -169,7 +175,21 @@ class PinholeConstants:
     # coverage 89 % -> 95 %, yaw 73 % -> 95 %.
     one_long_xy: float = 2.26
     one_long_angle: float = 2.312
-    cells_along: float = 0.7674  # the cells' centre's sigma (`EdgeEvidence.cells_sigma`), its scale
+    cells_along: float = 0.861  # the cells' centre's sigma (`EdgeEvidence.cells_sigma`), its scale
+    # A side square to the pixel grid: its profiles share one sub-pixel phase (and JPEG's block grid),
+    # so their errors do not average out along it: the centre of fall's phase-dependent error is one
+    # offset for the whole side, and a tilt where the phase drifts a little along it. Its points'
+    # errors are correlated, grid_xy · w, which widens the side offset's variance 1 + (n - 1) times
+    # that (n its independent points); the yaw's sigma is 1 + grid_angle · w times wider (w the long
+    # sides' mean); w = exp(-(cycles / grid_cycles)²) of a side (`EdgeEvidence.grid_cycles`: the
+    # pixels its points cross across the grid; a Gaussian, which gave the shelves tighter bounds at
+    # the same coverage than 1 / (1 + (cycles / grid_cycles)²) did in training). Fitted with the rest
+    # (2026-12-25) to the training records with bench_uncertainty's `square` and `shelf-square` sets
+    # (boxes square to the camera within 3°; random angles put few boxes there, and those sets' xy
+    # coverage was 80.7 % and 85.4 % without these terms).
+    grid_xy: float = 0.886
+    grid_angle: float = 2.818
+    grid_cycles: float = 0.5884
 
 
 @dataclass(frozen=True)
@@ -191,6 +211,13 @@ class ThesisConstants:
     angle_pixel: float = 0.0367  # pixels at the pattern's ends, at a 100-pixel pattern
     angle_power: float = 0.8841
     angle_floor: float = 0.0009359  # radians: what the method's yaw misses whatever the pixels
+    # A blob square to the pixel grid (`ThesisEvidence.grid_cycles`): its staircase's sigma 1 + grid_xy
+    # · w times wider, its ends' 1 + grid_angle · w, w = exp(-(cycles / grid_cycles)²). Fitted
+    # alone like `PinholeConstants.grid_xy` (fit_uncertainty.py --grid-only --methods thesis), on the
+    # one-box training sets with `square`, whose xy coverage was 79.9 % without them: 2026-12-25.
+    grid_xy: float = 2.778
+    grid_angle: float = 4.129
+    grid_cycles: float = 2.538
 
 
 PINHOLE = PinholeConstants()
@@ -205,8 +232,9 @@ OUTLINE_ALONG = PinholeConstants(
     floor_px=0.004496,
     size_xy=0.1175,
     cells_along=1.0,
-    one_end_xy=1.0,  # the widenings fitted since (to the bounds, not the poses) left out
+    one_end_xy=1.0,  # the widenings and terms fitted since (to the bounds, not the poses) left out
     one_long_xy=1.0,
+    grid_xy=0.0,
 )
 THESIS = ThesisConstants()
 
@@ -270,6 +298,7 @@ def pinhole_evidence(
     lever: float = 0.0,
     cells_sigma: float = 0.0,
     tilted_ends: bool = False,
+    grid_cycles: tuple[float, ...] = (),
 ) -> EdgeEvidence:
     """The fit's residuals per side from the edge points on the fit plane (4 x K x 2), the points it
     kept (4 x K), its direction u and which sides are long; `scale` takes fit-plane units to the up
@@ -311,6 +340,7 @@ def pinhole_evidence(
         lever,
         cells_sigma,
         tilted_ends,
+        tuple(float(v) for v in grid_cycles),
     )
 
 
@@ -329,6 +359,12 @@ def pinhole_sigmas(
     scaled = [(c.stat_scale * v) * (c.stat_scale * v) for v in ev.resid_sigma]
     var_off = [v / n for v, n in zip(scaled, n_eff, strict=True)]  # each side's offset
     r = ev.roll
+    grid = [math.exp(-((v / c.grid_cycles) ** 2)) for v in ev.grid_cycles] if ev.grid_cycles else []
+    if grid:
+        # a side square to the pixel grid: its points' errors are correlated, they do not average out
+        var_off = [
+            v * (1.0 + c.grid_xy * w * (n - 1.0)) for v, w, n in zip(var_off, grid, n_eff, strict=True)
+        ]
     short = (ev.points[(r + 1) % 4], ev.points[(r + 3) % 4])
     one_end = min(short) < MIN_SIDE_POINTS
     if one_end:
@@ -372,6 +408,8 @@ def pinhole_sigmas(
         + (c.skew_angle * ev.skew_rad) ** 2
         + (c.size_angle * ev.size_error) ** 2
     )
+    if grid:
+        var_angle *= (1.0 + c.grid_angle * (grid[r % 4] + grid[(r + 2) % 4]) / 2) ** 2
     if one_end:
         var_angle *= c.one_end_angle * c.one_end_angle
         var_along *= c.one_end_xy * c.one_end_xy
@@ -410,9 +448,14 @@ def thesis_sigmas(ev: ThesisEvidence, c: ThesisConstants = THESIS) -> tuple[floa
     size = PATTERN_REF_PX / max(ev.pattern_px, 1e-9)
     contrast = (CONTRAST_REF / ev.contrast) ** c.contrast_power if ev.contrast > 0 else 1.0
     staircase = c.pixel_scale * size**c.pixel_power * contrast * ev.unit_px
-    sigma = math.hypot(staircase, c.perspective_rel * ev.perspective_bias)
     half = max(ev.length / 2, 1e-9)
     ends = c.angle_pixel * size**c.angle_power * contrast * ev.unit_px
+    if ev.grid_cycles is not None:
+        # a blob square to the pixel grid: its staircase's steps line up and do not average out
+        w = math.exp(-((ev.grid_cycles / c.grid_cycles) ** 2))
+        staircase *= 1.0 + c.grid_xy * w
+        ends *= 1.0 + c.grid_angle * w
+    sigma = math.hypot(staircase, c.perspective_rel * ev.perspective_bias)
     angle = math.hypot(math.hypot(ends, c.angle_scale * ev.perspective_bias) / half, c.angle_floor)
     return c.perspective_scale * ev.perspective_bias, sigma, angle
 
@@ -561,6 +604,8 @@ class ThesisEvidence:
     length: float  # the pattern's long side on the plane
     pattern_px: float
     contrast: float = 0.0  # grey levels, white - black around the blob (0: not known)
+    # the pixels its rectangle's long sides cross across the pixel grid, their mean (None: not known)
+    grid_cycles: float | None = None
 
 
 def thesis_uncertainty(
@@ -583,7 +628,11 @@ def thesis_uncertainty(
         [pl[0] - half_u - half_v, pl[0] + half_u - half_v, pl[0] + half_u + half_v, pl[0] - half_u + half_v]
     )
     raw = calibration.plane_to_raw(np.vstack([corners, pl[:1]]), z)
-    ev = ThesisEvidence(perspective_bias(raw[:4], raw[4], unit_px), unit_px, length, long_px, contrast)
+    # corners 0 -> 1 and 3 -> 2 run along the pattern
+    crossing = np.abs(raw[[1, 2]] - raw[[0, 3]]).min(axis=1).mean()
+    ev = ThesisEvidence(
+        perspective_bias(raw[:4], raw[4], unit_px), unit_px, length, long_px, contrast, float(crossing)
+    )
     offset, sigma, angle = thesis_sigmas(ev)
     unc = bounds(
         sigma,
