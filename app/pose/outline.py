@@ -206,18 +206,18 @@ def grid_cycles(points: np.ndarray, kept: np.ndarray) -> tuple[float, float, flo
     nearer of the pixel grid's axes from the first to the last: the cycles of sub-pixel phase its
     profiles run through. A side square to the grid runs through few, so the centre of fall's
     phase-dependent error (a few hundredths of a pixel on a sharp edge) is the same on all its
-    profiles and does not average out along it (`uncertainty.PinholeConstants.grid_xy`)."""
-    out = []
-    for pts, ok in zip(points, kept, strict=True):
-        idx = np.flatnonzero(ok)
-        if idx.size < 2:
-            out.append(0.0)
-            continue
-        (x0, y0), (x1, y1) = pts[idx[0]].tolist(), pts[idx[-1]].tolist()
-        out.append(min(abs(x1 - x0), abs(y1 - y0)))
-    return out[0], out[1], out[2], out[3]
+    profiles and does not average out along it (`uncertainty.PinholeConstants.grid_xy`). 0 for a
+    side with fewer than two points."""
+    # Whole arrays, not a loop over the sides: every posed pattern asks, and at 320x240 the time goes
+    # to the number of numpy calls.
+    first = kept.argmax(axis=1)
+    last = (kept.shape[1] - 1) - kept[:, ::-1].argmax(axis=1)
+    crossed = np.abs(points[_SIDES, last] - points[_SIDES, first]).min(axis=1)
+    c = np.where(kept[_SIDES, first] & (last > first), crossed, 0.0).tolist()
+    return c[0], c[1], c[2], c[3]
 
 
+_SIDES = np.arange(4)
 _BIAS_CACHE: dict[tuple[int, int, int], float] = {}
 
 
