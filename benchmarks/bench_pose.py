@@ -11,9 +11,11 @@ frame before the next: colder caches for all).
 
 Then the shelf sets (SPEC §12): renders of 2-5 kraft cardboard boxes (same-SKU pairs, stacks, labels,
 tape, shadows, vignetting, glare, JPEG) at 640x480 and 1920x1080, and a harsh set at 640x480 (blur
-1.2-2.2 px, gain 0.45-0.7 plus an offset, noise 4-9, strong glare, JPEG 50-70), drawn by the
-independent renderer of tests/shelf_render.py; the same scenes with ArUco DICT_4X4_50 markers of the
-same size in place of the patterns (id = 6 x box + side - 1) go to `detectMarkers` + IPPE_SQUARE.
+1.2-2.2 px, gain 0.45-0.7 plus an offset, noise 4-9, strong glare, JPEG 50-70), and the 640x480
+shelves with every box square to the shelf within 3° (as on a real shelf, where the patterns lie
+near the pixel grid), drawn by the independent renderer of tests/shelf_render.py; the same scenes
+with ArUco DICT_4X4_50 markers of the same size in place of the patterns (id = 6 x box + side - 1)
+go to `detectMarkers` + IPPE_SQUARE.
 Last, the cost of noise frames (random pixels, 6 px random blocks) against a clean one at 1 to 16 Mpx
 (and, for comparison, the frame-wide contour hierarchy of the single-threshold path, which grows much
 faster on noise).
@@ -202,12 +204,15 @@ def memory_run(frames: int) -> tuple[float, float, float]:
     return before, after, after - before
 
 
-def shelf_set(size: tuple[int, int], frames: int, seed0: int, harsh: bool, detector) -> dict[str, float]:
-    """Ours and ArUco on the same random shelves; shares over fully visible up faces."""
+def shelf_set(
+    size: tuple[int, int], frames: int, seed0: int, harsh: bool, detector, square: bool = False
+) -> dict[str, float]:
+    """Ours and ArUco on the same random shelves (`square`: every box square to the shelf within 3°, as
+    on a real shelf); shares over fully visible up faces."""
     st: dict[str, list[float]] = {k: [] for k in ("t", "ta", "pos", "rot", "apos", "arot")}
     n = dict(visible=0, posed=0, wrong=0, guess=0, ambiguous=0, aruco=0, aruco_wrong=0, stacked=0)
     for k in range(frames):
-        scene = shelf_render.shelf_scene(seed0 + k, size, harsh=harsh)
+        scene = shelf_render.shelf_scene(seed0 + k, size, harsh=harsh, square=square)
         image = shelf_render.render(scene)
         scene.markers = True
         marked = shelf_render.render(scene)
@@ -398,12 +403,13 @@ def main() -> None:
         )
         print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         sets = [
-            ("shelf 640x480", (640, 480), False),
-            ("shelf 1920x1080", (1920, 1080), False),
-            ("harsh 640x480", (640, 480), True),
+            ("shelf 640x480", (640, 480), False, False),
+            ("shelf 1920x1080", (1920, 1080), False, False),
+            ("harsh 640x480", (640, 480), True, False),
+            ("square shelf 640x480", (640, 480), False, True),
         ]
-        for name, size, harsh in sets:
-            r = shelf_set(size, args.shelf_frames, 50_000 + 1000 * args.seed, harsh, detector)
+        for name, size, harsh, square in sets:
+            r = shelf_set(size, args.shelf_frames, 50_000 + 1000 * args.seed, harsh, detector, square)
             print(
                 f"| {name} | {r['visible']} ({r['stacked']}) | {r['posed']:.1f} | {r['wrong']} "
                 f"| {r['guess']} | {r['pos_med']:.3f} / {r['pos_p95']:.3f} "
