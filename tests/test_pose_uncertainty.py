@@ -368,7 +368,7 @@ def test_grid_cycles_count_the_pixels_a_side_crosses_across_the_grid():
 
 def test_a_box_square_to_the_camera_gets_the_grid_terms_and_one_at_an_angle_does_not():
     cam = CameraModel.thesis_bench(640, 480)
-    cycles = {}
+    cycles, widened = {}, {}
     for phi in (0.6, 30.0):
         box = BoxPlacement(DIMS, 1, phi, 200.0, 150.0)
         res = render([box], cam, photometry=Photometry(blur_sigma=0.5, noise_sigma=1.0), seed=3)
@@ -376,4 +376,8 @@ def test_a_box_square_to_the_camera_gets_the_grid_terms_and_one_at_an_angle_does
         ev = det.evidence
         assert isinstance(ev, EdgeEvidence)
         cycles[phi] = [ev.grid_cycles[(ev.roll + k) % 4] for k in (0, 2)]
+        # and the bound the pose carries follows: wider for the square box than without the terms
+        with_terms, without = pinhole_sigmas(ev), pinhole_sigmas(replace(ev, grid_cycles=()))
+        widened[phi] = (with_terms[1] / without[1], with_terms[2] / without[2])  # across, yaw
     assert max(cycles[0.6]) < 1.5 and min(cycles[30.0]) > 20.0
+    assert min(widened[0.6]) > 1.15 and widened[30.0] == pytest.approx((1.0, 1.0), abs=1e-6)
