@@ -42,7 +42,7 @@ import argparse
 import json
 import math
 import re
-from dataclasses import fields, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -433,6 +433,10 @@ def main() -> None:
     methods = set(args.methods.split(","))
     if not methods <= {"pinhole", "thesis"}:
         raise SystemExit(f"--methods: pinhole and/or thesis, not {args.methods!r}")
+    apart = [] if args.grid_only else [name for name in args.apart.split(",") if name]
+    unknown = [name for name in apart if name not in PINHOLE_APART]
+    if unknown:
+        raise SystemExit(f"--apart: each one of {', '.join(PINHOLE_APART)}, not {', '.join(unknown)}")
     rows = usable(
         [json.loads(line) for p in args.records.split(",") for line in open(p, encoding="utf-8")]  # noqa: SIM115
     )
@@ -445,36 +449,22 @@ def main() -> None:
     if the.rows:
         report(the, U.THESIS, "thesis ")
     print("fitted:")
+    # --grid-only: the grid terms alone; else every constant, then the widenings of --apart apart
+    pnames = GRID_FITTED if args.grid_only else (*PINHOLE_FITTED, *GRID_FITTED)
+    tnames = GRID_FITTED if args.grid_only else (*THESIS_FITTED, *GRID_FITTED)
     values: dict[str, float] = {}
     tvalues: dict[str, float] = {}
-    if args.grid_only:
-        if "pinhole" in methods and pin.rows:
-            cp = fit(pin, U.PINHOLE, GRID_FITTED, args.lam, args.under, args.starts, args.seed)
-            report(pin, cp, "pinhole")
-            values = {name: getattr(cp, name) for name in GRID_FITTED}
-            print("  PinholeConstants:", {k: round(v, 5) for k, v in values.items()})
-        if "thesis" in methods and the.rows:
-            ct = fit(the, U.THESIS, GRID_FITTED, args.lam, args.under, args.starts, args.seed, THESIS_TAU)
-            report(the, ct, "thesis ")
-            tvalues = {name: getattr(ct, name) for name in GRID_FITTED}
-            print("  ThesisConstants:", {k: round(v, 5) for k, v in tvalues.items()})
-        methods.clear()
-    elif "pinhole" in methods and pin.rows:
-        names = (*PINHOLE_FITTED, *GRID_FITTED)
-        cp = fit(pin, U.PINHOLE, names, args.lam, args.under, args.starts, args.seed)
-        for name in filter(None, args.apart.split(",")):
-            if name not in PINHOLE_APART:
-                raise SystemExit(f"--apart: one of {', '.join(PINHOLE_APART)}, not {name!r}")
+    if "pinhole" in methods and pin.rows:
+        cp = fit(pin, U.PINHOLE, pnames, args.lam, args.under, args.starts, args.seed)
+        for name in apart:
             cp = replace(cp, **{name: fit_apart(pin, cp, name)})
         report(pin, cp, "pinhole")
-        kept = (*PINHOLE_FITTED, *GRID_FITTED, *PINHOLE_APART)
-        values = {f.name: getattr(cp, f.name) for f in fields(cp) if f.name in kept}
+        values = {name: getattr(cp, name) for name in (*pnames, *apart)}
         print("  PinholeConstants:", {k: round(v, 5) for k, v in values.items()})
     if "thesis" in methods and the.rows:
-        tnames = (*THESIS_FITTED, *GRID_FITTED)
         ct = fit(the, U.THESIS, tnames, args.lam, args.under, args.starts, args.seed, THESIS_TAU)
         report(the, ct, "thesis ")
-        tvalues = {f.name: getattr(ct, f.name) for f in fields(ct) if f.name in tnames}
+        tvalues = {name: getattr(ct, name) for name in tnames}
         print("  ThesisConstants:", {k: round(v, 5) for k, v in tvalues.items()})
     if args.write:
         if values:
