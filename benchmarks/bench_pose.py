@@ -30,7 +30,6 @@ import argparse
 import dataclasses
 import functools
 import gc
-import math
 import platform
 import resource
 import sys
@@ -238,9 +237,8 @@ def shelf_set(
                 continue
             n["visible"] += 1
             n["stacked"] += box.support > 0
-            top = box.P + np.array([0.0, 0.0, box.h / 2])
-            uv = scene.camera.project(top[None])[0]
-            near = [d for d in analysis.detections if math.dist(d.image_px, uv) < 0.02 * size[0]]
+            tol = 0.02 * size[0]
+            near = [d for d in analysis.detections if shelf_render.at_own_pattern(scene, i, d.image_px, tol)]
             n["wrong"] += sum(d.side != box.side_up for d in near)
             good = [d for d in near if d.side == box.side_up]
             if good:

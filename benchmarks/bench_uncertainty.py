@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import multiprocessing
 import platform
 import sys
@@ -209,11 +208,10 @@ def shelf_frame(name: str, seed: int) -> list[dict[str, object]]:
     rows: list[dict[str, object]] = []
     for k, i in enumerate(tagged):
         box, a = scene.boxes[i], decided[k]
-        top = box.P + np.array([0.0, 0.0, box.h / 2])
-        uv = scene.camera.project(top[None])[0]
 
-        def own(c: Choice, uv: np.ndarray = uv) -> bool:
-            return math.dist(c.detection.image_px, uv) < 0.02 * w  # the box's own pattern, not another's
+        def own(c: Choice, i: int = i) -> bool:
+            # the box's own pattern, not another's
+            return shelf_render.at_own_pattern(scene, i, c.detection.image_px, 0.02 * w)
 
         choice: Choice | None = None
         if a.status == "ok" and a.choice is not None:

@@ -204,8 +204,7 @@ def test_a_harsh_shelf_pattern_the_thesis_rule_leaves_mixed_is_posed() -> None:
     analysis = analyse_frame(image, cal, dims)
     box = scene.boxes[3]
     assert box.side_up == 5 and shelf_render.fully_visible(scene, 3)
-    uv = scene.camera.project((box.P + np.array([0.0, 0.0, box.h / 2]))[None])[0]
-    near = [d for d in analysis.detections if math.dist(d.image_px, uv) < 10]
+    near = [d for d in analysis.detections if shelf_render.at_own_pattern(scene, 3, d.image_px, 10.0)]
     assert [d.side for d in near] == [5]
     det = near[0]
     assert 0.0 in det.quality["cell_margins"]  # one cell decided by the model
@@ -240,9 +239,7 @@ def test_a_right_reading_is_never_overruled(r: Render) -> None:
 
 
 def _near(scene: shelf_render.Scene, index: int, detections: list) -> list:
-    box = scene.boxes[index]
-    uv = scene.camera.project((box.P + np.array([0.0, 0.0, box.h / 2]))[None])[0]
-    return [d for d in detections if math.dist(d.image_px, uv) < 0.02 * 640]
+    return [d for d in detections if shelf_render.at_own_pattern(scene, index, d.image_px, 0.02 * 640)]
 
 
 @pytest.mark.parametrize(("seed", "index"), [(1_300_011, 1), (1_301_844, 2)])

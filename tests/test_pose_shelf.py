@@ -410,10 +410,8 @@ def test_a_harsh_shelf_never_gives_a_box_another_box_s_pattern(seed):
         if a.status != "ok":
             continue
         assert a.choice is not None
-        top = box.P + np.array([0.0, 0.0, box.h / 2])
-        uv = scene.camera.project(top[None])[0]
         det = a.choice.detection
-        assert np.hypot(*(np.array(det.image_px) - uv)) < 0.02 * VGA[0], f"box {i}: another box's pattern"
+        assert is_own(scene, det, i, 0.02 * VGA[0]), f"box {i}: another box's pattern"
         assert det.side == box.side_up, f"box {i}: wrong side"
     # Not by refusing the patterns: each visible one is still posed (ambiguous where sizes tell
     # boxes apart no longer).
@@ -427,10 +425,8 @@ def _own_or_not_ok(scene: Scene, decided, size: tuple[int, int]) -> None:
     for i, (box, a) in enumerate(zip(scene.boxes, decided, strict=True)):
         if a.status != "ok":
             continue
-        top = box.P + np.array([0.0, 0.0, box.h / 2])
-        uv = scene.camera.project(top[None])[0]
         det = a.choice.detection
-        assert np.hypot(*(np.array(det.image_px) - uv)) < 0.02 * size[0], f"box {i}: another box's pattern"
+        assert is_own(scene, det, i, 0.02 * size[0]), f"box {i}: another box's pattern"
         assert det.side == box.side_up, f"box {i}: wrong side"
 
 
