@@ -8,10 +8,10 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from app.pose.labelled import WidthInferredRectangle, fit_rectangle_one_long_side
+from app.pose.labelled import WidthInferredRectangle, fit_rectangle_one_long_side, fit_rectangle_past_a_step
 from app.pose.outline import fit_rectangle
 from app.pose.pattern import PATTERN_LONG_CELLS, PATTERN_SHORT_CELLS
 from app.pose.uncertainty import PINHOLE, EdgeEvidence, pinhole_sigmas
@@ -69,7 +69,7 @@ def test_the_pattern_is_found_against_the_long_side_away_from_the_label(
     points, valid = outline(length, angle, centre, label, side, 0.02, seed)
     merged = fit_rectangle(points, valid, 0, length)
     assert merged is not None and merged.length / merged.width < 0.8 / ASPECT  # too wide: rejected before
-    rect = fit_rectangle_one_long_side(points, merged, 0)
+    rect = fit_rectangle_one_long_side(points, valid, merged, 0)
     assert isinstance(rect, WidthInferredRectangle)
     assert math.dist(rect.centre, centre) < 0.01 * length
     assert rect.length == pytest.approx(length, rel=2e-3)
@@ -86,7 +86,7 @@ def test_a_rectangle_as_wide_as_its_short_sides_is_not_one_beside_a_label():
     valid[1] = valid[3] = True
     merged = fit_rectangle(points, valid, 0, 100.0)
     assert merged is not None
-    assert fit_rectangle_one_long_side(points, merged, 0) is None
+    assert fit_rectangle_one_long_side(points, valid, merged, 0) is None
 
 
 def test_one_long_side_widens_the_centre_across_the_pattern():
@@ -123,3 +123,81 @@ def test_one_long_side_widens_the_centre_across_the_pattern():
     assert across_w == pytest.approx(PINHOLE.one_long_xy * across_o)
     assert angle_w == pytest.approx(PINHOLE.one_long_angle * angle_o)
     assert pinhole_sigmas(both) == pinhole_sigmas(both, c=plain)  # both long sides: no widening
+
+
+def stepped_outline(
+    length: float,
+    angle: float,
+    centre: tuple[float, float],
+    start: float,
+    step: float,
+    tilt_deg: float,
+    noise: float,
+    seed: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Edge points as `outline`'s, a label against long side 0 from `start` (a share of the length
+    from the pattern's centre, -0.5 to 0.5) to the end at side 1: there that side's points step out
+    by `step` pattern widths and then run out along the label's edge, tilted `tilt_deg` from the
+    pattern's (a label stuck on askew). The label ends in line with side 1, whose profiles over the
+    merged outline's width find its end; side 3 is the pattern's own."""
+    rng = np.random.default_rng(seed)
+    width = length * ASPECT
+    u = np.array([math.cos(angle), math.sin(angle)])
+    n = np.array([-u[1], u[0]])
+    t = np.linspace(-0.35, 0.35, K)
+    rise = np.where(t >= start, step * width + (t - start) * length * math.tan(math.radians(tilt_deg)), 0.0)
+    points = np.zeros((4, K, 2))
+    points[0] = t[:, None] * length * u + (width / 2 + rise)[:, None] * n
+    points[2] = t[:, None] * length * u - width / 2 * n
+    points[1] = length / 2 * u + (-width / 2 + (t + 0.5) * (width + rise[-1]))[:, None] * n
+    points[3] = -length / 2 * u + (t * width)[:, None] * n
+    points += rng.normal(0.0, noise, points.shape) + np.array(centre)
+    return points, np.ones((4, K), bool)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.floats(40.0, 200.0),
+    st.floats(-math.pi, math.pi),
+    st.tuples(st.floats(-300.0, 300.0), st.floats(-300.0, 300.0)),
+    st.floats(-0.2, 0.15),  # where the label starts: the frame's own edge keeps 3 points or more
+    st.floats(0.0, 0.4),
+    st.floats(5.0, 20.0),
+    st.integers(0, 2**31),
+)
+def test_the_pattern_is_found_past_a_label_against_part_of_a_long_side(
+    length, angle, centre, start, step, tilt, seed
+):
+    points, valid = stepped_outline(length, angle, centre, start, step, tilt, 0.02, seed)
+    merged = fit_rectangle(points, valid, 0, length)
+    assume(merged is not None and merged.long_skew_deg > 7.0)  # what the pose rejected as a slant
+    rect = fit_rectangle_past_a_step(points, valid, merged, 0)
+    assert isinstance(rect, WidthInferredRectangle)
+    assert math.dist(rect.centre, centre) < 0.01 * length
+    assert rect.length == pytest.approx(length, rel=2e-3)
+    turn = abs(math.atan2(rect.u[1], rect.u[0]) - angle) % math.pi
+    assert min(turn, math.pi - turn) < 0.2 / length
+    assert not rect.kept[0].any()  # the bent side is no part of it
+
+
+def test_long_sides_that_converge_straight_are_a_slant_not_a_step():
+    # A vertical face's pattern back-projected onto a level plane: both long sides straight lines,
+    # 10 degrees apart. Neither is bent: no label to see past, and the slant stays rejected.
+    points, valid = stepped_outline(100.0, 0.4, (5.0, -3.0), -0.5, 0.0, 10.0, 0.02, 3)
+    merged = fit_rectangle(points, valid, 0, 100.0)
+    assert merged is not None and merged.long_skew_deg > 7.0
+    assert fit_rectangle_past_a_step(points, valid, merged, 0) is None
+
+
+def test_a_long_side_bent_inward_is_no_label_s_step():
+    # A label only widens the outline: a side with points inside the pattern's width (a frame broken
+    # there, another pattern's blob) is not seen past.
+    outward, valid = stepped_outline(100.0, -0.2, (0.0, 0.0), -0.1, 0.3, 10.0, 0.02, 4)
+    merged = fit_rectangle(outward, valid, 0, 100.0)
+    assert merged is not None and merged.long_skew_deg > 7.0
+    assert fit_rectangle_past_a_step(outward, valid, merged, 0) is not None
+    # The same bend inward (side 1 as much shorter as it was longer).
+    inward, valid = stepped_outline(100.0, -0.2, (0.0, 0.0), -0.1, -0.3, -10.0, 0.02, 4)
+    merged = fit_rectangle(inward, valid, 0, 100.0)
+    assert merged is not None and merged.long_skew_deg > 7.0
+    assert fit_rectangle_past_a_step(inward, valid, merged, 0) is None

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from shelf_render import Box, Camera, Look, Scene, at_own_pattern, fully_visible, plinth, render, shelf_scene
 
-from app.pose import estimate
+from app.pose import estimate, labelled
 from app.pose.assign import assign_by_dimensions
 from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
@@ -222,6 +222,47 @@ def test_a_pattern_with_a_label_against_a_long_side_is_posed(seed, box, monkeypa
     assert fit.uncertainty is not None and np.linalg.norm(fit.P[:2] - own.P[:2]) < fit.uncertainty.xy_95
     monkeypatch.setattr(estimate, "fit_rectangle_one_long_side", lambda *a: None)
     assert not matches(tagged, analyse_at_1x(scene)[2], box)  # rejected before
+
+
+@pytest.mark.parametrize(("seed", "box"), [(52_009, 1), (52_072, 0), (52_206, 2), (52_215, 3)])
+def test_a_pattern_with_a_label_against_part_of_a_long_side_is_posed(seed, box, monkeypatch):
+    # Clean shelves (2x, as rendered by benchmarks/diagnose_pose.py) where a label or tape lies against
+    # part of one long side, or tilted against it: that side's edge points step out to the label's
+    # edge, the line through them tilts, and the long sides converged 9-12 degrees, rejected as a face
+    # seen at a slant (12 of 4,495 visible patterns on the shelves of seeds 52000-52299 and
+    # 60000-60999). The straight long side is the frame's own
+    # (`app.pose.labelled.fit_rectangle_past_a_step`).
+    scene = shelf_scene(seed, VGA)
+    _, _, analysis = analyse(scene)
+    dims = [Dims(*b.dims) for b in scene.boxes]
+    own = scene.boxes[box]
+    (det,) = matches(scene, analysis, box)
+    assert det.side == own.side_up and det.quality.get("width_inferred") is True
+    assert is_own(scene, det, box, tol_px=1.0)
+    fit = next(f for f in det.fits if dims[f.dims_index] == dims[box])
+    assert np.linalg.norm(fit.P - own.P) < 0.3 and rotation_angle_deg(fit.R, own.R) < 0.3
+    assert fit.uncertainty is not None and np.linalg.norm(fit.P[:2] - own.P[:2]) < fit.uncertainty.xy_95
+    monkeypatch.setattr(estimate, "fit_rectangle_past_a_step", lambda *a: None)
+    assert not matches(scene, analyse(scene)[2], box)  # rejected before
+
+
+def test_a_bent_long_side_is_never_the_frame_s_own(monkeypatch):
+    # A square shelf (seed 67343, 2x): a label lies against part of box 1's pattern, its end in line
+    # with the pattern's, so the short sides' edge points ran past the pattern's other long side and
+    # chose the label's edge as the frame's own; the rectangle placed from it read side 6 where side 3
+    # is up, 24 px off the pattern. A long side bent into a step is never the frame's own: the
+    # pattern is posed by a pass where the label stands apart, and nothing is posed off it.
+    scene = shelf_scene(67_343, VGA, square=True)
+    _, _, analysis = analyse(scene)
+    (det,) = matches(scene, analysis, 1)
+    assert det.side == scene.boxes[1].side_up == 3 and is_own(scene, det, 1, tol_px=1.0)
+
+    def off_every_pattern(d: Detection) -> bool:
+        return not any(is_own(scene, d, i, 12.8) for i in range(len(scene.boxes)))
+
+    assert not any(off_every_pattern(d) for d in analysis.detections)
+    monkeypatch.setattr(labelled, "BENT_VETO_RATIO", math.inf)
+    assert any(d.side == 6 and off_every_pattern(d) for d in analyse(scene)[2].detections)  # before
 
 
 @pytest.mark.parametrize(("seed", "box"), [(51_023, 1), (51_033, 5), (51_018, 5)])

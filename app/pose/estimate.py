@@ -41,7 +41,11 @@ from app.pose.isolate import (
     local_binary,
     noise_mask,
 )
-from app.pose.labelled import WidthInferredRectangle, fit_rectangle_one_long_side
+from app.pose.labelled import (
+    WidthInferredRectangle,
+    fit_rectangle_one_long_side,
+    fit_rectangle_past_a_step,
+)
 from app.pose.outline import (
     EdgePoints,
     Rectangle,
@@ -494,6 +498,9 @@ def _pose_pinhole(
     rect = _without_thin_frame_bias(rect, plane, edges, read, bits, reversed_, roll, pattern_px)
     off_shape = _off_the_standard(rect.length / rect.width)
     aspect_err = abs(off_shape)
+    # Where a label against the frame may be told from the outline: a sharp image read by the level,
+    # the outline found whole at full size.
+    may_be_labelled = by_level and edges.blur_px <= BLUR_BIAS_FROM_PX and not inferred and cand.shrunk <= 1
     if aspect_err > MAX_SIZE_ERROR:
         # Too wide for its length, read by the level: a label against one long side may have widened
         # it. On a sharp image only: under blur a label a pixel away merges too, and the short sides
@@ -501,10 +508,16 @@ def _pose_pinhole(
         # frame's own pass, where a label a pixel away is apart, is the better way to its pattern
         # (`_again_at_full_size`).
         too_wide = off_shape < 0
-        sharp = edges.blur_px <= BLUR_BIAS_FROM_PX
         beside = (
-            _beside_a_label(window, rect, plane, roll, edges, calibration, cell_px, side)
-            if too_wide and by_level and sharp and not inferred and cand.shrunk <= 1
+            _read_beside_a_label(
+                window,
+                fit_rectangle_one_long_side(plane, edges.valid, rect, roll),
+                edges,
+                calibration,
+                cell_px,
+                side,
+            )
+            if too_wide and may_be_labelled
             else None
         )
         if beside is None:
@@ -520,10 +533,30 @@ def _pose_pinhole(
     # centre of the heights' lever below.
     scaling = calibration.plane_scaling(_FIT_PLANE_Z, _FIT_PLANE_Z)
     tilted_ends = skew_deg > MAX_SKEW_DEG
-    if tilted_ends:
-        if _seen_at_a_slant(rect, scaling):
+    if tilted_ends and _seen_at_a_slant(rect, scaling):
+        # Or a label against part of one long side, which bent it into a step (`app.pose.labelled`).
+        stepped = (
+            _read_beside_a_label(
+                window,
+                fit_rectangle_past_a_step(plane, edges.valid, rect, roll),
+                edges,
+                calibration,
+                cell_px,
+                side,
+            )
+            if may_be_labelled and not isinstance(rect, WidthInferredRectangle)
+            else None
+        )
+        if stepped is not None:
+            rect, (bits, reversed_, margins), centre_px = stepped
+            aspect_err = 0.0
+            px_per_unit = pattern_px / rect.length
+            tilted_ends = rect.skew_deg > MAX_SKEW_DEG
+        if stepped is None or (tilted_ends and _seen_at_a_slant(rect, scaling)):
             why = f"side {side}: sides {skew_deg:.1f}° from parallel (a face seen at a slant)"
             return Refusal(Unposed.SLANT, why)
+        skew_deg = rect.skew_deg
+    if tilted_ends:
         # The fit's direction is the long sides' (the short ones span too little to steer it), and
         # so is the skew that the bounds, the measured height and the distorted fits weigh: with
         # the short sides' tilt weighed as well, harsh shelves' `ok` boxes fell from 832 to 766 of
@@ -700,11 +733,9 @@ def _pose_pinhole(
     )
 
 
-def _beside_a_label(
+def _read_beside_a_label(
     window: Window,
-    rect: Rectangle,
-    plane: np.ndarray,
-    roll: int,
+    labelled: WidthInferredRectangle | None,
     edges: EdgePoints,
     calibration: Calibration,
     cell_px: float,
@@ -712,10 +743,10 @@ def _beside_a_label(
 ) -> (
     tuple[WidthInferredRectangle, tuple[tuple[int, ...], bool, tuple[float, ...]], tuple[float, float]] | None
 ):
-    """The rectangle of a pattern whose outline a label against one long side widened
-    (`app.pose.labelled`), with its cells read on it and its centre in the raw image: None unless
-    the cells read the same side, every cell decided by its level."""
-    labelled = fit_rectangle_one_long_side(plane, rect, roll)
+    """The rectangle of a pattern whose outline a label against one long side widened, or against
+    part of it bent (`app.pose.labelled`), with its cells read on it and its centre in the raw image:
+    None without that rectangle, or unless the cells read the same side, every cell decided by its
+    level."""
     if labelled is None:
         return None
     read, centre_px, _ = _read_between_edges(window, labelled, calibration, edges, cell_px)

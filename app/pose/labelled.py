@@ -13,12 +13,20 @@ length (1.5 / 5.5 of it), placed against the seen long side. Which long side the
 one whose span leaves the short sides' edge points outside it: those points lie on the pattern's
 ends, which stop at its own long sides. The cells are then read on the inferred rectangle, and the
 size and height rest on the length alone (`estimate._outline_size`).
+
+A label against part of a long side, or stuck on askew against it, bends that side instead: its edge
+points run along the frame's own edge, then step or slant out along the label's. The line through
+them tilts, the long sides converge, and the outline looks like a face seen at a slant (9-12 degrees
+on the clean shelves of seeds 52009, 52072, 52206, 52215). There the straight long side is the
+frame's own (`fit_rectangle_past_a_step`); a face seen at a slant has two straight long sides. And a
+bent side is never the one the short sides choose: a label whose end lies in line with the pattern's
+puts edge points past the pattern's other side, and once chose the label's edge.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -45,6 +53,14 @@ MIN_OUTSIDE_MORE = 3
 # 3-11 of 24 points; the clean shelves' labelled patterns keep 17-24.
 MIN_END_SHARE = 0.5
 ASPECT = PATTERN_SHORT_CELLS / PATTERN_LONG_CELLS  # the standard's width per length
+# A long side bent into a step by a label scatters about its own line this many times more than the
+# straight one, and by this share of the pattern's width at least. A side bent BENT_VETO_RATIO times
+# more is never taken for the frame's own: on 2,000 square shelves (seeds 66000-67999) the short
+# sides' points chose one bent 3.2 times more, read another side there, 24 px off the pattern. The
+# label's step is seen past only from STEP_RMS_RATIO: at 3 a pattern was posed 2.9 degrees off.
+STEP_RMS_RATIO = 4.0
+BENT_VETO_RATIO = 3.0
+MIN_STEP_RMS = 0.005
 
 
 @dataclass
@@ -57,12 +73,16 @@ class WidthInferredRectangle(Rectangle):
 
 
 def fit_rectangle_one_long_side(
-    points: np.ndarray, rect: Rectangle, roll: int
+    points: np.ndarray, valid: np.ndarray, rect: Rectangle, roll: int, seen: int | None = None
 ) -> WidthInferredRectangle | None:
-    """The pattern's rectangle through edge points (4 x K x 2, sides roll and roll + 2 the long ones)
-    whose fit `rect` was too wide for its length: one long side, the short sides, the standard's width
-    (see the module docstring). None when the short sides do not tell which long side is the
-    frame's own, or too few points are left."""
+    """The pattern's rectangle through edge points (4 x K x 2, `valid` those found; sides roll and
+    roll + 2 the long ones) whose fit `rect` was too wide for its length: one long side, the short
+    sides, the standard's width (see the module docstring). None when the short sides do not tell
+    which long side is the frame's own, when the one they tell is bent (`bent_long_side`: a label's
+    end in line with the pattern's own put their points past the pattern's other side), or too few
+    points are left. `seen`, where given, is the frame's own long side, told otherwise
+    (`fit_rectangle_past_a_step`); then every point of the other must lie at or beyond the pattern's
+    width from it: a label widens the outline, never narrows it."""
     kept = rect.kept
     long_sides = (roll % 4, (roll + 2) % 4)
     short_sides = ((roll + 1) % 4, (roll + 3) % 4)
@@ -81,10 +101,21 @@ def fit_rectangle_one_long_side(
         lo, hi = sorted((offsets[s], offsets[s] + math.copysign(standard, other - offsets[s])))
         return lo - slack, hi + slack
 
-    outside = {s: int(np.count_nonzero((ends < span(s)[0]) | (ends > span(s)[1]))) for s in long_sides}
-    seen, label = sorted(long_sides, key=lambda s: outside[s])
-    if outside[seen] > MAX_OUTSIDE_SHARE * ends.size or outside[label] < outside[seen] + MIN_OUTSIDE_MORE:
-        return None
+    guarded = seen is not None
+    if seen is None:
+        outside = {s: int(np.count_nonzero((ends < span(s)[0]) | (ends > span(s)[1]))) for s in long_sides}
+        seen, label = sorted(long_sides, key=lambda s: outside[s])
+        if outside[seen] > MAX_OUTSIDE_SHARE * ends.size or outside[label] < outside[seen] + MIN_OUTSIDE_MORE:
+            return None
+        bent = bent_long_side(points, valid, roll, BENT_VETO_RATIO)
+        if bent is not None and bent[1] == seen:
+            return None
+    label = long_sides[1] if seen == long_sides[0] else long_sides[0]
+    if guarded:
+        inward = math.copysign(1.0, offsets[label] - offsets[seen])
+        beyond = (points[label][kept[label]] @ nrm - offsets[seen]) * inward
+        if float(beyond.min()) < standard - slack:
+            return None
     lo, hi = span(seen)
     use = kept.copy()
     use[label] = False
@@ -129,3 +160,49 @@ def fit_rectangle_one_long_side(
         ),
         seen_side=-toward,
     )
+
+
+def bent_long_side(
+    points: np.ndarray, valid: np.ndarray, roll: int, ratio: float = STEP_RMS_RATIO
+) -> tuple[int, int, float] | None:
+    """(the straight long side, the bent one, the straight one's direction in radians) where one long
+    side of edge points (4 x K x 2, `valid` those found) scatters about its own line `ratio` times
+    more than the other, and by MIN_STEP_RMS of the pattern's width at least: a label against part of
+    it bent it into a step. None where neither is, or a side has too few points."""
+    own: dict[int, tuple[float, float]] = {}  # per long side: its direction, its RMS about its line
+    for s in (roll % 4, (roll + 2) % 4):
+        p = points[s][valid[s]]
+        if len(p) < MIN_SIDE_POINTS:
+            return None
+        d = p - p.mean(axis=0)
+        c = d.T @ d
+        a = 0.5 * math.atan2(2 * c[0, 1], c[0, 0] - c[1, 1])
+        own[s] = a, float(np.sqrt(np.mean((d @ np.array([-math.sin(a), math.cos(a)])) ** 2)))
+    straight, bent = sorted(own, key=lambda s: own[s][1])
+    ends = [points[s][valid[s]].mean(axis=0) for s in ((roll + 1) % 4, (roll + 3) % 4)]
+    width = math.dist(*ends) * ASPECT  # the standard's width for the length between the short sides
+    if own[bent][1] < ratio * own[straight][1] or own[bent][1] < MIN_STEP_RMS * width:
+        return None
+    return straight, bent, own[straight][0]
+
+
+def fit_rectangle_past_a_step(
+    points: np.ndarray, valid: np.ndarray, rect: Rectangle, roll: int
+) -> WidthInferredRectangle | None:
+    """The pattern's rectangle through edge points (4 x K x 2, `valid` those found) whose long sides
+    converge in `rect` because a label against part of one long side bent it into a step, or tilted
+    against it, into a ramp: the outline runs along the frame's own edge, then out along the label's.
+    The straight long side is the frame's own (`bent_long_side`); the rectangle is inferred from it
+    and the short sides as `fit_rectangle_one_long_side` does, in the direction of that side's own
+    line. None where neither long side is bent, or where that fit finds none. A face seen at a slant
+    has two straight long sides that converge, and keeps its rejection. The bend is judged on all the
+    points found: `rect`'s trimming may have kept only the label's part of that side, a straight
+    line."""
+    bent = bent_long_side(points, valid, roll)
+    if bent is None:
+        return None
+    seen, _, a = bent
+    v = np.array([math.cos(a), math.sin(a)])
+    if v @ np.array(rect.u) < 0:
+        v = -v
+    return fit_rectangle_one_long_side(points, valid, replace(rect, u=(float(v[0]), float(v[1]))), roll, seen)
