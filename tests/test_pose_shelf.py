@@ -199,6 +199,9 @@ def test_a_pattern_merged_with_a_label_at_half_size_is_found_again_at_full_size(
     fit = next(f for f in det.fits if dims[f.dims_index] == dims[k])
     assert np.linalg.norm(fit.P - own.P) < 0.5 and rotation_angle_deg(fit.R, own.R) < 0.5
     monkeypatch.setattr(estimate, "_again_at_full_size", lambda *a: lambda cand: [])
+    # Without it, the half-size local passes alone; the paper-or-ink pass, which runs while a box has
+    # no pattern, finds the third one's pattern too (as a blob of paper and ink beside the label).
+    monkeypatch.setattr(estimate, "blurred_candidates", lambda grey, *a, **k: (np.zeros_like(grey), []))
     assert not matches(tagged, analyse_at_1x(scene)[2], k)  # what the half-size search alone gave
 
 
@@ -243,7 +246,28 @@ def test_a_pattern_with_a_label_against_part_of_a_long_side_is_posed(seed, box, 
     assert np.linalg.norm(fit.P - own.P) < 0.3 and rotation_angle_deg(fit.R, own.R) < 0.3
     assert fit.uncertainty is not None and np.linalg.norm(fit.P[:2] - own.P[:2]) < fit.uncertainty.xy_95
     monkeypatch.setattr(estimate, "fit_rectangle_past_a_step", lambda *a: None)
+    # The local passes alone (the paper-or-ink pass, which runs while a box has no pattern, finds two
+    # of these as a blob of paper and ink apart from the label).
+    monkeypatch.setattr(estimate, "blurred_candidates", lambda grey, *a, **k: (np.zeros_like(grey), []))
     assert not matches(scene, analyse(scene)[2], box)  # rejected before
+
+
+@pytest.mark.parametrize(("seed", "box"), [(60_218, 0), (60_665, 1), (60_836, 4)])
+def test_a_sharp_pattern_on_light_cardboard_is_found_by_paper_or_ink(seed, box, monkeypatch):
+    # Clean shelves (2x), sharp (render blur 0.52-0.57 px), the box's cardboard at grey 155-166: the
+    # local window took the cardboard for paper and merged the pattern's white with it, broke it into
+    # a blob of no pattern's shape, or left its cells unreadable. The paper-or-ink pass finds it, and
+    # runs whenever a given box has no pattern yet, not only on blurred frames.
+    scene = shelf_scene(seed, VGA)
+    _, _, analysis = analyse(scene)
+    dims = [Dims(*b.dims) for b in scene.boxes]
+    own = scene.boxes[box]
+    (det,) = matches(scene, analysis, box)
+    assert det.side == own.side_up and is_own(scene, det, box, tol_px=1.0)
+    fit = next(f for f in det.fits if dims[f.dims_index] == dims[box])
+    assert np.linalg.norm(fit.P - own.P) < 0.5 and rotation_angle_deg(fit.R, own.R) < 0.5
+    monkeypatch.setattr(estimate, "blurred_candidates", lambda grey, *a, **k: (np.zeros_like(grey), []))
+    assert not matches(scene, analyse(scene)[2], box)  # no other pass finds it
 
 
 def test_a_bent_long_side_is_never_the_frame_s_own(monkeypatch):

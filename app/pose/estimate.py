@@ -134,9 +134,10 @@ BLUR_BIAS_MAX_PX = 0.5
 # occurs at (0.9-1.25).
 BLUR_SHIFT_KNOTS = ((0.84, 0.0), (0.88, 0.21), (1.12, 0.20), (1.46, -0.33))
 INFERRED_BLUR_SHIFT_PX = 0.57
-# The paper-or-ink pass runs where the posed patterns' edges spread wider than this (pixels): at a
-# render blur of 0.9 px (a spread of 0.78) a 2 px frame beside a black cell already breaks.
-BLURRED_PASS_FROM_PX = 0.75
+# Edges that spread wider than this (pixels) are blurred past the pattern's thin frame: at a render
+# blur of 0.9 px (a spread of 0.78) a 2 px frame beside a black cell already breaks, and a read by
+# the level there is checked against the blurred model of the standard (`_refuted_by_the_model`).
+BLURRED_FRAME_FROM_PX = 0.75
 # A level read under blur of an outline found whole (`_refuted_by_the_model`) whose read's own layout
 # fits its ink at less than this share of the edges' paper-to-surround contrast is a label's: the
 # standard's ink is black, as dark as the darkest surround (a black box: 0.95-1.03 on the one-box sets
@@ -490,7 +491,7 @@ def _pose_pinhole(
     if oriented is None or side is None:
         return Refusal(Unposed.CELLS, f"cells unreadable {read.bits}")
     inferred = isinstance(rect, InferredRectangle)
-    if by_level and (edges.blur_px > BLURRED_PASS_FROM_PX or inferred):
+    if by_level and (edges.blur_px > BLURRED_FRAME_FROM_PX or inferred):
         refuted = _refuted_by_the_model(read, samples, edges, cell_px, inferred)
         if refuted is not None:
             return Refusal(Unposed.CELLS, f"side {side} by the level, but {refuted}")
@@ -810,7 +811,7 @@ def _refuted_by_the_model(
     end blurred into the cardboard. And a label's grey text or barcode may read as cells, its ink far
     fainter against the paper than the standard's black cells; the more so in a rectangle inferred
     from three sides, which has the standard's length whatever it outlines."""
-    blurred = edges.blur_px > BLURRED_PASS_FROM_PX
+    blurred = edges.blur_px > BLURRED_FRAME_FROM_PX
     if blurred and _off_own_levels(read, samples):
         return "a cell lies across its own ink-to-paper mid-level"
     bits = tuple(b for b in read.bits if b is not None)
@@ -1380,8 +1381,13 @@ def _analyse_shelf(
     wanted = {i: dims_list.count(dims_list[i]) for i in unique}
     # Local windows for the typical cell on the surface, then, where boxes of very different sizes
     # are given, for the smallest (a small pattern's dark ring is too thin for a wide window). Last,
-    # for frames blurred past their patterns' frames: paper or ink against the cardboard, one solid
-    # blob per pattern (no holes to count; the pose judges it, `app.pose.blurred`).
+    # paper or ink against the cardboard, one solid blob per pattern (no holes to count; the pose
+    # judges it, `app.pose.blurred`): for frames blurred past their patterns' frames, and for sharp
+    # ones whose light cardboard the local window merged with a pattern's white. Once it ran only
+    # where the patterns posed so far were blurred: on 2x clean shelves (seeds 52000-52299,
+    # 60000-60999, square 61000-61999) 70 of 7,958 visible patterns were missed, most on light
+    # cardboard; run whenever a box has no pattern yet, 25 are, for 13-17 % more time per clean shelf
+    # frame (none on harsh shelves, where it ran already).
     for stage in ("local", "local, smallest cell", "blurred"):
         # A pattern counts for one box only, the one its likeliest fit is: a blurred or distorted
         # size fits several boxes, and a box that another box's pattern merely fits has not been
@@ -1394,8 +1400,6 @@ def _analyse_shelf(
             if on_surface[0] >= 0.7 * scale:
                 continue  # boxes of similar sizes: the first window suits them all
             scale = on_surface[0]
-        if stage == "blurred" and not _blurred(detections):
-            break  # the patterns posed so far have sharp edges: no frame was blurred away
         if is_noise(binary, counts[-1]):
             rejections.append(
                 Rejection((0.0, 0.0), f"noise: {counts[-1]} blobs, not searched further", Unposed.NOISE)
@@ -1480,13 +1484,6 @@ def _each_box_has_its_own(detections: list[Detection], unique: list[int], wanted
     its blurred size is one box's, not three)."""
     best = Counter(d.fits[0].dims_index for d in _distinct(detections) if d.fits and not d.tilted_ends)
     return all(best[i] >= wanted[i] for i in unique)
-
-
-def _blurred(detections: list[Detection]) -> bool:
-    """Whether the frame may be blurred past its patterns' frames: nothing posed yet, or the posed
-    patterns' edges spread wider than BLURRED_PASS_FROM_PX."""
-    spreads = [float(getattr(d.evidence, "spread_px", 0.0)) for d in detections if d.evidence is not None]
-    return not spreads or float(np.median(spreads)) > BLURRED_PASS_FROM_PX
 
 
 def _local_pass(
