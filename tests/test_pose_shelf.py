@@ -71,6 +71,11 @@ def matches(scene: Scene, analysis, box_index: int, tol_px: float = 8.0) -> list
     return [d for d in analysis.detections if is_own(scene, d, box_index, tol_px)]
 
 
+def without_paper_or_ink(monkeypatch) -> None:
+    """The shelf path without its last pass (`app.pose.blurred`): the local passes alone."""
+    monkeypatch.setattr(estimate, "blurred_candidates", lambda grey, *a, **k: (np.zeros_like(grey), []))
+
+
 def every_box_present(scene: Scene) -> ShelfPolicy:
     """A shelf policy with every box of the scene present as E<i> on antenna 1, its dimensions known."""
     policy = ShelfPolicy()
@@ -201,7 +206,7 @@ def test_a_pattern_merged_with_a_label_at_half_size_is_found_again_at_full_size(
     monkeypatch.setattr(estimate, "_again_at_full_size", lambda *a: lambda cand: [])
     # Without it, the half-size local passes alone; the paper-or-ink pass, which runs while a box has
     # no pattern, finds the third one's pattern too (as a blob of paper and ink beside the label).
-    monkeypatch.setattr(estimate, "blurred_candidates", lambda grey, *a, **k: (np.zeros_like(grey), []))
+    without_paper_or_ink(monkeypatch)
     assert not matches(tagged, analyse_at_1x(scene)[2], k)  # what the half-size search alone gave
 
 
@@ -248,7 +253,7 @@ def test_a_pattern_with_a_label_against_part_of_a_long_side_is_posed(seed, box, 
     monkeypatch.setattr(estimate, "fit_rectangle_past_a_step", lambda *a: None)
     # The local passes alone (the paper-or-ink pass, which runs while a box has no pattern, finds two
     # of these as a blob of paper and ink apart from the label).
-    monkeypatch.setattr(estimate, "blurred_candidates", lambda grey, *a, **k: (np.zeros_like(grey), []))
+    without_paper_or_ink(monkeypatch)
     assert not matches(scene, analyse(scene)[2], box)  # rejected before
 
 
@@ -266,7 +271,7 @@ def test_a_sharp_pattern_on_light_cardboard_is_found_by_paper_or_ink(seed, box, 
     assert det.side == own.side_up and is_own(scene, det, box, tol_px=1.0)
     fit = next(f for f in det.fits if dims[f.dims_index] == dims[box])
     assert np.linalg.norm(fit.P - own.P) < 0.5 and rotation_angle_deg(fit.R, own.R) < 0.5
-    monkeypatch.setattr(estimate, "blurred_candidates", lambda grey, *a, **k: (np.zeros_like(grey), []))
+    without_paper_or_ink(monkeypatch)
     assert not matches(scene, analyse(scene)[2], box)  # no other pass finds it
 
 

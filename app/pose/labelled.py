@@ -171,13 +171,12 @@ def bent_long_side(
     it bent it into a step. None where neither is, or a side has too few points."""
     own: dict[int, tuple[float, float]] = {}  # per long side: its direction, its RMS about its line
     for s in (roll % 4, (roll + 2) % 4):
-        p = points[s][valid[s]]
-        if len(p) < MIN_SIDE_POINTS:
+        n = int(valid[s].sum())
+        if n < MIN_SIDE_POINTS:
             return None
-        d = p - p.mean(axis=0)
-        c = d.T @ d
-        a = 0.5 * math.atan2(2 * c[0, 1], c[0, 0] - c[1, 1])
-        own[s] = a, float(np.sqrt(np.mean((d @ np.array([-math.sin(a), math.cos(a)])) ** 2)))
+        a, _, scatter = shared_direction(points, valid, (s,), ())
+        normal = np.array([-math.sin(a), math.cos(a)])
+        own[s] = a, math.sqrt(max(float(normal @ scatter[s] @ normal), 0.0) / n)
     straight, bent = sorted(own, key=lambda s: own[s][1])
     ends = [points[s][valid[s]].mean(axis=0) for s in ((roll + 1) % 4, (roll + 3) % 4)]
     width = math.dist(*ends) * ASPECT  # the standard's width for the length between the short sides
