@@ -103,6 +103,18 @@ def assert_posed(scene: Scene, analysis, pos_mm: float = 0.5, rot_deg: float = 0
     assert len(analysis.detections) == wanted, [(d.side, d.image_px) for d in analysis.detections]
 
 
+def posed_at_own(scene: Scene, analysis, box: int, pos_mm: float, rot_deg: float) -> tuple[Detection, Fit]:
+    """The box's one pose, on its side, at its own pattern in the image (within a pixel) and at its
+    pose; with its fit for its own dimensions."""
+    (det,) = matches(scene, analysis, box)
+    own = scene.boxes[box]
+    assert det.side == own.side_up and is_own(scene, det, box, tol_px=1.0)
+    dims = [Dims(*b.dims) for b in scene.boxes]  # as `analyse` poses them
+    fit = next(f for f in det.fits if dims[f.dims_index] == dims[box])
+    assert np.linalg.norm(fit.P - own.P) < pos_mm and rotation_angle_deg(fit.R, own.R) < rot_deg
+    return det, fit
+
+
 # --- appearance ------------------------------------------------------------------------------------
 
 
@@ -241,15 +253,10 @@ def test_a_pattern_with_a_label_against_part_of_a_long_side_is_posed(seed, box, 
     # 60000-60999). The straight long side is the frame's own
     # (`app.pose.labelled.fit_rectangle_past_a_step`).
     scene = shelf_scene(seed, VGA)
-    _, _, analysis = analyse(scene)
-    dims = [Dims(*b.dims) for b in scene.boxes]
-    own = scene.boxes[box]
-    (det,) = matches(scene, analysis, box)
-    assert det.side == own.side_up and det.quality.get("width_inferred") is True
-    assert is_own(scene, det, box, tol_px=1.0)
-    fit = next(f for f in det.fits if dims[f.dims_index] == dims[box])
-    assert np.linalg.norm(fit.P - own.P) < 0.3 and rotation_angle_deg(fit.R, own.R) < 0.3
-    assert fit.uncertainty is not None and np.linalg.norm(fit.P[:2] - own.P[:2]) < fit.uncertainty.xy_95
+    det, fit = posed_at_own(scene, analyse(scene)[2], box, 0.3, 0.3)
+    assert det.quality.get("width_inferred") is True
+    err = np.linalg.norm(fit.P[:2] - scene.boxes[box].P[:2])
+    assert fit.uncertainty is not None and err < fit.uncertainty.xy_95
     monkeypatch.setattr(estimate, "fit_rectangle_past_a_step", lambda *a: None)
     # The local passes alone (the paper-or-ink pass, which runs while a box has no pattern, finds two
     # of these as a blob of paper and ink apart from the label).
@@ -264,13 +271,7 @@ def test_a_sharp_pattern_on_light_cardboard_is_found_by_paper_or_ink(seed, box, 
     # a blob of no pattern's shape, or left its cells unreadable. The paper-or-ink pass finds it, and
     # runs whenever a given box has no pattern yet, not only on blurred frames.
     scene = shelf_scene(seed, VGA)
-    _, _, analysis = analyse(scene)
-    dims = [Dims(*b.dims) for b in scene.boxes]
-    own = scene.boxes[box]
-    (det,) = matches(scene, analysis, box)
-    assert det.side == own.side_up and is_own(scene, det, box, tol_px=1.0)
-    fit = next(f for f in det.fits if dims[f.dims_index] == dims[box])
-    assert np.linalg.norm(fit.P - own.P) < 0.5 and rotation_angle_deg(fit.R, own.R) < 0.5
+    posed_at_own(scene, analyse(scene)[2], box, 0.5, 0.5)
     without_paper_or_ink(monkeypatch)
     assert not matches(scene, analyse(scene)[2], box)  # no other pass finds it
 

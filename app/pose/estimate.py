@@ -502,6 +502,9 @@ def _pose_pinhole(
     # Where a label against the frame may be told from the outline: a sharp image read by the level,
     # the outline found whole at full size.
     may_be_labelled = by_level and edges.blur_px <= BLUR_BIAS_FROM_PX and not inferred and cand.shrunk <= 1
+    read_on = functools.partial(
+        _read_beside_a_label, window, edges=edges, calibration=calibration, cell_px=cell_px, side=side
+    )
     if aspect_err > MAX_SIZE_ERROR:
         # Too wide for its length, read by the level: a label against one long side may have widened
         # it. On a sharp image only: under blur a label a pixel away merges too, and the short sides
@@ -510,14 +513,7 @@ def _pose_pinhole(
         # (`_again_at_full_size`).
         too_wide = off_shape < 0
         beside = (
-            _read_beside_a_label(
-                window,
-                fit_rectangle_one_long_side(plane, edges.valid, rect, roll),
-                edges,
-                calibration,
-                cell_px,
-                side,
-            )
+            read_on(fit_rectangle_one_long_side(plane, edges.valid, rect, roll))
             if too_wide and may_be_labelled
             else None
         )
@@ -537,14 +533,7 @@ def _pose_pinhole(
     if tilted_ends and _seen_at_a_slant(rect, scaling):
         # Or a label against part of one long side, which bent it into a step (`app.pose.labelled`).
         stepped = (
-            _read_beside_a_label(
-                window,
-                fit_rectangle_past_a_step(plane, edges.valid, rect, roll),
-                edges,
-                calibration,
-                cell_px,
-                side,
-            )
+            read_on(fit_rectangle_past_a_step(plane, edges.valid, rect, roll))
             if may_be_labelled and not isinstance(rect, WidthInferredRectangle)
             else None
         )
