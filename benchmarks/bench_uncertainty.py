@@ -118,11 +118,10 @@ def scene_for(seed: int, width: int, height: int, per_camera: int) -> Scene:
     return Scene(camera, (random_box(rng),), random_photometry(rng), int(rng.integers(0, 6)), seed)
 
 
-def squared(scene: Scene, rng: np.random.Generator, within_deg: float = 3.0) -> Scene:
-    """The scene with its box turned to the nearest quarter turn, then up to `within_deg` off it."""
+def squared(scene: Scene, rng: np.random.Generator) -> Scene:
+    """The scene with its box square to the camera (`shelf_render.squared_phi`)."""
     box = scene.boxes[0]
-    phi = 90.0 * round(box.phi_deg / 90.0) + float(rng.uniform(-within_deg, within_deg))
-    return replace(scene, boxes=(replace(box, phi_deg=phi % 360.0),))
+    return replace(scene, boxes=(replace(box, phi_deg=shelf_render.squared_phi(box.phi_deg, rng)),))
 
 
 def frame(args: tuple[str, int, int]) -> list[dict[str, object]]:

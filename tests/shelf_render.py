@@ -516,6 +516,12 @@ def random_dims(rng: np.random.Generator) -> tuple[float, float, float]:
     return (length, width, height)
 
 
+def squared_phi(phi_deg: float, rng: np.random.Generator, within_deg: float = 3.0) -> float:
+    """The angle turned to the nearest quarter turn, then up to `within_deg` off it (one draw of
+    `rng`): a box standing square to the shelf, the camera looking at it square."""
+    return (90.0 * round(phi_deg / 90.0) + float(rng.uniform(-within_deg, within_deg))) % 360.0
+
+
 def shelf_scene(
     seed: int,
     size: tuple[int, int] = (640, 480),
@@ -538,9 +544,7 @@ def shelf_scene(
     turn = np.random.default_rng([seed, 7])
 
     def phi(drawn: float) -> float:
-        if not square:
-            return drawn
-        return (90.0 * round(drawn / 90.0) + float(turn.uniform(-3.0, 3.0))) % 360.0
+        return squared_phi(drawn, turn) if square else drawn
 
     n = int(n_boxes if n_boxes is not None else rng.integers(2, 6))
     same = bool(rng.random() < 0.5) if same_sku is None else same_sku

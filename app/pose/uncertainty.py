@@ -344,6 +344,13 @@ def pinhole_evidence(
     )
 
 
+def grid_coherence(cycles: float, scale: float) -> float:
+    """w = exp(-(cycles / scale)²): how far a side (or blob) whose points cross `cycles` pixels of the
+    grid keeps one sub-pixel phase along it, 1 square to the grid, 0 across many
+    (`PinholeConstants.grid_xy`)."""
+    return math.exp(-((cycles / scale) ** 2))
+
+
 def pinhole_sigmas(
     ev: EdgeEvidence, profiles_per_side: int = 24, span: float = 0.7, c: PinholeConstants = PINHOLE
 ) -> tuple[float, float, float]:
@@ -359,7 +366,7 @@ def pinhole_sigmas(
     scaled = [(c.stat_scale * v) * (c.stat_scale * v) for v in ev.resid_sigma]
     var_off = [v / n for v, n in zip(scaled, n_eff, strict=True)]  # each side's offset
     r = ev.roll
-    grid = [math.exp(-((v / c.grid_cycles) ** 2)) for v in ev.grid_cycles] if ev.grid_cycles else []
+    grid = [grid_coherence(v, c.grid_cycles) for v in ev.grid_cycles]
     if grid:
         # a side square to the pixel grid: its points' errors are correlated, they do not average out
         var_off = [
@@ -452,7 +459,7 @@ def thesis_sigmas(ev: ThesisEvidence, c: ThesisConstants = THESIS) -> tuple[floa
     ends = c.angle_pixel * size**c.angle_power * contrast * ev.unit_px
     if ev.grid_cycles is not None:
         # a blob square to the pixel grid: its staircase's steps line up and do not average out
-        w = math.exp(-((ev.grid_cycles / c.grid_cycles) ** 2))
+        w = grid_coherence(ev.grid_cycles, c.grid_cycles)
         staircase *= 1.0 + c.grid_xy * w
         ends *= 1.0 + c.grid_angle * w
     sigma = math.hypot(staircase, c.perspective_rel * ev.perspective_bias)
