@@ -155,6 +155,32 @@ def test_the_short_sides_lines_and_their_errors_are_what_their_points_scatter(ro
     assert 3 * float(np.median(long_skews)) < float(np.median(short_skews))
 
 
+@settings(max_examples=80, deadline=None)
+@given(
+    st.floats(-math.pi, math.pi),
+    st.floats(-40.0, 40.0),
+    st.floats(-30.0, 30.0),
+    st.integers(0, 1),
+)
+def test_shear_is_both_short_sides_turned_one_way(angle, shear, tilt, roll):
+    # A parallelogram (a face seen at a slant) shears both short sides by one angle; a label beside
+    # one end tilts that side alone, which is no shear.
+    length, width = 100.0, 27.0
+    corners = _corners(0.0, 0.0, angle, length, width)
+    u = np.array([math.cos(angle), math.sin(angle)])
+    sheared = corners + np.outer([-1.0, -1.0, 1.0, 1.0], u) * width / 2 * math.tan(math.radians(shear))
+    tilted = corners.copy()
+    tilted[[1, 2]] += np.outer([-1.0, 1.0], u) * width / 2 * math.tan(math.radians(tilt))
+    for quad, expected in ((sheared, abs(shear)), (tilted, 0.0)):
+        if roll:
+            quad = quad[[3, 0, 1, 2]]
+        points = _side_points(quad, 24, 0.0, None)
+        rect = fit_rectangle(points, np.ones((4, 24), bool), roll, length, trim=False)
+        assert rect is not None
+        # The shared direction leans a little toward the short sides' own (7 % of a shear).
+        assert rect.shear_deg == pytest.approx(expected, abs=0.1 * abs(shear) + 1e-6)
+
+
 def test_fit_rectangle_drops_points_far_off_their_side():
     corners = _corners(10.0, -5.0, 0.7, 100.0, 27.0)
     rng = np.random.default_rng(3)

@@ -115,6 +115,11 @@ def posed_at_own(scene: Scene, analysis, box: int, pos_mm: float, rot_deg: float
     return det, fit
 
 
+def off_every_pattern(scene: Scene, det: Detection) -> bool:
+    """Whether a detection lies at no box's own pattern (12.8 px: 2 % of a VGA frame's width)."""
+    return not any(is_own(scene, det, i, 12.8) for i in range(len(scene.boxes)))
+
+
 # --- appearance ------------------------------------------------------------------------------------
 
 
@@ -287,12 +292,48 @@ def test_a_bent_long_side_is_never_the_frame_s_own(monkeypatch):
     (det,) = matches(scene, analysis, 1)
     assert det.side == scene.boxes[1].side_up == 3 and is_own(scene, det, 1, tol_px=1.0)
 
-    def off_every_pattern(d: Detection) -> bool:
-        return not any(is_own(scene, d, i, 12.8) for i in range(len(scene.boxes)))
-
-    assert not any(off_every_pattern(d) for d in analysis.detections)
+    assert not any(off_every_pattern(scene, d) for d in analysis.detections)
     monkeypatch.setattr(labelled, "BENT_VETO_RATIO", math.inf)
-    assert any(d.side == 6 and off_every_pattern(d) for d in analyse(scene)[2].detections)  # before
+    assert any(d.side == 6 and off_every_pattern(scene, d) for d in analyse(scene)[2].detections)  # before
+
+
+def test_an_outline_run_past_one_end_is_read_again_from_each_end(monkeypatch):
+    # A square shelf (seed 67462, 2x): box 1's blob runs past its pattern's black end, 18 % longer
+    # than the standard's shape for its width; the cells read on it were stretched over the pattern
+    # and read side 4 where side 6 is up, at the pattern's place (the one wrong side on 2,000 square
+    # shelves). Read on the standard's length from the end against the pattern's own frame, it is 6:
+    # the outline is not read for sure, and another pass poses the pattern.
+    scene = shelf_scene(67_462, VGA, square=True)
+    _, _, analysis = analyse(scene)
+    (det,) = matches(scene, analysis, 1)
+    assert det.side == scene.boxes[1].side_up == 6 and is_own(scene, det, 1, tol_px=1.0)
+    monkeypatch.setattr(estimate, "ENDS_AGREE_FROM", math.inf)
+    assert any(d.side == 4 for d in matches(scene, analyse(scene)[2], 1))  # before
+
+
+def test_a_label_s_outline_longer_than_a_pattern_needs_an_end_that_reads_it(monkeypatch):
+    # A square shelf (seed 61446, 2x): part of a shipping label's barcode, an outline 12 % longer than
+    # the standard's shape, read side 4 and was posed as box 0 on a stack, at no box's pattern. On the
+    # standard's length from either end its cells are not all decided: not a pattern read for sure.
+    scene = shelf_scene(61_446, VGA, square=True)
+    _, _, analysis = analyse(scene)
+    assert not any(off_every_pattern(scene, d) for d in analysis.detections)
+    assert_posed(scene, analysis)
+    monkeypatch.setattr(estimate, "ENDS_AGREE_FROM", math.inf)
+    assert any(off_every_pattern(scene, d) for d in analyse(scene)[2].detections)  # before
+
+
+def test_a_face_seen_at_a_slant_as_a_parallelogram_is_not_an_up_face(monkeypatch):
+    # A square shelf (seed 54147, 2x): a pattern along a box's vertical face, its long sides level and
+    # so parallel on the fit plane, was posed as box 2's up face (side 2, 17 % off in size), at no
+    # box's own pattern. Both its short sides turn 44-47° one way from square: a parallelogram.
+    scene = shelf_scene(54_147, VGA, square=True)
+    _, _, analysis = analyse(scene)
+
+    assert len(analysis.detections) == 4 and not any(off_every_pattern(scene, d) for d in analysis.detections)
+    assert_posed(scene, analysis)
+    monkeypatch.setattr(estimate, "MAX_SHEAR_DEG", math.inf)
+    assert any(off_every_pattern(scene, d) for d in analyse(scene)[2].detections)  # before
 
 
 @pytest.mark.parametrize(("seed", "box"), [(51_023, 1), (51_033, 5), (51_018, 5)])
@@ -620,14 +661,19 @@ def test_a_box_s_whole_face_is_no_pattern_of_another_box_on_a_pile_of_one_box_tw
     assert [d.side for d in matches(scene, analysis, 0, 0.02 * VGA[0])] == [scene.boxes[0].side_up]
 
 
-def test_edge_points_far_off_their_rectangle_are_no_pattern():
+@pytest.mark.parametrize("shear_test", [True, False])
+def test_edge_points_far_off_their_rectangle_are_no_pattern(monkeypatch, shear_test):
     # A 1920x1080 shelf of bench_uncertainty's sweep (seed 600312, 1x): a blob on a tall box's faces
     # was read as side 4 and fitted box 1 on the surface with its edge points 9.9 px RMS off the
     # rectangle's sides at a fall spread of 0.6 px (right poses: 3.95 spreads at most); box 1, its
-    # own pattern posed, was `ambiguous` between the two.
+    # own pattern posed, was `ambiguous` between the two. Its corners are 58° from square as well,
+    # which turns it down first (`MAX_SHEAR_DEG`); without that test its edges' distance does.
+    if not shear_test:
+        monkeypatch.setattr(estimate, "MAX_SHEAR_DEG", math.inf)
     scene, dims, analysis = analyse_at_1x(shelf_scene(1_600_312, (1920, 1080)))
     decided = assign_by_dimensions(analysis.detections, dims)
-    assert any(r.kind is Unposed.EDGES and "off a rectangle's sides" in r.reason for r in analysis.rejections)
+    kind, why = (Unposed.SLANT, "from square") if shear_test else (Unposed.EDGES, "off a rectangle's sides")
+    assert any(r.kind is kind and why in r.reason for r in analysis.rejections)
     _every_pattern_a_box_s_own(scene, analysis, (1920, 1080))
     assert decided[1].status == "ok"
     assert all(float(d.quality["edge_rms_px"]) < 1.0 for d in analysis.detections)

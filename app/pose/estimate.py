@@ -97,6 +97,15 @@ METHODS = ("pinhole", "thesis")
 # A pattern whose size on its supposed plane differs from the standard by more than this is not the up
 # face of that box: usually another face's pattern seen at a slant, or a box of other dimensions.
 MAX_SIZE_ERROR = 0.2
+# An outline longer than the standard's shape by more than this share, read by the level, is read again
+# on the rectangle of the standard's length for its width set against either end (`_read_at_each_end`):
+# a blob run past one end stretches the read's cells over the pattern, and on a square shelf (seed
+# 67462) an outline 18 % long read side 4 where side 6 is up, the end against the pattern's own frame
+# reading 6; on another (61446) a shipping label's barcode 12 % long read side 4, neither end's cells
+# all decided. So one end at least must read the outline's side, and neither another. Longer than the
+# standard only: a label against a long side widens an outline, and the length its width gives is
+# then no pattern's (`app.pose.labelled` takes those).
+ENDS_AGREE_FROM = 0.08
 # The same at the height a fit puts the face (snapped, or measured with its sigma): a size known so
 # loosely that a support 3 sigmas off still explains it (a blob a few pixels wide whose length is
 # inferred from its width) says nothing of which box it is, yet would fit every one on the surface.
@@ -113,6 +122,12 @@ MAX_PITCH_OVER_INFERRED = 0.05
 MAX_SKEW_DEG = 7.0
 # ... and its vertical edges point at the camera's foot, to this many degrees beside their own error.
 FOOT_TOLERANCE_DEG = 5.0
+# A face seen at a slant whose long sides stay parallel (a vertical face's pattern lying along it) is a
+# parallelogram on the fit plane: both short sides turn one way from square (`Rectangle.shear_deg`).
+# On 16,386 right poses of sweeps of the shelf sets (clean, square, raised, harsh: seeds 53000-53299,
+# 54000-54299, 60000-60999, 61000-61999, 62000-62299, 66000-67999) at most 7.7° (harsh), 5.8° on
+# sharp shelves; a vertical face's pattern posed as box 2's up face on square shelf 54147, 44°.
+MAX_SHEAR_DEG = 20.0
 # A pattern's edge points lie on its rectangle's sides to within a fraction of the edges' fall spread:
 # on 62,000 right poses of bench_uncertainty's sets (training, held-out and sweep seeds) their RMS
 # distance was at most 3.95 spreads (a label touching the frame), 1.5 at the 99.9th percentile. A
@@ -499,6 +514,12 @@ def _pose_pinhole(
     rect = _without_thin_frame_bias(rect, plane, edges, read, bits, reversed_, roll, pattern_px)
     off_shape = _off_the_standard(rect.length / rect.width)
     aspect_err = abs(off_shape)
+    if by_level and not inferred and ENDS_AGREE_FROM < off_shape <= MAX_SIZE_ERROR:
+        at_ends = _read_at_each_end(window, rect, calibration, edges, cell_px)
+        if side not in at_ends or any(s not in (None, side) for s in at_ends):
+            read_at = " and ".join("-" if s is None else str(s) for s in at_ends)
+            why = f"side {side} on an outline {off_shape:.0%} long, {read_at} from its ends (not sure)"
+            return Refusal(Unposed.CELLS, why)
     # Where a label against the frame may be told from the outline: a sharp image read by the level,
     # the outline found whole at full size.
     may_be_labelled = by_level and edges.blur_px <= BLUR_BIAS_FROM_PX and not inferred and cand.shrunk <= 1
@@ -553,6 +574,9 @@ def _pose_pinhole(
         # 3,454 (bench_uncertainty seeds 300000-300999) instead of rising to 860, for a distortion
         # that does not move the pose.
         rect = replace(rect, skew_deg=rect.long_skew_deg)
+    if rect.shear_deg > MAX_SHEAR_DEG:
+        why = f"side {side}: corners {rect.shear_deg:.0f}° from square (a face seen at a slant)"
+        return Refusal(Unposed.SLANT, why)
     rms_px = rect.rms * px_per_unit
     if rms_px > MAX_EDGE_RMS_SPREADS * max(edges.blur_px, MIN_EDGE_SPREAD_PX):
         why = f"side {side}: edges {rms_px:.1f} px off a rectangle's sides (not one outline on a level face)"
@@ -744,6 +768,21 @@ def _read_beside_a_label(
     if oriented is None or side_from_bits(oriented[0]) != side:
         return None
     return labelled, oriented, centre_px
+
+
+def _read_at_each_end(
+    window: Window, rect: Rectangle, calibration: Calibration, edges: EdgePoints, cell_px: float
+) -> tuple[int | None, int | None]:
+    """The side read on the rectangle of the standard's length for the outline's width, set against
+    each of its short sides in turn (None where its cells are not all decided)."""
+    length = rect.width * PATTERN_LONG_CELLS / PATTERN_SHORT_CELLS
+    sides = []
+    for end in (1.0, -1.0):
+        centre = _along(rect, rect.centre, end * (rect.length - length) / 2)
+        at_end = replace(rect, centre=centre, length=length)
+        oriented = _read_between_edges(window, at_end, calibration, edges, cell_px)[0].oriented()
+        sides.append(side_from_bits(oriented[0]) if oriented else None)
+    return sides[0], sides[1]
 
 
 def _along(rect: Rectangle, point: tuple[float, float], shift: float) -> tuple[float, float]:

@@ -296,6 +296,20 @@ class Rectangle:
     long_skew_deg: float = 0.0
     short_lines: tuple[tuple[float, float, float, float], ...] = ()
 
+    @property
+    def shear_deg(self) -> float:
+        """How far both short sides turn one way from square to u, degrees: the lesser of the two
+        turns; 0 where they turn opposite ways or are not measured. A level pattern's corners are
+        square on its plane, and blur or a label beside one end turns that short side alone; a face
+        seen at a slant whose long sides stay parallel is a parallelogram here."""
+        if len(self.short_lines) != 2:
+            return 0.0
+        across = math.atan2(self.u[1], self.u[0]) + math.pi / 2
+        turns = [(line[2] - across + math.pi / 2) % math.pi - math.pi / 2 for line in self.short_lines]
+        if turns[0] * turns[1] <= 0:
+            return 0.0
+        return math.degrees(min(abs(t) for t in turns))
+
     def model_to_plane(self, long_units: float, short_units: float) -> np.ndarray:
         """3x3 affine map from pattern coordinates (long_units along u end to end, short_units across,
         centre 0) to the plane."""
