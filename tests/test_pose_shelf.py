@@ -329,7 +329,6 @@ def test_a_face_seen_at_a_slant_as_a_parallelogram_is_not_an_up_face(monkeypatch
     # box's own pattern. Both its short sides turn 44-47° one way from square: a parallelogram.
     scene = shelf_scene(54_147, VGA, square=True)
     _, _, analysis = analyse(scene)
-
     assert len(analysis.detections) == 4 and not any(off_every_pattern(scene, d) for d in analysis.detections)
     assert_posed(scene, analysis)
     monkeypatch.setattr(estimate, "MAX_SHEAR_DEG", math.inf)
@@ -905,7 +904,7 @@ def test_a_box_counts_as_found_under_a_stack_only_where_one_pile_makes_that_stac
     accounted = estimate._each_box_accounted_for
     assert not accounted([_stacked(2, 100.0), _stacked(1, 0.0, "surface")], dims, unique, {0: 1, 1: 2, 2: 1})
     assert accounted([_stacked(2, 100.0), _stacked(1, 0.0, "surface")], dims, unique, wanted)
-    assert not accounted([_stacked(2, 150.0), _stacked(0, 0.0, "surface")], dims, unique, wanted)  # 2 ways
+    assert not accounted([_stacked(2, 150.0), _stacked(1, 0.0, "surface")], dims, unique, wanted)  # 2 ways
     assert not accounted([_stacked(2, 100.0, "measured"), _stacked(1, 0.0, "surface")], dims, unique, wanted)
     assert not accounted([_stacked(2, 100.0)], dims, unique, wanted)  # box 1 neither posed nor under
 

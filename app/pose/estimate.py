@@ -780,8 +780,7 @@ def _read_at_each_end(
     for end in (1.0, -1.0):
         centre = _along(rect, rect.centre, end * (rect.length - length) / 2)
         at_end = replace(rect, centre=centre, length=length)
-        oriented = _read_between_edges(window, at_end, calibration, edges, cell_px)[0].oriented()
-        sides.append(side_from_bits(oriented[0]) if oriented else None)
+        sides.append(_read_between_edges(window, at_end, calibration, edges, cell_px)[0].side())
     return sides[0], sides[1]
 
 
