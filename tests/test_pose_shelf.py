@@ -867,48 +867,6 @@ def test_stacked_box_height_snaps_to_the_top_of_the_box_under_it():
     assert flat.quality["support"] == "surface" and flat.P[2] == pytest.approx(110.0)
 
 
-def test_a_box_under_a_posed_stack_is_not_looked_for_by_the_later_passes(monkeypatch):
-    # The base's up face is covered by the top box, posed on it; once the local pass has posed the top
-    # box and the third one (the frame's one threshold finds neither), every given box is accounted
-    # for and the paper-or-ink pass does not run.
-    base = Box((300.0, 240.0, 160.0), 1, 10.0, 450.0, 320.0)
-    top = Box((200.0, 150.0, 100.0), 2, 80.0, 455.0, 318.0, support=160.0)
-    other = Box((220.0, 170.0, 90.0), 5, 40.0, 160.0, 180.0)
-    scene = Scene(camera(), [base, top, other], Look(), seed=4)
-    passes: list[str] = []
-    local_pass, paper_or_ink = estimate._local_pass, estimate.blurred_candidates
-    for name, run in (("_local_pass", local_pass), ("blurred_candidates", paper_or_ink)):
-        counted = lambda *a, run=run, name=name, **k: passes.append(name) or run(*a, **k)  # noqa: E731
-        monkeypatch.setattr(estimate, name, counted)
-    _, _, analysis = analyse(scene)
-    (det,) = matches(scene, analysis, 1)
-    assert det.quality["support"] == "stack" and len(matches(scene, analysis, 2)) == 1
-    assert passes == ["_local_pass"]
-    scene.boxes[1] = replace(top, x=650.0, y=120.0, support=0.0)  # beside the base: its face shows
-    _, _, analysis = analyse(scene)
-    assert_posed(scene, analysis)
-
-
-def _stacked(dims_index: int, support: float, kind: str = "stack") -> Detection:
-    fit = Fit(dims_index, support, kind, 0.0, np.zeros(3), np.eye(3))
-    dims = Dims(3.0, 2.0, 1.0)
-    at = (100.0 * dims_index, 0.0)
-    return Detection(6, np.zeros(3), np.eye(3), 0.0, 0.0, 0.0, at, dims, 0, "pinhole", fits=[fit])
-
-
-def test_a_box_counts_as_found_under_a_stack_only_where_one_pile_makes_that_stack():
-    # Boxes 0 and 1 may stand under box 2 (its support 100: box 0 on its H; 150: box 1 on its H, or
-    # box 0 on its W; 250: box 0 on H with box 1 on H, or box 0 on L).
-    dims = [Dims(250.0, 150.0, 100.0), Dims(200.0, 180.0, 150.0), Dims(300.0, 200.0, 120.0)]
-    unique, wanted = [0, 1, 2], {0: 1, 1: 1, 2: 1}
-    accounted = estimate._each_box_accounted_for
-    assert not accounted([_stacked(2, 100.0), _stacked(1, 0.0, "surface")], dims, unique, {0: 1, 1: 2, 2: 1})
-    assert accounted([_stacked(2, 100.0), _stacked(1, 0.0, "surface")], dims, unique, wanted)
-    assert not accounted([_stacked(2, 150.0), _stacked(1, 0.0, "surface")], dims, unique, wanted)  # 2 ways
-    assert not accounted([_stacked(2, 100.0, "measured"), _stacked(1, 0.0, "surface")], dims, unique, wanted)
-    assert not accounted([_stacked(2, 100.0)], dims, unique, wanted)  # box 1 neither posed nor under
-
-
 @pytest.mark.parametrize(("seed", "box"), [(1_900_122, 5), (1_900_138, 3), (1_900_285, 2)])
 def test_a_stretched_outline_does_not_lift_a_stacked_box_onto_a_higher_stack(seed, box):
     # Training shelves of bench_uncertainty (1x): a label or tape touching the white frame stretched

@@ -67,7 +67,7 @@ from app.pose.pattern import (
     up_height,
 )
 from app.pose.rotation import euler_xyz, euler_zyz, quaternion, rotation_for
-from app.pose.stacks import feasible_supports, stack_tops
+from app.pose.stacks import feasible_supports
 from app.pose.uncertainty import (
     NOT_GIVEN_SIGMAS,
     SupportList,
@@ -1414,14 +1414,12 @@ def _analyse_shelf(
     # where the patterns posed so far were blurred: on 2x clean shelves (seeds 52000-52299,
     # 60000-60999, square 61000-61999) 70 of 7,958 visible patterns were missed, most on light
     # cardboard; run whenever a box has no pattern yet, 25 are, for 13-17 % more time per clean shelf
-    # frame (none on harsh shelves, where it ran already). A box under a posed stack has no pattern
-    # in view: on bench_pose_cost's shelves 14 of the 19 VGA frames (of 40) that ran this pass had
-    # every box posed or under a posed stack, and the pass found nothing there.
+    # frame (none on harsh shelves, where it ran already).
     for stage in ("local", "local, smallest cell", "blurred"):
         # A pattern counts for one box only, the one its likeliest fit is: a blurred or distorted
         # size fits several boxes, and a box that another box's pattern merely fits has not been
-        # found; the passes go on looking for its own pattern (`_each_box_accounted_for`).
-        if _each_box_accounted_for(detections, dims_list, unique, wanted):
+        # found; the passes go on looking for its own pattern.
+        if _each_box_has_its_own(detections, unique, wanted):
             break
         cell_px, on_surface = sizes()
         scale = _typical_cell(on_surface)
@@ -1507,25 +1505,12 @@ def _quad_through(edges: EdgePoints) -> np.ndarray | None:
     return quad
 
 
-def _each_box_accounted_for(
-    detections: list[Detection], dims_list: list[Dims], unique: list[int], wanted: dict[int, int]
-) -> bool:
-    """Whether each given box (`wanted[i]` of box `i`'s dimensions) has a posed pattern of its own or
-    stands under one: each pattern counted for the box its likeliest fit is and no other (one that
-    fits three boxes by its blurred size is one box's, not three), and where that fit stands on a
-    stack that one way of piling the given boxes makes, for the boxes in it (their up faces are
-    covered: no pass would find them)."""
-    found: Counter[int] = Counter()
-    for det in _distinct(detections):
-        if not det.fits or det.tilted_ends:
-            continue
-        best = det.fits[0]
-        found[best.dims_index] += 1
-        if best.support_kind == "stack":
-            ways = stack_tops(tuple(dims_list), best.dims_index).at(best.support)
-            if len(ways) == 1:
-                found.update(ways[0])
-    return all(found[i] >= wanted[i] for i in unique)
+def _each_box_has_its_own(detections: list[Detection], unique: list[int], wanted: dict[int, int]) -> bool:
+    """Whether each given box (`wanted[i]` of box `i`'s dimensions) has a posed pattern of its own,
+    each pattern counted for the box its likeliest fit is and no other (one that fits three boxes by
+    its blurred size is one box's, not three)."""
+    best = Counter(d.fits[0].dims_index for d in _distinct(detections) if d.fits and not d.tilted_ends)
+    return all(best[i] >= wanted[i] for i in unique)
 
 
 def _local_pass(
