@@ -867,6 +867,21 @@ def test_stacked_box_height_snaps_to_the_top_of_the_box_under_it():
     assert flat.quality["support"] == "surface" and flat.P[2] == pytest.approx(110.0)
 
 
+@pytest.mark.parametrize("seed", [1_200_071, 1_200_121])
+def test_a_stack_that_a_tray_s_height_explains_hides_no_box_from_the_passes(seed):
+    # bench_uncertainty's shelf-raised (1x, the tagged boxes given): a box on an untagged tray about
+    # as tall as a stack of given boxes snaps to that stack, whose boxes stand elsewhere in view. The
+    # passes go on until each given box has a pattern of its own, not until the boxes a stack snap
+    # would put under a pattern are counted as well (tried: on these shelves it lost a visible box's
+    # pattern each; 25 of the 2,553 visible up faces of the set's 750 frames).
+    scene, _, analysis = analyse_at_1x(shelf_scene(seed, VGA, raised=True))
+    visible = [i for i in range(len(scene.boxes)) if fully_visible(scene, i)]
+    assert visible
+    for i in visible:
+        (det,) = matches(scene, analysis, i, tol_px=12.8)
+        assert det.side == scene.boxes[i].side_up
+
+
 @pytest.mark.parametrize(("seed", "box"), [(1_900_122, 5), (1_900_138, 3), (1_900_285, 2)])
 def test_a_stretched_outline_does_not_lift_a_stacked_box_onto_a_higher_stack(seed, box):
     # Training shelves of bench_uncertainty (1x): a label or tape touching the white frame stretched
