@@ -171,12 +171,10 @@ def bent_long_side(
     it bent it into a step. None where neither is, or a side has too few points."""
     own: dict[int, tuple[float, float]] = {}  # per long side: its direction, its RMS about its line
     for s in (roll % 4, (roll + 2) % 4):
-        n = int(valid[s].sum())
-        if n < MIN_SIDE_POINTS:
+        if int(valid[s].sum()) < MIN_SIDE_POINTS:
             return None
-        a, _, scatter = shared_direction(points, valid, (s,), ())
-        normal = np.array([-math.sin(a), math.cos(a)])
-        own[s] = a, math.sqrt(max(float(normal @ scatter[s] @ normal), 0.0) / n)
+        a, means, _ = shared_direction(points, valid, (s,), ())
+        own[s] = a, worst_side_rms(points, valid, means, (s,), (), np.array([math.cos(a), math.sin(a)]))
     straight, bent = sorted(own, key=lambda s: own[s][1])
     ends = [points[s][valid[s]].mean(axis=0) for s in ((roll + 1) % 4, (roll + 3) % 4)]
     width = math.dist(*ends) * ASPECT  # the standard's width for the length between the short sides
