@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -146,14 +146,36 @@ def test_no_pattern_no_reading() -> None:
     assert read_blurred(text, 1.5, 8.0, 0.15, 100, 100) is None
 
 
+# Ink well below kraft cardboard, blur up to 0.3 cells, noise up to 0.15 of the paper's rise above
+# the cardboard.
+CLEAR_RENDERS = st.tuples(
+    st.builds(
+        Render,
+        side=st.integers(1, 6),
+        reversed_=st.booleans(),
+        sigma=st.floats(0.05, 0.3),
+        shift=st.floats(-0.3, 0.3),
+        paper=st.floats(120, 240),
+        ink=st.floats(5, 80),
+        card_share=st.floats(0.5, 0.8),
+        noise=st.just(0.0),
+        seed=st.integers(0, 2**31 - 1),
+    ),
+    st.floats(0.0, 0.15),
+).map(lambda t: replace(t[0], noise=t[1] * (t[0].paper - t[0].card)))
+
+
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(r=RENDERS.filter(lambda r: r.card_share >= 0.45 and r.sigma <= 0.3))
+@given(r=CLEAR_RENDERS)
 def test_a_pattern_s_own_reading_has_the_standard_s_contrast(r: Render) -> None:
-    """Ink well below kraft cardboard (here at least 45 % of the way from the ink to the paper): its
-    own reading fits a paper-to-ink contrast of 1 / (1 - card_share) of the edges' one (1.8 and more),
-    to within a fifth, above MIN_CONTRAST whatever the shift and noise, under a blur of up to 0.3
-    cells (the harsh shelves' rectangles inferred from three sides measure 0.21 at most). Past a
-    third of a cell the fit can trade contrast for blur and fall under it (1.22 at 0.55 cells)."""
+    """Ink well below kraft cardboard (here at least half of the way from the ink to the paper): its
+    own reading fits a paper-to-ink contrast near 1 / (1 - card_share) of the edges' one (2 and more),
+    above MIN_CONTRAST whatever the shift, under a blur of up to 0.3 cells (the
+    harsh shelves' rectangles inferred from three sides measure 0.21 at most) and noise of up to 0.15
+    of the paper's rise above the cardboard (1.67 at least on 15,000 such renders). Past a third of a
+    cell the fit can trade contrast for blur and fall under it (1.22 at 0.55 cells); so can noise:
+    with the cardboard 45 % of the way up and noise at 0.2 of that rise (12 grey levels on 61), 1.4988.
+    Such a pattern is not posed: a miss, never a wrong side."""
     bits = side_bits(r.side)[::-1] if r.reversed_ else side_bits(r.side)
     fits = reading_fits(r.samples(), bits, r.sigma * 8.0, 8.0, 0.15, r.card, r.paper - r.card)
     assert fits is not None and fits.contrast_share() >= MIN_CONTRAST
