@@ -294,6 +294,10 @@ def test_a_bent_long_side_is_never_the_frame_s_own(monkeypatch):
 
     assert not any(off_every_pattern(scene, d) for d in analysis.detections)
     monkeypatch.setattr(labelled, "BENT_VETO_RATIO", math.inf)
+    # That rectangle's black cells fall on cardboard, 0.45 of the paper's rise above its surround: no
+    # ink, and refused for that too (`estimate._ink_lighter_than_surround`).
+    assert not any(off_every_pattern(scene, d) for d in analyse(scene)[2].detections)
+    monkeypatch.setattr(estimate, "MAX_INK_OVER_SURROUND", math.inf)
     assert any(d.side == 6 and off_every_pattern(scene, d) for d in analyse(scene)[2].detections)  # before
 
 
@@ -333,6 +337,20 @@ def test_a_face_seen_at_a_slant_as_a_parallelogram_is_not_an_up_face(monkeypatch
     assert_posed(scene, analysis)
     monkeypatch.setattr(estimate, "MAX_SHEAR_DEG", math.inf)
     assert any(off_every_pattern(scene, d) for d in analyse(scene)[2].detections)  # before
+
+
+def test_a_light_face_on_a_dark_shelf_is_no_pattern_s_paper(monkeypatch):
+    # A harsh shelf (seed 70082, 2x): box 0's whole up face, light cardboard on a dark shelf, was one
+    # outline 12 % wider than the standard's shape; its cells fell on the cardboard, the pattern's
+    # paper, its ink and a greyer band of cardboard, and read side 6 where side 3 is up. That band,
+    # called black, lies 0.47 of the paper's rise above the surround (the shelf): no ink. The outline
+    # refused, a later pass poses the pattern itself.
+    scene = shelf_scene(70_082, VGA, harsh=True)
+    _, _, analysis = analyse(scene)
+    (det,) = matches(scene, analysis, 0)
+    assert det.side == scene.boxes[0].side_up == 3 and is_own(scene, det, 0, tol_px=3.0)
+    monkeypatch.setattr(estimate, "MAX_INK_OVER_SURROUND", math.inf)
+    assert [d.side for d in matches(scene, analyse(scene)[2], 0)] == [6]  # before
 
 
 @pytest.mark.parametrize(("seed", "box"), [(51_023, 1), (51_033, 5), (51_018, 5)])

@@ -128,6 +128,14 @@ FOOT_TOLERANCE_DEG = 5.0
 # 54000-54299, 60000-60999, 61000-61999, 62000-62299, 66000-67999) at most 7.7° (harsh), 5.8° on
 # sharp shelves; a vertical face's pattern posed as box 2's up face on square shelf 54147, 44°.
 MAX_SHEAR_DEG = 20.0
+# A black cell whose darkest sample is lighter than the surround by this share of the paper's rise
+# above it is no ink (`_ink_lighter_than_surround`). Harsh shelf 70082: a whole light face on a dark
+# shelf read as side 6 by its pattern's ink and a band of cardboard, 0.47; of 13,175 patterns posed
+# at a box's own pattern on sweeps of every shelf set (2x, every box given: clean 69000-69999 and
+# 72000-72499, square 66000-66999, raised 62000-62299, square 1920x1080 63000-63149, harsh
+# 53000-53299, 70000-70299 and 71000-71299) at most 0.23 (harsh, blurred ink beside the paper), 0.12
+# on sharp ones.
+MAX_INK_OVER_SURROUND = 0.4
 # A pattern's edge points lie on its rectangle's sides to within a fraction of the edges' fall spread:
 # on 62,000 right poses of bench_uncertainty's sets (training, held-out and sweep seeds) their RMS
 # distance was at most 3.95 spreads (a label touching the frame), 1.5 at the 99.9th percentile. A
@@ -506,6 +514,10 @@ def _pose_pinhole(
     if oriented is None or side is None:
         return Refusal(Unposed.CELLS, f"cells unreadable {read.bits}")
     inferred = isinstance(rect, InferredRectangle)
+    lighter = _ink_lighter_than_surround(read, samples, edges)
+    if lighter is not None:
+        why = f"side {side}: a black cell {lighter:.0%} of the paper's rise above the surround (no ink)"
+        return Refusal(Unposed.CELLS, why)
     if by_level and (edges.blur_px > BLURRED_FRAME_FROM_PX or inferred):
         refuted = _refuted_by_the_model(read, samples, edges, cell_px, inferred)
         if refuted is not None:
@@ -811,6 +823,22 @@ def _read_blurred(read: CellRead, samples: np.ndarray, edges: EdgePoints, cell_p
     margins = tuple(m if b == g else 0.0 for m, b, g in zip(read.margins, read.bits, got.bits, strict=True))
     levels = tuple(lo if g != 0 else hi for lo, hi, g in zip(lows, highs, got.bits, strict=True))
     return CellRead(got.bits, margins, levels)
+
+
+def _ink_lighter_than_surround(read: CellRead, samples: np.ndarray, edges: EdgePoints) -> float | None:
+    """How far above the surround's level a black cell's darkest sample lies, for the lightest black
+    cell, in units of the paper's rise above the surround, where that is past MAX_INK_OVER_SURROUND;
+    else None. Ink is the darkest thing on a box: as dark as a black box around the paper, darker
+    than cardboard, and blur that greys a cell's edge leaves its darkest sample at the ink. An outline
+    round a whole light face on a dark shelf has the shelf for its surround, and the cardboard, a
+    label or tape inside it may pass for black cells."""
+    rise = max(edges.white - edges.black, 1e-6)
+    lows = samples.min(axis=1).tolist()
+    darkest = max((lo for b, lo in zip(read.bits, lows, strict=True) if b == 0), default=None)
+    if darkest is None:
+        return None
+    over = (darkest - edges.black) / rise
+    return over if over > MAX_INK_OVER_SURROUND else None
 
 
 def _off_own_levels(read: CellRead, samples: np.ndarray) -> bool:
