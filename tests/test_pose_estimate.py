@@ -215,3 +215,28 @@ def test_the_quad_through_edge_points_is_the_rectangle_they_lie_on():
     edges = EdgePoints(sides, np.ones((4, 24), bool), 40.0, 200.0, [200.0, 80.0, 200.0, 80.0], 0.6)
     assert np.allclose(_quad_through(edges), corners, atol=1e-3)
     assert _quad_through(EdgePoints(sides, valid, 40.0, 200.0, [200.0, 80.0, 200.0, 80.0], 0.6)) is None
+
+
+def test_a_side_without_paper_inside_it_is_named():
+    from app.pose.estimate import MIN_SIDE_PAPER, _side_without_paper
+    from app.pose.outline import EdgePoints
+
+    surround, paper = 60.0, 220.0
+    peaks = np.full((4, 24), paper)
+    peaks[1, ::3] = 120.0  # beside a black cell a thin frame peaks lower on some profiles: still paper
+
+    def edges(peaks: np.ndarray | None, valid: np.ndarray | None = None) -> EdgePoints:
+        ok = np.ones((4, 24), bool) if valid is None else valid
+        return EdgePoints(np.zeros((4, 24, 2)), ok, surround, paper, [200.0, 60.0] * 2, 0.5, peaks)
+
+    assert _side_without_paper(edges(peaks)) is None
+    assert _side_without_paper(edges(None)) is None  # not measured: nothing to say
+    along_cardboard = peaks.copy()
+    along_cardboard[3] = surround + 0.1 * (paper - surround)  # a box's edge: cardboard inside
+    side, share = _side_without_paper(edges(along_cardboard))
+    assert side == 3 and share == pytest.approx(0.1) and share < MIN_SIDE_PAPER
+    # Only the profiles that crossed an edge count.
+    valid = np.ones((4, 24), bool)
+    valid[3, :20] = False
+    along_cardboard[3, 20:] = paper
+    assert _side_without_paper(edges(along_cardboard, valid)) is None

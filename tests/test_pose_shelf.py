@@ -353,6 +353,20 @@ def test_a_light_face_on_a_dark_shelf_is_no_pattern_s_paper(monkeypatch):
     assert [d.side for d in matches(scene, analyse(scene)[2], 0)] == [6]  # before
 
 
+def test_an_outline_along_a_box_s_edge_has_no_paper_inside_it(monkeypatch):
+    # A clean shelf (seed 69383, 2x): a label's edge, the edge of box 1's up face against the shelf
+    # and the box's vertical edge outlined one rectangle, read as side 6 by the label's paper and the
+    # cardboard, and posed as box 1 on a stack at no box's pattern. Inside the box's edge the
+    # profiles rise 0.11 of the way from the surround to the paper: cardboard, no frame.
+    scene = shelf_scene(69_383, VGA)
+    _, _, analysis = analyse(scene)
+    assert not any(off_every_pattern(scene, d) for d in analysis.detections)
+    for box in (0, 1):  # the two visible patterns, box 0's beside a label (1.9 mm off)
+        assert [d.side for d in matches(scene, analysis, box)] == [scene.boxes[box].side_up]
+    monkeypatch.setattr(estimate, "MIN_SIDE_PAPER", -math.inf)
+    assert any(d.side == 6 and off_every_pattern(scene, d) for d in analyse(scene)[2].detections)  # before
+
+
 @pytest.mark.parametrize(("seed", "box"), [(51_023, 1), (51_033, 5), (51_018, 5)])
 def test_a_blurred_pattern_s_centre_in_the_image_is_where_its_pose_puts_it(seed, box):
     # Harsh shelves (1x): `image_px` was the centre of the outline as first fitted, on which the cells

@@ -136,6 +136,14 @@ MAX_SHEAR_DEG = 20.0
 # 53000-53299, 70000-70299 and 71000-71299) at most 0.23 (harsh, blurred ink beside the paper), 0.12
 # on sharp ones.
 MAX_INK_OVER_SURROUND = 0.4
+# On a sharp image (blur up to BLUR_BIAS_FROM_PX) every side of an outline has the frame's paper
+# inside it, its profiles' peaks this share of the way from the surround to the white or more
+# (`_side_without_paper`). Clean shelf 69383: the edges of a box and of a label outlined together,
+# read as side 6 by the label's paper and the cardboard, 0.11 inside the box's edge. On sweeps of
+# clean, square, raised and harsh shelves (2x, every box given: seeds 62000-62299, 66000-66999,
+# 69000-69999, 70000-70299, 71000-71299) the 7,994 patterns posed on sharp images at a box's own
+# pattern reach 0.34 at least, the one-box sets' black boxes 0.55 (240, seeds 100000-100099).
+MIN_SIDE_PAPER = 0.2
 # A pattern's edge points lie on its rectangle's sides to within a fraction of the edges' fall spread:
 # on 62,000 right poses of bench_uncertainty's sets (training, held-out and sweep seeds) their RMS
 # distance was at most 3.95 spreads (a label touching the frame), 1.5 at the 99.9th percentile. A
@@ -279,7 +287,7 @@ class Unposed(enum.Enum):
     CELLS = "cells"  # unreadable, or read by the level and refuted by the blurred model
     SHAPE = "shape"  # the outline's length-to-width off the standard's
     SLANT = "slant"  # opposite sides not parallel on the plane
-    EDGES = "edges"  # edge points off a rectangle's sides
+    EDGES = "edges"  # edge points off a rectangle's sides, or a side with no paper inside it
     SIZE = "size"  # the size fits none of the boxes at a feasible height
     NOISE = "noise"  # the frame, or part of it, not searched
 
@@ -518,6 +526,10 @@ def _pose_pinhole(
     if lighter is not None:
         why = f"side {side}: a black cell {lighter:.0%} of the paper's rise above the surround (no ink)"
         return Refusal(Unposed.CELLS, why)
+    bare = _side_without_paper(edges) if edges.blur_px <= BLUR_BIAS_FROM_PX else None
+    if bare is not None:
+        why = f"side {side}: no paper inside edge {bare[0]} (it rises {bare[1]:.0%} of the frame's white)"
+        return Refusal(Unposed.EDGES, why)
     if by_level and (edges.blur_px > BLURRED_FRAME_FROM_PX or inferred):
         refuted = _refuted_by_the_model(read, samples, edges, cell_px, inferred)
         if refuted is not None:
@@ -839,6 +851,27 @@ def _ink_lighter_than_surround(read: CellRead, samples: np.ndarray, edges: EdgeP
         return None
     over = (darkest - edges.black) / rise
     return over if over > MAX_INK_OVER_SURROUND else None
+
+
+def _side_without_paper(edges: EdgePoints) -> tuple[int, float] | None:
+    """A side of the outline (and its share) along which the profiles' peaks, at the 80th percentile
+    of its edge points', rise less than MIN_SIDE_PAPER of the way from the surround to the frame's
+    white; None where each side has paper inside it (or the peaks are not known). Every edge of a
+    pattern is the edge of its paper frame, a quarter of a cell wide, which a sharp image shows near
+    the paper's level even beside a black cell; an outline whose side is a box's edge or a shelf's
+    runs along cardboard."""
+    if edges.peaks is None:
+        return None
+    rise = max(edges.white - edges.black, 1e-6)
+    for i, (peaks, ok) in enumerate(zip(edges.peaks, edges.valid, strict=True)):
+        seen = peaks[ok]
+        if seen.size == 0:
+            continue
+        k = int(0.8 * (seen.size - 1))
+        share = (float(np.partition(seen, k)[k]) - edges.black) / rise
+        if share < MIN_SIDE_PAPER:
+            return i, share
+    return None
 
 
 def _off_own_levels(read: CellRead, samples: np.ndarray) -> bool:

@@ -109,6 +109,7 @@ class EdgePoints:
     white: float  # grey level of the white frame
     side_px: list[float]  # the quad's side lengths, pixels
     blur_px: float = 0.0  # median spread (standard deviation) of the profiles' falls: the edge's blur
+    peaks: np.ndarray | None = None  # 4 x K: each profile's brightest sample (the frame's paper, inside)
 
 
 _FEET = np.stack(
@@ -182,7 +183,8 @@ def edge_points(window: Window, quad: np.ndarray, slack: float = 0.5) -> EdgePoi
     vals = cv2.remap(window.image, grid_x, grid_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     k_black, k_white = 2 * k, int(4 * k * 0.9)
     black = float(np.partition(vals[-1], k_black)[k_black])
-    white = float(np.partition(vals.max(axis=0), k_white)[k_white])
+    peaks = vals.max(axis=0)
+    white = float(np.partition(peaks, k_white)[k_white])
     contrast = white - black
     if contrast < _MIN_CONTRAST:
         return None
@@ -198,7 +200,7 @@ def edge_points(window: Window, quad: np.ndarray, slack: float = 0.5) -> EdgePoi
     spread = between_sq @ fall / weight - s * s
     sv = spread[valid]
     blur = math.sqrt(max(float(np.partition(sv, sv.size // 2)[sv.size // 2]), 0.0)) if sv.size else 0.0
-    return EdgePoints(points, valid.reshape(4, k), black, white, lengths, blur)
+    return EdgePoints(points, valid.reshape(4, k), black, white, lengths, blur, peaks.reshape(4, k))
 
 
 def grid_cycles(points: np.ndarray, kept: np.ndarray) -> tuple[float, float, float, float]:
