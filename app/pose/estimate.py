@@ -863,15 +863,18 @@ def _side_without_paper(edges: EdgePoints) -> tuple[int, float] | None:
     if edges.peaks is None:
         return None
     rise = max(edges.white - edges.black, 1e-6)
-    for i, (peaks, ok) in enumerate(zip(edges.peaks, edges.valid, strict=True)):
-        seen = peaks[ok]
-        if seen.size == 0:
-            continue
-        k = int(0.8 * (seen.size - 1))
-        share = (float(np.partition(seen, k)[k]) - edges.black) / rise
-        if share < MIN_SIDE_PAPER:
-            return i, share
-    return None
+    level = edges.black + MIN_SIDE_PAPER * rise
+    # The side's k-th lowest peak (k = 80 % of the way through its edge points) is under the level
+    # when more than k of them are: counted for the four sides at once, as every sharp read asks.
+    seen = edges.valid.sum(axis=1)
+    below = (edges.valid & (edges.peaks < level)).sum(axis=1)
+    bare = (seen > 0) & (below > (0.8 * (seen - 1)).astype(int))
+    if not bare.any():
+        return None
+    i = int(bare.argmax())
+    side = edges.peaks[i][edges.valid[i]]
+    k = int(0.8 * (side.size - 1))
+    return i, (float(np.partition(side, k)[k]) - edges.black) / rise
 
 
 def _off_own_levels(read: CellRead, samples: np.ndarray) -> bool:
