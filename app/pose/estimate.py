@@ -844,12 +844,11 @@ def _ink_lighter_than_surround(read: CellRead, samples: np.ndarray, edges: EdgeP
     than cardboard, and blur that greys a cell's edge leaves its darkest sample at the ink. An outline
     round a whole light face on a dark shelf has the shelf for its surround, and the cardboard, a
     label or tape inside it may pass for black cells."""
-    rise = max(edges.white - edges.black, 1e-6)
     lows = samples.min(axis=1).tolist()
     darkest = max((lo for b, lo in zip(read.bits, lows, strict=True) if b == 0), default=None)
     if darkest is None:
         return None
-    over = (darkest - edges.black) / rise
+    over = (darkest - edges.black) / edges.rise
     return over if over > MAX_INK_OVER_SURROUND else None
 
 
@@ -862,8 +861,7 @@ def _side_without_paper(edges: EdgePoints) -> tuple[int, float] | None:
     runs along cardboard."""
     if edges.peaks is None:
         return None
-    rise = max(edges.white - edges.black, 1e-6)
-    level = edges.black + MIN_SIDE_PAPER * rise
+    level = edges.black + MIN_SIDE_PAPER * edges.rise
     # The side's k-th lowest peak (k = 80 % of the way through its edge points) is under the level
     # when more than k of them are: counted for the four sides at once, as every sharp read asks.
     seen = edges.valid.sum(axis=1)
@@ -874,7 +872,7 @@ def _side_without_paper(edges: EdgePoints) -> tuple[int, float] | None:
     i = int(bare.argmax())
     side = edges.peaks[i][edges.valid[i]]
     k = int(0.8 * (side.size - 1))
-    return i, (float(np.partition(side, k)[k]) - edges.black) / rise
+    return i, (float(np.partition(side, k)[k]) - edges.black) / edges.rise
 
 
 def _off_own_levels(read: CellRead, samples: np.ndarray) -> bool:

@@ -111,6 +111,11 @@ class EdgePoints:
     blur_px: float = 0.0  # median spread (standard deviation) of the profiles' falls: the edge's blur
     peaks: np.ndarray | None = None  # 4 x K: each profile's brightest sample (the frame's paper, inside)
 
+    @property
+    def rise(self) -> float:
+        """The frame's white above the surround (kept above zero, a divisor)."""
+        return max(self.white - self.black, 1e-6)
+
 
 _FEET = np.stack(
     [
