@@ -240,3 +240,18 @@ def test_a_side_without_paper_inside_it_is_named():
     valid[3, :20] = False
     along_cardboard[3, 20:] = paper
     assert _side_without_paper(edges(along_cardboard, valid)) is None
+
+
+def test_cells_apart_measures_the_paper_to_ink_step_in_the_edges_rise():
+    from app.pose.estimate import _cells_apart
+    from app.pose.outline import EdgePoints
+    from app.pose.vision import CellRead
+
+    edges = EdgePoints(np.zeros((4, 24, 2)), np.ones((4, 24), bool), 100.0, 200.0, [1.0] * 4, 0.5)
+    read = CellRead((1, 0, 1, 1, 0), (0.5,) * 5)
+    ink_on_paper = np.array([[200.0] * 9, [30.0] * 9, [210.0] * 9, [205.0] * 9, [40.0] * 9])
+    assert _cells_apart(read, ink_on_paper, edges) == pytest.approx((200 - 40) / 100)
+    grey_marks = ink_on_paper.copy()
+    grey_marks[[1, 4]] = 160.0  # a barcode's bars blurred to grey
+    grey_marks[1, 0] = 20.0  # one dark sample does not move a cell's median
+    assert _cells_apart(read, grey_marks, edges) == pytest.approx(0.4)

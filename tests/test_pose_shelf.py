@@ -367,6 +367,21 @@ def test_an_outline_along_a_box_s_edge_has_no_paper_inside_it(monkeypatch):
     assert any(d.side == 6 and off_every_pattern(scene, d) for d in analyse(scene)[2].detections)  # before
 
 
+def test_a_sharp_read_of_a_label_s_grey_marks_is_no_pattern(monkeypatch):
+    # A clean shelf (seed 73030, 2x): a small label's barcode and the corner of box 0's up face
+    # outlined together read as side 6, every cell within 0.21 of the level, and were posed as box 0
+    # on a stack at no box's pattern. Its white and black cells lie 0.36 of the paper's rise above
+    # the surround apart, where paper and ink lie a whole rise apart or more; too sharp an image for
+    # the blurred model, which holds such reads to a contrast, to be asked.
+    scene = shelf_scene(73_030, VGA)
+    _, _, analysis = analyse(scene)
+    assert not any(off_every_pattern(scene, d) for d in analysis.detections)
+    for box in (0, 1):
+        assert [d.side for d in matches(scene, analysis, box)] == [scene.boxes[box].side_up]
+    monkeypatch.setattr(estimate, "MIN_SHARP_CELLS_APART", -math.inf)
+    assert any(d.side == 6 and off_every_pattern(scene, d) for d in analyse(scene)[2].detections)  # before
+
+
 @pytest.mark.parametrize(("seed", "box"), [(51_023, 1), (51_033, 5), (51_018, 5)])
 def test_a_blurred_pattern_s_centre_in_the_image_is_where_its_pose_puts_it(seed, box):
     # Harsh shelves (1x): `image_px` was the centre of the outline as first fitted, on which the cells

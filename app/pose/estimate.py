@@ -177,6 +177,14 @@ BLURRED_FRAME_FROM_PX = 0.75
 # 500000-500999, 700000-701999, 900000-900299), where a shipping label's barcode read as side 6 fitted
 # 0.67 (sweep seed 700853). An inferred rectangle is held to MIN_CONTRAST: its outline is no evidence.
 MIN_OUTLINED_CONTRAST = 0.85
+# A sharp read (edges spread up to BLURRED_FRAME_FROM_PX, where the blurred model is not asked) whose
+# white and black cells lie less than this share of the paper's rise above the surround apart is a
+# label's grey marks (`_cells_apart`). Clean shelf 73030: a small label's barcode and a box's corner
+# outlined together read as side 6, 0.36. On 2x sweeps of every shelf set (every box given: seeds
+# 53000-53299, 62000-62299, 63000-63149, 66000-66999, 69000-69999, 70000-71299, 72000-72499) and the
+# one-box sets (100000-100099), the 7,601 patterns posed on such images at a box's own pattern lie
+# 0.90 apart at least (the one-box sets' black boxes), 1.95 the median.
+MIN_SHARP_CELLS_APART = 0.5
 # A stack whose score is within this of another support's is not told apart from it (see _fits_by_size).
 SUPPORT_MARGIN = 1.0
 SUPPORT_SIGMAS = 3.0  # a feasible support this many standard uncertainties from the measured one snaps
@@ -534,6 +542,11 @@ def _pose_pinhole(
         refuted = _refuted_by_the_model(read, samples, edges, cell_px, inferred)
         if refuted is not None:
             return Refusal(Unposed.CELLS, f"side {side} by the level, but {refuted}")
+    elif by_level:
+        apart = _cells_apart(read, samples, edges)
+        if apart < MIN_SHARP_CELLS_APART:
+            why = f"side {side}: its cells {apart:.0%} of the paper's rise apart (a label's grey, not ink)"
+            return Refusal(Unposed.CELLS, why)
     bits, reversed_, margins = oriented
     rect = _without_thin_frame_bias(rect, plane, edges, read, bits, reversed_, roll, pattern_px)
     off_shape = _off_the_standard(rect.length / rect.width)
@@ -873,6 +886,17 @@ def _side_without_paper(edges: EdgePoints) -> tuple[int, float] | None:
     side = edges.peaks[i][edges.valid[i]]
     k = int(0.8 * (side.size - 1))
     return i, (float(np.partition(side, k)[k]) - edges.black) / edges.rise
+
+
+def _cells_apart(read: CellRead, samples: np.ndarray, edges: EdgePoints) -> float:
+    """How far the darkest white cell lies above the lightest black one (their median samples), in
+    units of the paper's rise above the surround: the paper-to-ink step, which on a sharp image is
+    the whole rise or more (ink as dark as a black box, darker than cardboard)."""
+    ordered = np.sort(samples, axis=1)  # nine a row: np.median costs eight times as much here
+    medians = ordered[:, ordered.shape[1] // 2].tolist()
+    white = min(m for b, m in zip(read.bits, medians, strict=True) if b == 1)
+    black = max(m for b, m in zip(read.bits, medians, strict=True) if b == 0)
+    return (white - black) / edges.rise
 
 
 def _off_own_levels(read: CellRead, samples: np.ndarray) -> bool:
