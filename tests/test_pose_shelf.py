@@ -294,10 +294,16 @@ def test_a_bent_long_side_is_never_the_frame_s_own(monkeypatch):
 
     assert not any(off_every_pattern(scene, d) for d in analysis.detections)
     monkeypatch.setattr(labelled, "BENT_VETO_RATIO", math.inf)
-    # That rectangle's black cells fall on cardboard, 0.45 of the paper's rise above its surround: no
-    # ink, and refused for that too (`estimate._ink_lighter_than_surround`).
-    assert not any(off_every_pattern(scene, d) for d in analyse(scene)[2].detections)
+    # That rectangle's black cells fall on cardboard, 0.45 of the paper's rise above its surround, and
+    # lie 0.47 of it from its white ones: no ink, and no ink on paper (`estimate._ink_lighter_than_
+    # surround`, `estimate._cells_apart`), each of which refuses it too.
+    for guard, off in (("MAX_INK_OVER_SURROUND", math.inf), ("MIN_SHARP_CELLS_APART", -math.inf)):
+        monkeypatch.setattr(estimate, guard, off)
+        assert not any(off_every_pattern(scene, d) for d in analyse(scene)[2].detections), guard
+        monkeypatch.undo()
+        monkeypatch.setattr(labelled, "BENT_VETO_RATIO", math.inf)
     monkeypatch.setattr(estimate, "MAX_INK_OVER_SURROUND", math.inf)
+    monkeypatch.setattr(estimate, "MIN_SHARP_CELLS_APART", -math.inf)
     assert any(d.side == 6 and off_every_pattern(scene, d) for d in analyse(scene)[2].detections)  # before
 
 
