@@ -113,19 +113,26 @@ class Render:
         return s + np.random.default_rng(self.seed).normal(0.0, self.noise, s.shape)
 
 
-# Blur up to 0.6 cells, any shift within 0.3 cells, levels and noise up to 20 grey levels.
-RENDERS = st.builds(
-    Render,
-    side=st.integers(1, 6),
-    reversed_=st.booleans(),
-    sigma=st.floats(0.05, 0.6),
-    shift=st.floats(-0.3, 0.3),
-    paper=st.floats(120, 240),
-    ink=st.floats(5, 80),
-    card_share=st.floats(0.2, 0.8),
-    noise=st.floats(0.0, 20.0),
-    seed=st.integers(0, 2**31 - 1),
-)
+def renders(
+    max_sigma: float, card_share: tuple[float, float], noise: st.SearchStrategy[float]
+) -> st.SearchStrategy[Render]:
+    """Renders of any side either way, any shift within 0.3 cells, paper at 120-240 and ink at 5-80."""
+    return st.builds(
+        Render,
+        side=st.integers(1, 6),
+        reversed_=st.booleans(),
+        sigma=st.floats(0.05, max_sigma),
+        shift=st.floats(-0.3, 0.3),
+        paper=st.floats(120, 240),
+        ink=st.floats(5, 80),
+        card_share=st.floats(*card_share),
+        noise=noise,
+        seed=st.integers(0, 2**31 - 1),
+    )
+
+
+# Blur up to 0.6 cells, noise up to 20 grey levels.
+RENDERS = renders(0.6, (0.2, 0.8), st.floats(0.0, 20.0))
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -148,21 +155,9 @@ def test_no_pattern_no_reading() -> None:
 
 # Ink well below kraft cardboard, blur up to 0.3 cells, noise up to 0.15 of the paper's rise above
 # the cardboard.
-CLEAR_RENDERS = st.tuples(
-    st.builds(
-        Render,
-        side=st.integers(1, 6),
-        reversed_=st.booleans(),
-        sigma=st.floats(0.05, 0.3),
-        shift=st.floats(-0.3, 0.3),
-        paper=st.floats(120, 240),
-        ink=st.floats(5, 80),
-        card_share=st.floats(0.5, 0.8),
-        noise=st.just(0.0),
-        seed=st.integers(0, 2**31 - 1),
-    ),
-    st.floats(0.0, 0.15),
-).map(lambda t: replace(t[0], noise=t[1] * (t[0].paper - t[0].card)))
+CLEAR_RENDERS = st.tuples(renders(0.3, (0.5, 0.8), st.just(0.0)), st.floats(0.0, 0.15)).map(
+    lambda t: replace(t[0], noise=t[1] * (t[0].paper - t[0].card))
+)
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
