@@ -298,93 +298,94 @@ def test_a_bent_long_side_is_never_the_frame_s_own(monkeypatch):
     # lie 0.47 of it from its white ones: no ink, and no ink on paper (`estimate._ink_lighter_than_
     # surround`, `estimate._cells_apart`), each of which refuses it too.
     for guard, off in (("MAX_INK_OVER_SURROUND", math.inf), ("MIN_SHARP_CELLS_APART", -math.inf)):
-        monkeypatch.setattr(estimate, guard, off)
-        assert not any(off_every_pattern(scene, d) for d in analyse(scene)[2].detections), guard
-        monkeypatch.undo()
-        monkeypatch.setattr(labelled, "BENT_VETO_RATIO", math.inf)
+        with monkeypatch.context() as only_this_one:
+            only_this_one.setattr(estimate, guard, off)
+            assert not any(off_every_pattern(scene, d) for d in analyse(scene)[2].detections), guard
     monkeypatch.setattr(estimate, "MAX_INK_OVER_SURROUND", math.inf)
     monkeypatch.setattr(estimate, "MIN_SHARP_CELLS_APART", -math.inf)
     assert any(d.side == 6 and off_every_pattern(scene, d) for d in analyse(scene)[2].detections)  # before
 
 
-def test_an_outline_run_past_one_end_is_read_again_from_each_end(monkeypatch):
-    # A square shelf (seed 67462, 2x): box 1's blob runs past its pattern's black end, 18 % longer
-    # than the standard's shape for its width; the cells read on it were stretched over the pattern
-    # and read side 4 where side 6 is up, at the pattern's place (the one wrong side on 2,000 square
-    # shelves). Read on the standard's length from the end against the pattern's own frame, it is 6:
-    # the outline is not read for sure, and another pass poses the pattern.
-    scene = shelf_scene(67_462, VGA, square=True)
-    _, _, analysis = analyse(scene)
-    (det,) = matches(scene, analysis, 1)
-    assert det.side == scene.boxes[1].side_up == 6 and is_own(scene, det, 1, tol_px=1.0)
-    monkeypatch.setattr(estimate, "ENDS_AGREE_FROM", math.inf)
-    assert any(d.side == 4 for d in matches(scene, analyse(scene)[2], 1))  # before
-
-
-def test_a_label_s_outline_longer_than_a_pattern_needs_an_end_that_reads_it(monkeypatch):
-    # A square shelf (seed 61446, 2x): part of a shipping label's barcode, an outline 12 % longer than
-    # the standard's shape, read side 4 and was posed as box 0 on a stack, at no box's pattern. On the
-    # standard's length from either end its cells are not all decided: not a pattern read for sure.
-    scene = shelf_scene(61_446, VGA, square=True)
+@pytest.mark.parametrize(
+    ("seed", "guard", "side_before"),
+    [
+        # Part of a shipping label's barcode, an outline 12 % longer than the standard's shape, read
+        # side 4 and was posed as box 0 on a stack. On the standard's length from either end its
+        # cells are not all decided: not a pattern read for sure.
+        pytest.param(61_446, "ENDS_AGREE_FROM", 4, id="61446-barcode-ends"),
+        # A pattern along a box's vertical face, its long sides level and so parallel on the fit
+        # plane, was posed as box 2's up face (side 2, 17 % off in size). Both its short sides turn
+        # 44-47° one way from square: a parallelogram.
+        pytest.param(54_147, "MAX_SHEAR_DEG", 2, id="54147-vertical-face-shear"),
+    ],
+)
+def test_a_square_shelf_s_read_at_no_box_s_pattern_is_refused(seed, guard, side_before, monkeypatch):
+    # Square shelves (2x) where a detection lay at no box's own pattern; the guard refuses it, and
+    # every visible pattern is posed at its pose and nothing else.
+    scene = shelf_scene(seed, VGA, square=True)
     _, _, analysis = analyse(scene)
     assert not any(off_every_pattern(scene, d) for d in analysis.detections)
     assert_posed(scene, analysis)
-    monkeypatch.setattr(estimate, "ENDS_AGREE_FROM", math.inf)
-    assert any(off_every_pattern(scene, d) for d in analyse(scene)[2].detections)  # before
+    monkeypatch.setattr(estimate, guard, math.inf)
+    before = analyse(scene)[2].detections
+    assert [d.side for d in before if off_every_pattern(scene, d)] == [side_before]
 
 
-def test_a_face_seen_at_a_slant_as_a_parallelogram_is_not_an_up_face(monkeypatch):
-    # A square shelf (seed 54147, 2x): a pattern along a box's vertical face, its long sides level and
-    # so parallel on the fit plane, was posed as box 2's up face (side 2, 17 % off in size), at no
-    # box's own pattern. Both its short sides turn 44-47° one way from square: a parallelogram.
-    scene = shelf_scene(54_147, VGA, square=True)
+@pytest.mark.parametrize(
+    ("seed", "look", "box", "tol_px", "guard", "side_before"),
+    [
+        # A square shelf: box 1's blob runs past its pattern's black end, 18 % longer than the
+        # standard's shape for its width; the cells read on it were stretched over the pattern and
+        # read side 4 where side 6 is up (the one wrong side on 2,000 square shelves). Read on the
+        # standard's length from the end against the pattern's own frame, it is 6: the outline is
+        # not read for sure, and another pass poses the pattern.
+        pytest.param(67_462, {"square": True}, 1, 1.0, "ENDS_AGREE_FROM", 4, id="67462-ends"),
+        # A harsh shelf: box 0's whole up face, light cardboard on a dark shelf, was one outline 12 %
+        # wider than the standard's shape; its cells fell on the cardboard, the pattern's paper, its
+        # ink and a greyer band of cardboard, and read side 6 where side 3 is up. That band, called
+        # black, lies 0.47 of the paper's rise above the surround (the shelf): no ink. The outline
+        # refused, a later pass poses the pattern itself.
+        pytest.param(70_082, {"harsh": True}, 0, 3.0, "MAX_INK_OVER_SURROUND", 6, id="70082-no-ink"),
+    ],
+)
+def test_a_wrong_side_at_a_box_s_own_pattern_is_refused(
+    seed, look, box, tol_px, guard, side_before, monkeypatch
+):
+    # Shelves (2x) where a box's own pattern was read as another side; the guard refuses that read
+    # and the box is posed on its side, at its pattern.
+    scene = shelf_scene(seed, VGA, **look)
     _, _, analysis = analyse(scene)
-    assert len(analysis.detections) == 4 and not any(off_every_pattern(scene, d) for d in analysis.detections)
-    assert_posed(scene, analysis)
-    monkeypatch.setattr(estimate, "MAX_SHEAR_DEG", math.inf)
-    assert any(off_every_pattern(scene, d) for d in analyse(scene)[2].detections)  # before
+    (det,) = matches(scene, analysis, box)
+    assert det.side == scene.boxes[box].side_up and is_own(scene, det, box, tol_px=tol_px)
+    monkeypatch.setattr(estimate, guard, math.inf)
+    assert [d.side for d in matches(scene, analyse(scene)[2], box)] == [side_before]  # before
 
 
-def test_a_light_face_on_a_dark_shelf_is_no_pattern_s_paper(monkeypatch):
-    # A harsh shelf (seed 70082, 2x): box 0's whole up face, light cardboard on a dark shelf, was one
-    # outline 12 % wider than the standard's shape; its cells fell on the cardboard, the pattern's
-    # paper, its ink and a greyer band of cardboard, and read side 6 where side 3 is up. That band,
-    # called black, lies 0.47 of the paper's rise above the surround (the shelf): no ink. The outline
-    # refused, a later pass poses the pattern itself.
-    scene = shelf_scene(70_082, VGA, harsh=True)
-    _, _, analysis = analyse(scene)
-    (det,) = matches(scene, analysis, 0)
-    assert det.side == scene.boxes[0].side_up == 3 and is_own(scene, det, 0, tol_px=3.0)
-    monkeypatch.setattr(estimate, "MAX_INK_OVER_SURROUND", math.inf)
-    assert [d.side for d in matches(scene, analyse(scene)[2], 0)] == [6]  # before
-
-
-def test_an_outline_along_a_box_s_edge_has_no_paper_inside_it(monkeypatch):
-    # A clean shelf (seed 69383, 2x): a label's edge, the edge of box 1's up face against the shelf
-    # and the box's vertical edge outlined one rectangle, read as side 6 by the label's paper and the
-    # cardboard, and posed as box 1 on a stack at no box's pattern. Inside the box's edge the
-    # profiles rise 0.11 of the way from the surround to the paper: cardboard, no frame.
-    scene = shelf_scene(69_383, VGA)
-    _, _, analysis = analyse(scene)
-    assert not any(off_every_pattern(scene, d) for d in analysis.detections)
-    for box in (0, 1):  # the two visible patterns, box 0's beside a label (1.9 mm off)
-        assert [d.side for d in matches(scene, analysis, box)] == [scene.boxes[box].side_up]
-    monkeypatch.setattr(estimate, "MIN_SIDE_PAPER", -math.inf)
-    assert any(d.side == 6 and off_every_pattern(scene, d) for d in analyse(scene)[2].detections)  # before
-
-
-def test_a_sharp_read_of_a_label_s_grey_marks_is_no_pattern(monkeypatch):
-    # A clean shelf (seed 73030, 2x): a small label's barcode and the corner of box 0's up face
-    # outlined together read as side 6, every cell within 0.21 of the level, and were posed as box 0
-    # on a stack at no box's pattern. Its white and black cells lie 0.36 of the paper's rise above
-    # the surround apart, where paper and ink lie a whole rise apart or more; too sharp an image for
-    # the blurred model, which holds such reads to a contrast, to be asked.
-    scene = shelf_scene(73_030, VGA)
+@pytest.mark.parametrize(
+    ("seed", "guard"),
+    [
+        # A label's edge, the edge of box 1's up face against the shelf and the box's vertical edge
+        # outlined one rectangle, read as side 6 by the label's paper and the cardboard, and posed as
+        # box 1 on a stack. Inside the box's edge the profiles rise 0.11 of the way from the
+        # surround to the paper: cardboard, no frame.
+        pytest.param(69_383, "MIN_SIDE_PAPER", id="69383-no-paper-inside"),
+        # A small label's barcode and the corner of box 0's up face outlined together read as side
+        # 6, every cell within 0.21 of the level, and were posed as box 0 on a stack. Its white and
+        # black cells lie 0.36 of the paper's rise above the surround apart, where paper and ink lie
+        # a whole rise apart or more; too sharp an image for the blurred model, which holds such
+        # reads to a contrast, to be asked.
+        pytest.param(73_030, "MIN_SHARP_CELLS_APART", id="73030-grey-marks"),
+    ],
+)
+def test_a_clean_shelf_s_read_at_no_box_s_pattern_is_refused(seed, guard, monkeypatch):
+    # Clean shelves (2x) where a side 6 read lay at no box's own pattern; the guard refuses it, and
+    # the two visible patterns keep their sides (69383's box 0, beside a label, is 1.9 mm off).
+    scene = shelf_scene(seed, VGA)
     _, _, analysis = analyse(scene)
     assert not any(off_every_pattern(scene, d) for d in analysis.detections)
     for box in (0, 1):
         assert [d.side for d in matches(scene, analysis, box)] == [scene.boxes[box].side_up]
-    monkeypatch.setattr(estimate, "MIN_SHARP_CELLS_APART", -math.inf)
+    monkeypatch.setattr(estimate, guard, -math.inf)
     assert any(d.side == 6 and off_every_pattern(scene, d) for d in analyse(scene)[2].detections)  # before
 
 
