@@ -389,6 +389,56 @@ def test_a_clean_shelf_s_read_at_no_box_s_pattern_is_refused(seed, guard, monkey
     assert any(d.side == 6 and off_every_pattern(scene, d) for d in analyse(scene)[2].detections)  # before
 
 
+@pytest.mark.parametrize(
+    ("seed", "box", "side_before"),
+    [
+        # Box 2's pattern is posed whole as side 3; a blob of its black end with the cardboard past
+        # it, a rectangle inferred from its long sides, read side 4 and was posed too, 23 px away:
+        # further than half a cell, so not the same pattern by distance. Each outline holds the
+        # other's centre; the better read (0.70 against 0.17 of the weakest cell's margin) stays.
+        pytest.param(82_060, 2, 4, id="82060-black-end-and-cardboard"),
+        # A blob 84 px from box 2's pattern (side 4), inferred under a blur of 1.26 px, read side 4
+        # at no box's pattern; its outline holds box 2's centre (margins 0.49 against 0.13).
+        pytest.param(71_193, 2, 4, id="71193-inferred-round-a-pattern"),
+    ],
+)
+def test_a_read_overlapping_a_posed_pattern_is_that_pattern_not_another(seed, box, side_before, monkeypatch):
+    # Harsh shelves (2x): two patterns never overlap in the image, so of two posed outlines, either
+    # holding the other's centre, one is not a pattern.
+    scene = shelf_scene(seed, VGA, harsh=True)
+    _, _, analysis = analyse(scene)
+    (det,) = matches(scene, analysis, box, tol_px=12.8)
+    assert det.side == scene.boxes[box].side_up and is_own(scene, det, box, tol_px=1.0)
+    assert not any(off_every_pattern(scene, d) for d in analysis.detections)
+    monkeypatch.setattr(estimate, "_inside", lambda point, outline: False)
+    before = analyse(scene)[2].detections
+    assert [d.side for d in before if off_every_pattern(scene, d)] == [side_before]
+
+
+def _posed_at(x: float, y: float, margin: float, outline: list[tuple[float, float]] | None) -> Detection:
+    quad = None if outline is None else np.array(outline, float)
+    return Detection(
+        6, np.zeros(3), np.eye(3), 0.0, 0.0, 0.0, (x, y), Dims(3.0, 2.0, 1.0), 0, "pinhole",
+        quality={"pattern_px": 55.0, "cell_margins": [margin] * 5}, outline_px=quad,
+    )  # fmt: skip
+
+
+def test_detections_whose_outlines_overlap_are_one_pattern_the_better_read_kept():
+    # 55 px patterns: half a cell is 5 px, so centres 10 px apart are two patterns by distance.
+    long_one = [(0.0, -7.0), (60.0, -7.0), (60.0, 7.0), (0.0, 7.0)]  # holds (20, 0), not (70, 0)
+    better, worse = _posed_at(30.0, 0.0, 0.7, long_one), _posed_at(20.0, 0.0, 0.2, None)
+    assert estimate._distinct([worse, better]) == [better]
+    # Either outline holding the other's centre is enough, whichever read is the better.
+    held, holder = _posed_at(20.0, 0.0, 0.7, None), _posed_at(30.0, 0.0, 0.2, long_one)
+    assert estimate._distinct([holder, held]) == [held]
+    apart = _posed_at(70.0, 0.0, 0.2, [(60.5, -7.0), (80.0, -7.0), (80.0, 7.0), (60.5, 7.0)])
+    assert estimate._distinct([apart, better]) == [better, apart]
+    # Without outlines (the thesis method's), the distance alone.
+    near, far = _posed_at(30.0, 0.0, 0.7, None), _posed_at(40.0, 0.0, 0.2, None)
+    assert estimate._distinct([far, near]) == [near, far]
+    assert estimate._distinct([_posed_at(34.0, 0.0, 0.2, None), near]) == [near]
+
+
 @pytest.mark.parametrize(("seed", "box"), [(51_023, 1), (51_033, 5), (51_018, 5)])
 def test_a_blurred_pattern_s_centre_in_the_image_is_where_its_pose_puts_it(seed, box):
     # Harsh shelves (1x): `image_px` was the centre of the outline as first fitted, on which the cells

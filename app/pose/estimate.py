@@ -283,6 +283,9 @@ class Detection:
     # Short sides tilted past MAX_SKEW_DEG, not as a face seen at a slant (`_seen_at_a_slant`): blur
     # or a label at an end. Another pass's blob of the same pattern, whole, is posed instead.
     tilted_ends: bool = False
+    # The blob's quadrilateral that the outline's edges were found along (4 x 2 raw image pixels),
+    # where the method has one: what `_distinct` tells overlapping detections apart by.
+    outline_px: np.ndarray | None = None
 
 
 class Unposed(enum.Enum):
@@ -781,6 +784,7 @@ def _pose_pinhole(
         uncertainty,
         evidence,
         tilted_ends,
+        quad,
     )
 
 
@@ -1714,13 +1718,29 @@ def _pattern_px(det: Detection) -> float:
 
 def _distinct(detections: list[Detection]) -> list[Detection]:
     """One detection per pattern: two blobs posed within a cell of each other are one pattern (a
-    frame split by a glint, say); the one whose ends are not tilted (`Detection.tilted_ends`), then
-    the one read with the larger cell margins, stays."""
+    frame split by a glint, say), and so are two whose outlines overlap, the centre of one inside the
+    other's outline, for two patterns never do: each lies on its own box's up face, and a box on
+    another hides the face below. Of those, the one whose ends are not tilted
+    (`Detection.tilted_ends`), then the one read with the larger cell margins, stays."""
     out: list[Detection] = []
     for det in sorted(detections, key=lambda d: (not d.tilted_ends, _weakest_margin(d)), reverse=True):
-        if all(math.dist(det.image_px, o.image_px) > _pattern_px(o) / PATTERN_LONG_CELLS / 2 for o in out):
+        if not any(_one_pattern(det, o) for o in out):
             out.append(det)
     return out
+
+
+def _one_pattern(a: Detection, b: Detection) -> bool:
+    """Whether two detections are of one pattern (`_distinct`)."""
+    if math.dist(a.image_px, b.image_px) <= _pattern_px(b) / PATTERN_LONG_CELLS / 2:
+        return True
+    return _inside(a.image_px, b.outline_px) or _inside(b.image_px, a.outline_px)
+
+
+def _inside(point: tuple[float, float], outline: np.ndarray | None) -> bool:
+    if outline is None:
+        return False
+    contour = outline.astype(np.float32).reshape(-1, 1, 2)
+    return cv2.pointPolygonTest(contour, (float(point[0]), float(point[1])), False) >= 0
 
 
 def estimate_poses(
