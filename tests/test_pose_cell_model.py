@@ -19,8 +19,9 @@ from hypothesis import strategies as st
 from app.pose.calibration import calibration_from_dict
 from app.pose.cell_model import MIN_CONTRAST, read_blurred, reading_fits
 from app.pose.dims import Dims
-from app.pose.estimate import _off_own_levels, _read_blurred, analyse_frame, classify_cells
+from app.pose.estimate import analyse_frame, classify_cells
 from app.pose.outline import EdgePoints, Window
+from app.pose.read_checks import off_own_levels, read_mixed_cells
 from app.pose.rotation import rotation_angle_deg
 from app.pose.vision import CellRead
 
@@ -203,12 +204,12 @@ def test_only_mixed_cells_between_decided_ends_are_resolved() -> None:
     # spread 1.1 px measures a blur of about 0.3 cells of 8 px (outline.blur_from_spread)
     edges = _edges(120.0, 200.0, 1.7)
     one_mixed = CellRead((1, None, 0, 1, 0), (0.3, 0.0, 0.3, 0.3, 0.3), ())
-    got = _read_blurred(one_mixed, s, edges, 8.0)
+    got = read_mixed_cells(one_mixed, s, edges, 8.0)
     assert got is not None and got.bits == (1, 1, 0, 1, 0)
     assert got.margins[1] == 0.0 and got.margins[0] == 0.3
-    assert _read_blurred(CellRead((None, None, 0, 1, 0), (0.0,) * 5, ()), s, edges, 8.0) is None
-    assert _read_blurred(CellRead((1, None, 1, 1, 0), (0.0,) * 5, ()), s, edges, 8.0) is None
-    assert _read_blurred(CellRead((1, None, 0, 1, 1), (0.0,) * 5, ()), s, edges, 8.0) is None
+    assert read_mixed_cells(CellRead((None, None, 0, 1, 0), (0.0,) * 5, ()), s, edges, 8.0) is None
+    assert read_mixed_cells(CellRead((1, None, 1, 1, 0), (0.0,) * 5, ()), s, edges, 8.0) is None
+    assert read_mixed_cells(CellRead((1, None, 0, 1, 1), (0.0,) * 5, ()), s, edges, 8.0) is None
 
 
 def test_a_harsh_shelf_pattern_the_thesis_rule_leaves_mixed_is_posed() -> None:
@@ -282,12 +283,12 @@ def test_a_cell_at_the_cardboard_s_grey_is_neither_ink_nor_paper() -> None:
     paper, ink, card = 200.0, 40.0, 150.0
     s = np.array([[paper] * 9, [paper] * 9, [ink] * 9, [paper] * 9, [ink] * 9])
     read = classify_cells(s, (card + paper) / 2, paper - card)
-    assert read.bits == (1, 1, 0, 1, 0) and not _off_own_levels(read, s)
+    assert read.bits == (1, 1, 0, 1, 0) and not off_own_levels(read, s)
     s[3] = card + 5.0  # the white cell between the two black ones, blurred down to the cardboard
     read = classify_cells(s, (card + paper) / 2, paper - card)
-    assert read.bits == (1, 1, 0, 0, 0) and _off_own_levels(read, s)
+    assert read.bits == (1, 1, 0, 0, 0) and off_own_levels(read, s)
     s[3] = (ink + paper) / 2 - 10.0  # darker than half-way to the ink: black, as far as it can tell
-    assert not _off_own_levels(classify_cells(s, (card + paper) / 2, paper - card), s)
+    assert not off_own_levels(classify_cells(s, (card + paper) / 2, paper - card), s)
 
 
 @pytest.mark.parametrize(("seed", "index"), [(1_301_800, 1), (1_301_567, 2)])

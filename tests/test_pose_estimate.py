@@ -65,7 +65,7 @@ def test_random_scenes_320x240_no_wrong_side_and_sub_millimetre():
 def test_blurred_patterns_on_black_boxes_are_not_taken_for_a_label_s_faint_ink(seed):
     # On a black box the surround is as dark as the ink: the read's own layout fits the ink at about
     # the edges' contrast (0.95-1.03 on bench_uncertainty's one-box sets), where a label's barcode on
-    # cardboard fits 0.67 (estimate.MIN_OUTLINED_CONTRAST). Random scenes whose reads fit just under
+    # cardboard fits 0.67 (read_checks.MIN_OUTLINED_CONTRAST). Random scenes whose reads fit just under
     # 1.0, which a floor of 1.0 rejected.
     sc = random_scene(seed, 640, 480)
     res = render(sc.boxes, sc.camera, photometry=sc.photometry, specks=sc.specks, seed=seed)
@@ -218,8 +218,8 @@ def test_the_quad_through_edge_points_is_the_rectangle_they_lie_on():
 
 
 def test_a_side_without_paper_inside_it_is_named():
-    from app.pose.estimate import MIN_SIDE_PAPER, _side_without_paper
     from app.pose.outline import EdgePoints
+    from app.pose.read_checks import MIN_SIDE_PAPER, side_without_paper
 
     surround, paper = 60.0, 220.0
     peaks = np.full((4, 24), paper)
@@ -229,29 +229,31 @@ def test_a_side_without_paper_inside_it_is_named():
         ok = np.ones((4, 24), bool) if valid is None else valid
         return EdgePoints(np.zeros((4, 24, 2)), ok, surround, paper, [200.0, 60.0] * 2, 0.5, peaks)
 
-    assert _side_without_paper(edges(peaks)) is None
-    assert _side_without_paper(edges(None)) is None  # not measured: nothing to say
+    assert side_without_paper(edges(peaks)) is None
+    assert side_without_paper(edges(None)) is None  # not measured: nothing to say
     along_cardboard = peaks.copy()
     along_cardboard[3] = surround + 0.1 * (paper - surround)  # a box's edge: cardboard inside
-    side, share = _side_without_paper(edges(along_cardboard))
+    side, share = side_without_paper(edges(along_cardboard))
     assert side == 3 and share == pytest.approx(0.1) and share < MIN_SIDE_PAPER
     # Only the profiles that crossed an edge count.
     valid = np.ones((4, 24), bool)
     valid[3, :20] = False
     along_cardboard[3, 20:] = paper
-    assert _side_without_paper(edges(along_cardboard, valid)) is None
+    assert side_without_paper(edges(along_cardboard, valid)) is None
 
 
 def test_cells_apart_measures_the_paper_to_ink_step_in_the_edges_rise():
-    from app.pose.estimate import _cells_apart
     from app.pose.outline import EdgePoints
+    from app.pose.read_checks import cells_apart, grey_marks
     from app.pose.vision import CellRead
 
     edges = EdgePoints(np.zeros((4, 24, 2)), np.ones((4, 24), bool), 100.0, 200.0, [1.0] * 4, 0.5)
     read = CellRead((1, 0, 1, 1, 0), (0.5,) * 5)
     ink_on_paper = np.array([[200.0] * 9, [30.0] * 9, [210.0] * 9, [205.0] * 9, [40.0] * 9])
-    assert _cells_apart(read, ink_on_paper, edges) == pytest.approx((200 - 40) / 100)
-    grey_marks = ink_on_paper.copy()
-    grey_marks[[1, 4]] = 160.0  # a barcode's bars blurred to grey
-    grey_marks[1, 0] = 20.0  # one dark sample does not move a cell's median
-    assert _cells_apart(read, grey_marks, edges) == pytest.approx(0.4)
+    assert cells_apart(read, ink_on_paper, edges) == pytest.approx((200 - 40) / 100)
+    assert grey_marks(read, ink_on_paper, edges) is None
+    barcode = ink_on_paper.copy()
+    barcode[[1, 4]] = 160.0  # a barcode's bars blurred to grey
+    barcode[1, 0] = 20.0  # one dark sample does not move a cell's median
+    assert cells_apart(read, barcode, edges) == pytest.approx(0.4)
+    assert grey_marks(read, barcode, edges) == pytest.approx(0.4)

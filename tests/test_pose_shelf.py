@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from shelf_render import Box, Camera, Look, Scene, at_own_pattern, fully_visible, plinth, render, shelf_scene
 
-from app.pose import estimate, labelled
+from app.pose import estimate, labelled, read_checks
 from app.pose.assign import assign_by_dimensions
 from app.pose.calibration import calibration_from_dict
 from app.pose.dims import Dims
@@ -295,14 +295,14 @@ def test_a_bent_long_side_is_never_the_frame_s_own(monkeypatch):
     assert not any(off_every_pattern(scene, d) for d in analysis.detections)
     monkeypatch.setattr(labelled, "BENT_VETO_RATIO", math.inf)
     # That rectangle's black cells fall on cardboard, 0.45 of the paper's rise above its surround, and
-    # lie 0.47 of it from its white ones: no ink, and no ink on paper (`estimate._ink_lighter_than_
-    # surround`, `estimate._cells_apart`), each of which refuses it too.
+    # lie 0.47 of it from its white ones: no ink, and no ink on paper
+    # (`read_checks.ink_lighter_than_surround`, `read_checks.grey_marks`), each of which refuses it too.
     for guard, off in (("MAX_INK_OVER_SURROUND", math.inf), ("MIN_SHARP_CELLS_APART", -math.inf)):
         with monkeypatch.context() as only_this_one:
-            only_this_one.setattr(estimate, guard, off)
+            only_this_one.setattr(read_checks, guard, off)
             assert not any(off_every_pattern(scene, d) for d in analyse(scene)[2].detections), guard
-    monkeypatch.setattr(estimate, "MAX_INK_OVER_SURROUND", math.inf)
-    monkeypatch.setattr(estimate, "MIN_SHARP_CELLS_APART", -math.inf)
+    monkeypatch.setattr(read_checks, "MAX_INK_OVER_SURROUND", math.inf)
+    monkeypatch.setattr(read_checks, "MIN_SHARP_CELLS_APART", -math.inf)
     assert any(d.side == 6 and off_every_pattern(scene, d) for d in analyse(scene)[2].detections)  # before
 
 
@@ -332,24 +332,26 @@ def test_a_square_shelf_s_read_at_no_box_s_pattern_is_refused(seed, guard, side_
 
 
 @pytest.mark.parametrize(
-    ("seed", "look", "box", "tol_px", "guard", "side_before"),
+    ("seed", "look", "box", "tol_px", "owner", "guard", "side_before"),
     [
         # A square shelf: box 1's blob runs past its pattern's black end, 18 % longer than the
         # standard's shape for its width; the cells read on it were stretched over the pattern and
         # read side 4 where side 6 is up (the one wrong side on 2,000 square shelves). Read on the
         # standard's length from the end against the pattern's own frame, it is 6: the outline is
         # not read for sure, and another pass poses the pattern.
-        pytest.param(67_462, {"square": True}, 1, 1.0, "ENDS_AGREE_FROM", 4, id="67462-ends"),
+        pytest.param(67_462, {"square": True}, 1, 1.0, estimate, "ENDS_AGREE_FROM", 4, id="67462-ends"),
         # A harsh shelf: box 0's whole up face, light cardboard on a dark shelf, was one outline 12 %
         # wider than the standard's shape; its cells fell on the cardboard, the pattern's paper, its
         # ink and a greyer band of cardboard, and read side 6 where side 3 is up. That band, called
         # black, lies 0.47 of the paper's rise above the surround (the shelf): no ink. The outline
         # refused, a later pass poses the pattern itself.
-        pytest.param(70_082, {"harsh": True}, 0, 3.0, "MAX_INK_OVER_SURROUND", 6, id="70082-no-ink"),
+        pytest.param(
+            70_082, {"harsh": True}, 0, 3.0, read_checks, "MAX_INK_OVER_SURROUND", 6, id="70082-no-ink"
+        ),
     ],
 )
 def test_a_wrong_side_at_a_box_s_own_pattern_is_refused(
-    seed, look, box, tol_px, guard, side_before, monkeypatch
+    seed, look, box, tol_px, owner, guard, side_before, monkeypatch
 ):
     # Shelves (2x) where a box's own pattern was read as another side; the guard refuses that read
     # and the box is posed on its side, at its pattern.
@@ -357,7 +359,7 @@ def test_a_wrong_side_at_a_box_s_own_pattern_is_refused(
     _, _, analysis = analyse(scene)
     (det,) = matches(scene, analysis, box)
     assert det.side == scene.boxes[box].side_up and is_own(scene, det, box, tol_px=tol_px)
-    monkeypatch.setattr(estimate, guard, math.inf)
+    monkeypatch.setattr(owner, guard, math.inf)
     assert [d.side for d in matches(scene, analyse(scene)[2], box)] == [side_before]  # before
 
 
@@ -385,7 +387,7 @@ def test_a_clean_shelf_s_read_at_no_box_s_pattern_is_refused(seed, guard, monkey
     assert not any(off_every_pattern(scene, d) for d in analysis.detections)
     for box in (0, 1):
         assert [d.side for d in matches(scene, analysis, box)] == [scene.boxes[box].side_up]
-    monkeypatch.setattr(estimate, guard, -math.inf)
+    monkeypatch.setattr(read_checks, guard, -math.inf)
     assert any(d.side == 6 and off_every_pattern(scene, d) for d in analyse(scene)[2].detections)  # before
 
 

@@ -22,6 +22,12 @@ CELL_OFFSETS = np.array([-2.0, -1.0, 0.0, 1.0, 2.0])  # cell centres along the r
 SAMPLE_STEPS = (-1.0, 0.0, 1.0)
 
 
+def sample_spread(cell_px: float) -> float:
+    """How far (cells) a cell's 8 neighbour samples sit from its centre: a quarter of a cell, or one
+    pixel when a cell is under 4 pixels wide."""
+    return min(0.25, 1.0 / max(cell_px, 1e-6))
+
+
 @dataclass(frozen=True, slots=True)
 class SideGeometry:
     """Where a side sits on the box, in object coordinates (x ∥ H, y ∥ W, z ∥ L)."""
