@@ -1566,7 +1566,7 @@ def _distinct(detections: list[Detection]) -> list[Detection]:
 
 
 def _one_pattern(a: Detection, b: Detection) -> bool:
-    """Whether two detections are of one pattern (`_distinct`)."""
+    """`_distinct`'s rule: the centres within half a cell of `b`'s, or either inside the other's outline."""
     if math.dist(a.image_px, b.image_px) <= _pattern_px(b) / PATTERN_LONG_CELLS / 2:
         return True
     return _inside(a.image_px, b.outline_px) or _inside(b.image_px, a.outline_px)
