@@ -242,6 +242,28 @@ def test_a_side_without_paper_inside_it_is_named():
     assert side_without_paper(edges(along_cardboard, valid)) is None
 
 
+def test_a_black_cell_lighter_than_the_surround_is_no_ink():
+    from app.pose.outline import EdgePoints
+    from app.pose.read_checks import MAX_INK_OVER_SURROUND, ink_lighter_than_surround
+    from app.pose.vision import CellRead
+
+    # Cardboard at 100 around paper at 200: the rise is 100 grey levels.
+    edges = EdgePoints(np.zeros((4, 24, 2)), np.ones((4, 24), bool), 100.0, 200.0, [1.0] * 4, 0.5)
+    read = CellRead((1, 0, 1, 1, 0), (0.5,) * 5)
+    ink = np.array([[200.0] * 9, [30.0] * 9, [210.0] * 9, [205.0] * 9, [40.0] * 9])
+    assert ink_lighter_than_surround(read, ink, edges) is None  # ink far darker than cardboard
+    black_box = ink.copy()
+    black_box[[1, 4]] = 100.0  # ink as dark as a black box around the paper
+    assert ink_lighter_than_surround(read, black_box, edges) is None
+    band = ink.copy()
+    band[4] = 150.0  # a greyer band of cardboard called black: half the rise above the surround
+    band[4, 3] = 148.0  # its darkest sample counts
+    over = ink_lighter_than_surround(read, band, edges)
+    assert over == pytest.approx(0.48) and over > MAX_INK_OVER_SURROUND
+    all_white = CellRead((1, 1, 1, 1, 1), (0.5,) * 5)  # no black cell: nothing to say
+    assert ink_lighter_than_surround(all_white, band, edges) is None
+
+
 def test_cells_apart_measures_the_paper_to_ink_step_in_the_edges_rise():
     from app.pose.outline import EdgePoints
     from app.pose.read_checks import cells_apart, grey_marks
