@@ -242,15 +242,22 @@ def test_a_side_without_paper_inside_it_is_named():
     assert side_without_paper(edges(along_cardboard, valid)) is None
 
 
-def test_a_black_cell_lighter_than_the_surround_is_no_ink():
+def _side_3_on_cardboard():
+    """A read of side 3 (1, 0, 1, 1, 0) on cardboard at 100 around paper at 200 (a rise of 100 grey
+    levels), and its nine samples a cell: paper, and ink far darker than the cardboard."""
     from app.pose.outline import EdgePoints
+    from app.pose.vision import CellRead
+
+    edges = EdgePoints(np.zeros((4, 24, 2)), np.ones((4, 24), bool), 100.0, 200.0, [1.0] * 4, 0.5)
+    read = CellRead((1, 0, 1, 1, 0), (0.5,) * 5)
+    return edges, read, np.array([[200.0] * 9, [30.0] * 9, [210.0] * 9, [205.0] * 9, [40.0] * 9])
+
+
+def test_a_black_cell_lighter_than_the_surround_is_no_ink():
     from app.pose.read_checks import MAX_INK_OVER_SURROUND, ink_lighter_than_surround
     from app.pose.vision import CellRead
 
-    # Cardboard at 100 around paper at 200: the rise is 100 grey levels.
-    edges = EdgePoints(np.zeros((4, 24, 2)), np.ones((4, 24), bool), 100.0, 200.0, [1.0] * 4, 0.5)
-    read = CellRead((1, 0, 1, 1, 0), (0.5,) * 5)
-    ink = np.array([[200.0] * 9, [30.0] * 9, [210.0] * 9, [205.0] * 9, [40.0] * 9])
+    edges, read, ink = _side_3_on_cardboard()
     assert ink_lighter_than_surround(read, ink, edges) is None  # ink far darker than cardboard
     black_box = ink.copy()
     black_box[[1, 4]] = 100.0  # ink as dark as a black box around the paper
@@ -265,13 +272,9 @@ def test_a_black_cell_lighter_than_the_surround_is_no_ink():
 
 
 def test_cells_apart_measures_the_paper_to_ink_step_in_the_edges_rise():
-    from app.pose.outline import EdgePoints
     from app.pose.read_checks import cells_apart, grey_marks
-    from app.pose.vision import CellRead
 
-    edges = EdgePoints(np.zeros((4, 24, 2)), np.ones((4, 24), bool), 100.0, 200.0, [1.0] * 4, 0.5)
-    read = CellRead((1, 0, 1, 1, 0), (0.5,) * 5)
-    ink_on_paper = np.array([[200.0] * 9, [30.0] * 9, [210.0] * 9, [205.0] * 9, [40.0] * 9])
+    edges, read, ink_on_paper = _side_3_on_cardboard()
     assert cells_apart(read, ink_on_paper, edges) == pytest.approx((200 - 40) / 100)
     assert grey_marks(read, ink_on_paper, edges) is None
     barcode = ink_on_paper.copy()
