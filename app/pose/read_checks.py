@@ -119,8 +119,7 @@ def cells_apart(read: CellRead, samples: np.ndarray, edges: EdgePoints) -> float
     """How far the darkest white cell lies above the lightest black one (their median samples), in
     units of the paper's rise above the surround: the paper-to-ink step, which on a sharp image is
     the whole rise or more (ink as dark as a black box, darker than cardboard)."""
-    ordered = np.sort(samples, axis=1)  # nine a row: np.median costs eight times as much here
-    medians = ordered[:, ordered.shape[1] // 2].tolist()
+    _, medians = _ordered_cells(samples)
     white = min(m for b, m in zip(read.bits, medians, strict=True) if b == 1)
     black = max(m for b, m in zip(read.bits, medians, strict=True) if b == 0)
     return (white - black) / edges.rise
@@ -139,8 +138,7 @@ def off_own_levels(read: CellRead, samples: np.ndarray) -> bool:
     lies half-way from the surround to the paper; on light cardboard a cell at the cardboard's grey,
     neither ink nor paper (a white cell that blur pulled down between black ones, the samples slid off
     a black end blurred into the cardboard), passes for black."""
-    ordered = np.sort(samples, axis=1)  # nine a row: np.median costs eight times as much here
-    medians = ordered[:, ordered.shape[1] // 2].tolist()
+    ordered, medians = _ordered_cells(samples)
     mid = 0.5 * (min(medians) + max(medians))
     lows, highs = ordered[:, 0].tolist(), ordered[:, -1].tolist()
     return any(
@@ -179,6 +177,12 @@ def refuted_by_the_model(
     if fits.contrast_share() < (MIN_CONTRAST if inferred else MIN_OUTLINED_CONTRAST):
         return "its ink is as faint as a label's text" + (" (length inferred)" if inferred else "")
     return None
+
+
+def _ordered_cells(samples: np.ndarray) -> tuple[np.ndarray, list[float]]:
+    """Each cell's samples in order (a row per cell), and each cell's median."""
+    ordered = np.sort(samples, axis=1)  # nine a row: np.median costs eight times as much here
+    return ordered, ordered[:, ordered.shape[1] // 2].tolist()
 
 
 def _model_view(edges: EdgePoints, cell_px: float) -> tuple[float, float, float, float, float]:
