@@ -409,8 +409,8 @@ def _read_between_edges(
 ) -> tuple[CellRead, tuple[float, float], np.ndarray]:
     """`read_cells` on the fit plane at the level half-way between the grey levels either side of
     the outline's edges, with their difference as the contrast."""
-    black, white = edges.black, edges.white
-    return read_cells(window, rect, calibration, _FIT_PLANE_Z, (black + white) / 2, white - black, cell_px)
+    level = (edges.black + edges.white) / 2
+    return read_cells(window, rect, calibration, _FIT_PLANE_Z, level, edges.rise, cell_px)
 
 
 def _rectangle_at(
@@ -839,7 +839,7 @@ def _without_thin_frame_bias(
     centre toward the black end."""
     cell_px = pattern_px / PATTERN_LONG_CELLS
     black_levels = [lv for lv, b in zip(read.levels, read.bits, strict=True) if b == 0] if read.levels else []
-    ink = min(black_levels) if black_levels else edges.black - 0.5 * (edges.white - edges.black)
+    ink = min(black_levels) if black_levels else edges.black - 0.5 * edges.rise
     bias_px = thin_frame_bias(edges.blur_px, cell_px / 4, edges.black, edges.white, ink)
     if bias_px < 0.02:
         return rect

@@ -194,5 +194,5 @@ def _model_view(edges: EdgePoints, cell_px: float) -> tuple[float, float, float,
         cell_px,
         sample_spread(cell_px),
         edges.black,
-        edges.white - edges.black,
+        edges.rise,
     )
